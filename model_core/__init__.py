@@ -1,0 +1,1 @@
+"""Model core: geometry, synthetic data, networks, training, evaluation and inference pipelines."""
