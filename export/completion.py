@@ -1,0 +1,125 @@
+"""Checkpoint -> ONNX for the completion networks, with an ONNX Runtime vs PyTorch parity check and a manifest entry.
+
+The graph takes `points` (1, N, 3) float32 with N dynamic (any N >= 1) and returns `coarse` (1, P, 3) and `dense`
+(1, M_dense, 3); farthest point sampling to the requested output size is done by the pipeline, outside the graph.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from model_core.pipelines.completion import MANIFEST, sha256_file
+
+PARITY_SIZES = (1, 37, 2048, 10000)
+
+
+def export_onnx(model: nn.Module, path: str | Path, opset: int = 17) -> Path:
+    """Write `model` (eval mode) to ONNX with a dynamic number of input points."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    example = torch.randn(1, 64, 3) * 0.2
+    torch.onnx.export(
+        model.eval(),
+        (example,),
+        str(path),
+        input_names=["points"],
+        output_names=["coarse", "dense"],
+        dynamic_axes={"points": {1: "N"}},
+        opset_version=opset,
+        dynamo=False,
+    )
+    return path
+
+
+def parity(
+    model: nn.Module, path: str | Path, sizes: tuple[int, ...] = PARITY_SIZES, seed: int = 0
+) -> dict[int, float]:
+    """Max abs difference between ONNX Runtime and PyTorch outputs, per input size."""
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(seed)
+    diffs = {}
+    for n in sizes:
+        x = (rng.normal(size=(1, n, 3)) * [0.25, 0.1, 0.1]).astype(np.float32)
+        ort_out = session.run(["coarse", "dense"], {"points": x})
+        with torch.no_grad():
+            torch_out = model.eval()(torch.from_numpy(x))
+        diffs[n] = max(float(np.abs(a - b.numpy()).max()) for a, b in zip(ort_out, torch_out, strict=True))
+    return diffs
+
+
+def manifest_entry(
+    name: str,
+    model: nn.Module,
+    onnx_path: Path,
+    ckpt: dict,
+    version: str,
+    metrics: dict | None,
+    parity_diffs: dict[int, float],
+) -> dict[str, Any]:
+    cfg = model.config_dict()
+    num_dense = cfg["num_coarse"] * (cfg["up_ratio"] if cfg["arch"] == "s2unet" else cfg["grid_size"] ** 2)
+    return {
+        "task": "completion",
+        "arch": cfg["arch"],
+        "version": version,
+        "file": onnx_path.name,
+        "sha256": sha256_file(onnx_path),
+        "bytes": onnx_path.stat().st_size,
+        "config": cfg,
+        "inputs": {"points": {"dtype": "float32", "shape": [1, "N", 3], "frame": "canonical"}},
+        "outputs": {
+            "coarse": {"dtype": "float32", "shape": [1, cfg["num_coarse"], 3]},
+            "dense": {"dtype": "float32", "shape": [1, num_dense, 3]},
+        },
+        "frame": "canonical object frame (PCN KITTI normalisation, docs/conventions.md)",
+        "max_input_points": 4096,
+        "default_output_points": 16384,
+        "training_data": (ckpt.get("data") or {}).get("version", "unknown"),
+        "training": {"steps": ckpt.get("step"), "config": ckpt.get("train_config")},
+        "parity_max_abs_diff": {str(k): v for k, v in parity_diffs.items()},
+        "metrics": metrics or {},
+    }
+
+
+def update_manifest(models_dir: Path, name: str, entry: dict[str, Any]) -> Path:
+    path = models_dir / MANIFEST
+    manifest = json.loads(path.read_text()) if path.exists() else {"models": {}}
+    manifest.setdefault("models", {})[name] = entry
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    return path
+
+
+def export_completion(
+    checkpoint: str | Path,
+    out: str | Path,
+    name: str | None = None,
+    version: str = "1",
+    metrics_file: str | Path | None = None,
+) -> dict[str, Any]:
+    """Export one checkpoint to `out` (an .onnx path inside the models folder) and record it in the manifest."""
+    from model_core.train.completion import load_checkpoint
+
+    model, ckpt = load_checkpoint(checkpoint)
+    out = Path(out)
+    if out.suffix != ".onnx":
+        raise ValueError(f"out: expected a path ending in .onnx, got {out}")
+    name = name or model.config_dict()["arch"]
+    export_onnx(model, out)
+    diffs = parity(model, out)
+    worst = max(diffs.values())
+    if worst > 1e-4:
+        raise RuntimeError(f"parity: ONNX Runtime and PyTorch differ by {worst:.2e} (> 1e-4): {diffs}")
+    metrics = None
+    if metrics_file:
+        metrics = json.loads(Path(metrics_file).read_text()).get("models", {}).get(name)
+    entry = manifest_entry(name, model, out, ckpt, version, metrics, diffs)
+    update_manifest(out.parent, name, entry)
+    return entry

@@ -1,0 +1,203 @@
+"""Synthetic car dataset: procedural vehicles, scanned by the simulated LiDAR and depth camera, in shards.
+
+Layout of a dataset folder (version `cars-v1`):
+    manifest.json               version, generator settings, split sizes and seed bases, shard list
+    <split>-<k>.npz             one shard (no pickle):
+        gt          (C, 16384, 3) float32   ground truth on the outer surface, canonical frame of the true box
+        size        (C, 3) float32          box size l, w, h in metres
+        area        (C,) float32            surface area in canonical units (for the uniformity metric)
+        car_seed    (C,) int64              generator seed (the mesh can be rebuilt from it)
+        body_type   (C,) <U16               body type name
+        partial_xyz (T, 3) float32          all partial scans, concatenated, canonical frame of the true box
+        partial_ptr (Q + 1,) int64          partial q is partial_xyz[ptr[q]:ptr[q + 1]]
+        partial_car (Q,) int64              index (within the shard) of the car each partial belongs to
+        partial_src (Q,) int8               0 = LiDAR (HDL-64E), 1 = depth camera
+        partial_range (Q,) float32          sensor-to-box-centre range in metres (LiDAR; 0 for depth views)
+
+Splits use disjoint seed ranges (train / val / test never share a car), fixed by `SPLIT_SEED_BASE`.
+Shapes: C cars, Q partials, T partial points in total.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+VERSION = "cars-v1"
+SPLIT_SEED_BASE = {"train": 0, "val": 5_000_000, "test": 9_000_000}
+GT_POINTS = 16384
+
+
+@dataclass(frozen=True)
+class CarDataConfig:
+    lidar_scans: int = 4  # LiDAR placements per car
+    depth_views: int = 8  # depth-camera views per car (PCN's ShapeNet protocol)
+    range_min: float = 5.0
+    range_max: float = 45.0
+    shard_size: int = 200
+
+
+def generate_car(seed: int, cfg: CarDataConfig) -> dict:
+    """One car: mesh from `seed`, ground truth and partial scans, all in the canonical frame of its box."""
+    from model_core.geometry.boxes import Box3D
+    from model_core.geometry.frames import to_canonical
+    from model_core.synth.scanners import depth_camera_views, random_vehicle_placement, scan_vehicle_lidar
+    from model_core.synth.vehicles import make_vehicle, vehicle_ground_truth
+
+    rng = np.random.default_rng([seed, 1])
+    mesh, params = make_vehicle(seed)
+    size = np.asarray(mesh.extents, dtype=np.float64)
+    own_box = Box3D(center=np.zeros(3), size=size, yaw=0.0)
+    gt = to_canonical(vehicle_ground_truth(mesh, GT_POINTS, seed=seed), own_box).astype(np.float32)
+    partials, sources, ranges = [], [], []
+    for _ in range(cfg.lidar_scans):
+        box = random_vehicle_placement(size, rng, range_min=cfg.range_min, range_max=cfg.range_max)
+        scan = scan_vehicle_lidar(mesh, box, rng=rng)
+        if len(scan.points) == 0:
+            continue
+        partials.append(to_canonical(scan.points, box).astype(np.float32))
+        sources.append(0)
+        ranges.append(float(np.linalg.norm(box.center[:2])))
+    for view in depth_camera_views(mesh, n_views=cfg.depth_views, rng=rng):
+        if len(view) == 0:
+            continue
+        partials.append(to_canonical(view, own_box).astype(np.float32))
+        sources.append(1)
+        ranges.append(0.0)
+    return {
+        "gt": gt,
+        "size": size.astype(np.float32),
+        "area": np.float32(mesh.area / size[0] ** 2),
+        "car_seed": seed,
+        "body_type": params.body_type,
+        "partials": partials,
+        "src": sources,
+        "range": ranges,
+    }
+
+
+def _write_shard(path: Path, cars: list[dict]) -> None:
+    partials = [p for car in cars for p in car["partials"]]
+    lengths = np.array([len(p) for p in partials], dtype=np.int64)
+    np.savez_compressed(
+        path,
+        gt=np.stack([c["gt"] for c in cars]),
+        size=np.stack([c["size"] for c in cars]),
+        area=np.array([c["area"] for c in cars], dtype=np.float32),
+        car_seed=np.array([c["car_seed"] for c in cars], dtype=np.int64),
+        body_type=np.array([c["body_type"] for c in cars], dtype="<U16"),
+        partial_xyz=np.concatenate(partials).astype(np.float32),
+        partial_ptr=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+        partial_car=np.array([i for i, c in enumerate(cars) for _ in c["partials"]], dtype=np.int64),
+        partial_src=np.array([s for c in cars for s in c["src"]], dtype=np.int8),
+        partial_range=np.array([r for c in cars for r in c["range"]], dtype=np.float32),
+    )
+
+
+def build_cars(
+    out: str | Path, counts: dict[str, int], cfg: CarDataConfig = CarDataConfig(), workers: int = 1
+) -> Path:
+    """Generate the dataset into `out`; `counts` maps split name -> number of cars. Returns the manifest path."""
+    from multiprocessing import Pool
+
+    from tqdm import tqdm
+
+    for split, n in counts.items():
+        if split not in SPLIT_SEED_BASE:
+            raise ValueError(f"counts: unknown split {split!r}; expected some of {sorted(SPLIT_SEED_BASE)}")
+        if n < 0:
+            raise ValueError(f"counts[{split!r}]: expected >= 0 cars, got {n}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    shards: dict[str, list[str]] = {}
+    with Pool(workers) as pool:
+        for split, n in counts.items():
+            seeds = [SPLIT_SEED_BASE[split] + i for i in range(n)]
+            shards[split] = []
+            for k, start in enumerate(range(0, n, cfg.shard_size)):
+                chunk = seeds[start : start + cfg.shard_size]
+                name = f"{split}-{k:03d}.npz"
+                cars = list(
+                    tqdm(
+                        pool.imap(_generate_star, [(s, cfg) for s in chunk]),
+                        total=len(chunk),
+                        desc=f"{split} shard {k}",
+                    )
+                )
+                _write_shard(out / name, cars)
+                shards[split].append(name)
+    manifest = {
+        "version": VERSION,
+        "config": asdict(cfg),
+        "counts": counts,
+        "seed_base": SPLIT_SEED_BASE,
+        "gt_points": GT_POINTS,
+        "frame": "canonical (docs/conventions.md)",
+        "shards": shards,
+    }
+    path = out / "manifest.json"
+    path.write_text(json.dumps(manifest, indent=2))
+    return path
+
+
+def _generate_star(args: tuple[int, CarDataConfig]) -> dict:
+    return generate_car(*args)
+
+
+class CarShards:
+    """All shards of one split in memory, with a sampler for training (inputs from 1 point upward)."""
+
+    def __init__(self, root: str | Path, split: str = "train") -> None:
+        root = Path(root)
+        manifest_path = root / "manifest.json"
+        if not manifest_path.exists():
+            raise ValueError(
+                f"root: no manifest.json in {root}; build it with `python -m model_core.data cars`"
+            )
+        self.manifest = json.loads(manifest_path.read_text())
+        names = self.manifest["shards"].get(split)
+        if not names:
+            raise ValueError(
+                f"split: {split!r} has no shards in {root}; have {sorted(self.manifest['shards'])}"
+            )
+        parts = [dict(np.load(root / n, allow_pickle=False)) for n in names]
+        offsets = np.cumsum([0] + [len(p["gt"]) for p in parts[:-1]])
+        self.gt = np.concatenate([p["gt"] for p in parts])
+        self.size = np.concatenate([p["size"] for p in parts])
+        self.area = np.concatenate([p["area"] for p in parts])
+        self.car_seed = np.concatenate([p["car_seed"] for p in parts])
+        self.body_type = np.concatenate([p["body_type"] for p in parts])
+        self.partials: list[np.ndarray] = []
+        car, src, rng_m = [], [], []
+        for off, p in zip(offsets, parts, strict=True):
+            ptr = p["partial_ptr"]
+            self.partials += [p["partial_xyz"][ptr[i] : ptr[i + 1]] for i in range(len(ptr) - 1)]
+            car.append(p["partial_car"] + off)
+            src.append(p["partial_src"])
+            rng_m.append(p["partial_range"])
+        self.partial_car = np.concatenate(car)
+        self.partial_src = np.concatenate(src)
+        self.partial_range = np.concatenate(rng_m)
+
+    def __len__(self) -> int:
+        return len(self.partials)
+
+    def sample(self, rng: np.random.Generator, sparsify: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+        """A random (partial (N, 3), gt (16384, 3)); with probability `sparsify` a depth view is thinned to a
+        log-uniform 8..2048 points, so that the sparse regime of real LiDAR crops is well covered."""
+        q = int(rng.integers(len(self.partials)))
+        partial = self.partials[q]
+        if self.partial_src[q] == 1 and rng.random() < sparsify:
+            n = int(np.exp(rng.uniform(np.log(8), np.log(2048))))
+            if n < len(partial):
+                partial = partial[rng.choice(len(partial), n, replace=False)]
+        return partial, self.gt[self.partial_car[q]]
+
+    def iter_partials(self) -> Iterator[tuple[int, np.ndarray, int]]:
+        """(car index, partial (N, 3), source) for every stored partial, in order."""
+        for q, p in enumerate(self.partials):
+            yield int(self.partial_car[q]), p, int(self.partial_src[q])

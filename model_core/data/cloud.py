@@ -1,0 +1,94 @@
+"""The common result type of the point-cloud readers and the handling of their inputs.
+
+Every reader accepts a path, the file's bytes (the HTTP service decodes uploads) or an open binary stream, and
+names the file in its errors: the path, the stream's ``name`` or an explicit ``name=``
+(``"<bytes>"`` otherwise).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import BinaryIO, NamedTuple, TypeAlias
+
+import numpy as np
+
+Source: TypeAlias = str | os.PathLike[str] | bytes | bytearray | memoryview | BinaryIO
+
+
+class PointCloud(NamedTuple):
+    """A point cloud as read from a file.
+
+    points: (N, 3) float32 xyz.
+    colors: (N, 3) uint8 rgb (0-255), or None when the file has no colour.
+    extra: every other per-point attribute, name -> (N,) or (N, C) array (e.g. ``intensity``, ``label``).
+    """
+
+    points: np.ndarray
+    colors: np.ndarray | None
+    extra: dict[str, np.ndarray]
+
+
+def source_label(source: Source, name: str | None = None) -> str:
+    """The name used for ``source`` in error messages."""
+    if name is not None:
+        return name
+    if isinstance(source, str | os.PathLike):
+        return str(source)
+    stream_name = getattr(source, "name", None)
+    return str(stream_name) if isinstance(stream_name, str) else "<bytes>"
+
+
+def read_source(source: Source, name: str | None = None) -> tuple[bytes, str]:
+    """Read the whole of ``source``; returns (data, label) with the label for error messages."""
+    label = source_label(source, name)
+    if isinstance(source, bytes | bytearray | memoryview):
+        return bytes(source), label
+    if isinstance(source, str | os.PathLike):
+        path = Path(source)
+        if not path.is_file():
+            raise FileNotFoundError(f"{label}: no such file")
+        return path.read_bytes(), label
+    if hasattr(source, "read"):
+        data = source.read()
+        if not isinstance(data, bytes | bytearray):
+            raise ValueError(f"{label}: expected a binary stream, got one that returns {type(data).__name__}")
+        return bytes(data), label
+    raise TypeError(f"source: expected a path, bytes or a binary stream, got {type(source).__name__}")
+
+
+def open_sink(sink: str | os.PathLike[str] | BinaryIO) -> tuple[BinaryIO, bool]:
+    """A binary stream for ``sink`` (a path or a stream); the flag says whether the caller must close it."""
+    if isinstance(sink, str | os.PathLike):
+        return open(sink, "wb"), True  # noqa: SIM115 (closed by the caller)
+    if hasattr(sink, "write"):
+        return sink, False
+    raise TypeError(f"path_or_buffer: expected a path or a binary stream, got {type(sink).__name__}")
+
+
+def check_cloud(cloud: PointCloud, label: str, nonfinite: str = "raise") -> PointCloud:
+    """Check shapes and finiteness of a decoded cloud; ``nonfinite='drop'`` removes NaN/inf points."""
+    if nonfinite not in ("raise", "drop"):
+        raise ValueError(f"nonfinite: expected 'raise' or 'drop', got {nonfinite!r}")
+    points = np.ascontiguousarray(cloud.points, dtype=np.float32)
+    n = points.shape[0]
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{label}: expected (N, 3) points, got shape {points.shape}")
+    for key, value in cloud.extra.items():
+        if value.shape[0] != n:
+            raise ValueError(f"{label}: attribute {key!r} has {value.shape[0]} values for {n} points")
+    if cloud.colors is not None and cloud.colors.shape != (n, 3):
+        raise ValueError(f"{label}: expected (N, 3) colours, got shape {cloud.colors.shape} for {n} points")
+    finite = np.isfinite(points).all(axis=1)
+    if finite.all():
+        return PointCloud(points, cloud.colors, cloud.extra)
+    if nonfinite == "raise":
+        bad = int(np.flatnonzero(~finite)[0])
+        raise ValueError(
+            f"{label}: {int((~finite).sum())} of {n} points have non-finite coordinates "
+            f"(first at index {bad}); "
+            "pass nonfinite='drop' to remove them"
+        )
+    colors = None if cloud.colors is None else cloud.colors[finite]
+    extra = {key: value[finite] for key, value in cloud.extra.items()}
+    return PointCloud(points[finite], colors, extra)

@@ -1,0 +1,130 @@
+"""One entry point for every point-cloud file format: ``load_points`` picks the reader from a file name or a
+format name. Size limits are the caller's job (the service checks upload sizes before calling this).
+
+Formats: ``ply``, ``pcd``, ``bin`` (headerless float32, ``columns`` per point), ``npy`` (an (N, C >= 3)
+array, no pickles), ``xyz`` / ``txt`` / ``csv`` (one point a line, whitespace or comma separated). Columns
+beyond x y z are interpreted by count: 4 = intensity (KITTI), 5 = intensity, ring (nuScenes), 6 = r g b
+(0-255, or 0-1 floats scaled to 0-255; VoteNet and SUN RGB-D); any other count gives ``extra['features']``.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import PurePath
+
+import numpy as np
+
+from model_core.data.cloud import PointCloud, Source, check_cloud, read_source, source_label
+from model_core.data.kitti import read_float32_bin
+from model_core.data.pcd import read_pcd
+from model_core.data.ply import read_ply
+
+FORMATS = ("ply", "pcd", "bin", "npy", "xyz", "txt", "csv")
+
+
+def _format_of(source: Source, filename_or_format: str | None) -> tuple[str, str]:
+    """(format, the lower-cased file name it came from or '')."""
+    if filename_or_format is None:
+        if not isinstance(source, str | os.PathLike):
+            raise ValueError("filename_or_format: required when the input is bytes or a stream")
+        filename_or_format = str(source)
+    text = filename_or_format.strip().lower().lstrip(".")
+    if text in FORMATS:
+        return text, ""
+    suffix = PurePath(text).suffix.lstrip(".")
+    if suffix not in FORMATS:
+        raise ValueError(
+            f"filename_or_format: unsupported format {filename_or_format!r}; expected one of {FORMATS}"
+        )
+    return suffix, text
+
+
+def cloud_from_columns(values: np.ndarray, label: str) -> PointCloud:
+    """A PointCloud from an (N, C >= 3) table whose first three columns are x y z (module docstring)."""
+    if values.ndim != 2 or values.shape[1] < 3:
+        raise ValueError(f"{label}: expected an (N, C >= 3) table of points, got shape {values.shape}")
+    if values.dtype.kind not in "fiu":
+        raise ValueError(f"{label}: expected numeric values, got dtype {values.dtype}")
+    points = values[:, :3].astype(np.float32)  # (N, 3)
+    rest = values[:, 3:]  # (N, C - 3)
+    colors = None
+    extra: dict[str, np.ndarray] = {}
+    if rest.shape[1] == 1:
+        extra["intensity"] = rest[:, 0].astype(np.float32)
+    elif rest.shape[1] == 2:
+        extra["intensity"] = rest[:, 0].astype(np.float32)
+        extra["ring"] = rest[:, 1].astype(np.float32)
+    elif rest.shape[1] == 3:
+        if not np.isfinite(rest).all():
+            raise ValueError(f"{label}: colour columns contain NaN or inf")
+        scale = 255.0 if rest.size and np.issubdtype(rest.dtype, np.floating) and rest.max() <= 1.0 else 1.0
+        colors = np.clip(np.rint(rest * scale), 0, 255).astype(np.uint8)
+    elif rest.shape[1] > 3:
+        extra["features"] = rest.astype(np.float32)
+    return PointCloud(points, colors, extra)
+
+
+def _read_table(data: bytes, label: str) -> np.ndarray:
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{label}: not a text file ({err})") from err
+    rows = [line.replace(",", " ").split() for line in text.splitlines()]
+    rows = [r for r in rows if r and not r[0].startswith(("#", "//"))]
+    if not rows:
+        return np.zeros((0, 3), dtype=np.float64)
+    widths = {len(r) for r in rows}
+    if len(widths) != 1:
+        raise ValueError(f"{label}: rows have different numbers of values {sorted(widths)}")
+    try:
+        return np.array(rows, dtype=np.float64)  # (N, C)
+    except ValueError as err:
+        raise ValueError(f"{label}: non-numeric value: {err}") from err
+
+
+def load_points(
+    path_or_bytes: Source,
+    filename_or_format: str | None = None,
+    *,
+    columns: int | None = None,
+    nonfinite: str | None = None,
+) -> PointCloud:
+    """Read a point cloud in any supported format.
+
+    path_or_bytes: a path, the file's bytes or a binary stream.
+    filename_or_format: the file name (its extension decides) or a format name from FORMATS; optional for
+    paths.
+    columns: float32 values per point of a ``.bin`` (default 5 for nuScenes ``*.pcd.bin``, 4 otherwise, i.e.
+    KITTI velodyne; an N x 4 x 4-byte file is ambiguous, so pass 3 for plain xyz).
+    nonfinite: 'raise' or 'drop' for NaN/inf points; None uses the reader's default ('drop' for PCD, whose
+    organised clouds mark missing returns with NaN; 'raise' otherwise).
+    Returns PointCloud(points (N, 3) float32, colors (N, 3) uint8 | None, extra).
+    Raises ValueError naming the file when it is malformed.
+    """
+    fmt, filename = _format_of(path_or_bytes, filename_or_format)
+    label = source_label(path_or_bytes, filename or None)
+    if fmt == "ply":
+        return read_ply(path_or_bytes, name=label, nonfinite=nonfinite or "raise")
+    if fmt == "pcd":
+        return read_pcd(path_or_bytes, name=label, nonfinite=nonfinite or "drop")
+    if fmt == "bin":
+        if columns is None:
+            columns = 5 if filename.endswith(".pcd.bin") else 4
+        data, label = read_source(path_or_bytes, label)
+        if nonfinite == "drop":  # read_float32_bin rejects non-finite values, so decode here
+            if len(data) % (4 * columns):
+                read_float32_bin(data, columns, name=label)  # raises the size error
+            values = np.frombuffer(data, dtype="<f4").reshape(-1, columns)
+        else:
+            values = read_float32_bin(data, columns, name=label)
+        return check_cloud(cloud_from_columns(values, label), label, nonfinite or "raise")
+    data, label = read_source(path_or_bytes, label)
+    if fmt == "npy":
+        try:
+            values = np.load(io.BytesIO(data), allow_pickle=False)
+        except (ValueError, OSError, EOFError) as err:
+            raise ValueError(f"{label}: not a readable .npy array: {err}") from err
+    else:
+        values = _read_table(data, label)
+    return check_cloud(cloud_from_columns(values, label), label, nonfinite or "raise")

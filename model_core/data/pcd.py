@@ -1,0 +1,239 @@
+"""PCD point clouds (PCL's format): ``DATA ascii``, ``binary`` and ``binary_compressed`` (LZF).
+
+Reading goes through pypcd4 (checked against the real PCL files in ``real-data``: ``pcl_car6.pcd`` and the
+organised ``pcl_office1.pcd`` are binary_compressed); this module adds the validation pypcd4 leaves out
+(truncated data, point counts, missing x y z) and turns the packed ``rgb``/``rgba`` field into uint8
+colours. Writing is done here (ASCII with ``%.9g``, which round-trips float32 exactly; pypcd4 writes fixed
+``%.10f``).
+
+Organised clouds (HEIGHT > 1, e.g. Kinect frames) mark missing returns with NaN; ``read_pcd`` drops those
+points by default (``nonfinite='drop'``), as PCL's ``removeNaNFromPointCloud`` does.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+from typing import BinaryIO
+
+import lzf
+import numpy as np
+import pypcd4
+
+from model_core.data.cloud import PointCloud, Source, check_cloud, open_sink, read_source
+
+_ENCODINGS = ("ascii", "binary", "binary_compressed")
+_PCD_TYPES = {"f": "F", "u": "U", "i": "I"}
+_PAD_PREFIX = "#$%&~~"  # pypcd4's name for padding fields declared as "_"
+
+
+def _header_lines(data: bytes, label: str) -> list[str]:
+    """The PCD header lines up to and including DATA (comments dropped); raises when there is no DATA line."""
+    end = 0
+    lines = []
+    while end < len(data) and len(lines) < 64:
+        stop = data.find(b"\n", end)
+        stop = len(data) if stop < 0 else stop
+        line = data[end:stop].decode("utf-8", errors="replace").strip()
+        end = stop + 1
+        if line and not line.startswith("#"):
+            lines.append(line)
+            if line.upper().startswith("DATA"):
+                return lines
+    raise ValueError(f"{label}: not a PCD file (no DATA line in the header)")
+
+
+def _check_header(lines: list[str], label: str) -> dict[str, list[str]]:
+    header = {line.split()[0].upper(): line.split()[1:] for line in lines}
+    for key in ("FIELDS", "SIZE", "TYPE", "WIDTH", "DATA"):
+        if key not in header:
+            raise ValueError(f"{label}: PCD header has no {key} line")
+    n_fields = len(header["FIELDS"])
+    for key in ("SIZE", "TYPE", "COUNT"):
+        if key in header and len(header[key]) != n_fields:
+            raise ValueError(
+                f"{label}: PCD header {key} has {len(header[key])} entries for {n_fields} FIELDS"
+            )
+    if header["DATA"][:1] and header["DATA"][0].lower() not in _ENCODINGS:
+        raise ValueError(f"{label}: PCD DATA {header['DATA'][0]!r} is not one of {_ENCODINGS}")
+    if len(lines) > 10:  # pypcd4 reads at most 10 header lines
+        raise ValueError(f"{label}: PCD header has {len(lines)} lines, expected at most 10")
+    return header
+
+
+def _unpack_rgb(values: np.ndarray) -> np.ndarray:
+    """Packed 0x00RRGGBB (stored as float32 or uint32 bits) -> (N, 3) uint8."""
+    if values.dtype.kind == "f":
+        packed = np.ascontiguousarray(values, dtype=np.float32).view(np.uint32)
+    else:
+        packed = values.astype(np.uint32)
+    return np.stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255], axis=1).astype(np.uint8)
+
+
+def _decode(data: bytes, label: str) -> PointCloud:
+    _check_header(_header_lines(data, label), label)
+    try:
+        cloud = pypcd4.PointCloud.from_fileobj(io.BytesIO(data))
+    except (ValueError, RuntimeError, TypeError, KeyError, IndexError, struct.error) as err:
+        raise ValueError(f"{label}: malformed PCD: {err}") from err
+    meta = cloud.metadata
+    rows = np.atleast_1d(cloud.pc_data)
+    if meta.points == 0:
+        rows = np.zeros(0, dtype=meta.build_dtype())
+    if rows.ndim != 1 or rows.shape[0] != meta.points:
+        raise ValueError(
+            f"{label}: PCD header says POINTS {meta.points}, the data holds {rows.shape[0]} (truncated?)"
+        )
+    if meta.width * meta.height != meta.points:
+        raise ValueError(
+            f"{label}: PCD WIDTH x HEIGHT = {meta.width} x {meta.height} != POINTS {meta.points}"
+        )
+    missing = [axis for axis in "xyz" if axis not in meta.fields]
+    if missing:
+        raise ValueError(f"{label}: PCD has no fields {missing} (fields: {list(meta.fields)})")
+    points = np.stack([rows[axis] for axis in "xyz"], axis=1).astype(np.float32)  # (N, 3)
+    colors = None
+    extra: dict[str, np.ndarray] = {}
+    for field, count in zip(meta.fields, meta.count, strict=True):
+        if field in ("x", "y", "z") or field.startswith(_PAD_PREFIX):
+            continue
+        if count == 1:
+            values = np.ascontiguousarray(rows[field])
+        else:  # pypcd4 splits a COUNT > 1 field into field__0000 ... field__{count-1}
+            values = np.stack([rows[f"{field}__{i:04d}"] for i in range(count)], axis=1)  # (N, C)
+        if field in ("rgb", "rgba") and count == 1 and colors is None:
+            colors = _unpack_rgb(values)
+        else:
+            extra[field] = values
+    return PointCloud(points, colors, extra)
+
+
+def read_pcd(path_or_bytes: Source, *, name: str | None = None, nonfinite: str = "drop") -> PointCloud:
+    """Read a PCD file (ascii, binary or binary_compressed).
+
+    path_or_bytes: a path, the file's bytes or a binary stream; name: the file's name for error messages.
+    nonfinite: 'drop' (default) removes points with NaN/inf coordinates (PCL's marker for missing returns in
+    organised clouds); 'raise' rejects them.
+    Returns PointCloud(points (N, 3) float32, colors (N, 3) uint8 from a packed rgb/rgba field | None,
+    extra {field: (N,) or (N, COUNT)}).
+    Raises ValueError naming the file for a bad header, truncated data or missing x y z fields.
+    """
+    data, label = read_source(path_or_bytes, name)
+    return check_cloud(_decode(data, label), label, nonfinite)
+
+
+def _columns(
+    points: np.ndarray, colors: np.ndarray | None, extra: dict[str, np.ndarray] | None, ascii_rgb: bool
+):
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3 or not np.issubdtype(points.dtype, np.number):
+        raise ValueError(f"points: expected an (N, 3) numeric array, got shape {points.shape}")
+    n = points.shape[0]
+    columns: dict[str, np.ndarray] = {axis: points[:, i].astype(np.float32) for i, axis in enumerate("xyz")}
+    if colors is not None:
+        colors = np.asarray(colors)
+        if colors.shape != (n, 3) or np.issubdtype(colors.dtype, np.floating):
+            raise ValueError(
+                f"colors: expected an ({n}, 3) integer array in 0-255, got {colors.dtype} {colors.shape}"
+            )
+        if colors.size and (colors.min() < 0 or colors.max() > 255):
+            raise ValueError("colors: values must lie in 0-255")
+        c = colors.astype(np.uint32)
+        packed = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]  # (N,) 0x00RRGGBB
+        # Binary files store rgb as float32 bits (PCL's PointXYZRGB); ASCII stores the integer (U 4).
+        columns["rgb"] = packed if ascii_rgb else packed.view(np.float32)
+    for key, value in (extra or {}).items():
+        value = np.asarray(value)
+        if key in columns or value.shape != (n,) or value.dtype.kind not in "fiu":
+            raise ValueError(
+                f"extra[{key!r}]: expected a new ({n},) numeric attribute, got {value.dtype} {value.shape}"
+            )
+        columns[key] = value
+    return n, columns
+
+
+def pcd_bytes(
+    points: np.ndarray,
+    colors: np.ndarray | None = None,
+    encoding: str = "binary",
+    extra: dict[str, np.ndarray] | None = None,
+) -> bytes:
+    """The bytes of a PCD v0.7 file holding points (N, 3) as float32, colors (N, 3) uint8 (a packed ``rgb``
+    field) and extra {name: (N,)} numeric fields; encoding is 'ascii', 'binary' or 'binary_compressed'."""
+    if encoding not in _ENCODINGS:
+        raise ValueError(f"encoding: expected one of {_ENCODINGS}, got {encoding!r}")
+    n, columns = _columns(points, colors, extra, ascii_rgb=encoding == "ascii")
+    dtypes = [np.dtype(v.dtype).newbyteorder("<") for v in columns.values()]
+    for key, dt in zip(columns, dtypes, strict=True):
+        if dt.kind not in _PCD_TYPES or dt.itemsize not in (1, 2, 4, 8):
+            raise ValueError(f"extra[{key!r}]: dtype {dt} cannot be stored in a PCD")
+    header = (
+        "\n".join(
+            [
+                "# .PCD v0.7 - Point Cloud Data file format",
+                "VERSION 0.7",
+                "FIELDS " + " ".join(columns),
+                "SIZE " + " ".join(str(dt.itemsize) for dt in dtypes),
+                "TYPE " + " ".join(_PCD_TYPES[dt.kind] for dt in dtypes),
+                "COUNT " + " ".join("1" for _ in dtypes),
+                f"WIDTH {n}",
+                "HEIGHT 1",
+                "VIEWPOINT 0 0 0 1 0 0 0",
+                f"POINTS {n}",
+                f"DATA {encoding}",
+            ]
+        ).encode()
+        + b"\n"
+    )
+    if encoding == "ascii":
+        formats = [
+            "%.9g" if dt.kind == "f" and dt.itemsize == 4 else "%.17g" if dt.kind == "f" else "%d"
+            for dt in dtypes
+        ]
+        body = io.StringIO()
+        table = np.empty(n, dtype=[(k, dt) for k, dt in zip(columns, dtypes, strict=True)])
+        for key, value in columns.items():
+            table[key] = value
+        np.savetxt(body, table, fmt=formats, delimiter=" ")
+        return header + body.getvalue().encode()
+    if encoding == "binary":
+        table = np.empty(n, dtype=[(k, dt) for k, dt in zip(columns, dtypes, strict=True)])
+        for key, value in columns.items():
+            table[key] = value
+        return header + table.tobytes()
+    # binary_compressed: field after field (structure of arrays), LZF-compressed, after two uint32 sizes.
+    raw = b"".join(
+        np.ascontiguousarray(v, dtype=dt).tobytes() for v, dt in zip(columns.values(), dtypes, strict=True)
+    )
+    packed = lzf.compress(raw) if raw else b""
+    if packed is None:  # incompressible: LZF gives up; store it as literal runs instead
+        packed = _lzf_literal(raw)
+    return header + struct.pack("<II", len(packed), len(raw)) + packed
+
+
+def _lzf_literal(raw: bytes) -> bytes:
+    """LZF stream of literal runs only (valid for any input, at most 1/32 larger)."""
+    out = bytearray()
+    for start in range(0, len(raw), 32):
+        chunk = raw[start : start + 32]
+        out.append(len(chunk) - 1)
+        out += chunk
+    return bytes(out)
+
+
+def write_pcd(
+    path_or_buffer: str | os.PathLike[str] | BinaryIO,
+    points: np.ndarray,
+    colors: np.ndarray | None = None,
+    encoding: str = "binary",
+    extra: dict[str, np.ndarray] | None = None,
+) -> None:
+    """Write a PCD file (see ``pcd_bytes``) to a path or a binary stream."""
+    data = pcd_bytes(points, colors=colors, encoding=encoding, extra=extra)
+    stream, owned = open_sink(path_or_buffer)
+    try:
+        stream.write(data)
+    finally:
+        if owned:
+            stream.close()

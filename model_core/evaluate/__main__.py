@@ -1,0 +1,43 @@
+"""`python -m model_core.evaluate completion --models s2unet pcn input --data data/cars-v1 --out <out>`.
+
+Writes <out>.md and <out>.json. Real scans are read from ../shared/real-data (or --real / $PCS_REAL_DATA) and
+skipped when absent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+DEFAULT_REAL = Path(__file__).resolve().parents[2].parent / "shared" / "real-data"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m model_core.evaluate")
+    sub = parser.add_subparsers(dest="task", required=True)
+    comp = sub.add_parser("completion")
+    comp.add_argument(
+        "--models",
+        nargs="+",
+        default=["s2unet", "pcn", "input"],
+        help="manifest names, plus 'input' for the trivial baseline",
+    )
+    comp.add_argument("--models-dir", default="models")
+    comp.add_argument("--data", default=None, help="car dataset folder (held-out 'test' split)")
+    comp.add_argument("--real", default=os.environ.get("PCS_REAL_DATA", str(DEFAULT_REAL)))
+    comp.add_argument("--out", default="docs/results/completion")
+    comp.add_argument("--cars", type=int, default=500)
+    comp.add_argument("--pairs", type=int, default=200)
+    comp.add_argument("--parts", nargs="+", default=["synthetic", "real", "registration"])
+    args = parser.parse_args(argv)
+    from model_core.evaluate.completion import markdown_report, run
+
+    result = run(
+        args.models_dir, args.models, args.data, args.real, args.out, args.cars, args.pairs, tuple(args.parts)
+    )
+    print(markdown_report(result))
+
+
+if __name__ == "__main__":
+    main()

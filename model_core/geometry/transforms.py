@@ -1,0 +1,105 @@
+"""Rigid transforms: rotations about z, 4x4 homogeneous matrices, pose errors.
+
+Conventions: points are row vectors in ``(N, 3)`` arrays; a rigid transform ``T (4, 4)`` maps
+``p -> R p + t``, applied as ``points @ R.T + t``. Angles in radians unless the name says ``_deg``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from model_core.geometry.validation import as_matrix, as_points, as_rng, as_vector, check_finite
+
+__all__ = [
+    "rotation_z",
+    "rigid",
+    "apply_rigid",
+    "invert_rigid",
+    "random_rotation",
+    "rotation_error_deg",
+    "translation_error",
+]
+
+
+def rotation_z(yaw: float) -> np.ndarray:
+    """``(3, 3)`` rotation by ``yaw`` radians about +z (counter-clockwise seen from above)."""
+    yaw = check_finite(yaw, "yaw")
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``(4, 4)`` homogeneous matrix from a ``(3, 3)`` rotation ``R`` and a ``(3,)`` translation ``t``.
+
+    ``R`` is not required to be orthonormal (a reflection or a scale works too, see ``frames``).
+    """
+    R = as_matrix(R, "R", (3, 3))
+    t = as_vector(t, "t", 3)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def _as_transform(T, name: str = "T") -> np.ndarray:
+    T = as_matrix(T, name, (4, 4))
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError(f"{name}: expected a (4, 4) matrix with last row [0, 0, 0, 1], got {T[3]}")
+    return T
+
+
+def apply_rigid(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply ``T (4, 4)`` to ``points (N, 3)``; returns ``(N, 3)`` float64. ``N = 0`` is allowed."""
+    T = _as_transform(T)
+    pts = as_points(points, "points", min_points=0)
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def invert_rigid(T: np.ndarray) -> np.ndarray:
+    """Inverse of ``T (4, 4)``: ``[R^-1, -R^-1 t]``. Uses the transpose when ``R`` is orthonormal."""
+    T = _as_transform(T)
+    R, t = T[:3, :3], T[:3, 3]
+    R_inv = R.T if np.allclose(R @ R.T, np.eye(3), atol=1e-12) else np.linalg.inv(R)
+    out = np.eye(4)
+    out[:3, :3] = R_inv
+    out[:3, 3] = -R_inv @ t
+    return out
+
+
+def random_rotation(rng: int | np.random.Generator | None) -> np.ndarray:
+    """Uniformly distributed ``(3, 3)`` rotation (Haar measure on SO(3)), from a normalised Gaussian
+    quaternion."""
+    q = as_rng(rng, "rng").standard_normal(4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
+    """Geodesic rotation error in degrees: ``degrees(arccos(clip((tr(R_est R_gt^T) - 1) / 2, -1, 1)))``.
+
+    Accepts ``(3, 3)`` rotations or ``(4, 4)`` rigid transforms (their rotation block is used).
+    """
+    a = np.asarray(R_est)
+    b = np.asarray(R_gt)
+    a = _as_transform(a, "R_est")[:3, :3] if a.shape == (4, 4) else as_matrix(a, "R_est", (3, 3))
+    b = _as_transform(b, "R_gt")[:3, :3] if b.shape == (4, 4) else as_matrix(b, "R_gt", (3, 3))
+    cos = np.clip((np.trace(a @ b.T) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos)))
+
+
+def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> float:
+    """Euclidean distance ``|t_est - t_gt|`` between ``(3,)`` translations (or the translations of ``(4,
+    4)``)."""
+    a = np.asarray(t_est)
+    b = np.asarray(t_gt)
+    a = _as_transform(a, "t_est")[:3, 3] if a.shape == (4, 4) else as_vector(a, "t_est", 3)
+    b = _as_transform(b, "t_gt")[:3, 3] if b.shape == (4, 4) else as_vector(b, "t_gt", 3)
+    return float(np.linalg.norm(a - b))

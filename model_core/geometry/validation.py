@@ -1,0 +1,132 @@
+"""Input validation shared by the public geometry functions.
+
+Every public function validates its arguments once, at the boundary, and raises ``ValueError`` naming the
+argument and what was expected, e.g. ``points: expected an (N, 3) array with N >= 1, got shape (0, 3)``.
+Internals trust their inputs.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "as_points",
+    "as_vector",
+    "as_matrix",
+    "as_rng",
+    "check_finite",
+    "check_positive",
+    "check_nonnegative",
+    "check_count",
+]
+
+
+def _as_numeric(value: Any, name: str, dtype: type) -> np.ndarray:
+    try:
+        arr = np.asarray(value)
+    except (ValueError, TypeError) as e:  # ragged nested lists
+        raise ValueError(f"{name}: expected a numeric array, got {type(value).__name__} ({e})") from e
+    if not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
+    if np.issubdtype(arr.dtype, np.complexfloating):
+        raise ValueError(f"{name}: expected a real-valued array, got dtype {arr.dtype}")
+    return arr.astype(dtype, copy=False)
+
+
+def _check_finite(arr: np.ndarray, name: str) -> None:
+    if arr.size and not np.isfinite(arr).all():
+        bad = int((~np.isfinite(arr)).any(axis=-1).sum()) if arr.ndim > 1 else int((~np.isfinite(arr)).sum())
+        raise ValueError(f"{name}: expected finite values, got {bad} row(s) with NaN or Inf")
+
+
+def as_points(
+    points: Any, name: str = "points", min_points: int = 1, dims: int = 3, dtype: type = np.float64
+) -> np.ndarray:
+    """Validate a point cloud and return it as a ``(N, dims)`` array of ``dtype``.
+
+    Raises ``ValueError`` naming ``name`` for non-numeric input, a wrong number of dimensions or columns,
+    fewer than ``min_points`` rows, or NaN/Inf values. No copy is made when the input already fits.
+    """
+    arr = _as_numeric(points, name, dtype)
+    expected = f"an (N, {dims}) array with N >= {min_points}"
+    if arr.ndim != 2 or arr.shape[1] != dims:
+        raise ValueError(f"{name}: expected {expected}, got shape {arr.shape}")
+    if arr.shape[0] < min_points:
+        raise ValueError(f"{name}: expected {expected}, got shape {arr.shape}")
+    _check_finite(arr, name)
+    return arr
+
+
+def as_vector(value: Any, name: str, size: int, dtype: type = np.float64) -> np.ndarray:
+    """Validate a finite 1-D vector of length ``size``; returns a ``(size,)`` array."""
+    arr = _as_numeric(value, name, dtype)
+    if arr.shape != (size,):
+        raise ValueError(f"{name}: expected a ({size},) array, got shape {arr.shape}")
+    _check_finite(arr, name)
+    return arr
+
+
+def as_matrix(value: Any, name: str, shape: tuple[int, int], dtype: type = np.float64) -> np.ndarray:
+    """Validate a finite matrix of exactly ``shape``; returns it as a ``dtype`` array."""
+    arr = _as_numeric(value, name, dtype)
+    if arr.shape != tuple(shape):
+        raise ValueError(f"{name}: expected a {tuple(shape)} array, got shape {arr.shape}")
+    _check_finite(arr, name)
+    return arr
+
+
+def _as_float(value: Any, name: str) -> float:
+    if isinstance(value, bool):
+        raise ValueError(f"{name}: expected a number, got bool")
+    try:
+        out = float(value)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name}: expected a number, got {value!r}") from e
+    if not math.isfinite(out):
+        raise ValueError(f"{name}: expected a finite number, got {out}")
+    return out
+
+
+def check_finite(value: Any, name: str) -> float:
+    """Return ``value`` as a float, raising ``ValueError`` unless it is a finite number."""
+    return _as_float(value, name)
+
+
+def check_positive(value: Any, name: str) -> float:
+    """Return ``value`` as a float, raising ``ValueError`` unless it is finite and > 0."""
+    out = _as_float(value, name)
+    if out <= 0:
+        raise ValueError(f"{name}: expected a positive number, got {out}")
+    return out
+
+
+def check_nonnegative(value: Any, name: str) -> float:
+    """Return ``value`` as a float, raising ``ValueError`` unless it is finite and >= 0."""
+    out = _as_float(value, name)
+    if out < 0:
+        raise ValueError(f"{name}: expected a non-negative number, got {out}")
+    return out
+
+
+def check_count(value: Any, name: str, minimum: int = 1) -> int:
+    """Return ``value`` as an int, raising ``ValueError`` unless it is an integer >= ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value}")
+    return int(value)
+
+
+def as_rng(seed: int | np.random.Generator | None, name: str = "seed") -> np.random.Generator:
+    """Turn an int seed (or an existing Generator) into a ``np.random.Generator``.
+
+    ``None`` is accepted and gives fresh OS entropy; library code should pass an explicit seed.
+    """
+    if isinstance(seed, np.random.Generator):
+        return seed
+    if seed is None or (isinstance(seed, int | np.integer) and not isinstance(seed, bool) and seed >= 0):
+        return np.random.default_rng(seed)
+    raise ValueError(f"{name}: expected a non-negative int, a numpy Generator or None, got {seed!r}")

@@ -1,0 +1,173 @@
+"""S2U-Net (sparse-to-uniform vehicle completion): PCN encoder + coarse FC decoder + PU-GAN up-down-up expansion.
+
+paper §3 and REFERENCES.md §1. Leaves first: grid codes, grouped self-attention, up / down feature operators, the
+up-down-up unit, then the full network. Farthest point sampling from P*r dense points to 16384 happens outside
+the network (in the pipeline), so the ONNX graph stays small.
+
+Shapes: B batch, N input points, P coarse points, r up-ratio, C feature channels, M = P * r dense points.
+Dense point m = p * r + j is copy j of coarse point p.
+
+Attention is never a dense map over all M points (16k x 16k ~ 1 GB per sample): each coarse point's r copies
+attend to each other, a (r x r) map per group; context between coarse points enters through the kNN edge
+features and the global shape feature that every per-point feature carries.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from model_core.nets.pcn import CoarseDecoder, PointNetEncoder
+
+
+@dataclass(frozen=True)
+class S2UNetConfig:
+    num_coarse: int = 1024  # P
+    up_ratio: int = 18  # r >= 16 so that P * r >= 16384 distinct points
+    latent: int = 1024  # global feature width
+    channels: int = 64  # C, width of the expansion features
+    knn: int = 8  # neighbours among coarse points for the local edge feature
+    grid_scale: float = 0.2  # 2-D codes in [-scale, scale]^2 (PU-GAN)
+    offset_scale: float = 0.1  # offsets are tanh-bounded to this radius around the coarse point
+
+    @property
+    def num_dense(self) -> int:
+        return self.num_coarse * self.up_ratio
+
+
+def grid_codes(r: int, scale: float) -> torch.Tensor:
+    """(2, r) 2-D codes on the most square a x b grid with a*b = r (PU-GAN's gen_grid)."""
+    a = int(math.sqrt(r))
+    while r % a:
+        a -= 1
+    b = r // a
+    gx, gy = torch.meshgrid(torch.linspace(-scale, scale, a), torch.linspace(-scale, scale, b), indexing="ij")
+    return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=0)
+
+
+class GroupAttention(nn.Module):
+    """SAGAN self-attention within groups: x (G, C, L) -> (G, C, L); f, g at C/4, h at C, gamma starts at 0."""
+
+    def __init__(self, c: int) -> None:
+        super().__init__()
+        self.f = nn.Conv1d(c, max(c // 4, 1), 1)
+        self.g = nn.Conv1d(c, max(c // 4, 1), 1)
+        self.h = nn.Conv1d(c, c, 1)
+        self.gamma = nn.Parameter(torch.zeros(1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        f, g, h = self.f(x), self.g(x), self.h(x)  # (G, C/4, L), (G, C/4, L), (G, C, L)
+        beta = torch.softmax(torch.bmm(g.transpose(1, 2), f), dim=-1)  # (G, L, L)
+        return self.gamma * torch.bmm(h, beta.transpose(1, 2)) + x  # (G, C, L)
+
+
+class UpFeature(nn.Module):
+    """PU-GAN up_block: duplicate each point feature r times, append a grid code, attend within the r copies."""
+
+    def __init__(self, c: int, r: int, grid_scale: float) -> None:
+        super().__init__()
+        self.r = r
+        self.register_buffer("codes", grid_codes(r, grid_scale), persistent=False)
+        self.mix = nn.Sequential(nn.Conv1d(c + 2, c, 1), nn.ReLU())
+        self.attention = GroupAttention(c)
+        self.out = nn.Sequential(nn.Conv1d(c, 2 * c, 1), nn.ReLU(), nn.Conv1d(2 * c, c, 1), nn.ReLU())
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        b, c, p = feat.shape
+        r = self.r
+        x = feat.permute(0, 2, 1).reshape(b * p, c, 1).expand(b * p, c, r)  # (B*P, C, r)
+        codes = self.codes.unsqueeze(0).expand(b * p, 2, r)  # (B*P, 2, r)
+        x = self.mix(torch.cat([x, codes], dim=1))  # (B*P, C, r)
+        x = self.out(self.attention(x))  # (B*P, C, r)
+        return x.view(b, p, c, r).permute(0, 2, 1, 3)  # (B, C, P, r)
+
+
+class DownFeature(nn.Module):
+    """PU-GAN down_block: regroup the r copies of each point into one (r*C)-wide feature and reduce it to C."""
+
+    def __init__(self, c: int, r: int) -> None:
+        super().__init__()
+        self.reduce = nn.Sequential(nn.Conv1d(r * c, 2 * c, 1), nn.ReLU(), nn.Conv1d(2 * c, c, 1), nn.ReLU())
+
+    def forward(self, dense: torch.Tensor) -> torch.Tensor:
+        b, c, p, r = dense.shape
+        x = dense.permute(0, 3, 1, 2).reshape(b, r * c, p)  # (B, r*C, P)
+        return self.reduce(x)  # (B, C, P)
+
+
+class UpDownUp(nn.Module):
+    """L = conv(F); H0 = up(L); E0 = down(H0) - L; H1 = up'(E0); out = H0 + H1 (B, C, P, r)."""
+
+    def __init__(self, c: int, r: int, grid_scale: float) -> None:
+        super().__init__()
+        self.pre = nn.Sequential(nn.Conv1d(c, c, 1), nn.ReLU())
+        self.up0 = UpFeature(c, r, grid_scale)
+        self.down = DownFeature(c, r)
+        self.up1 = UpFeature(c, r, grid_scale)
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        low = self.pre(feat)  # (B, C, P)
+        h0 = self.up0(low)  # (B, C, P, r)
+        e0 = self.down(h0) - low  # (B, C, P)
+        return h0 + self.up1(e0)  # (B, C, P, r)
+
+
+class CoarseFeatures(nn.Module):
+    """Per-coarse-point features: [xyz | projected global feature | max over kNN edge features] -> C."""
+
+    def __init__(self, cfg: S2UNetConfig) -> None:
+        super().__init__()
+        c = cfg.channels
+        self.k = min(cfg.knn, cfg.num_coarse)
+        self.global_proj = nn.Linear(cfg.latent, 2 * c)
+        self.edge = nn.Sequential(nn.Conv2d(6, c, 1), nn.ReLU(), nn.Conv2d(c, c, 1))
+        self.fuse = nn.Sequential(
+            nn.Conv1d(3 + 2 * c + c, 2 * c, 1), nn.ReLU(), nn.Conv1d(2 * c, c, 1), nn.ReLU()
+        )
+
+    def forward(
+        self, coarse: torch.Tensor, feature: torch.Tensor, subset: torch.Tensor | None
+    ) -> torch.Tensor:
+        b, p, _ = coarse.shape
+        seeds = coarse if subset is None else coarse[:, subset]  # (B, P', 3)
+        k = self.k
+        d = torch.cdist(seeds, coarse)  # (B, P', P)
+        idx = d.topk(k, dim=2, largest=False).indices  # (B, P', K)
+        nbrs = torch.gather(
+            coarse.unsqueeze(1).expand(b, seeds.shape[1], p, 3), 2, idx.unsqueeze(-1).expand(-1, -1, -1, 3)
+        )  # (B, P', K, 3)
+        centre = seeds.unsqueeze(2).expand_as(nbrs)  # (B, P', K, 3)
+        edge = torch.cat([centre, nbrs - centre], dim=3).permute(0, 3, 1, 2)  # (B, 6, P', K)
+        local = self.edge(edge).max(dim=3).values  # (B, C, P')
+        glob = self.global_proj(feature).unsqueeze(2).expand(-1, -1, seeds.shape[1])  # (B, 2C, P')
+        return self.fuse(torch.cat([seeds.transpose(1, 2), glob, local], dim=1))  # (B, C, P')
+
+
+class S2UNet(nn.Module):
+    """points (B, N, 3) -> (coarse (B, P, 3), dense (B, P*r, 3)), canonical object frame; FPS to 16384 is outside."""
+
+    def __init__(self, cfg: S2UNetConfig = S2UNetConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.channels
+        self.encoder = PointNetEncoder(cfg.latent)
+        self.coarse = CoarseDecoder(cfg.latent, cfg.num_coarse)
+        self.features = CoarseFeatures(cfg)
+        self.expand = UpDownUp(c, cfg.up_ratio, cfg.grid_scale)
+        self.head = nn.Sequential(nn.Conv2d(c, 64, 1), nn.ReLU(), nn.Conv2d(64, 3, 1))
+
+    def forward(self, points: torch.Tensor, coarse_subset: torch.Tensor | None = None):
+        """`coarse_subset` (P',) int64 expands only those coarse points (training on a budget); None = all."""
+        feature = self.encoder(points)  # (B, latent)
+        coarse = self.coarse(feature)  # (B, P, 3)
+        seeds = coarse if coarse_subset is None else coarse[:, coarse_subset]  # (B, P', 3)
+        h = self.expand(self.features(coarse, feature, coarse_subset))  # (B, C, P', r)
+        offsets = self.cfg.offset_scale * torch.tanh(self.head(h))  # (B, 3, P', r)
+        dense = seeds.unsqueeze(2) + offsets.permute(0, 2, 3, 1)  # (B, P', r, 3)
+        return coarse, dense.reshape(points.shape[0], -1, 3)  # (B, P'*r, 3)
+
+    def config_dict(self) -> dict:
+        return {"arch": "s2unet", **asdict(self.cfg)}

@@ -1,0 +1,174 @@
+"""Completion pipeline over ONNX Runtime: sensor-frame scan (+ box) in, dense uniform completion out.
+
+The same object serves HTTP requests, the CLI and the evaluation, so what is measured is what is served.
+No torch here: onnxruntime, numpy and `model_core.geometry` only.
+
+Way of a request: validate -> canonical frame (when a box is given) -> cap the model input by FPS -> ONNX
+session -> FPS of the dense output to `num_points` -> fidelity (canonical frame) -> back to the sensor frame.
+
+Shapes: N input points, M output points, P coarse points.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model_core.geometry.boxes import Box3D
+from model_core.geometry.frames import from_canonical, to_canonical
+from model_core.geometry.metrics import fidelity
+from model_core.geometry.sampling import farthest_point_sampling_bucket
+from model_core.geometry.validation import as_points
+
+MANIFEST = "manifest.json"
+
+
+class ModelLoadError(RuntimeError):
+    """A shipped model is missing, corrupt or does not match its manifest entry."""
+
+
+@dataclass(frozen=True)
+class CompletionResult:
+    points: np.ndarray  # (M, 3) float32, in the caller's frame (sensor frame with a box, else canonical)
+    coarse: np.ndarray  # (P, 3) float32, same frame
+    frame: str  # "sensor" or "canonical"
+    model: str
+    version: str
+    input_points: int
+    fidelity: float  # mean squared input -> output distance, canonical frame
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+def sha256_file(path: str | Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_manifest(models_dir: str | Path) -> dict[str, Any]:
+    path = Path(models_dir) / MANIFEST
+    if not path.exists():
+        raise ModelLoadError(f"models: no {MANIFEST} in {Path(models_dir).resolve()}")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ModelLoadError(f"models: {path} is not valid JSON ({e})") from e
+
+
+class CompletionModel:
+    """One ONNX completion network: points (1, N, 3) -> coarse (1, P, 3), dense (1, M_dense, 3)."""
+
+    def __init__(self, name: str, entry: dict[str, Any], models_dir: str | Path, threads: int = 2) -> None:
+        import onnxruntime as ort
+
+        path = Path(models_dir) / entry["file"]
+        if not path.exists():
+            raise ModelLoadError(f"model {name!r}: file {path} is missing")
+        digest = sha256_file(path)
+        if digest != entry["sha256"]:
+            raise ModelLoadError(
+                f"model {name!r}: sha256 of {path} is {digest}, manifest says {entry['sha256']}"
+            )
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types for corrupt files
+            raise ModelLoadError(f"model {name!r}: onnxruntime cannot load {path}: {e}") from e
+        self.name = name
+        self.entry = entry
+        self.version = str(entry.get("version", "0"))
+        self.max_input_points = int(entry.get("max_input_points", 4096))
+        self.num_dense = int(entry["outputs"]["dense"]["shape"][1])
+
+    def run(self, canonical: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """canonical (N, 3) -> (coarse (P, 3), dense (M_dense, 3)), float32."""
+        coarse, dense = self.session.run(["coarse", "dense"], {"points": canonical[None].astype(np.float32)})
+        return coarse[0], dense[0]
+
+
+class CompletionPipeline:
+    """All completion models of a models folder, loaded once (sha256-checked) and warmed up."""
+
+    def __init__(
+        self, models_dir: str | Path, threads: int = 2, names: tuple[str, ...] | None = None
+    ) -> None:
+        manifest = read_manifest(models_dir)
+        entries = {k: v for k, v in manifest.get("models", {}).items() if v.get("task") == "completion"}
+        if names is not None:
+            missing = set(names) - set(entries)
+            if missing:
+                raise ModelLoadError(f"models: {sorted(missing)} not in {MANIFEST}; have {sorted(entries)}")
+            entries = {k: entries[k] for k in names}
+        if not entries:
+            raise ModelLoadError(f"models: no completion model in {Path(models_dir) / MANIFEST}")
+        self.models = {name: CompletionModel(name, e, models_dir, threads) for name, e in entries.items()}
+        self.default = "s2unet" if "s2unet" in self.models else sorted(self.models)[0]
+
+    def warmup(self) -> None:
+        rng = np.random.default_rng(0)
+        for name in self.models:
+            net = self.models[name]
+            self.complete(
+                rng.normal(scale=0.2, size=(64, 3)), model=name, num_points=min(2048, net.num_dense)
+            )
+
+    def complete(
+        self, points: Any, box: Box3D | None = None, model: str | None = None, num_points: int = 16384
+    ) -> CompletionResult:
+        """Complete one scan.
+
+        points: (N, 3), N >= 1; in the sensor frame when `box` is given (then the answer is too), else in the
+        canonical object frame. num_points: 1 .. the model's dense output size.
+        """
+        t0 = time.perf_counter()
+        name = model or self.default
+        if name not in self.models:
+            raise ValueError(f"model: expected one of {sorted(self.models)}, got {name!r}")
+        net = self.models[name]
+        pts = as_points(points, "points", min_points=1)
+        if box is not None and not isinstance(box, Box3D):
+            raise ValueError(f"box: expected a Box3D, got {type(box).__name__}")
+        if not isinstance(num_points, int | np.integer) or not 1 <= num_points <= net.num_dense:
+            raise ValueError(f"num_points: expected an integer in [1, {net.num_dense}], got {num_points!r}")
+        canonical = to_canonical(pts, box) if box is not None else pts
+        model_in = canonical
+        if len(canonical) > net.max_input_points:
+            model_in = canonical[farthest_point_sampling_bucket(canonical, net.max_input_points)]
+        t1 = time.perf_counter()
+        coarse, dense = net.run(model_in)
+        t2 = time.perf_counter()
+        if num_points < len(dense):
+            dense = dense[farthest_point_sampling_bucket(dense, num_points)]
+        fid = fidelity(canonical, dense)
+        t3 = time.perf_counter()
+        if box is not None:
+            dense, coarse = from_canonical(dense, box), from_canonical(coarse, box)
+        t4 = time.perf_counter()
+        timing = {
+            "preprocess": (t1 - t0) * 1e3,
+            "inference": (t2 - t1) * 1e3,
+            "sampling": (t3 - t2) * 1e3,
+            "postprocess": (t4 - t3) * 1e3,
+            "total": (t4 - t0) * 1e3,
+        }
+        return CompletionResult(
+            points=np.asarray(dense, dtype=np.float32),
+            coarse=np.asarray(coarse, np.float32),
+            frame="sensor" if box is not None else "canonical",
+            model=name,
+            version=net.version,
+            input_points=len(pts),
+            fidelity=float(fid),
+            timing_ms=timing,
+        )

@@ -1,0 +1,255 @@
+"""Training loop for the completion networks (S2U-Net, PCN): CPU by default, CUDA when present, DDP via torchrun.
+
+Loss (paper eq. 3): EMD(coarse, subsampled GT) + gamma * CD-L1(fine, GT), gamma ramped like PCN's alpha.
+To fit a CPU budget the fine stage is run on a random subset of coarse points each step (both networks expand
+every coarse point independently of the others, so this is an unbiased sample of the full fine loss) and the
+ground truth is a random subset of the 16384 points (`TrainConfig`). Checkpoints hold the model config, the
+weights, the optimiser and the step, and are resumed automatically.
+
+Shapes: B batch, N input points, P coarse points, M fine points, G ground-truth points.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+import tomllib
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from model_core.data.cars import CarShards
+from model_core.losses.chamfer import chamfer
+from model_core.losses.emd import emd_subset
+from model_core.nets.pcn import PCN, PCNConfig
+from model_core.nets.s2unet import S2UNet, S2UNetConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 3000
+    batch_size: int = 8
+    lr: float = 1e-4 * 3  # the paper's 1e-4 x 3: a short schedule, see docs/completion.md
+    lr_decay: float = 0.7  # x0.7 every `decay_every` steps, floor `lr_min` (paper schedule, scaled)
+    decay_every: int = 600
+    lr_min: float = 1e-6
+    input_points: int = 256  # inputs resampled to this many points while training (any N at inference)
+    gt_points: int = 2048  # random GT subset for the fine Chamfer term
+    coarse_subset: int = 128  # coarse points expanded per step
+    emd_subset: int = 512  # points per cloud in the training EMD
+    gamma_ramp: tuple[tuple[int, float], ...] = (
+        (0, 0.1),
+        (300, 0.5),
+        (800, 1.0),
+    )  # (step, gamma) as PCN's alpha
+    box_jitter: tuple[float, float, float] = (
+        0.03,
+        0.02,
+        0.03,
+    )  # yaw (rad), centre (canonical units), log-scale
+    min_input_points: int = 1
+    checkpoint_every: int = 200
+    log_every: int = 10
+    seed: int = 0
+    threads: int = 0  # torch intra-op threads on CPU (0 = torch default)
+
+
+def load_config(path: str | Path | None, model: str) -> tuple[TrainConfig, S2UNetConfig | PCNConfig]:
+    """Read a TOML file with optional [train] and [model] tables; unknown keys are an error."""
+    raw = tomllib.loads(Path(path).read_text()) if path else {}
+    unknown = set(raw) - {"train", "model"}
+    if unknown:
+        raise ValueError(f"config: unknown tables {sorted(unknown)}; expected [train] and [model]")
+
+    def build(cls, table):
+        names = {f.name for f in fields(cls)}
+        bad = set(table) - names
+        if bad:
+            raise ValueError(
+                f"config: unknown keys {sorted(bad)} for {cls.__name__}; expected some of {sorted(names)}"
+            )
+        conv = {
+            k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
+            for k, v in table.items()
+        }
+        return cls(**conv)
+
+    model_cls = S2UNetConfig if model == "s2unet" else PCNConfig
+    return build(TrainConfig, raw.get("train", {})), build(model_cls, raw.get("model", {}))
+
+
+def build_model(arch: str, cfg: dict | S2UNetConfig | PCNConfig | None = None) -> nn.Module:
+    """Rebuild a network from its name and config (a dataclass or the dict stored in a checkpoint)."""
+    if arch not in ("s2unet", "pcn"):
+        raise ValueError(f"arch: expected 's2unet' or 'pcn', got {arch!r}")
+    cls, cfg_cls = (S2UNet, S2UNetConfig) if arch == "s2unet" else (PCN, PCNConfig)
+    if isinstance(cfg, dict):
+        cfg = cfg_cls(**{k: v for k, v in cfg.items() if k != "arch"})
+    return cls(cfg or cfg_cls())
+
+
+def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict]:
+    """(model in eval mode, checkpoint dict) from a checkpoint written by `train`."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    model = build_model(ckpt["model_config"]["arch"], ckpt["model_config"])
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), ckpt
+
+
+def gamma_at(step: int, ramp: tuple[tuple[int, float], ...]) -> float:
+    gamma = ramp[0][1]
+    for s, g in ramp:
+        if step >= s:
+            gamma = g
+    return gamma
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    return max(cfg.lr * cfg.lr_decay ** (step // cfg.decay_every), cfg.lr_min)
+
+
+def jitter_pair(inp: np.ndarray, gt: np.ndarray, cfg: TrainConfig, rng: np.random.Generator):
+    """Apply one small similarity transform (a box error) to input and ground truth alike (canonical frame, y up).
+
+    Real boxes are off by centimetres and about a degree (REFERENCES.md §1); training on consistently perturbed
+    frames teaches the network to follow the observed points rather than the box.
+    """
+    yaw = rng.normal(scale=cfg.box_jitter[0])
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array(
+        [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=np.float32
+    )  # about the canonical up axis
+    shift = rng.normal(scale=cfg.box_jitter[1], size=3).astype(np.float32)
+    scale = np.float32(math.exp(rng.normal(scale=cfg.box_jitter[2])))
+    return (inp @ rot.T) * scale + shift, (gt @ rot.T) * scale + shift
+
+
+def make_batch(data: CarShards, cfg: TrainConfig, rng: np.random.Generator):
+    """(inputs (B, N, 3), gt (B, G, 3), coarse GT (B, P_gt, 3)) as float32 tensors."""
+    inputs, gts = [], []
+    for _ in range(cfg.batch_size):
+        partial, gt = data.sample(rng)
+        if len(partial) > cfg.input_points:
+            partial = partial[rng.choice(len(partial), cfg.input_points, replace=False)]
+        else:  # duplicates change nothing for a max-pooled encoder; this only packs the batch
+            partial = partial[rng.choice(len(partial), cfg.input_points, replace=True)]
+        gt = gt[rng.choice(len(gt), cfg.gt_points, replace=False)]
+        partial, gt = jitter_pair(partial, gt, cfg, rng)
+        inputs.append(partial)
+        gts.append(gt)
+    return torch.from_numpy(np.stack(inputs)), torch.from_numpy(np.stack(gts))
+
+
+def _dist_setup() -> tuple[int, int, torch.device]:
+    """(rank, world size, device); initialises torch.distributed when launched by torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if torch.cuda.is_available():
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        device = torch.device("cuda", local)
+    else:
+        device = torch.device("cpu")
+    if world > 1:
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return rank, world, device
+
+
+def train(
+    arch: str,
+    data_dir: str | Path,
+    out_dir: str | Path,
+    config_path: str | Path | None = None,
+    steps: int | None = None,
+) -> Path:
+    """Train `arch` on the car shards in `data_dir`; checkpoints and train_log.csv go to `out_dir`."""
+    from tqdm import tqdm
+
+    cfg, model_cfg = load_config(config_path, arch)
+    if steps is not None:
+        cfg = replace(cfg, steps=steps)
+    rank, world, device = _dist_setup()
+    if cfg.threads and device.type == "cpu":
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed + rank)
+    rng = np.random.default_rng(cfg.seed + 1000 * rank)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data = CarShards(data_dir, split="train")
+
+    model = build_model(arch, model_cfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    step = 0
+    ckpt_path = out / "last.pt"
+    if ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        step = ckpt["step"]
+        rng = np.random.default_rng([cfg.seed, rank, step])
+        torch.manual_seed(cfg.seed + rank + step)
+    net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
+
+    log_file = (out / "train_log.csv").open("a", newline="")
+    log = csv.writer(log_file)
+    if step == 0 and rank == 0:
+        log.writerow(["step", "lr", "gamma", "loss", "emd_coarse", "cd_fine", "sec_per_step", "wall_s"])
+    num_coarse = model.cfg.num_coarse
+    t_start, t_last = time.time(), time.time()
+    bar = tqdm(total=cfg.steps, initial=step, disable=rank != 0, desc=f"train {arch}")
+    while step < cfg.steps:
+        lr, gamma = lr_at(step, cfg), gamma_at(step, cfg.gamma_ramp)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        inputs, gt = (t.to(device) for t in make_batch(data, cfg, rng))
+        subset = torch.randperm(num_coarse, device=device)[: cfg.coarse_subset]
+        coarse, fine = net(inputs, subset)
+        emd = emd_subset(coarse, gt, cfg.emd_subset).mean()
+        cd = chamfer(fine, gt).mean()
+        loss = emd + gamma * cd
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        bar.update(1)
+        if rank == 0 and step % cfg.log_every == 0:
+            now = time.time()
+            log.writerow(
+                [
+                    step,
+                    f"{lr:.3g}",
+                    gamma,
+                    f"{loss.item():.6f}",
+                    f"{emd.item():.6f}",
+                    f"{cd.item():.6f}",
+                    f"{(now - t_last) / cfg.log_every:.3f}",
+                    f"{now - t_start:.1f}",
+                ]
+            )
+            log_file.flush()
+            bar.set_postfix(emd=f"{emd.item():.4f}", cd=f"{cd.item():.4f}")
+            t_last = now
+        if rank == 0 and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
+            state = {
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "step": step,
+                "model_config": model.config_dict(),
+                "train_config": asdict(cfg),
+                "data": data.manifest,
+            }
+            torch.save(state, out / "tmp.pt")
+            os.replace(out / "tmp.pt", ckpt_path)
+    bar.close()
+    log_file.close()
+    if rank == 0:
+        (out / "done.json").write_text(json.dumps({"steps": step, "wall_s": time.time() - t_start}))
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return ckpt_path

@@ -1,0 +1,43 @@
+"""ONNX Runtime and PyTorch agree on the exported completion networks for 1, 37, 2048 and 10000 input points."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from export.completion import PARITY_SIZES, export_onnx, parity
+from model_core.nets.pcn import PCN, PCNConfig
+from model_core.nets.s2unet import S2UNet, S2UNetConfig
+
+
+@pytest.mark.parametrize(
+    "net",
+    [
+        S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32)),
+        PCN(PCNConfig(num_coarse=128, latent=256, fold_width=64)),
+    ],
+    ids=["s2unet", "pcn"],
+)
+def test_onnx_matches_pytorch(net, tmp_path):
+    torch.manual_seed(0)
+    path = export_onnx(net.eval(), tmp_path / "m.onnx")
+    diffs = parity(net, path, PARITY_SIZES)
+    assert set(diffs) == set(PARITY_SIZES)
+    assert max(diffs.values()) <= 1e-4, diffs
+
+
+def test_shipped_models_match_their_manifest():
+    """Every shipped model's file exists and its sha256 matches models/manifest.json."""
+    from model_core.pipelines.completion import read_manifest, sha256_file
+    from tests.conftest import ROOT
+
+    models = ROOT / "models"
+    manifest = read_manifest(models)
+    for name, entry in manifest["models"].items():
+        path = models / entry["file"]
+        assert path.exists(), name
+        assert sha256_file(path) == entry["sha256"], name
+        assert max(entry["parity_max_abs_diff"].values()) <= 1e-4, name
+    assert json.loads((models / "manifest.json").read_text())["models"]

@@ -1,0 +1,75 @@
+import math
+
+import numpy as np
+import pytest
+
+from model_core.geometry.transforms import (
+    apply_rigid,
+    invert_rigid,
+    random_rotation,
+    rigid,
+    rotation_error_deg,
+    rotation_z,
+    translation_error,
+)
+
+
+def test_rotation_z_quarter_turn():
+    np.testing.assert_allclose(rotation_z(math.pi / 2) @ [1.0, 0, 0], [0, 1, 0], atol=1e-15)
+    np.testing.assert_allclose(rotation_z(0.3) @ rotation_z(-0.3), np.eye(3), atol=1e-15)
+
+
+def test_rigid_apply_invert_round_trip():
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        T = rigid(random_rotation(rng), rng.standard_normal(3))
+        pts = rng.standard_normal((50, 3))
+        np.testing.assert_allclose(apply_rigid(invert_rigid(T), apply_rigid(T, pts)), pts, atol=1e-12)
+        np.testing.assert_allclose(T @ invert_rigid(T), np.eye(4), atol=1e-12)
+    assert apply_rigid(np.eye(4), np.zeros((0, 3))).shape == (0, 3)
+
+
+def test_invert_non_orthonormal():
+    T = rigid(np.diag([2.0, 0.5, -1.0]), [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(invert_rigid(T) @ T, np.eye(4), atol=1e-12)
+
+
+def test_random_rotation_is_rotation_and_seeded():
+    R = random_rotation(np.random.default_rng(1))
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(R), 1.0)
+    np.testing.assert_array_equal(random_rotation(5), random_rotation(5))
+    # uniform on SO(3): the mean of many rotations is ~0
+    mean = np.mean([random_rotation(np.random.default_rng(i)) for i in range(2000)], axis=0)
+    assert np.abs(mean).max() < 0.05
+
+
+def test_pose_errors_known_values():
+    assert rotation_error_deg(rotation_z(0.1), rotation_z(0.1)) == pytest.approx(0.0, abs=1e-6)
+    assert rotation_error_deg(rotation_z(math.radians(30)), np.eye(3)) == pytest.approx(30.0)
+    assert rotation_error_deg(rotation_z(math.pi), np.eye(3)) == pytest.approx(180.0)
+    T1, T2 = rigid(rotation_z(0.5), [1, 2, 3]), rigid(rotation_z(0.2), [1, 2, 7])
+    assert rotation_error_deg(T1, T2) == pytest.approx(math.degrees(0.3))
+    assert translation_error(T1, T2) == pytest.approx(4.0)
+    assert translation_error([0, 0, 0], [3, 4, 0]) == pytest.approx(5.0)
+
+
+def test_transform_errors():
+    with pytest.raises(ValueError, match="yaw: expected a finite number"):
+        rotation_z(np.nan)
+    with pytest.raises(ValueError, match=r"R: expected a \(3, 3\) array"):
+        rigid(np.eye(4), np.zeros(3))
+    with pytest.raises(ValueError, match=r"t: expected a \(3,\) array"):
+        rigid(np.eye(3), np.zeros(4))
+    with pytest.raises(ValueError, match=r"T: expected a \(4, 4\) matrix with last row"):
+        apply_rigid(np.ones((4, 4)), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"T: expected a \(4, 4\) array"):
+        invert_rigid(np.eye(3)[:2])
+    with pytest.raises(ValueError, match=r"points: expected an \(N, 3\) array"):
+        apply_rigid(np.eye(4), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="points: expected finite values"):
+        apply_rigid(np.eye(4), np.full((2, 3), np.inf))
+    with pytest.raises(ValueError, match=r"R_est: expected a \(3, 3\) array"):
+        rotation_error_deg(np.eye(2), np.eye(3))
+    with pytest.raises(ValueError, match=r"t_gt: expected a \(3,\) array"):
+        translation_error(np.zeros(3), np.zeros(2))

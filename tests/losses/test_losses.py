@@ -1,0 +1,55 @@
+"""Training losses agree with the numpy metrics and have the right gradients."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model_core.geometry.metrics import chamfer_l1, chamfer_l2, emd_exact
+from model_core.losses.chamfer import chamfer, nearest_indices
+from model_core.losses.emd import emd_subset
+
+
+def test_chamfer_matches_numpy_metrics():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(300, 3)), rng.normal(size=(200, 3))
+    ta, tb = torch.tensor(a[None]), torch.tensor(b[None])
+    assert float(chamfer(ta, tb)) == pytest.approx(chamfer_l1(a, b), rel=1e-6)
+    assert float(chamfer(ta, tb, squared=True)) == pytest.approx(chamfer_l2(a, b), rel=1e-6)
+
+
+def test_chunked_nearest_equals_dense():
+    a, b = torch.randn(2, 1000, 3), torch.randn(2, 700, 3)
+    dense = torch.cdist(a, b).argmin(dim=2)
+    assert torch.equal(nearest_indices(a, b, chunk=97), dense)
+
+
+def test_chamfer_of_identical_clouds_is_zero_and_offset_is_known():
+    a = torch.randn(1, 64, 3)
+    assert float(chamfer(a, a)) == pytest.approx(0.0, abs=1e-5)
+    single = torch.zeros(1, 1, 3)
+    assert float(chamfer(single, single + torch.tensor([0.0, 0.3, 0.4]))) == pytest.approx(0.5, rel=1e-6)
+
+
+def test_chamfer_gradient_pulls_points_together():
+    a = torch.zeros(1, 1, 3, requires_grad=True)
+    b = torch.tensor([[[1.0, 0.0, 0.0]]])
+    chamfer(a, b).backward()
+    assert a.grad[0, 0, 0] < 0  # moving a towards +x lowers the loss
+
+
+def test_emd_subset_is_exact_when_the_subset_is_everything():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(128, 3)), rng.normal(size=(128, 3))
+    approx = float(emd_subset(torch.tensor(a[None]), torch.tensor(b[None]), subset=128))
+    assert approx == pytest.approx(emd_exact(a, b), rel=1e-9)
+
+
+def test_emd_subset_of_a_permutation_is_zero_and_rejects_bad_shapes():
+    a = torch.randn(2, 100, 3)
+    assert float(emd_subset(a, a[:, torch.randperm(100)], subset=100).max()) == pytest.approx(0.0, abs=1e-5)
+    with pytest.raises(ValueError, match="a, b"):
+        emd_subset(torch.randn(2, 10, 3), torch.randn(3, 10, 3))
+    with pytest.raises(ValueError, match="a, b"):
+        chamfer(torch.randn(10, 3), torch.randn(10, 3))

@@ -1,0 +1,90 @@
+"""Facts about the completion networks: shapes, any input size, permutation invariance, checkpoint round trip."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from model_core.nets.pcn import PCN, PCNConfig, folding_grid
+from model_core.nets.s2unet import GroupAttention, S2UNet, S2UNetConfig, grid_codes
+
+SMALL_S2U = S2UNetConfig(num_coarse=32, up_ratio=16, latent=64, channels=16, knn=4)
+SMALL_PCN = PCNConfig(num_coarse=32, grid_size=4, latent=64, fold_width=32)
+
+
+@pytest.mark.parametrize("net", [S2UNet(SMALL_S2U), PCN(SMALL_PCN)], ids=["s2unet", "pcn"])
+@pytest.mark.parametrize("n", [1, 5, 300])
+def test_output_shapes_for_any_input_size(net, n):
+    coarse, fine = net.eval()(torch.randn(2, n, 3))
+    assert coarse.shape == (2, 32, 3)
+    assert fine.shape == (2, 32 * 16, 3)
+    assert torch.isfinite(fine).all()
+
+
+@pytest.mark.parametrize("net", [S2UNet(SMALL_S2U), PCN(SMALL_PCN)], ids=["s2unet", "pcn"])
+def test_permutation_and_duplication_invariance(net):
+    """Max-pooled encoders see a set: order and duplicated points must not change the output."""
+    torch.manual_seed(0)
+    x = torch.randn(1, 50, 3)
+    with torch.no_grad():
+        ref = net.eval()(x)[1]
+        perm = net(x[:, torch.randperm(50)])[1]
+        dup = net(torch.cat([x, x[:, :10]], dim=1))[1]
+    torch.testing.assert_close(perm, ref, atol=1e-5, rtol=0)
+    torch.testing.assert_close(dup, ref, atol=1e-5, rtol=0)
+
+
+def test_coarse_subset_expands_exactly_those_points():
+    """Training expands a subset of coarse points; it must equal the same rows of the full expansion."""
+    net = S2UNet(SMALL_S2U).eval()
+    x = torch.randn(1, 40, 3)
+    subset = torch.tensor([3, 7, 20])
+    with torch.no_grad():
+        _, full = net(x)
+        _, part = net(x, subset)
+    r = SMALL_S2U.up_ratio
+    expected = full.view(1, 32, r, 3)[:, subset].reshape(1, -1, 3)
+    torch.testing.assert_close(part, expected, atol=1e-5, rtol=0)
+
+
+def test_offsets_are_bounded_around_the_coarse_points():
+    net = S2UNet(SMALL_S2U).eval()
+    with torch.no_grad():
+        coarse, dense = net(torch.randn(1, 20, 3))
+    r = SMALL_S2U.up_ratio
+    gap = (dense.view(1, 32, r, 3) - coarse.unsqueeze(2)).norm(dim=-1)
+    assert gap.max() <= SMALL_S2U.offset_scale * 3**0.5 + 1e-6
+
+
+def test_grid_codes_are_distinct_and_in_range():
+    codes = grid_codes(18, 0.2)
+    assert codes.shape == (2, 18)
+    assert len({tuple(c) for c in codes.T.tolist()}) == 18
+    assert codes.abs().max() <= 0.2 + 1e-6
+    assert folding_grid(4, 0.05).shape == (16, 2)
+
+
+def test_group_attention_starts_as_identity():
+    """gamma is initialised to 0, so a fresh attention block passes its input through (SAGAN)."""
+    att = GroupAttention(16)
+    x = torch.randn(3, 16, 18)
+    torch.testing.assert_close(att(x), x)
+
+
+def test_checkpoint_rebuilds_the_same_network(tmp_path):
+    from model_core.train.completion import build_model, load_checkpoint
+
+    net = build_model("s2unet", SMALL_S2U)
+    torch.save({"model": net.state_dict(), "model_config": net.config_dict(), "step": 3}, tmp_path / "c.pt")
+    loaded, ckpt = load_checkpoint(tmp_path / "c.pt")
+    x = torch.randn(1, 12, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x)[1], net.eval()(x)[1])
+    assert ckpt["step"] == 3
+
+
+def test_build_model_rejects_unknown_arch():
+    from model_core.train.completion import build_model
+
+    with pytest.raises(ValueError, match="arch"):
+        build_model("pointnet")

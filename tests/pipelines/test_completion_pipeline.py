@@ -1,0 +1,79 @@
+"""The ONNX completion pipeline: frames round-trip, output sizes, validation before onnxruntime."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model_core.geometry.boxes import Box3D
+from model_core.geometry.frames import to_canonical
+from model_core.pipelines.completion import CompletionPipeline, ModelLoadError
+
+
+@pytest.fixture(scope="module")
+def pipe(tiny_models_dir):
+    p = CompletionPipeline(tiny_models_dir, threads=1)
+    p.warmup()
+    return p
+
+
+BOX = Box3D(center=[12.0, -3.0, -0.98], size=[4.2, 1.7, 1.5], yaw=0.7)
+
+
+def test_sensor_frame_answer_is_the_canonical_answer_mapped_back(pipe):
+    rng = np.random.default_rng(0)
+    pts = BOX.center + rng.normal(scale=[1.0, 0.4, 0.3], size=(200, 3))
+    sensor = pipe.complete(pts, BOX, num_points=512)
+    canonical = pipe.complete(to_canonical(pts, BOX), None, num_points=512)
+    assert sensor.frame == "sensor" and canonical.frame == "canonical"
+    np.testing.assert_allclose(to_canonical(sensor.points, BOX), canonical.points, atol=1e-5)
+    assert sensor.fidelity == pytest.approx(canonical.fidelity, rel=1e-4)
+
+
+@pytest.mark.parametrize("n", [1, 2, 37, 5000])
+@pytest.mark.parametrize("model", ["s2unet", "pcn"])
+def test_any_input_size_gives_the_requested_output(pipe, n, model):
+    pts = np.random.default_rng(n).normal(scale=0.2, size=(n, 3))
+    out = pipe.complete(pts, None, model=model, num_points=700)
+    assert out.points.shape == (700, 3) and out.input_points == n
+    assert np.isfinite(out.points).all()
+    assert len(np.unique(out.points, axis=0)) == 700  # FPS picks distinct points
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"points": np.zeros((0, 3))}, "points"),
+        ({"points": np.full((4, 3), np.nan)}, "points"),
+        ({"points": np.zeros((4, 2))}, "points"),
+        ({"points": [[0, 0, 0]], "num_points": 0}, "num_points"),
+        ({"points": [[0, 0, 0]], "num_points": 10**6}, "num_points"),
+        ({"points": [[0, 0, 0]], "model": "x"}, "model"),
+        ({"points": [[0, 0, 0]], "box": "box"}, "box"),
+    ],
+)
+def test_bad_input_is_a_value_error_before_onnxruntime(pipe, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        pipe.complete(**kwargs)
+
+
+def test_degenerate_box_is_rejected():
+    with pytest.raises(ValueError, match="size"):
+        Box3D(center=[0, 0, 0], size=[4, 0, 1.5], yaw=0)
+
+
+def test_corrupt_or_missing_model_fails_loading(tiny_models_dir, tmp_path):
+    import shutil
+
+    bad = tmp_path / "models"
+    shutil.copytree(tiny_models_dir, bad)
+    data = bytearray((bad / "s2unet.onnx").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (bad / "s2unet.onnx").write_bytes(bytes(data))
+    with pytest.raises(ModelLoadError, match="sha256"):
+        CompletionPipeline(bad)
+    (bad / "pcn.onnx").unlink()
+    with pytest.raises(ModelLoadError, match="missing"):
+        CompletionPipeline(bad, names=("pcn",))
+    with pytest.raises(ModelLoadError, match="manifest"):
+        CompletionPipeline(tmp_path / "nowhere")
