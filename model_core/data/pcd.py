@@ -31,7 +31,7 @@ _PAD_PREFIX = "#$%&~~"  # pypcd4's name for padding fields declared as "_"
 def _header_lines(data: bytes, label: str) -> list[str]:
     """The PCD header lines up to and including DATA (comments dropped); raises when there is no DATA line."""
     end = 0
-    lines = []
+    lines: list[str] = []
     while end < len(data) and len(lines) < 64:
         stop = data.find(b"\n", end)
         stop = len(data) if stop < 0 else stop
@@ -74,7 +74,7 @@ def _unpack_rgb(values: np.ndarray) -> np.ndarray:
 def _decode(data: bytes, label: str) -> PointCloud:
     _check_header(_header_lines(data, label), label)
     try:
-        cloud = pypcd4.PointCloud.from_fileobj(io.BytesIO(data))
+        cloud = pypcd4.PointCloud.from_fileobj(io.BufferedReader(io.BytesIO(data)))
     except (ValueError, RuntimeError, TypeError, KeyError, IndexError, struct.error) as err:
         raise ValueError(f"{label}: malformed PCD: {err}") from err
     meta = cloud.metadata

@@ -71,6 +71,7 @@ def farthest_point_sampling(points: np.ndarray, m: int, start_index: int = 0) ->
         start_index: index of the first sample (VoteNet's CUDA op starts at 0).
     Returns:
         ``(min(M, N),)`` int64 indices, in selection order (an FPS order: every prefix is itself an FPS).
+        A cloud with fewer than ``M`` distinct points yields repeated indices once those are exhausted.
     """
     import fpsample
 

@@ -12,12 +12,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
 from model_core.synth.scanners import LidarConfig, random_vehicle_placement, scan_vehicle_lidar
+from model_core.synth.vehicles import make_vehicle
 
 
 def placeholder_car(length: float = 3.9, width: float = 1.6, height: float = 1.5) -> trimesh.Trimesh:
@@ -47,17 +49,17 @@ def real_points_vs_range(index_path: str | Path) -> list[tuple[float, int]]:
 
 
 def simulate_points_vs_range(
-    n_cars: int, seed: int, config: LidarConfig = LidarConfig(), range_max: float = 80.0  # noqa: B008
+    n_cars: int,
+    seed: int,
+    config: LidarConfig = LidarConfig(),  # noqa: B008 - frozen dataclass
+    range_max: float = 80.0,
+    placeholder: bool = False,
 ) -> list[tuple[float, int]]:
-    """(range, n_points) of n_cars simulated cars; uses model_core.synth.vehicles.make_vehicle when it exists."""
-    try:
-        from model_core.synth.vehicles import make_vehicle
-    except ImportError:
-        make_vehicle = None
+    """(range, n_points) of n_cars simulated cars from ``make_vehicle`` (or box-and-cylinder placeholder cars)."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n_cars):
-        if make_vehicle is not None:
+        if not placeholder:
             mesh, _ = make_vehicle(seed * 100003 + i)
         else:
             mesh = placeholder_car(*rng.uniform([3.5, 1.5, 1.4], [4.6, 1.85, 1.65]))
@@ -70,7 +72,7 @@ def simulate_points_vs_range(
     return out
 
 
-def binned_medians(pairs: list[tuple[float, int]], edges: list[float]) -> list[tuple[float, float, int]]:
+def binned_medians(pairs: list[tuple[float, int]], edges: Sequence[float]) -> list[tuple[float, float, int]]:
     """Per range bin [edges[i], edges[i+1]): (bin centre, median n_points, cars in the bin)."""
     r = np.array([p[0] for p in pairs])
     n = np.array([p[1] for p in pairs])
@@ -89,11 +91,12 @@ def points_vs_range_plot(sim: list[tuple[float, int]], real: list[tuple[float, i
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for pairs, style in ((sim, dict(c="tab:blue", s=10, alpha=0.5, label=f"simulated ({len(sim)})")),
-                         (real, dict(c="tab:red", s=28, marker="x", label=f"real KITTI ({len(real)})"))):
-        if pairs:
-            r, n = np.array(pairs, dtype=float).T
-            ax.scatter(r, np.maximum(n, 0.5), **style)
+    if sim:
+        r, n = np.array(sim, dtype=float).T
+        ax.scatter(r, np.maximum(n, 0.5), c="tab:blue", s=10, alpha=0.5, label=f"simulated ({len(sim)})")
+    if real:
+        r, n = np.array(real, dtype=float).T
+        ax.scatter(r, np.maximum(n, 0.5), c="tab:red", s=28, marker="x", label=f"real KITTI ({len(real)})")
     ax.set_yscale("log")
     ax.set_xlabel("range to box centre (m)")
     ax.set_ylabel("points in the box")

@@ -28,7 +28,6 @@ import trimesh
 from model_core.geometry.boxes import Box3D
 from model_core.geometry.validation import check_count, check_nonnegative, check_positive
 
-
 # ----------------------------------------------------------------------------------------------------------------
 # validation and ray casting helpers
 # ----------------------------------------------------------------------------------------------------------------
@@ -156,7 +155,7 @@ class LidarConfig:
             raise ValueError(f"beams: expected an even int >= 2, got {self.beams!r}")
         if not (
             self.elev_max_deg > self.elev_upper_min_deg >= self.elev_lower_max_deg > self.elev_min_deg
-            and -90 < self.elev_min_deg
+            and self.elev_min_deg > -90
             and self.elev_max_deg < 90
         ):
             raise ValueError(
@@ -502,7 +501,8 @@ class RoomScan(NamedTuple):
 
 def _visual_colors(mesh: trimesh.Trimesh) -> Any:
     """The mesh's colour visuals (textured meshes are converted to per-face colours)."""
-    return mesh.visual if hasattr(mesh.visual, "face_colors") else mesh.visual.to_color()
+    visual: Any = mesh.visual
+    return visual if hasattr(visual, "face_colors") else visual.to_color()
 
 
 def _room_poses(lo: np.ndarray, hi: np.ndarray, n_poses: int, rng: np.random.Generator) -> np.ndarray:
@@ -567,8 +567,9 @@ def rgbd_room_sweep(
     except (TypeError, ValueError) as e:
         raise ValueError(f"room_bounds: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]], got {room_bounds!r}") from e
     if bounds.shape != (2, 3) or not np.all(np.isfinite(bounds)) or not np.all(bounds[1] - bounds[0] > 0):
-        raise ValueError(f"room_bounds: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]] with max > min, "
-                         f"got {room_bounds!r}")
+        raise ValueError(
+            f"room_bounds: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]] with max > min, got {room_bounds!r}"
+        )
     if bounds[1, 2] - bounds[0, 2] < 1.7:
         raise ValueError(f"room_bounds: expected a room at least 1.7 m high for the cameras, got {room_bounds!r}")
     n_poses = check_count(n_poses, "n_poses", 1)

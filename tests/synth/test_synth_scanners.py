@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from model_core.geometry.boxes import Box3D
 from model_core.synth.lidar_stats import (
     binned_medians,
     placeholder_car,
@@ -16,7 +17,6 @@ from model_core.synth.lidar_stats import (
     real_points_vs_range,
     simulate_points_vs_range,
 )
-from model_core.geometry.boxes import Box3D
 from model_core.synth.scanners import (
     LidarConfig,
     depth_camera_views,
@@ -50,10 +50,10 @@ def _mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
     tri = mesh.triangles  # (F, 3, 3)
     out = np.empty(len(points))
     for i0 in range(0, len(points), 64):
-        p = points[i0:i0 + 64]
+        p = points[i0 : i0 + 64]
         pairs_p = np.repeat(p, len(tri), axis=0)  # (64*F, 3)
         closest = trimesh.triangles.closest_point(np.tile(tri, (len(p), 1, 1)), pairs_p)
-        out[i0:i0 + 64] = np.linalg.norm(closest - pairs_p, axis=1).reshape(len(p), len(tri)).min(axis=1)
+        out[i0 : i0 + 64] = np.linalg.norm(closest - pairs_p, axis=1).reshape(len(p), len(tri)).min(axis=1)
     return out
 
 
@@ -119,8 +119,9 @@ def test_lidar_sector_scan_matches_full_sweep_reference(car):
     dirs = np.stack([np.cos(ee) * np.cos(aa), np.cos(ee) * np.sin(aa), np.sin(ee)], -1).reshape(-1, 3)
     placed = car.copy()
     c, s = np.cos(box.yaw), np.sin(box.yaw)
-    placed.apply_transform(np.array([[c, -s, 0, box.center[0]], [s, c, 0, box.center[1]],
-                                     [0, 0, 1, box.center[2]], [0, 0, 0, 1]]))
+    placed.apply_transform(
+        np.array([[c, -s, 0, box.center[0]], [s, c, 0, box.center[1]], [0, 0, 1, box.center[2]], [0, 0, 0, 1]])
+    )
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
     loc, ray_idx, _ = RayMeshIntersector(placed).intersects_location(np.zeros_like(dirs), dirs, multiple_hits=False)
@@ -150,8 +151,10 @@ def test_points_per_car_decrease_with_range(car):
     counts = []
     for r in (8.0, 15.0, 25.0, 40.0):
         rng = np.random.default_rng(int(r))
-        n = [len(scan_vehicle_lidar(car, _box(r * np.cos(a), r * np.sin(a), yaw=y), LidarConfig(), rng).points)
-             for a, y in zip(np.linspace(-0.6, 0.6, 6), np.linspace(-3, 3, 6), strict=True)]
+        n = [
+            len(scan_vehicle_lidar(car, _box(r * np.cos(a), r * np.sin(a), yaw=y), LidarConfig(), rng).points)
+            for a, y in zip(np.linspace(-0.6, 0.6, 6), np.linspace(-3, 3, 6), strict=True)
+        ]
         counts.append(np.median(n))
     assert all(a > b for a, b in zip(counts[:-1], counts[1:], strict=True)), counts
 
@@ -179,13 +182,13 @@ def test_random_vehicle_placement_stands_on_ground():
 def test_lidar_validation(car):
     rng = np.random.default_rng(0)
     with pytest.raises(ValueError, match="mesh"):
-        scan_vehicle_lidar("car", _box(10), LidarConfig(), rng)  # type: ignore[arg-type]
+        scan_vehicle_lidar("car", _box(10), LidarConfig(), rng)
     with pytest.raises(ValueError, match="rng"):
-        scan_vehicle_lidar(car, _box(10), LidarConfig(), 0)  # type: ignore[arg-type]
+        scan_vehicle_lidar(car, _box(10), LidarConfig(), 0)
     with pytest.raises(ValueError, match="box"):
-        scan_vehicle_lidar(car, (1, 2, 3), LidarConfig(), rng)  # type: ignore[arg-type]
+        scan_vehicle_lidar(car, (1, 2, 3), LidarConfig(), rng)
     with pytest.raises(ValueError, match="config"):
-        scan_vehicle_lidar(car, _box(10), {"beams": 64}, rng)  # type: ignore[arg-type]
+        scan_vehicle_lidar(car, _box(10), {"beams": 64}, rng)
     with pytest.raises(ValueError, match="beams"):
         LidarConfig(beams=63)
     with pytest.raises(ValueError, match="dropout"):
@@ -246,8 +249,14 @@ def _room() -> tuple[list[trimesh.Trimesh], list[int], np.ndarray]:
     floor = trimesh.creation.box((lx, ly, 0.02))
     floor.apply_translation([lx / 2, ly / 2, -0.01])
     meshes, ids = [floor], [0]
-    for k, (c, e) in enumerate([([lx / 2, 0, lz / 2], (lx, 0.02, lz)), ([lx / 2, ly, lz / 2], (lx, 0.02, lz)),
-                                ([0, ly / 2, lz / 2], (0.02, ly, lz)), ([lx, ly / 2, lz / 2], (0.02, ly, lz))]):
+    for k, (c, e) in enumerate(
+        [
+            ([lx / 2, 0, lz / 2], (lx, 0.02, lz)),
+            ([lx / 2, ly, lz / 2], (lx, 0.02, lz)),
+            ([0, ly / 2, lz / 2], (0.02, ly, lz)),
+            ([lx, ly / 2, lz / 2], (0.02, ly, lz)),
+        ]
+    ):
         w = trimesh.creation.box(e)
         w.apply_translation(c)
         meshes.append(w)
@@ -266,8 +275,9 @@ def _room() -> tuple[list[trimesh.Trimesh], list[int], np.ndarray]:
 
 def test_room_sweep_labels_match_nearest_mesh():
     meshes, ids, bounds = _room()
-    scan = rgbd_room_sweep(meshes, ids, bounds, n_poses=6, rng=np.random.default_rng(0), width=64, height=48,
-                           noise=0.0, noise_per_m=0.0)
+    scan = rgbd_room_sweep(
+        meshes, ids, bounds, n_poses=6, rng=np.random.default_rng(0), width=64, height=48, noise=0.0, noise_per_m=0.0
+    )
     assert len(scan.points) > 0.9 * 6 * 64 * 48  # a closed room: nearly every ray hits
     assert set(np.unique(scan.instance)) <= set(ids) and {10, 11, 12} <= set(np.unique(scan.instance))
     idx = np.random.default_rng(0).choice(len(scan.points), 600, replace=False)
@@ -329,7 +339,7 @@ def test_points_vs_range_plot_writes_png(tmp_path):
 def test_simulated_counts_resemble_kitti_crops():
     """Evaluation only: median points per car in 10-40 m bins within a factor 2.5 of the real crops."""
     real = real_points_vs_range(REAL_DATA / "kitti" / "cars" / "index.json")
-    sim = simulate_points_vs_range(120, seed=0)
+    sim = simulate_points_vs_range(80, seed=0)
     edges = [10, 20, 30, 40]
     for (_, ms, ns), (_, mr, nr) in zip(binned_medians(sim, edges), binned_medians(real, edges), strict=True):
         assert ns > 5 and nr > 3

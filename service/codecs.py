@@ -1,0 +1,329 @@
+"""Bodies in, answers out: the formats of the HTTP API, as pure functions of bytes and arrays.
+
+Request bodies: ``application/json``, ``application/octet-stream`` (little-endian float32, N x 3),
+``application/x-npy`` (``allow_pickle=False``), ``application/x-ply`` (ascii or binary) and ``multipart/form-data``
+(a ``file`` part whose extension picks the reader). Answers: JSON, octet-stream, x-npy or x-ply, chosen by
+``Accept``.
+
+A body that cannot be decoded at all raises ``MalformedInput`` (400); one that decodes to something unusable
+(empty, NaN/Inf, wrong shape, bad box) raises ``InvalidInput`` (422); too many points raise ``TooManyPoints`` (413).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import PurePath
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+from starlette.requests import Request
+from starlette.responses import JSONResponse, Response
+
+from model_core.data.formats import FORMATS, load_points
+from model_core.data.ply import ply_bytes, read_ply
+from model_core.geometry.boxes import Box3D
+from model_core.pipelines.completion import CompletionResult
+from service.errors import (
+    InvalidInput,
+    MalformedInput,
+    NotAcceptable,
+    TooManyPoints,
+    UnsupportedMediaType,
+)
+from service.schemas import BoxIn, CompleteOptions
+
+JSON = "application/json"
+OCTET = "application/octet-stream"
+NPY = "application/x-npy"
+PLY = "application/x-ply"
+MULTIPART = "multipart/form-data"
+
+ANSWER_TYPES = (JSON, OCTET, NPY, PLY)
+BODY_TYPES = (JSON, OCTET, NPY, PLY, MULTIPART)
+_ALIASES = {"application/npy": NPY, "application/ply": PLY, "text/ply": PLY}
+
+
+@dataclass(frozen=True)
+class Job:
+    """One validated completion request: points (N, 3) float32 and the options."""
+
+    points: np.ndarray
+    box: Box3D | None
+    model: str | None
+    num_points: int
+
+
+# ---------------------------------------------------------------------------------------------- media types
+
+
+def media_type(content_type: str | None) -> str:
+    """``'Application/JSON; charset=utf-8'`` -> ``'application/json'`` (aliases resolved, '' when absent)."""
+    base = (content_type or "").split(";", 1)[0].strip().lower()
+    return _ALIASES.get(base, base)
+
+
+def negotiate(accept: str | None, offered: tuple[str, ...] = ANSWER_TYPES) -> str:
+    """The answer type for an ``Accept`` header: the offered type with the highest q (the first offered one
+    wins ties and wildcards; no header means the first). Raises NotAcceptable when nothing offered is accepted."""
+    if not accept or not accept.strip():
+        return offered[0]
+    best, best_q = None, 0.0
+    for rank, item in enumerate(accept.split(",")):
+        parts = [p.strip() for p in item.split(";")]
+        kind = _ALIASES.get(parts[0].lower(), parts[0].lower())
+        q = 1.0
+        for param in parts[1:]:
+            key, _, value = param.partition("=")
+            if key.strip() == "q":
+                try:
+                    q = float(value)
+                except ValueError:
+                    q = 0.0
+        if not math.isfinite(q) or q <= 0:
+            continue
+        if kind in ("*/*", "application/*"):
+            candidates = list(offered)
+        elif kind in offered:
+            candidates = [kind]
+        else:
+            continue
+        # Exact types beat wildcards at equal q.
+        score = q + (0.0 if kind.endswith("*") else 1e-6) - rank * 1e-9
+        if score > best_q:
+            best, best_q = candidates[0], score
+    if best is None:
+        raise NotAcceptable(f"Accept: none of {accept!r} is offered here; offered: {', '.join(offered)}")
+    return best
+
+
+# --------------------------------------------------------------------------------------------- validation
+
+
+def check_points(values: Any, max_points: int, name: str = "points") -> np.ndarray:
+    """(N, 3) float32 from anything array-like; InvalidInput (422) or TooManyPoints (413) otherwise."""
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except (ValueError, TypeError) as e:
+        raise InvalidInput(f"{name}: expected an (N, 3) array of numbers ({e})") from e
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InvalidInput(f"{name}: expected an (N, 3) array, got shape {arr.shape}")
+    if arr.shape[0] == 0:
+        raise InvalidInput(f"{name}: expected an (N, 3) array with N >= 1, got an empty cloud")
+    if arr.shape[0] > max_points:
+        raise TooManyPoints(f"{name}: {arr.shape[0]} points, at most {max_points} are accepted")
+    finite = np.isfinite(arr).all(axis=1)
+    if not finite.all():
+        raise InvalidInput(f"{name}: {int((~finite).sum())} point(s) with NaN or Inf "
+                           f"(first at index {int(np.flatnonzero(~finite)[0])})")
+    return arr.astype(np.float32)
+
+
+def box_from_model(box: BoxIn, name: str = "box") -> Box3D:
+    try:
+        return Box3D(center=np.array(box.center), size=np.array(box.size), yaw=box.yaw)
+    except ValueError as e:
+        raise InvalidInput(f"{name}: {e}") from e
+
+
+def parse_box_query(text: str) -> Box3D:
+    """``'cx,cy,cz,l,w,h,yaw'`` -> Box3D; InvalidInput otherwise."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 7:
+        raise InvalidInput(f"box: expected 7 comma-separated numbers cx,cy,cz,l,w,h,yaw, got {len(parts)} values")
+    try:
+        values = np.array([float(p) for p in parts])
+    except ValueError as e:
+        raise InvalidInput(f"box: expected 7 comma-separated numbers cx,cy,cz,l,w,h,yaw ({e})") from e
+    try:
+        return Box3D.from_array(values)
+    except ValueError as e:
+        raise InvalidInput(f"box: {e}") from e
+
+
+def parse_box_json(text: str | bytes) -> Box3D:
+    """A ``box`` form field: the JSON object of the JSON body."""
+    try:
+        return box_from_model(BoxIn.model_validate_json(text))
+    except ValidationError as e:
+        errors = e.errors()
+        if any(err.get("type") == "json_invalid" for err in errors):
+            raise MalformedInput(f"box: not valid JSON ({errors[0].get('msg')})") from e
+        raise InvalidInput("box: " + "; ".join(f"{'.'.join(map(str, err['loc']))}: {err['msg']}"
+                                               for err in errors[:3])) from e
+
+
+# ------------------------------------------------------------------------------------------------- bodies
+
+
+def _load_json(body: bytes) -> Any:
+    try:
+        return json.loads(body)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise MalformedInput(f"body: not valid JSON ({e})") from e
+
+
+def _options(obj: Any, where: str) -> tuple[Any, CompleteOptions]:
+    if not isinstance(obj, dict):
+        raise InvalidInput(f"{where}: expected a JSON object with 'points', got {type(obj).__name__}")
+    if "points" not in obj:
+        raise InvalidInput(f"{where}.points: field required")
+    rest = {k: v for k, v in obj.items() if k != "points"}
+    try:
+        options = CompleteOptions.model_validate(rest)
+    except ValidationError as e:
+        raise InvalidInput("; ".join(f"{where}.{'.'.join(map(str, err['loc']))}: {err['msg']}"
+                                     for err in e.errors()[:3])) from e
+    return obj["points"], options
+
+
+def job_from_object(obj: Any, max_points: int, where: str = "body") -> Job:
+    """A Job from one parsed JSON request object ``{"points": ..., "box": ..., "model": ..., "num_points": ...}``."""
+    points, options = _options(obj, where)
+    box = box_from_model(options.box, f"{where}.box") if options.box is not None else None
+    return Job(check_points(points, max_points, f"{where}.points"), box, options.model, options.num_points)
+
+
+def decode_json(body: bytes, max_points: int) -> Job:
+    """``POST /complete`` JSON body -> Job."""
+    # Cheap guard before building Python lists: every point opens a bracket.
+    if body.count(b"[") > max_points + 8:
+        raise TooManyPoints(f"points: more than {max_points} points, at most {max_points} are accepted")
+    return job_from_object(_load_json(body), max_points)
+
+
+def decode_batch(body: bytes, max_points: int, max_items: int) -> list[Job]:
+    """``POST /complete/batch`` JSON body -> Jobs in order."""
+    obj = _load_json(body)
+    if not isinstance(obj, dict) or set(obj) != {"items"} or not isinstance(obj["items"], list):
+        raise InvalidInput("body: expected a JSON object {\"items\": [{\"points\": ...}, ...]}")
+    items = obj["items"]
+    if not 1 <= len(items) <= max_items:
+        raise InvalidInput(f"items: expected 1 to {max_items} clouds, got {len(items)}")
+    return [job_from_object(item, max_points, f"items.{i}") for i, item in enumerate(items)]
+
+
+def decode_octet(body: bytes, max_points: int) -> np.ndarray:
+    """Little-endian float32 N x 3 -> (N, 3)."""
+    if len(body) % 12:
+        raise MalformedInput(f"body: {len(body)} bytes is not a whole number of float32 x y z rows (12 bytes)")
+    if len(body) // 12 > max_points:
+        raise TooManyPoints(f"points: {len(body) // 12} points, at most {max_points} are accepted")
+    return check_points(np.frombuffer(body, dtype="<f4").reshape(-1, 3), max_points)
+
+
+def decode_npy(body: bytes, max_points: int, name: str = "body") -> np.ndarray:
+    """A ``.npy`` file holding an (N, 3) numeric array (no pickles) -> (N, 3)."""
+    try:
+        arr = np.load(io.BytesIO(body), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise MalformedInput(f"{name}: not a readable .npy array ({e})") from e
+    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
+        raise InvalidInput(f"{name}: expected a numeric (N, 3) array, got dtype {getattr(arr, 'dtype', None)}")
+    return check_points(arr, max_points)
+
+
+def decode_ply(body: bytes, max_points: int, name: str = "body") -> np.ndarray:
+    """A PLY file (ascii or binary) -> its vertices (N, 3)."""
+    try:
+        cloud = read_ply(body, name=name)
+    except ValueError as e:
+        try:  # decodable but with NaN/Inf vertices: invalid content, not a malformed file
+            read_ply(body, name=name, nonfinite="drop")
+        except ValueError:
+            raise MalformedInput(str(e)) from e
+        raise InvalidInput(str(e)) from e
+    return check_points(cloud.points, max_points)
+
+
+def decode_file(data: bytes, filename: str, max_points: int) -> np.ndarray:
+    """An uploaded point-cloud file; its extension picks the reader (ply, npy, pcd, bin, xyz, txt, csv)."""
+    suffix = PurePath(filename.lower()).suffix.lstrip(".")
+    if suffix == "ply":
+        return decode_ply(data, max_points, filename)
+    if suffix == "npy":
+        return decode_npy(data, max_points, filename)
+    if suffix not in FORMATS:
+        raise UnsupportedMediaType(f"file: cannot read {filename!r}; expected one of .{', .'.join(FORMATS)}")
+    try:
+        cloud = load_points(data, filename)
+    except ValueError as e:
+        try:
+            load_points(data, filename, nonfinite="drop")
+        except ValueError:
+            raise MalformedInput(str(e)) from e
+        raise InvalidInput(str(e)) from e
+    return check_points(cloud.points, max_points)
+
+
+async def read_form(request: Request, max_files: int = 3):
+    """The multipart form of ``request``; a malformed one raises MalformedInput."""
+    from starlette.exceptions import HTTPException
+
+    try:
+        return await request.form(max_files=max_files, max_fields=16)
+    except HTTPException as e:  # Starlette turns python-multipart errors into 400s
+        raise MalformedInput(f"body: malformed multipart form ({e.detail})") from e
+
+
+def form_file(form, field: str) -> UploadFile:
+    value = form.get(field)
+    if not isinstance(value, UploadFile):
+        raise InvalidInput(f"{field}: expected a file part named {field!r} in the multipart form")
+    return value
+
+
+# ------------------------------------------------------------------------------------------------ answers
+
+
+def _rounded(points: np.ndarray) -> list[list[float]]:
+    # 1e-6 (a micrometre in the sensor frame) keeps the JSON short; binary answers carry the exact float32.
+    return np.round(points.astype(np.float64), 6).tolist()
+
+
+def result_json(result: CompletionResult, extra_timing: dict[str, float] | None = None) -> dict[str, Any]:
+    """The ``CompleteResponse`` dict of one result."""
+    return {
+        "points": _rounded(result.points),
+        "num_points": int(len(result.points)),
+        "frame": result.frame,
+        "model": {"name": result.model, "version": result.version},
+        "quality": {"input_points": result.input_points, "fidelity": result.fidelity},
+        "timing_ms": {**result.timing_ms, **(extra_timing or {})},
+    }
+
+
+def result_headers(result: CompletionResult) -> dict[str, str]:
+    return {
+        "X-Num-Points": str(len(result.points)),
+        "X-Frame": result.frame,
+        "X-Model": result.model,
+        "X-Model-Version": result.version,
+        "X-Input-Points": str(result.input_points),
+        "X-Fidelity": f"{result.fidelity:.9g}",
+    }
+
+
+def array_bytes(points: np.ndarray, kind: str, extra: dict[str, np.ndarray] | None = None) -> bytes:
+    """(M, 3) points as octet-stream (float32 LE), .npy or binary PLY bytes."""
+    pts = np.ascontiguousarray(points, dtype="<f4")
+    if kind == OCTET:
+        return pts.tobytes()
+    if kind == NPY:
+        buf = io.BytesIO()
+        np.save(buf, pts, allow_pickle=False)
+        return buf.getvalue()
+    if kind == PLY:
+        return ply_bytes(pts, extra=extra)
+    raise ValueError(f"kind: expected one of {ANSWER_TYPES[1:]}, got {kind!r}")
+
+
+def encode_result(result: CompletionResult, kind: str, extra_timing: dict[str, float] | None = None) -> Response:
+    """The answer to ``POST /complete`` in the negotiated ``kind``."""
+    if kind == JSON:
+        return JSONResponse(result_json(result, extra_timing))
+    return Response(array_bytes(result.points, kind), media_type=kind, headers=result_headers(result))

@@ -1,0 +1,168 @@
+"""Domain exceptions of the service and their HTTP mapping, in this one place.
+
+Every error answer has the shape ``{"error": {"code": "...", "message": "..."}}``. Routers, codecs and the runtime
+raise the exceptions below (or ``ValueError`` from ``model_core``, which means invalid input); ``install`` registers
+the handlers that turn them, pydantic validation errors and Starlette's own HTTP errors into that shape.
+"""
+
+from __future__ import annotations
+
+import logging
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger("service.errors")
+
+
+class ServiceError(Exception):
+    """Base of the service's domain errors; ``headers`` go out with the answer."""
+
+    def __init__(self, message: str, headers: dict[str, str] | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        self.headers = headers or {}
+
+
+class MalformedInput(ServiceError):
+    """The body or an uploaded file cannot be decoded at all (bad JSON, truncated binary, not a PLY)."""
+
+
+class Unauthorized(ServiceError):
+    """An API key is configured and the request has a wrong one or none."""
+
+
+class NotFound(ServiceError):
+    """An unknown model name."""
+
+
+class NotAcceptable(ServiceError):
+    """No answer format the client accepts."""
+
+
+class BodyTooLarge(ServiceError):
+    """The request body is over ``max_body_bytes``."""
+
+
+class TooManyPoints(ServiceError):
+    """A cloud has more than ``max_points`` points."""
+
+
+class UnsupportedMediaType(ServiceError):
+    """The Content-Type (or an uploaded file's extension) is not one the route reads."""
+
+
+class InvalidInput(ServiceError):
+    """Decoded fine but not acceptable: empty cloud, NaN/Inf, wrong shape, bad box, bad option."""
+
+
+class Overloaded(ServiceError):
+    """The in-app queue is full."""
+
+
+class NotReady(ServiceError):
+    """The models are not loaded (start-up or shutdown)."""
+
+
+class InferenceTimeout(ServiceError):
+    """The per-request deadline passed."""
+
+
+# The mapping: exception class -> (HTTP status, error code). Subclasses are looked up along the MRO.
+STATUS: dict[type[Exception], tuple[int, str]] = {
+    MalformedInput: (400, "malformed_input"),
+    Unauthorized: (401, "unauthorized"),
+    NotFound: (404, "not_found"),
+    NotAcceptable: (406, "not_acceptable"),
+    BodyTooLarge: (413, "body_too_large"),
+    TooManyPoints: (413, "too_many_points"),
+    UnsupportedMediaType: (415, "unsupported_media_type"),
+    InvalidInput: (422, "invalid_input"),
+    ValueError: (422, "invalid_input"),  # model_core validates its arguments with ValueError
+    Overloaded: (503, "overloaded"),
+    NotReady: (503, "not_ready"),
+    InferenceTimeout: (504, "timeout"),
+}
+
+
+class ErrorBody(BaseModel):
+    code: str
+    message: str
+
+
+class ErrorResponse(BaseModel):
+    """The one error shape of the service."""
+
+    error: ErrorBody
+
+
+def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+
+
+def status_of(exc: BaseException) -> tuple[int, str]:
+    for cls in type(exc).__mro__:
+        if cls in STATUS:
+            return STATUS[cls]
+    return 500, "internal"
+
+
+def response_for(exc: Exception) -> JSONResponse:
+    """The error answer for a domain exception (also used by the ASGI middlewares, outside the handlers)."""
+    status, code = status_of(exc)
+    headers = exc.headers if isinstance(exc, ServiceError) else None
+    message = exc.message if isinstance(exc, ServiceError) else str(exc)
+    return error_response(status, code, message, headers)
+
+
+def _validation_message(errors: list[dict[str, Any]], limit: int = 3) -> str:
+    parts = []
+    for err in errors[:limit]:
+        where = ".".join(str(p) for p in err.get("loc", ()) if p != "body") or "body"
+        parts.append(f"{where}: {err.get('msg', 'invalid')}")
+    more = len(errors) - limit
+    return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
+
+
+async def _on_service_error(request: Request, exc: Exception) -> JSONResponse:
+    return response_for(exc)
+
+
+async def _on_request_validation(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError | ValidationError)
+    errors = list(exc.errors())
+    if any(e.get("type") == "json_invalid" for e in errors):
+        return error_response(400, "malformed_input", "body: " + _validation_message(errors))
+    return error_response(422, "invalid_input", _validation_message(errors))
+
+
+async def _on_http_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    code = HTTPStatus(exc.status_code).phrase.lower().replace(" ", "_").replace("-", "_")
+    return error_response(exc.status_code, code, str(exc.detail), dict(exc.headers or {}))
+
+
+async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
+    log.exception("unhandled error", extra={"error_type": type(exc).__name__})
+    return error_response(500, "internal", "internal server error")
+
+
+def install(app: FastAPI) -> None:
+    """Register every handler on ``app``."""
+    app.add_exception_handler(ServiceError, _on_service_error)
+    app.add_exception_handler(ValueError, _on_service_error)
+    app.add_exception_handler(RequestValidationError, _on_request_validation)
+    app.add_exception_handler(ValidationError, _on_request_validation)
+    app.add_exception_handler(StarletteHTTPException, _on_http_error)
+    app.add_exception_handler(Exception, _on_unexpected)
+
+
+# For the OpenAPI ``responses=`` of the routes.
+def responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    descriptions = {s: c for s, c in STATUS.values()}
+    return {s: {"model": ErrorResponse, "description": descriptions.get(s, HTTPStatus(s).phrase)} for s in statuses}
