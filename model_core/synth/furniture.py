@@ -1,22 +1,22 @@
 """Procedural indoor furniture: watertight meshes of the 8 scene classes, and SDF samples for the shape prior.
 
-Every mesh is built in the **box frame**: origin at the centre of its tight bounding box, x forward (the side a
-person uses: the seat of a chair, the doors of a cabinet, the screen of a display), y left, z up, metres. The tight
-bounds equal ``params.size = (forward, left, up)`` exactly (a final per-axis rescale of a few per cent removes
-what the faceted cylinders and star bases leave short of the box).
+Every mesh is built in the **box frame**: origin at the centre of its tight bounding box, x forward (the side
+a person uses: the seat of a chair, the doors of a cabinet, the screen of a display), y left, z up, metres.
+The tight bounds equal ``params.size = (forward, left, up)`` exactly (a final per-axis rescale of a few per
+cent removes what the faceted cylinders and star bases leave short of the box).
 
-A piece is a set of closed primitives (boxes, cylinders, convex hulls), merged with an exact boolean union (and a
-difference for the hollow basin of a bathtub or a bin) by ``manifold3d`` through ``trimesh.boolean``. The result
-is one closed, consistently wound body with outward normals, so inside/outside and the sign of an SDF are
-well defined.
+A piece is a set of closed primitives (boxes, cylinders, convex hulls), merged with an exact boolean union
+(and a difference for the hollow basin of a bathtub or a bin) by ``manifold3d`` through ``trimesh.boolean``.
+The result is one closed, consistently wound body with outward normals, so inside/outside and the sign of an
+SDF are well defined.
 
-Sizes are drawn around the ScanNet class means (``CLASS_MEAN_SIZES``) with about 10% spread per axis, clipped to
-+-30%; a few styles shift one axis on purpose (a round table is about square, an L-shaped sofa is deeper, a
+Sizes are drawn around the ScanNet class means (``CLASS_MEAN_SIZES``) with about 10% spread per axis, clipped
+to +-30%; a few styles shift one axis on purpose (a round table is about square, an L-shaped sofa is deeper, a
 three-seat sofa is wider than a two-seat one).
 
-SDF samples (``sdf_samples``) live in the **unit box frame**: each axis of the tight box is mapped to
-``[-0.5, 0.5]`` separately (per-axis scaling, not a uniform one). That matches the reconstruction step, where a
-decoded unit-box mesh is scaled per axis into the predicted box, so the prior never has to learn the box aspect.
+SDF samples (``sdf_samples``) live in the **unit box frame**: each axis of the tight box is mapped to ``[-0.5,
+0.5]`` separately (per-axis scaling, not a uniform one). That matches the reconstruction step, where a decoded
+unit-box mesh is scaled per axis into the predicted box, so the prior never has to learn the box aspect.
 """
 
 from __future__ import annotations
@@ -44,7 +44,14 @@ __all__ = [
 ]
 
 CLASSES: tuple[str, ...] = (
-    "table", "chair", "bookshelf", "sofa", "trash_bin", "cabinet", "display", "bathtub",
+    "table",
+    "chair",
+    "bookshelf",
+    "sofa",
+    "trash_bin",
+    "cabinet",
+    "display",
+    "bathtub",
 )
 
 # ScanNet class means (forward, left, up), metres, as used by VoteNet's ScanNet config.
@@ -123,7 +130,7 @@ class SdfSamples(NamedTuple):
     signs: np.ndarray
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 # primitives (z from 0 at the floor; the final normalisation recentres)
 
 
@@ -132,12 +139,14 @@ def _lerp(a: float, b: float, u: float) -> float:
 
 
 def _box(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float) -> trimesh.Trimesh:
-    return trimesh.creation.box(bounds=[[min(x0, x1), min(y0, y1), min(z0, z1)],
-                                        [max(x0, x1), max(y0, y1), max(z0, z1)]])
+    return trimesh.creation.box(
+        bounds=[[min(x0, x1), min(y0, y1), min(z0, z1)], [max(x0, x1), max(y0, y1), max(z0, z1)]]
+    )
 
 
-def _cyl(cx: float, cy: float, z0: float, z1: float, rx: float, ry: float | None = None,
-         sections: int = 32) -> trimesh.Trimesh:
+def _cyl(
+    cx: float, cy: float, z0: float, z1: float, rx: float, ry: float | None = None, sections: int = 32
+) -> trimesh.Trimesh:
     """Vertical (elliptic) cylinder from z0 to z1."""
     m = trimesh.creation.cylinder(radius=1.0, height=z1 - z0, sections=sections)
     t = np.diag([rx, rx if ry is None else ry, 1.0, 1.0])
@@ -160,8 +169,12 @@ def _rrect_ring(x0: float, x1: float, y0: float, y1: float, r: float, z: float, 
     """(4n, 3) points of a horizontal rounded rectangle with corner radius r."""
     r = min(r, 0.5 * (x1 - x0) - 1e-4, 0.5 * (y1 - y0) - 1e-4)
     pts = []
-    for cx, cy, a0 in ((x1 - r, y1 - r, 0.0), (x0 + r, y1 - r, 0.5 * np.pi),
-                       (x0 + r, y0 + r, np.pi), (x1 - r, y0 + r, 1.5 * np.pi)):
+    for cx, cy, a0 in (
+        (x1 - r, y1 - r, 0.0),
+        (x0 + r, y1 - r, 0.5 * np.pi),
+        (x0 + r, y0 + r, np.pi),
+        (x1 - r, y0 + r, 1.5 * np.pi),
+    ):
         a = a0 + np.linspace(0.0, 0.5 * np.pi, n)
         pts.append(np.stack([cx + r * np.cos(a), cy + r * np.sin(a), np.full(n, z)], axis=1))
     return np.concatenate(pts)
@@ -184,7 +197,7 @@ def _minus(a: trimesh.Trimesh, b: trimesh.Trimesh | list[trimesh.Trimesh]) -> tr
     return trimesh.boolean.difference([a, *(b if isinstance(b, list) else [b])], engine="manifold")
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 # builders: each returns parts (or one mesh) spanning x in [-dx/2, dx/2], y in [-dy/2, dy/2], z in [0, dz]
 
 
@@ -278,16 +291,32 @@ def _upholstered(p: FurnitureParams, arms: tuple[bool, bool], seats: int) -> tri
         y0, y1 = sorted((sgn * dy / 2, sgn * (dy / 2 - arm_w)))
         r = arm_w / 2
         parts.append(_box(-dx / 2 + 0.01, dx / 2, y0, y1, leg_h, arm_top - r))
-        parts.append(_rod((-dx / 2 + 0.01, 0.5 * (y0 + y1), arm_top - r), (dx / 2, 0.5 * (y0 + y1), arm_top - r),
-                          r, sections=20))
+        parts.append(
+            _rod(
+                (-dx / 2 + 0.01, 0.5 * (y0 + y1), arm_top - r),
+                (dx / 2, 0.5 * (y0 + y1), arm_top - r),
+                r,
+                sections=20,
+            )
+        )
     # seat cushions, split into `seats` with small gaps; rounded front edge via a rounded prism
     ys = np.linspace(yl, yr, seats + 1)
     for k in range(seats):
-        parts.append(_rprism(-dx / 2 + back_d - 0.02, dx / 2, ys[k] + 0.005, ys[k + 1] - 0.005,
-                             seat_h - cush, seat_h, 0.03))
+        parts.append(
+            _rprism(-dx / 2 + back_d - 0.02, dx / 2, ys[k] + 0.005, ys[k + 1] - 0.005, seat_h - cush, seat_h, 0.03)
+        )
         if u[5] > 0.35:  # back cushions
-            parts.append(_rprism(-dx / 2 + back_d - 0.02, -dx / 2 + back_d + _lerp(0.08, 0.14, u[6]),
-                                 ys[k] + 0.01, ys[k + 1] - 0.01, seat_h - 0.005, dz - _lerp(0.04, 0.1, u[7]), 0.04))
+            parts.append(
+                _rprism(
+                    -dx / 2 + back_d - 0.02,
+                    -dx / 2 + back_d + _lerp(0.08, 0.14, u[6]),
+                    ys[k] + 0.01,
+                    ys[k + 1] - 0.01,
+                    seat_h - 0.005,
+                    dz - _lerp(0.04, 0.1, u[7]),
+                    0.04,
+                )
+            )
     li = 0.04
     for x in (-dx / 2 + li, dx / 2 - li):
         for y in (-dy / 2 + li, dy / 2 - li):
@@ -312,12 +341,28 @@ def _chair(p: FurnitureParams) -> trimesh.Trimesh:
         bt = min(w * 0.8, 0.03)
         parts.append(_box(-dx / 2 + 0.003, -dx / 2 + 0.003 + bt, yi0, yi1, dz - rail, dz))  # top rail
         if p.count == 0:  # solid back panel
-            parts.append(_box(-dx / 2 + 0.005, -dx / 2 + 0.005 + bt * 0.7, yi0, yi1,
-                              _lerp(seat_h + 0.04, dz - rail - 0.1, u[3]), dz - rail + 0.002))
+            parts.append(
+                _box(
+                    -dx / 2 + 0.005,
+                    -dx / 2 + 0.005 + bt * 0.7,
+                    yi0,
+                    yi1,
+                    _lerp(seat_h + 0.04, dz - rail - 0.1, u[3]),
+                    dz - rail + 0.002,
+                )
+            )
         else:  # vertical slats
             for y in np.linspace(yi0, yi1, p.count + 2)[1:-1]:
-                parts.append(_box(-dx / 2 + 0.005, -dx / 2 + 0.005 + bt * 0.7, y - 0.015, y + 0.015,
-                                  seat_h - 0.002, dz - rail + 0.002))
+                parts.append(
+                    _box(
+                        -dx / 2 + 0.005,
+                        -dx / 2 + 0.005 + bt * 0.7,
+                        y - 0.015,
+                        y + 0.015,
+                        seat_h - 0.002,
+                        dz - rail + 0.002,
+                    )
+                )
         if u[4] > 0.5:  # stretchers between the legs
             zh = _lerp(0.1, 0.2, u[5])
             for y in (-dy / 2 + fi + w / 2, dy / 2 - fi - w / 2):
@@ -339,12 +384,14 @@ def _chair(p: FurnitureParams) -> trimesh.Trimesh:
     parts.append(_cyl(0, 0, 0.1, seat_h - seat_t + 0.01, 0.025, sections=16))
     armrests = p.count > 0
     aw = 0.05 if armrests else 0.0
-    parts.append(_rprism(-dx / 2 + 0.04, dx / 2, -dy / 2 + aw + 0.01, dy / 2 - aw - 0.01, seat_h - seat_t, seat_h,
-                         0.06))
+    parts.append(
+        _rprism(-dx / 2 + 0.04, dx / 2, -dy / 2 + aw + 0.01, dy / 2 - aw - 0.01, seat_h - seat_t, seat_h, 0.06)
+    )
     parts.append(_box(-dx / 2 + 0.01, -dx / 2 + 0.2, -0.03, 0.03, seat_h - seat_t - 0.02, seat_h + 0.16))  # spine
     bw = (dy / 2 - aw - 0.01) * _lerp(0.8, 1.0, u[3])
-    parts.append(_rprism(-dx / 2, -dx / 2 + _lerp(0.04, 0.08, u[4]), -bw, bw,
-                         seat_h + _lerp(0.05, 0.12, u[5]), dz, 0.05))
+    parts.append(
+        _rprism(-dx / 2, -dx / 2 + _lerp(0.04, 0.08, u[4]), -bw, bw, seat_h + _lerp(0.05, 0.12, u[5]), dz, 0.05)
+    )
     if armrests:
         for sgn in (1.0, -1.0):
             y = sgn * (dy / 2 - aw / 2)
@@ -423,8 +470,12 @@ def _trash_bin(p: FurnitureParams) -> trimesh.Trimesh:
     rim_h = _lerp(0.015, 0.04, u[1])
     lid = p.count == 1
     if p.style == "cylinder":
-        body = _union([_cyl(0, 0, 0.0, dz - rim_h + 0.001, dx / 2 * 0.96, dy / 2 * 0.96, sections=40),
-                       _cyl(0, 0, dz - rim_h, dz, dx / 2, dy / 2, sections=40)])
+        body = _union(
+            [
+                _cyl(0, 0, 0.0, dz - rim_h + 0.001, dx / 2 * 0.96, dy / 2 * 0.96, sections=40),
+                _cyl(0, 0, dz - rim_h, dz, dx / 2, dy / 2, sections=40),
+            ]
+        )
         cavity = _cyl(0, 0, bottom, dz + 0.05, dx / 2 - wall, dy / 2 - wall, sections=40)
         return _hollow_bin(body, cavity)
     if p.style == "box":
@@ -435,27 +486,56 @@ def _trash_bin(p: FurnitureParams) -> trimesh.Trimesh:
             lid_m = _rprism(-dx / 2, dx / 2, -dy / 2, dy / 2, dz - lid_t, dz, r)
             groove = _box(-dx / 4, dx / 4, -dy / 2 - 0.01, dy / 2 + 0.01, dz - 0.006, dz + 0.01)
             return _union([body, _minus(lid_m, groove)])
-        body = _union([_rprism(-dx / 2 + 0.01, dx / 2 - 0.01, -dy / 2 + 0.01, dy / 2 - 0.01, 0.0, dz - rim_h + 0.001, r),
-                       _rprism(-dx / 2, dx / 2, -dy / 2, dy / 2, dz - rim_h, dz, r)])
-        cavity = _rprism(-dx / 2 + 0.01 + wall, dx / 2 - 0.01 - wall, -dy / 2 + 0.01 + wall, dy / 2 - 0.01 - wall,
-                         bottom, dz + 0.05, max(r - wall, 0.005))
+        body = _union(
+            [
+                _rprism(-dx / 2 + 0.01, dx / 2 - 0.01, -dy / 2 + 0.01, dy / 2 - 0.01, 0.0, dz - rim_h + 0.001, r),
+                _rprism(-dx / 2, dx / 2, -dy / 2, dy / 2, dz - rim_h, dz, r),
+            ]
+        )
+        cavity = _rprism(
+            -dx / 2 + 0.01 + wall,
+            dx / 2 - 0.01 - wall,
+            -dy / 2 + 0.01 + wall,
+            dy / 2 - 0.01 - wall,
+            bottom,
+            dz + 0.05,
+            max(r - wall, 0.005),
+        )
         return _hollow_bin(body, cavity)
     # tapered: frustum, round or square-ish section, narrower at the bottom
     k = _lerp(0.65, 0.85, u[3])
     if u[4] < 0.5:
         outer = _hull(_ellipse_ring(0, 0, dx / 2 * k, dy / 2 * k, 0.0), _ellipse_ring(0, 0, dx / 2, dy / 2, dz))
-        cav = _hull(_ellipse_ring(0, 0, dx / 2 * k - wall, dy / 2 * k - wall, bottom),
-                    _ellipse_ring(0, 0, dx / 2 - wall * 1.05, dy / 2 - wall * 1.05, dz + 0.001),
-                    _ellipse_ring(0, 0, dx / 2 - wall * 1.05, dy / 2 - wall * 1.05, dz + 0.05))
+        cav = _hull(
+            _ellipse_ring(0, 0, dx / 2 * k - wall, dy / 2 * k - wall, bottom),
+            _ellipse_ring(0, 0, dx / 2 - wall * 1.05, dy / 2 - wall * 1.05, dz + 0.001),
+            _ellipse_ring(0, 0, dx / 2 - wall * 1.05, dy / 2 - wall * 1.05, dz + 0.05),
+        )
     else:
         r = _lerp(0.01, 0.05, u[2])
-        outer = _hull(_rrect_ring(-dx / 2 * k, dx / 2 * k, -dy / 2 * k, dy / 2 * k, r * k, 0.0),
-                      _rrect_ring(-dx / 2, dx / 2, -dy / 2, dy / 2, r, dz))
-        cav = _hull(_rrect_ring(-dx / 2 * k + wall, dx / 2 * k - wall, -dy / 2 * k + wall, dy / 2 * k - wall, r, bottom),
-                    _rrect_ring(-dx / 2 + wall * 1.05, dx / 2 - wall * 1.05, -dy / 2 + wall * 1.05,
-                                dy / 2 - wall * 1.05, r, dz + 0.001),
-                    _rrect_ring(-dx / 2 + wall * 1.05, dx / 2 - wall * 1.05, -dy / 2 + wall * 1.05,
-                                dy / 2 - wall * 1.05, r, dz + 0.05))
+        outer = _hull(
+            _rrect_ring(-dx / 2 * k, dx / 2 * k, -dy / 2 * k, dy / 2 * k, r * k, 0.0),
+            _rrect_ring(-dx / 2, dx / 2, -dy / 2, dy / 2, r, dz),
+        )
+        cav = _hull(
+            _rrect_ring(-dx / 2 * k + wall, dx / 2 * k - wall, -dy / 2 * k + wall, dy / 2 * k - wall, r, bottom),
+            _rrect_ring(
+                -dx / 2 + wall * 1.05,
+                dx / 2 - wall * 1.05,
+                -dy / 2 + wall * 1.05,
+                dy / 2 - wall * 1.05,
+                r,
+                dz + 0.001,
+            ),
+            _rrect_ring(
+                -dx / 2 + wall * 1.05,
+                dx / 2 - wall * 1.05,
+                -dy / 2 + wall * 1.05,
+                dy / 2 - wall * 1.05,
+                r,
+                dz + 0.05,
+            ),
+        )
     return _hollow_bin(outer, cav)
 
 
@@ -526,7 +606,15 @@ def _display(p: FurnitureParams) -> trimesh.Trimesh:
         xn = max(xh - neck_d + 0.003, -dx / 2 + 0.01)
         parts = [
             _box(xp - pt / 2, xp + pt / 2, -dy / 2, dy / 2, z0, dz),
-            _rprism(xh, xp - pt / 2 + 0.001, -dy * 0.3, dy * 0.3, z0 + (dz - z0) * 0.15, dz - (dz - z0) * 0.2, 0.02),
+            _rprism(
+                xh,
+                xp - pt / 2 + 0.001,
+                -dy * 0.3,
+                dy * 0.3,
+                z0 + (dz - z0) * 0.15,
+                dz - (dz - z0) * 0.2,
+                0.02,
+            ),
             _box(xn, xn + neck_d, -0.03, 0.03, 0.005, z0 + (dz - z0) * 0.55),
             _rprism(-dx / 2, dx / 2, -bw / 2, bw / 2, 0.0, 0.015, 0.03),
         ]
@@ -536,8 +624,14 @@ def _display(p: FurnitureParams) -> trimesh.Trimesh:
     z0 = dz * (_lerp(0.08, 0.16, u[2]) if p.style == "tv_stand" else _lerp(0.04, 0.1, u[2]))
     parts = [
         _box(xp - pt / 2, xp + pt / 2, -dy / 2, dy / 2, z0, dz),
-        _box(xp - pt / 2 - 0.015, xp - pt / 2 + 0.001, -dy * 0.35, dy * 0.35, z0 + (dz - z0) * 0.2,
-             dz - (dz - z0) * 0.2),
+        _box(
+            xp - pt / 2 - 0.015,
+            xp - pt / 2 + 0.001,
+            -dy * 0.35,
+            dy * 0.35,
+            z0 + (dz - z0) * 0.2,
+            dz - (dz - z0) * 0.2,
+        ),
     ]
     if p.style == "tv_stand":
         bw = dy * _lerp(0.25, 0.45, u[3])
@@ -560,41 +654,56 @@ def _bathtub(p: FurnitureParams) -> trimesh.Trimesh:
         outer = _rprism(-dx / 2, dx / 2, -dy / 2, dy / 2, 0.0, dz, _lerp(0.005, 0.03, u[1]))
         r = _lerp(0.05, 0.15, u[2])
         end = w * _lerp(1.0, 1.8, u[3])  # thicker wall at the tap end
-        cav = _hull(_rrect_ring(-dx / 2 + w + 0.03, dx / 2 - w - 0.03, -dy / 2 + end + 0.03, dy / 2 - w - 0.03, r,
-                                bottom),
-                    _rrect_ring(-dx / 2 + w, dx / 2 - w, -dy / 2 + end, dy / 2 - w, r, dz - 0.01),
-                    _rrect_ring(-dx / 2 + w, dx / 2 - w, -dy / 2 + end, dy / 2 - w, r, dz + 0.05))
+        cav = _hull(
+            _rrect_ring(-dx / 2 + w + 0.03, dx / 2 - w - 0.03, -dy / 2 + end + 0.03, dy / 2 - w - 0.03, r, bottom),
+            _rrect_ring(-dx / 2 + w, dx / 2 - w, -dy / 2 + end, dy / 2 - w, r, dz - 0.01),
+            _rrect_ring(-dx / 2 + w, dx / 2 - w, -dy / 2 + end, dy / 2 - w, r, dz + 0.05),
+        )
         return _minus(outer, cav)
     if p.style == "oval_basin":
         outer = _rprism(-dx / 2, dx / 2, -dy / 2, dy / 2, 0.0, dz, min(dx, dy) * _lerp(0.1, 0.3, u[1]))
         k = _lerp(0.7, 0.85, u[2])
         rx, ry = dx / 2 - w, dy / 2 - w
-        cav = _hull(_ellipse_ring(0, 0, rx * k, ry * k, bottom, 48), _ellipse_ring(0, 0, rx, ry, dz - 0.01, 48),
-                    _ellipse_ring(0, 0, rx, ry, dz + 0.05, 48))
+        cav = _hull(
+            _ellipse_ring(0, 0, rx * k, ry * k, bottom, 48),
+            _ellipse_ring(0, 0, rx, ry, dz - 0.01, 48),
+            _ellipse_ring(0, 0, rx, ry, dz + 0.05, 48),
+        )
         return _minus(outer, cav)
     # freestanding: tapered oval body on four feet
     feet_h = _lerp(0.04, 0.09, u[1])
     k = _lerp(0.78, 0.9, u[2])
-    body = _hull(_ellipse_ring(0, 0, dx / 2 * k, dy / 2 * k, feet_h, 48),
-                 _ellipse_ring(0, 0, dx / 2 * (1 + k) / 2, dy / 2 * (1 + k) / 2, feet_h + 0.3 * (dz - feet_h), 48),
-                 _ellipse_ring(0, 0, dx / 2, dy / 2, dz, 48))
+    body = _hull(
+        _ellipse_ring(0, 0, dx / 2 * k, dy / 2 * k, feet_h, 48),
+        _ellipse_ring(0, 0, dx / 2 * (1 + k) / 2, dy / 2 * (1 + k) / 2, feet_h + 0.3 * (dz - feet_h), 48),
+        _ellipse_ring(0, 0, dx / 2, dy / 2, dz, 48),
+    )
     parts = [body]
     for sx in (-1, 1):
         for sy in (-1, 1):
             parts.append(_cyl(sx * 0.55 * dx / 2 * k, sy * 0.7 * dy / 2 * k, 0.0, feet_h + 0.02, 0.025, sections=16))
     rx, ry = dx / 2 - w, dy / 2 - w
-    cav = _hull(_ellipse_ring(0, 0, rx * k * 0.9, ry * k * 0.9, feet_h + bottom, 48),
-                _ellipse_ring(0, 0, rx, ry, dz - 0.01, 48), _ellipse_ring(0, 0, rx, ry, dz + 0.05, 48))
+    cav = _hull(
+        _ellipse_ring(0, 0, rx * k * 0.9, ry * k * 0.9, feet_h + bottom, 48),
+        _ellipse_ring(0, 0, rx, ry, dz - 0.01, 48),
+        _ellipse_ring(0, 0, rx, ry, dz + 0.05, 48),
+    )
     return _minus(_union(parts), cav)
 
 
 _BUILDERS = {
-    "table": _table, "chair": _chair, "bookshelf": _bookshelf, "sofa": _sofa, "trash_bin": _trash_bin,
-    "cabinet": _cabinet, "display": _display, "bathtub": _bathtub,
+    "table": _table,
+    "chair": _chair,
+    "bookshelf": _bookshelf,
+    "sofa": _sofa,
+    "trash_bin": _trash_bin,
+    "cabinet": _cabinet,
+    "display": _display,
+    "bathtub": _bathtub,
 }
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 # public API
 
 
@@ -646,8 +755,16 @@ def sample_furniture_params(cls: str, seed: int, style: str | None = None) -> Fu
         count = int(rng.integers(1, 5))  # drawers - 1 / doors style selector
     elif cls == "bathtub":
         leg = float(rng.uniform(0.04, 0.07))  # rim width
-    return FurnitureParams(cls=cls, style=style, size=(float(size[0]), float(size[1]), float(size[2])),
-                           board=board, leg=leg, count=count, shape=shape, seed=seed)
+    return FurnitureParams(
+        cls=cls,
+        style=style,
+        size=(float(size[0]), float(size[1]), float(size[2])),
+        board=board,
+        leg=leg,
+        count=count,
+        shape=shape,
+        seed=seed,
+    )
 
 
 def build_furniture(params: FurnitureParams) -> trimesh.Trimesh:
@@ -681,8 +798,14 @@ def unit_box_transform(size: Sequence[float]) -> np.ndarray:
     return np.diag(np.append(1.0 / s, 1.0))
 
 
-def sdf_samples(mesh: trimesh.Trimesh, n_surface: int = 2048, n_near: int = 1024, n_uniform: int = 1024,
-                seed: int = 0, sigma: float = 0.05) -> SdfSamples:
+def sdf_samples(
+    mesh: trimesh.Trimesh,
+    n_surface: int = 2048,
+    n_near: int = 1024,
+    n_uniform: int = 1024,
+    seed: int = 0,
+    sigma: float = 0.05,
+) -> SdfSamples:
     """Shape-prior samples of a watertight mesh, in its unit box frame.
 
     The mesh is centred on its tight box and each axis scaled to length 1 (per-axis, see the module docstring),
@@ -704,8 +827,11 @@ def sdf_samples(mesh: trimesh.Trimesh, n_surface: int = 2048, n_near: int = 1024
     unit.apply_translation(-(lo + hi) / 2)
     unit.apply_transform(unit_box_transform(hi - lo))
     surface, _ = trimesh.sample.sample_surface(unit, n_surface, seed=int(rng.integers(2**31)))
-    near, _ = trimesh.sample.sample_surface(unit, n_near, seed=int(rng.integers(2**31))) if n_near else (
-        np.zeros((0, 3)), None)
+    near, _ = (
+        trimesh.sample.sample_surface(unit, n_near, seed=int(rng.integers(2**31)))
+        if n_near
+        else (np.zeros((0, 3)), None)
+    )
     near = near + rng.normal(0.0, sigma, size=near.shape)
     uniform = rng.uniform(-0.5, 0.5, size=(n_uniform, 3))
     points = np.concatenate([near, uniform])

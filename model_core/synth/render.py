@@ -64,7 +64,8 @@ def _splat(
     else:
         d = q[:, 2]
         shade = 0.25 + 0.7 * (d - d.min()) / max(np.ptp(d), 1e-9)
-    # 2x2 splats, far to near: the nearest sample is written last and wins.
+    # 2x2 splats, far to near: the nearest sample is written last and wins (numpy applies repeated-index
+    # assignments in order; not a documented guarantee, but stable across numpy versions in practice).
     px = np.concatenate([px, px + 1, px, px + 1])
     py = np.concatenate([py, py, py + 1, py + 1])
     depth, shade = np.tile(q[:, 2], 4), np.tile(shade, 4)

@@ -1,8 +1,8 @@
 """Matplotlib (Agg) pictures for checking synthetic furniture and scenes by eye.
 
-``plot_mesh_gallery`` draws shaded meshes in a grid; ``plot_scan`` draws a scanned room from the top (points in
-their colours, boxes with a heading tick) and in 3D. Import cost stays out of the synthesis modules: matplotlib is
-imported inside the functions.
+``plot_mesh_gallery`` draws shaded meshes in a grid; ``plot_scan`` draws a scanned room from the top (points
+in their colours, boxes with a heading tick) and in 3D. Import cost stays out of the synthesis modules:
+matplotlib is imported inside the functions.
 """
 
 from __future__ import annotations
@@ -32,8 +32,7 @@ def _draw_mesh(ax, mesh: trimesh.Trimesh, elev: float, azim: float, color=(0.75,
 
     e, a = np.radians(elev), np.radians(azim)
     eye = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
-    v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=mesh.extents.max() / 6,
-                                            max_iter=12)
+    v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=mesh.extents.max() / 6, max_iter=12)
     tri = v[f]  # (M, 3, 3)
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
@@ -49,8 +48,14 @@ def _draw_mesh(ax, mesh: trimesh.Trimesh, elev: float, azim: float, color=(0.75,
     ax.set_box_aspect((1, 1, 1))
 
 
-def plot_mesh_gallery(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str], path: str | Path,
-                      ncols: int = 6, elev: float = 22.0, azim: float = 35.0) -> Path:
+def plot_mesh_gallery(
+    meshes: Sequence[trimesh.Trimesh],
+    titles: Sequence[str],
+    path: str | Path,
+    ncols: int = 6,
+    elev: float = 22.0,
+    azim: float = 35.0,
+) -> Path:
     """Save shaded views of ``meshes`` in a grid with ``ncols`` columns; returns the PNG path.
 
     The default azimuth looks from the front-left (+x, +y), so a piece's front (+x) faces the viewer.
@@ -79,8 +84,15 @@ def plot_mesh_gallery(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str], 
     return path
 
 
-def plot_scan(vert: np.ndarray, boxes: np.ndarray, path: str | Path, class_names: Sequence[str] | None = None,
-              ins_label: np.ndarray | None = None, max_points: int = 60000, seed: int = 0) -> Path:
+def plot_scan(
+    vert: np.ndarray,
+    boxes: np.ndarray,
+    path: str | Path,
+    class_names: Sequence[str] | None = None,
+    ins_label: np.ndarray | None = None,
+    max_points: int = 60000,
+    seed: int = 0,
+) -> Path:
     """Save a top view and a 3D view of a scanned room.
 
     vert: (N, 6) xyz + rgb (0-255); boxes: (K, 8) cx cy cz dx dy dz heading class_id; ins_label: (N,) optional,

@@ -126,6 +126,13 @@ class LidarConfig:
     half of those occluders are "low" (a car in front) and remove only the rays below a random elevation between the
     car's bottom and top.
 
+    Where the defaults come from: ``az_step_deg = 0.1728`` is the HDL-64E's firing rate at KITTI's 10 Hz (~2083
+    shots per laser per turn; the datasheet's 0.08-0.09 deg holds at 5 Hz), ``dropout`` ~10 % and ``beam_dropout``
+    are sensor-level losses, ``occlusion_prob = 0.5`` follows KITTI's labels (about half of the labelled cars are
+    partly occluded). With these, simulated points per car agree with the real KITTI crops in
+    ``shared/real-data/kitti/cars`` to within a factor ~1.3-2 per range bin (``model_core.synth.lidar_stats``); the
+    real crops were used to check, not to fit.
+
     Crop: like KITTI/PCN crops, the returned points are those inside the box, except that points less than
     ``crop_floor`` (m) above the box bottom are dropped. The box bottom lies on the ground, so with
     ``crop_floor = 0`` about half of the ground returns inside the footprint would survive the range noise; the

@@ -1,7 +1,7 @@
 """Synthetic indoor rooms: a floor, four walls (maybe with a door gap) and 4-15 pieces of furniture, then a scan.
 
-Scene frame: z up, metres, floor at ``z = 0``, the room's interior is ``[-Lx/2, Lx/2] x [-Ly/2, Ly/2] x [0, H]``.
-Walls are 0.1 m thick boxes outside the interior; there is no ceiling. Objects are placed by groups with
+Scene frame: z up, metres, floor at ``z = 0``, the room's interior is ``[-Lx/2, Lx/2] x [-Ly/2, Ly/2] x [0,
+H]``. Walls are 0.1 m thick boxes outside the interior; there is no ceiling. Objects are placed by groups with
 rejection sampling:
 
 - a table with chairs around it, each chair facing the table;
@@ -52,8 +52,14 @@ _WALL_GAP = (0.005, 0.04)  # gap between an object's back and the wall
 
 # base colours (RGB 0-255) per class; each object jitters its own
 _CLASS_RGB = {
-    "table": (150, 110, 70), "chair": (90, 70, 60), "bookshelf": (170, 140, 100), "sofa": (70, 90, 130),
-    "trash_bin": (60, 60, 60), "cabinet": (200, 190, 170), "display": (30, 30, 35), "bathtub": (235, 235, 230),
+    "table": (150, 110, 70),
+    "chair": (90, 70, 60),
+    "bookshelf": (170, 140, 100),
+    "sofa": (70, 90, 130),
+    "trash_bin": (60, 60, 60),
+    "cabinet": (200, 190, 170),
+    "display": (30, 30, 35),
+    "bathtub": (235, 235, 230),
 }
 
 
@@ -120,7 +126,7 @@ class ScanData(NamedTuple):
     boxes: np.ndarray
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 # footprints
 
 
@@ -200,8 +206,7 @@ class _Layout:
             return np.array([0.0, -self.ly / 2]), np.array([0.0, 1.0]), np.pi / 2, self.lx
         return np.array([0.0, self.ly / 2]), np.array([0.0, -1.0]), -np.pi / 2, self.lx
 
-    def against_wall(self, params: FurnitureParams, wall: int, along: float | None = None,
-                     corner: int = 0) -> int:
+    def against_wall(self, params: FurnitureParams, wall: int, along: float | None = None, corner: int = 0) -> int:
         """Back to ``wall``, facing the room; ``along`` in [-1, 1] of the free length, or a corner (+-1)."""
         p0, n, heading, length = self.wall_frame(wall)
         dx, dy = params.size[0], params.size[1]
@@ -209,10 +214,8 @@ class _Layout:
         room = length / 2 - dy / 2 - 0.01
         if room <= 0:
             return -1
-        if corner:
-            s = corner * room
-        else:
-            s = (self.rng.uniform(-1, 1) if along is None else along) * room
+        frac = float(corner) if corner else (self.rng.uniform(-1, 1) if along is None else along)
+        s = frac * room
         t = np.array([-n[1], n[0]])
         xy = p0 + n * (dx / 2 + gap) + t * s
         return self.try_floor(params, xy, heading)
@@ -221,7 +224,7 @@ class _Layout:
         return self.rng.uniform([-self.lx / 2, -self.ly / 2], [self.lx / 2, self.ly / 2])
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 # groups: each returns the number of objects it placed (0 when its anchor did not fit)
 
 
@@ -355,7 +358,7 @@ def _free(lay: _Layout, budget: int) -> int:
 _GROUPS = ((_dining, 2.0), (_desk, 2.0), (_sofa, 1.5), (_wall_piece, 3.5), (_bath, 0.8), (_free, 1.2))
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 # room geometry
 
 
@@ -377,7 +380,11 @@ def _room_meshes(lx: float, ly: float, h: float, door: tuple | None) -> tuple[tr
         pieces = [(along[0], along[1], 0.0, h)]
         if door is not None and door[0] == w:
             _, s, dw, dh = door
-            pieces = [(along[0], s - dw / 2, 0.0, h), (s + dw / 2, along[1], 0.0, h), (s - dw / 2, s + dw / 2, dh, h)]
+            pieces = [
+                (along[0], s - dw / 2, 0.0, h),
+                (s + dw / 2, along[1], 0.0, h),
+                (s - dw / 2, s + dw / 2, dh, h),
+            ]
         for a0, a1, z0, z1 in pieces:
             if w < 2:
                 walls.append(box(fixed[0], fixed[1], a0, a1, z0, z1))
@@ -408,8 +415,11 @@ def make_scene(seed: int, n_objects: int | None = None) -> Scene:
     rng = np.random.default_rng([seed, 7])
     if n_objects is None:
         n_objects = int(rng.integers(MIN_OBJECTS, MAX_OBJECTS + 1))
-    if isinstance(n_objects, bool) or not isinstance(n_objects, int | np.integer) or not (
-            MIN_OBJECTS <= n_objects <= MAX_OBJECTS):
+    if (
+        isinstance(n_objects, bool)
+        or not isinstance(n_objects, int | np.integer)
+        or not (MIN_OBJECTS <= n_objects <= MAX_OBJECTS)
+    ):
         raise ValueError(f"n_objects: expected an integer in [{MIN_OBJECTS}, {MAX_OBJECTS}] or None, got {n_objects!r}")
     n = int(n_objects)
     names, weights = zip(*_GROUPS, strict=True)
@@ -454,30 +464,55 @@ def make_scene(seed: int, n_objects: int | None = None) -> Scene:
     objects = []
     for it in lay.items:
         p = it["params"]
-        objects.append(SceneObject(
-            cls=p.cls, class_id=CLASSES.index(p.cls), center=it["center"], size=np.asarray(p.size),
-            heading=float(np.arctan2(np.sin(it["heading"]), np.cos(it["heading"]))),
-            mesh=_place_mesh(p, it["center"], it["heading"]), params=p, support=it["support"],
-            color=_jitter_rgb(rng, _CLASS_RGB[p.cls], 20.0)))
-    return Scene(room_size=np.array([lay.lx, lay.ly, h]), objects=objects, floor=floor, walls=walls, door=door,
-                 seed=seed, floor_color=_jitter_rgb(rng, (150, 125, 100), 15.0),
-                 wall_color=_jitter_rgb(rng, (215, 212, 205), 8.0))
+        objects.append(
+            SceneObject(
+                cls=p.cls,
+                class_id=CLASSES.index(p.cls),
+                center=it["center"],
+                size=np.asarray(p.size),
+                heading=float(np.arctan2(np.sin(it["heading"]), np.cos(it["heading"]))),
+                mesh=_place_mesh(p, it["center"], it["heading"]),
+                params=p,
+                support=it["support"],
+                color=_jitter_rgb(rng, _CLASS_RGB[p.cls], 20.0),
+            )
+        )
+    return Scene(
+        room_size=np.array([lay.lx, lay.ly, h]),
+        objects=objects,
+        floor=floor,
+        walls=walls,
+        door=door,
+        seed=seed,
+        floor_color=_jitter_rgb(rng, (150, 125, 100), 15.0),
+        wall_color=_jitter_rgb(rng, (215, 212, 205), 8.0),
+    )
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 # scanning
 
 
-def _fallback_sweep(meshes: list[trimesh.Trimesh], instance_ids: np.ndarray, room_bounds: np.ndarray,
-                    n_poses: int, rng: np.random.Generator, width: int = 192, height: int = 144,
-                    fov_deg: float = 70.0, depth_noise: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+def _fallback_sweep(
+    meshes: list[trimesh.Trimesh],
+    instance_ids: np.ndarray,
+    room_bounds: np.ndarray,
+    n_poses: int,
+    rng: np.random.Generator,
+    width: int = 192,
+    height: int = 144,
+    fov_deg: float = 70.0,
+    depth_noise: float = 0.005,
+) -> tuple[np.ndarray, np.ndarray]:
     """Visible-surface sampling when ``scanners.rgbd_room_sweep`` is unavailable: pinhole depth cameras at
     1.2-1.7 m looking across the room from near its walls, first hits of their rays."""
     combined = trimesh.util.concatenate(meshes)
     face_inst = np.repeat(instance_ids, [len(m.faces) for m in meshes])
     lo, hi = room_bounds
     f = 0.5 / np.tan(np.radians(fov_deg) / 2)
-    u, v = np.meshgrid((np.arange(width) + 0.5) / width - 0.5, ((np.arange(height) + 0.5) / height - 0.5) * height / width)
+    u, v = np.meshgrid(
+        (np.arange(width) + 0.5) / width - 0.5, ((np.arange(height) + 0.5) / height - 0.5) * height / width
+    )
     cam = np.stack([np.full(u.size, f), -u.ravel(), -v.ravel()], axis=1)  # x forward, y left, z up
     cam /= np.linalg.norm(cam, axis=1, keepdims=True)
     origins, dirs = [], []
@@ -521,8 +556,13 @@ def scan_scene(scene: Scene, rng: np.random.Generator | int, n_poses: int = 6) -
     else:
         pts, ins = _fallback_sweep(meshes, ids, scene.room_bounds, n_poses, rng)
     k = len(scene.objects)
-    palette = np.concatenate([np.stack([o.color for o in scene.objects]).astype(float),
-                              scene.floor_color[None].astype(float), scene.wall_color[None].astype(float)])
+    palette = np.concatenate(
+        [
+            np.stack([o.color for o in scene.objects]).astype(float),
+            scene.floor_color[None].astype(float),
+            scene.wall_color[None].astype(float),
+        ]
+    )
     which = np.where(ins >= 0, ins, np.where(pts[:, 2] < 0.01, k, k + 1))  # floor vs wall for background
     rgb = np.clip(palette[which] + rng.normal(0, 8.0, (len(pts), 3)), 0, 255)
     classes = np.array([o.class_id for o in scene.objects], dtype=np.int64)
@@ -537,8 +577,14 @@ def save_scene_npz(path: str | Path, scan: ScanData, room_size: np.ndarray | Non
         raise ValueError(f"scan: expected a ScanData, got {type(scan).__name__}")
     path = Path(path)
     extra = {} if room_size is None else {"room_size": np.asarray(room_size, dtype=np.float32)}
-    np.savez_compressed(path, vert=scan.vert.astype(np.float32), boxes=scan.boxes.astype(np.float32),
-                        ins_label=scan.ins_label.astype(np.int64), sem_label=scan.sem_label.astype(np.int64), **extra)
+    np.savez_compressed(
+        path,
+        vert=scan.vert.astype(np.float32),
+        boxes=scan.boxes.astype(np.float32),
+        ins_label=scan.ins_label.astype(np.int64),
+        sem_label=scan.sem_label.astype(np.int64),
+        **extra,
+    )
     return path
 
 

@@ -27,8 +27,8 @@ Part structure: the returned mesh is the concatenation of closed parts (body fir
 each part's ``(first_face, stop_face)`` range. Parts overlap a little (mirror and rail feet, spoiler), so
 ``outer_surface_points`` samples by area and rejects samples that fall inside another part.
 
-Timings on this project's 2-core machine: ``build_vehicle`` ~25-40 ms per car, ``vehicle_ground_truth`` (16384
-points) ~60-90 ms per car; 11-14k faces per car.
+Timings on this project's 2-core machine (300 cars): ``build_vehicle`` 35 ms mean per car, ``vehicle_ground_truth``
+(16384 points, with the inside-another-part rejection) 0.1 s mean, 0.19 s max; 16-18k faces per car.
 """
 
 from __future__ import annotations

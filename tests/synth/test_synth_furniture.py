@@ -87,7 +87,9 @@ def test_sdf_signs_for_a_cube():
     assert np.all(np.abs(p[512:]) <= 0.5)  # uniform part
 
 
-@pytest.mark.parametrize(("cls", "style"), [("bathtub", "alcove"), ("chair", "office_swivel"), ("trash_bin", "tapered")])
+@pytest.mark.parametrize(
+    ("cls", "style"), [("bathtub", "alcove"), ("chair", "office_swivel"), ("trash_bin", "tapered")]
+)
 def test_sdf_signs_match_an_independent_occupancy_test(cls, style):
     o3d = pytest.importorskip("open3d")
     mesh, _ = make_furniture(cls, 0, style)
@@ -97,7 +99,9 @@ def test_sdf_signs_match_an_independent_occupancy_test(cls, style):
     unit.apply_translation(-(lo + hi) / 2)
     unit.apply_transform(unit_box_transform(hi - lo))
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(unit.vertices.astype(np.float32)), o3d.core.Tensor(unit.faces.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(unit.vertices.astype(np.float32)), o3d.core.Tensor(unit.faces.astype(np.uint32))
+    )
     q = o3d.core.Tensor(s.points)
     occ = scene.compute_occupancy(q, nsamples=5).numpy() > 0.5  # ray-parity vote over 5 directions
     dist = scene.compute_distance(q).numpy()

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial import cKDTree
 
 from model_core.geometry.boxes import Box3D, box_iou_3d
@@ -83,7 +84,8 @@ def test_supported_objects_stand_on_their_support(scenes):
             assert o.center[2] - o.size[2] / 2 == pytest.approx(s.center[2] + s.size[2] / 2, abs=1e-9)
             # footprint inside the support's top
             local = (Box3D(o.center, o.size, o.heading).corners()[:4, :2] - s.center[:2]) @ np.array(
-                [[np.cos(s.heading), -np.sin(s.heading)], [np.sin(s.heading), np.cos(s.heading)]])
+                [[np.cos(s.heading), -np.sin(s.heading)], [np.sin(s.heading), np.cos(s.heading)]]
+            )
             assert np.all(np.abs(local) <= s.size[:2] / 2 + 1e-9)
             # touching only in z: the meshes' vertical extents meet at one height
             assert o.mesh.bounds[0, 2] == pytest.approx(s.mesh.bounds[1, 2], abs=1e-6)
@@ -139,7 +141,7 @@ def test_scan_labels_are_consistent(scanned):
             if len(pts) == 0:
                 continue
             pts = pts[rng.permutation(len(pts))[:300]]
-            surf = o.mesh.sample(30000)
+            surf, _ = trimesh.sample.sample_surface(o.mesh, 30000, seed=k)
             d, _ = cKDTree(surf).query(pts)
             assert np.quantile(d, 0.95) < 0.05, (sc.seed, k, o.cls)
 

@@ -1,0 +1,73 @@
+"""Dependencies of the routers, as ``Annotated`` aliases."""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Callable
+from typing import Annotated
+
+from fastapi import Depends, Header, Query, Request
+
+from service.codecs import ANSWER_TYPES, JSON, PLY, negotiate
+from service.errors import Unauthorized
+from service.runtime import Runtime
+from service.settings import Settings
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_runtime(request: Request) -> Runtime:
+    runtime: Runtime | None = getattr(request.app.state, "runtime", None)
+    if runtime is None:
+        from service.errors import NotReady
+
+        raise NotReady("models are not loaded yet", headers={"Retry-After": "1"})
+    runtime.check_ready()
+    return runtime
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+
+def require_api_key(
+    settings: SettingsDep,
+    x_api_key: Annotated[str | None, Header(description="the API key, when the server has one")] = None,
+    authorization: Annotated[str | None, Header(description="or `Bearer <key>`")] = None,
+) -> None:
+    """401 unless the configured key comes as ``X-API-Key`` or ``Authorization: Bearer``; no-op without a key."""
+    if settings.api_key is None:
+        return
+    expected = settings.api_key.get_secret_value().encode()
+    given = x_api_key
+    if given is None and authorization and authorization.lower().startswith("bearer "):
+        given = authorization[7:].strip()
+    if given is None or not hmac.compare_digest(given.encode(), expected):
+        raise Unauthorized("api key: missing or wrong (send it as X-API-Key or Authorization: Bearer)",
+                           headers={"WWW-Authenticate": "Bearer"})
+
+
+ApiKey = Depends(require_api_key)
+
+
+def accepting(*offered: str) -> Callable[[str | None], str]:
+    """A dependency that negotiates ``Accept`` among ``offered`` (406 otherwise)."""
+
+    def negotiated(accept: Annotated[str | None, Header()] = None) -> str:
+        return negotiate(accept, offered)
+
+    return negotiated
+
+
+AnswerType = Annotated[str, Depends(accepting(*ANSWER_TYPES))]
+JsonOnly = Annotated[str, Depends(accepting(JSON))]
+JsonOrPly = Annotated[str, Depends(accepting(JSON, PLY))]
+
+BoxQuery = Annotated[str | None, Query(
+    description="for non-JSON bodies: the box as `cx,cy,cz,l,w,h,yaw` (sensor frame, geometric centre)",
+    examples=["10.5,3.0,-0.8,4.2,1.8,1.5,0.3"])]
+ModelQuery = Annotated[str | None, Query(description="for non-JSON bodies: 's2unet' (default) or 'pcn'")]
+NumPointsQuery = Annotated[int | None, Query(ge=1, description="for non-JSON bodies: points in the answer "
+                                                               "(default 16384)")]

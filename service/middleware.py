@@ -1,0 +1,99 @@
+"""ASGI middlewares: request id + access log + HTTP metrics, and the request-body size limit.
+
+Both are plain ASGI (no ``BaseHTTPMiddleware``) so bodies stream through untouched. The body limit counts the
+bytes actually received, so a chunked upload without Content-Length is cut off as soon as it passes the limit.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import time
+import uuid
+from typing import Any
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.errors import BodyTooLarge, response_for
+from service.logs import request_id
+from service.metrics import Metrics
+
+log = logging.getLogger("service.access")
+_VALID_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
+
+
+class BodyLimitMiddleware:
+    def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
+        self.app = app
+        self.max_body_bytes = max_body_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        limit = self.max_body_bytes
+        headers = dict(scope.get("headers") or [])
+        declared = headers.get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > limit:
+            exc = BodyTooLarge(f"body: Content-Length {int(declared)} is over the {limit}-byte limit")
+            await response_for(exc)(scope, receive, send)
+            return
+        received = 0
+
+        async def limited() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > limit:
+                    raise BodyTooLarge(f"body: more than the {limit}-byte limit was sent")
+            return message
+
+        await self.app(scope, limited, send)
+
+
+class RequestContextMiddleware:
+    """Request id (``X-Request-ID`` in, or a new one; echoed back), one JSON access-log line, HTTP metrics."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        incoming = dict(scope.get("headers") or []).get(b"x-request-id", b"").decode("latin-1")
+        rid = incoming if _VALID_ID.match(incoming) else uuid.uuid4().hex
+        token = request_id.set(rid)
+        status = 500
+        t0 = time.perf_counter()
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode("latin-1"))]
+            await send(message)
+
+        self.metrics.http_in_flight.inc()
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            elapsed = time.perf_counter() - t0
+            self.metrics.http_in_flight.dec()
+            route = _route_of(scope)
+            self.metrics.requests.labels(route, scope["method"], str(status)).inc()
+            self.metrics.latency.labels(route).observe(elapsed)
+            if route != "/metrics" and not route.startswith(("/v2/health", "/healthz", "/readyz")):
+                log.info("request", extra={"method": scope["method"], "path": scope["path"], "route": route,
+                                           "status": status, "duration_ms": round(elapsed * 1e3, 2),
+                                           "client": (scope.get("client") or ("", 0))[0]})
+            request_id.reset(token)
+
+
+def _route_of(scope: dict[str, Any]) -> str:
+    """The route template (``/v2/models/{name}``), never the raw path, so metric labels stay few."""
+    route = scope.get("route")
+    path = getattr(route, "path_format", None) or getattr(route, "path", None)
+    return path if isinstance(path, str) else "unmatched"

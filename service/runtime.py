@@ -1,0 +1,191 @@
+"""The protocol-neutral core between HTTP and the completion pipeline: a bounded in-app queue and a thread pool.
+
+``InferenceQueue`` admits at most ``max_concurrency + queue_size`` requests at once (more raise ``Overloaded``
+at once, with a Retry-After), runs at most ``max_concurrency`` of them in its own thread pool and gives each a
+deadline (``InferenceTimeout``). A slot stays taken until its thread really finishes, even after a timeout, so a
+timed-out request never lets more work onto the CPUs than configured. Nothing here sees an HTTP request.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextvars
+import logging
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any, TypeVar
+
+from model_core.pipelines.completion import CompletionPipeline, CompletionResult, read_manifest
+from service.codecs import Job
+from service.errors import InferenceTimeout, InvalidInput, NotFound, NotReady, Overloaded
+from service.metrics import Metrics
+from service.settings import Settings
+
+T = TypeVar("T")
+log = logging.getLogger("service.runtime")
+
+
+class Ticket:
+    """One admitted request: holds its place in the queue until released (by ``run``'s thread or on exit)."""
+
+    def __init__(self, queue: InferenceQueue, deadline: float) -> None:
+        self._queue = queue
+        self.deadline = deadline
+        self.queued_at = time.perf_counter()
+        self.wait_ms = 0.0
+        self._released = False
+        self._handed_over = False
+
+    def release(self) -> None:
+        if not self._released:
+            self._released = True
+            self._queue._leave()
+
+    async def run(self, fn: Callable[[], T]) -> T:
+        """Run ``fn`` in the queue's thread pool once a slot is free, before the deadline."""
+        return await self._queue._run(self, fn)
+
+    async def __aenter__(self) -> Ticket:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        if not self._handed_over:
+            self.release()
+
+
+class InferenceQueue:
+    def __init__(self, max_concurrency: int, queue_size: int, timeout_s: float, retry_after_s: int,
+                 metrics: Metrics) -> None:
+        self.max_concurrency = max_concurrency
+        self.capacity = max_concurrency + queue_size
+        self.timeout_s = timeout_s
+        self.retry_after_s = retry_after_s
+        self.metrics = metrics
+        self.admitted = 0  # waiting + running
+        self.running = 0
+        self._slots = asyncio.Semaphore(max_concurrency)
+        self._executor = ThreadPoolExecutor(max_workers=max_concurrency, thread_name_prefix="pcs-infer")
+
+    def _gauges(self) -> None:
+        self.metrics.in_flight.set(self.running)
+        self.metrics.queue_depth.set(self.admitted - self.running)
+
+    def admit(self) -> Ticket:
+        """A place in the queue, or Overloaded (never waits)."""
+        if self.admitted >= self.capacity:
+            self.metrics.rejected.labels("queue_full").inc()
+            raise Overloaded(f"server busy: {self.admitted} requests admitted (capacity {self.capacity}); retry later",
+                             headers={"Retry-After": str(self.retry_after_s)})
+        self.admitted += 1
+        self._gauges()
+        return Ticket(self, asyncio.get_running_loop().time() + self.timeout_s)
+
+    def _leave(self) -> None:
+        self.admitted -= 1
+        self._gauges()
+
+    def _timeout(self, ticket: Ticket) -> InferenceTimeout:
+        self.metrics.rejected.labels("timeout").inc()
+        return InferenceTimeout(f"request took longer than the {self.timeout_s:g} s limit")
+
+    async def _run(self, ticket: Ticket, fn: Callable[[], T]) -> T:
+        loop = asyncio.get_running_loop()
+        try:
+            async with asyncio.timeout_at(ticket.deadline):
+                await self._slots.acquire()
+        except TimeoutError:
+            raise self._timeout(ticket) from None
+        ticket.wait_ms = (time.perf_counter() - ticket.queued_at) * 1e3
+        ticket._handed_over = True
+        self.running += 1
+        self._gauges()
+        ctx = contextvars.copy_context()  # keeps the request id in log records written by the thread
+        future = loop.run_in_executor(self._executor, ctx.run, fn)
+
+        def done(f: asyncio.Future[Any]) -> None:
+            self.running -= 1
+            self._slots.release()
+            ticket.release()
+            if not f.cancelled():
+                f.exception()  # mark it retrieved when nobody awaits it any more (after a timeout)
+
+        future.add_done_callback(done)
+        try:
+            async with asyncio.timeout_at(ticket.deadline):
+                return await asyncio.shield(future)
+        except TimeoutError:
+            raise self._timeout(ticket) from None
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)
+
+
+class Runtime:
+    """The loaded models plus the queue; built (and warmed up) in the app's lifespan."""
+
+    def __init__(self, settings: Settings, pipeline: CompletionPipeline, metrics: Metrics) -> None:
+        self.settings = settings
+        self.pipeline = pipeline
+        self.metrics = metrics
+        self.manifest = read_manifest(settings.model_dir)
+        self.queue = InferenceQueue(settings.max_concurrency, settings.queue_size, settings.request_timeout_s,
+                                    settings.retry_after_s, metrics)
+        self.ready = False
+        for name, model in pipeline.models.items():
+            metrics.model_info.labels(name, model.version, model.entry.get("sha256", "")).set(1)
+
+    @classmethod
+    def load(cls, settings: Settings, metrics: Metrics,
+             pipeline_factory: Callable[[Settings], CompletionPipeline] | None = None) -> Runtime:
+        """Load (sha256-checked) and warm up every completion model; ModelLoadError on a bad model folder."""
+        t0 = time.perf_counter()
+        factory = pipeline_factory or (lambda s: CompletionPipeline(s.model_dir, threads=s.threads))
+        pipeline = factory(settings)
+        t1 = time.perf_counter()
+        if settings.warmup:
+            pipeline.warmup()
+        runtime = cls(settings, pipeline, metrics)
+        log.info("models loaded", extra={"models": sorted(pipeline.models), "model_dir": str(Path(settings.model_dir)),
+                                          "load_ms": round((t1 - t0) * 1e3, 1),
+                                          "warmup_ms": round((time.perf_counter() - t1) * 1e3, 1)})
+        return runtime
+
+    def check_ready(self) -> None:
+        if not self.ready:
+            raise NotReady("models are not loaded yet (or the server is shutting down)",
+                           headers={"Retry-After": str(self.settings.retry_after_s)})
+
+    def model_names(self) -> list[str]:
+        return sorted(self.pipeline.models)
+
+    def model_entry(self, name: str) -> dict[str, Any]:
+        if name not in self.pipeline.models:
+            raise NotFound(f"model: no model named {name!r}; have {self.model_names()}")
+        return self.manifest["models"][name]
+
+    def validate(self, job: Job) -> None:
+        """Refuse a job the pipeline would refuse, before it takes a place in the queue."""
+        name = job.model or self.pipeline.default
+        if name not in self.pipeline.models:
+            raise InvalidInput(f"model: expected one of {self.model_names()}, got {name!r}")
+        limit = self.pipeline.models[name].num_dense
+        if job.num_points > limit:
+            raise InvalidInput(f"num_points: expected an integer in [1, {limit}] for model {name!r}, "
+                               f"got {job.num_points}")
+
+    def complete_one(self, job: Job) -> CompletionResult:
+        """Blocking: one job through the pipeline (call it from the queue's thread pool)."""
+        t0 = time.perf_counter()
+        result = self.pipeline.complete(job.points, box=job.box, model=job.model, num_points=job.num_points)
+        self.metrics.inference.labels(result.model).observe(time.perf_counter() - t0)
+        self.metrics.points_in.observe(len(job.points))
+        return result
+
+    def complete_many(self, jobs: list[Job]) -> list[CompletionResult]:
+        return [self.complete_one(job) for job in jobs]
+
+    def close(self) -> None:
+        self.ready = False
+        self.queue.close()
