@@ -272,6 +272,8 @@ async def read_form(request: Request, max_files: int = 3):
 
 def form_file(form, field: str) -> UploadFile:
     value = form.get(field)
+    if not form:  # nothing could be parsed out of the body
+        raise MalformedInput("body: a multipart form without any part (wrong boundary or truncated)")
     if not isinstance(value, UploadFile):
         raise InvalidInput(f"{field}: expected a file part named {field!r} in the multipart form")
     return value

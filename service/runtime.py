@@ -165,15 +165,19 @@ class Runtime:
             raise NotFound(f"model: no model named {name!r}; have {self.model_names()}")
         return self.manifest["models"][name]
 
-    def validate(self, job: Job) -> None:
-        """Refuse a job the pipeline would refuse, before it takes a place in the queue."""
-        name = job.model or self.pipeline.default
+    def check_options(self, model: str | None, num_points: int) -> str:
+        """The model name to use; InvalidInput for an unknown model or a num_points it cannot give."""
+        name = model or self.pipeline.default
         if name not in self.pipeline.models:
             raise InvalidInput(f"model: expected one of {self.model_names()}, got {name!r}")
         limit = self.pipeline.models[name].num_dense
-        if job.num_points > limit:
-            raise InvalidInput(f"num_points: expected an integer in [1, {limit}] for model {name!r}, "
-                               f"got {job.num_points}")
+        if not 1 <= num_points <= limit:
+            raise InvalidInput(f"num_points: expected an integer in [1, {limit}] for model {name!r}, got {num_points}")
+        return name
+
+    def validate(self, job: Job) -> None:
+        """Refuse a job the pipeline would refuse, before it takes a place in the queue."""
+        self.check_options(job.model, job.num_points)
 
     def complete_one(self, job: Job) -> CompletionResult:
         """Blocking: one job through the pipeline (call it from the queue's thread pool)."""

@@ -798,6 +798,37 @@ def unit_box_transform(size: Sequence[float]) -> np.ndarray:
     return np.diag(np.append(1.0 / s, 1.0))
 
 
+def _winding_number(mesh: trimesh.Trimesh, points: np.ndarray, chunk_elems: int = 65_536) -> np.ndarray:
+    """(M,) generalised winding number of a closed mesh at ``points (M, 3)``: ~1 inside, ~0 outside.
+
+    Sum over triangles of the solid angle they subtend (Van Oosterom & Strackee), divided by 4 pi. Unlike a ray
+    parity test it cannot miscount at grazing edges or thin gaps, which ``mesh.contains`` did about once in a
+    few thousand near-surface points.
+    """
+    tri = mesh.triangles  # (F, 3, 3)
+    v = [tri[:, k, j] for k in range(3) for j in range(3)]  # 9 x (F,): vertex k, coordinate j
+    out = np.empty(len(points))
+    step = max(1, chunk_elems // max(len(tri), 1))
+    for i in range(0, len(points), step):
+        p = points[i : i + step]
+        px, py, pz = (p[:, j : j + 1] for j in range(3))  # (m, 1) each
+        ax, ay, az = v[0] - px, v[1] - py, v[2] - pz  # (m, F) each
+        bx, by, bz = v[3] - px, v[4] - py, v[5] - pz
+        cx, cy, cz = v[6] - px, v[7] - py, v[8] - pz
+        la = np.sqrt(ax * ax + ay * ay + az * az)
+        lb = np.sqrt(bx * bx + by * by + bz * bz)
+        lc = np.sqrt(cx * cx + cy * cy + cz * cz)
+        num = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)  # det[a, b, c]
+        den = (
+            la * lb * lc
+            + (ax * bx + ay * by + az * bz) * lc
+            + (bx * cx + by * cy + bz * cz) * la
+            + (cx * ax + cy * ay + cz * az) * lb
+        )
+        out[i : i + step] = np.arctan2(num, den).sum(axis=1) / (2 * np.pi)
+    return out
+
+
 def sdf_samples(
     mesh: trimesh.Trimesh,
     n_surface: int = 2048,
@@ -811,7 +842,7 @@ def sdf_samples(
     The mesh is centred on its tight box and each axis scaled to length 1 (per-axis, see the module docstring),
     so everything lies in [-0.5, 0.5]^3. Surface points: ``n_surface`` uniform by area. Query points:
     ``n_near`` surface points + N(0, sigma^2) noise (sigma = 0.05 as in the paper), then ``n_uniform`` uniform in
-    [-0.5, 0.5]^3. Signs: -1 inside, +1 outside, from ``mesh.contains`` (ray parity, embree when installed).
+    [-0.5, 0.5]^3. Signs: -1 inside, +1 outside, from the generalised winding number (> 0.5 inside).
     """
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError("mesh: expected a non-empty trimesh.Trimesh")
@@ -835,6 +866,6 @@ def sdf_samples(
     near = near + rng.normal(0.0, sigma, size=near.shape)
     uniform = rng.uniform(-0.5, 0.5, size=(n_uniform, 3))
     points = np.concatenate([near, uniform])
-    inside = unit.contains(points) if len(points) else np.zeros(0, dtype=bool)
+    inside = _winding_number(unit, points) > 0.5 if len(points) else np.zeros(0, dtype=bool)
     signs = np.where(inside, -1.0, 1.0)
     return SdfSamples(surface.astype(np.float32), points.astype(np.float32), signs.astype(np.float32))

@@ -1,0 +1,26 @@
+# syntax=docker/dockerfile:1
+# Point-cloud completion service. Build:  docker build -t pcserve .   Run:  docker run -p 8000:8000 pcserve
+# Stage 1 builds the project wheel and the wheels of the `serve` extra; stage 2 installs only those (no torch,
+# no compiler) and runs uvicorn as a non-root user.
+
+FROM python:3.11-slim AS builder
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY model_core/ model_core/
+COPY service/ service/
+RUN pip wheel --wheel-dir /wheels ".[serve]"
+
+FROM python:3.11-slim AS runtime
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PCS_MODEL_DIR=/app/models PCS_HOST=0.0.0.0 PCS_PORT=8000
+RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin pcs
+COPY --from=builder /wheels /wheels
+RUN pip install --no-index --find-links /wheels "pointcloud-service[serve]" && rm -rf /wheels
+WORKDIR /app
+COPY --chown=pcs:pcs models/ /app/models/
+USER pcs
+EXPOSE 8000
+HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
+    CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/v2/health/ready', timeout=4)"]
+CMD ["uvicorn", "service.app:app", "--host", "0.0.0.0", "--port", "8000", "--no-access-log", "--timeout-graceful-shutdown", "30"]

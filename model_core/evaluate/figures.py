@@ -1,0 +1,84 @@
+"""Figures for docs/completion.md: input / PCN / S2U-Net / ground truth side by side, and training curves.
+
+Clouds are given in the canonical frame (x forward, y up) and drawn as 3/4-view scatters coloured by height.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+def _display(points: np.ndarray) -> np.ndarray:
+    """canonical (x fwd, y up, z) -> display (x fwd, z, y up)."""
+    return points[:, [0, 2, 1]]
+
+
+def comparison_figure(rows: Sequence[tuple[str, Sequence[np.ndarray | None]]], columns: Sequence[str],
+                      path: str | Path, max_points: int = 6000, seed: int = 0) -> Path:
+    """A grid: one row per car (title, clouds per column; None leaves a panel empty), one column per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(seed)
+    fig = plt.figure(figsize=(3.2 * len(columns), 2.4 * len(rows)))
+    for i, (title, clouds) in enumerate(rows):
+        for j, cloud in enumerate(clouds):
+            ax = fig.add_subplot(len(rows), len(columns), i * len(columns) + j + 1, projection="3d")
+            ax.set_axis_off()
+            ax.view_init(elev=22, azim=-55)
+            ax.set_xlim(-0.5, 0.5)
+            ax.set_ylim(-0.5, 0.5)
+            ax.set_zlim(-0.5, 0.5)
+            ax.set_box_aspect((1, 1, 1))
+            if cloud is not None and len(cloud):
+                pts = _display(np.asarray(cloud))
+                if len(pts) > max_points:
+                    pts = pts[rng.choice(len(pts), max_points, replace=False)]
+                size = 6.0 if len(pts) < 300 else 0.4
+                ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=size, c=pts[:, 2], cmap="viridis", vmin=-0.25,
+                           vmax=0.25, linewidths=0)
+            label = columns[j] + (f" ({len(cloud)} pts)" if cloud is not None and j == 0 else "")
+            ax.set_title(f"{title}\n{label}" if j == 0 else label, fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def training_curves(logs: dict[str, str | Path], path: str | Path) -> Path:
+    """Plot EMD(coarse) and CD(fine) against step for each run's train_log.csv."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name, log in logs.items():
+        with open(log) as f:
+            rows = [r for r in csv.DictReader(f) if r["step"] != "step"]
+        step = np.array([int(r["step"]) for r in rows])
+        for ax, key in zip(axes, ("emd_coarse", "cd_fine"), strict=True):
+            v = np.array([float(r[key]) for r in rows])
+            k = max(1, len(v) // 50)  # moving average over ~2% of the run
+            smooth = np.convolve(v, np.ones(k) / k, mode="valid")
+            ax.plot(step[k - 1 :], smooth, label=name)
+    for ax, title in zip(axes, ("EMD(coarse, GT) (training approx.)", "CD-L1(fine, GT)"), strict=True):
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,110 @@
+"""``POST /complete/kitti``: every Car (and optionally Van) of one KITTI frame, completed in the velodyne frame."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from starlette.responses import JSONResponse, Response
+
+from model_core.data.kitti import kitti_frame_objects, read_kitti_calib, read_kitti_labels, read_velodyne_bin
+from model_core.pipelines.completion import CompletionResult
+from service import codecs
+from service.codecs import JSON, MULTIPART, PLY, Job
+from service.deps import ApiKey, JsonOrPly, ModelQuery, RuntimeDep, SettingsDep
+from service.errors import InvalidInput, MalformedInput, TooManyPoints, UnsupportedMediaType, responses
+from service.schemas import KittiResponse
+
+router = APIRouter(tags=["completion"], dependencies=[ApiKey])
+
+_BODY = {"requestBody": {"required": True, "content": {MULTIPART: {"schema": {
+    "type": "object",
+    "required": ["velodyne", "label", "calib"],
+    "properties": {
+        "velodyne": {"type": "string", "format": "binary", "description": "velodyne/XXXXXX.bin (float32 x y z r)"},
+        "label": {"type": "string", "format": "binary", "description": "label_2/XXXXXX.txt"},
+        "calib": {"type": "string", "format": "binary", "description": "calib/XXXXXX.txt"},
+    },
+}}}}}
+
+
+def _decode_frame(velodyne: bytes, label: bytes, calib: bytes, max_points: int, classes: tuple[str, ...]):
+    if len(velodyne) % 16:
+        raise MalformedInput(f"velodyne: {len(velodyne)} bytes is not a whole number of float32 x y z r rows")
+    if len(velodyne) // 16 > max_points:
+        raise TooManyPoints(f"velodyne: {len(velodyne) // 16} points, at most {max_points} are accepted")
+    try:
+        scan = read_velodyne_bin(velodyne, name="velodyne")
+    except ValueError as e:  # the size is right, so the values are not finite
+        raise InvalidInput(str(e)) from e
+    try:
+        labels = read_kitti_labels(label, name="label")
+        calibration = read_kitti_calib(calib, name="calib")
+    except ValueError as e:
+        raise MalformedInput(str(e)) from e
+    try:
+        return labels, kitti_frame_objects(scan, labels, calibration, classes)
+    except ValueError as e:  # a label box the geometry refuses (non-positive size)
+        raise InvalidInput(str(e)) from e
+
+
+@router.post("/complete/kitti", summary="Complete every car of a KITTI frame", openapi_extra=_BODY,
+             response_model=KittiResponse, response_class=JSONResponse,
+             responses={200: {"content": {PLY: {"schema": {"type": "string", "format": "binary"}}},
+                              "description": "JSON, or one PLY with an `object_id` vertex property"},
+                        **responses(400, 401, 406, 413, 415, 422, 503, 504)})
+async def complete_kitti(
+    request: Request, runtime: RuntimeDep, settings: SettingsDep, answer: JsonOrPly, model: ModelQuery = None,
+    include_van: Annotated[bool, Query(description="also complete the Van objects")] = False,
+    num_points: Annotated[int, Query(ge=1, description="points per completed object")] = 16384,
+    min_points: Annotated[int, Query(ge=1, description="objects with fewer points in their box are skipped")] = 1,
+) -> Response:
+    """Multipart with a KITTI `velodyne` .bin, its `label` (label_2 .txt) and `calib` .txt. Each Car (and Van with
+    `include_van=true`) is cropped by its box, completed and returned in the velodyne frame. `Accept:
+    application/x-ply` gives one PLY of all completions with a per-point `object_id` (the `id` in the JSON)."""
+    kind = codecs.media_type(request.headers.get("content-type"))
+    if kind != MULTIPART:
+        raise UnsupportedMediaType(f"Content-Type: {kind or 'none'} is not read here; send {MULTIPART}")
+    classes = ("Car", "Van") if include_van else ("Car",)
+    name = runtime.check_options(model, num_points)
+    async with runtime.queue.admit() as ticket:
+        form = await codecs.read_form(request, max_files=3)
+        files = [await codecs.form_file(form, field).read() for field in ("velodyne", "label", "calib")]
+        labels, objects = await run_in_threadpool(_decode_frame, *files, settings.max_points, classes)
+        jobs = [Job(np.ascontiguousarray(pts, dtype=np.float32), box, model, num_points)
+                for _, box, pts in objects if len(pts) >= min_points]
+        t0 = time.perf_counter()
+        results = iter(await ticket.run(lambda: runtime.complete_many(jobs)))
+        infer_ms = (time.perf_counter() - t0) * 1e3
+    out: list[tuple[dict, CompletionResult | None]] = []
+    for i, (obj, box, pts) in enumerate(objects):
+        result = next(results) if len(pts) >= min_points else None
+        label_index = next(j for j, o in enumerate(labels) if o is obj)
+        entry = {"id": i, "label_index": label_index, "type": obj.type,
+                 "box": {"center": box.center.tolist(), "size": box.size.tolist(), "yaw": box.yaw},
+                 "input_points": len(pts), "num_points": 0 if result is None else len(result.points),
+                 "fidelity": None if result is None else result.fidelity, "points": None,
+                 "skipped": None if result is not None else f"{len(pts)} points in the box, fewer than {min_points}"}
+        out.append((entry, result))
+    version = runtime.pipeline.models[name].version
+    if answer == PLY:
+        done = [(e["id"], r.points) for e, r in out if r is not None]
+        points = np.concatenate([p for _, p in done]) if done else np.zeros((0, 3), np.float32)
+        ids = np.concatenate([np.full(len(p), i, np.int32) for i, p in done]) if done else np.zeros(0, np.int32)
+        body = await run_in_threadpool(codecs.array_bytes, points, PLY, {"object_id": ids})
+        return Response(body, media_type=PLY, headers={"X-Frame": "velodyne", "X-Model": name,
+                                                       "X-Model-Version": version, "X-Objects": str(len(done))})
+    assert answer == JSON
+
+    def encode() -> JSONResponse:
+        for entry, result in out:
+            if result is not None:
+                entry["points"] = np.round(result.points.astype(np.float64), 6).tolist()
+        return JSONResponse({"frame": "velodyne", "model": {"name": name, "version": version},
+                             "objects": [e for e, _ in out],
+                             "timing_ms": {"queue": ticket.wait_ms, "inference": infer_ms}})
+
+    return await run_in_threadpool(encode)

@@ -1,0 +1,304 @@
+"""Every error answer through the real app: one shape `{"error": {"code", "message"}}` and the right status."""
+
+from __future__ import annotations
+
+import io
+import pickle
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from model_core.data.ply import ply_bytes
+
+OCTET = "application/octet-stream"
+NPY = "application/x-npy"
+PLY = "application/x-ply"
+SMALL = {"points": [[0.1, 0.0, 0.0], [0.0, 0.1, 0.0]], "num_points": 16}
+
+
+def _error(r, status: int, code: str | None = None) -> str:
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert set(body) == {"error"} and set(body["error"]) == {"code", "message"}, body
+    if code is not None:
+        assert body["error"]["code"] == code
+    assert body["error"]["message"]
+    return body["error"]["message"]
+
+
+def _post(client, body: bytes, kind: str, **kw):
+    return client.post("/complete", content=body, headers={"Content-Type": kind}, **kw)
+
+
+# ------------------------------------------------------------------------------------------------------ 400
+
+
+@pytest.mark.parametrize("body,kind", [
+    (b"{not json", "application/json"),
+    (b'{"points": [[1, 2, 3]]', "application/json"),
+    (b"\xff\xfe\x00", "application/json"),
+    (b"\x00" * 13, OCTET),
+    (b"definitely not numpy", NPY),
+    (b"\x93NUMPY\x01\x00garbage", NPY),
+    (b"not a ply at all", PLY),
+    (b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nproperty float y\n"
+     b"property float z\nend_header\n\x00\x00", PLY),
+    (b"--xyz\r\nbroken", "multipart/form-data; boundary=xyz"),
+])
+def test_malformed_bodies_are_400(client, body, kind):
+    _error(_post(client, body, kind), 400, "malformed_input")
+
+
+def test_pickled_npy_is_refused(client):
+    buf = io.BytesIO()
+    np.save(buf, np.array([{"evil": 1}], dtype=object), allow_pickle=True)
+    _error(_post(client, buf.getvalue(), NPY), 400, "malformed_input")
+
+
+def test_malformed_multipart_file_is_400(client):
+    r = client.post("/complete", files={"file": ("scan.ply", b"ply\ngarbage")})
+    _error(r, 400, "malformed_input")
+    r = client.post("/complete", files={"file": ("scan.ply", ply_bytes(np.zeros((3, 3))))}, data={"box": "{oops"})
+    _error(r, 400, "malformed_input")
+
+
+# ------------------------------------------------------------------------------------------------------ 401
+
+
+def test_api_key(make_client):
+    with make_client(api_key="s3cret") as c:
+        assert "api key" in _error(c.post("/complete", json=SMALL), 401, "unauthorized")
+        _error(c.post("/complete", json=SMALL, headers={"X-API-Key": "wrong"}), 401, "unauthorized")
+        _error(c.get("/v2/models"), 401, "unauthorized")
+        assert c.post("/complete", json=SMALL, headers={"X-API-Key": "s3cret"}).status_code == 200
+        assert c.post("/complete", json=SMALL, headers={"Authorization": "Bearer s3cret"}).status_code == 200
+        assert c.get("/v2/models", headers={"X-API-Key": "s3cret"}).status_code == 200
+        # Probes and metrics stay open for the orchestrator.
+        assert c.get("/v2/health/ready").status_code == 200
+        assert c.get("/metrics").status_code == 200
+
+
+# ------------------------------------------------------------------------------------------------------ 404/405/406
+
+
+def test_unknown_model_and_route(client):
+    _error(client.get("/v2/models/nope"), 404, "not_found")
+    _error(client.get("/no/such/route"), 404)
+    _error(client.get("/complete"), 405)
+
+
+@pytest.mark.parametrize("accept", ["text/html", "image/png", "application/json;q=0"])
+def test_not_acceptable(client, accept):
+    assert "offered" in _error(client.post("/complete", json=SMALL, headers={"Accept": accept}), 406,
+                               "not_acceptable")
+
+
+# ------------------------------------------------------------------------------------------------------ 413
+
+
+def test_body_too_large_by_content_length(make_client):
+    with make_client(max_body_bytes=4096) as c:
+        r = c.post("/complete", content=b"\x00" * 12 * 400, headers={"Content-Type": OCTET})
+        assert "Content-Length" in _error(r, 413, "body_too_large")
+        assert c.post("/complete", json=SMALL).status_code == 200
+
+
+def test_body_too_large_chunked_without_content_length(make_client):
+    def chunks():
+        for _ in range(10):
+            yield b"\x00" * 1200
+
+    with make_client(max_body_bytes=4096) as c:
+        r = c.post("/complete", content=chunks(), headers={"Content-Type": OCTET})
+        assert "content-length" not in {k.lower() for k in r.request.headers}
+        assert r.request.headers.get("transfer-encoding") == "chunked"
+        _error(r, 413, "body_too_large")
+        assert c.get("/v2/health/ready").status_code == 200
+
+
+def test_too_many_points(make_client):
+    with make_client(max_points=100) as c:
+        pts = np.zeros((101, 3), np.float32)
+        for r in (c.post("/complete", json={"points": pts.tolist()}),
+                  _post(c, pts.tobytes(), OCTET),
+                  _post(c, ply_bytes(pts), PLY),
+                  c.post("/complete/batch", json={"items": [{"points": pts.tolist()}]})):
+            assert "at most 100" in _error(r, 413, "too_many_points")
+        assert c.post("/complete", json={"points": pts[:100].tolist(), "num_points": 8}).status_code == 200
+
+
+# ------------------------------------------------------------------------------------------------------ 415
+
+
+@pytest.mark.parametrize("kind", ["text/plain", "application/x-www-form-urlencoded", "image/png", None])
+def test_unsupported_content_type(client, kind):
+    headers = {"Content-Type": kind} if kind else {}
+    _error(client.post("/complete", content=b"1 2 3", headers=headers), 415, "unsupported_media_type")
+
+
+def test_unsupported_upload_extension(client):
+    _error(client.post("/complete", files={"file": ("scan.docx", b"\x00" * 12)}), 415, "unsupported_media_type")
+
+
+# ------------------------------------------------------------------------------------------------------ 422
+
+
+@pytest.mark.parametrize("payload,needle", [
+    ({"points": []}, "points"),
+    ({"points": [[1, 2]]}, "shape"),
+    ({"points": [[1, 2, 3], [4, 5]]}, "points"),
+    ({"points": [[1, 2, 3, 4]]}, "shape"),
+    ({"points": [["a", 2, 3]]}, "points"),
+    ({"points": "nope"}, "points"),
+    ({"box": {"center": [0, 0, 0], "size": [1, 1, 1]}}, "points"),
+    ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1, 0, 1], "yaw": 0}}, "size"),
+    ({"points": [[0, 0, 0]], "box": {"center": [0, 0], "size": [1, 1, 1], "yaw": 0}}, "center"),
+    ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1, -2, 1], "yaw": 0}}, "size"),
+    ({"points": [[0, 0, 0]], "model": "pointr"}, "model"),
+    ({"points": [[0, 0, 0]], "num_points": 0}, "num_points"),
+    ({"points": [[0, 0, 0]], "num_points": 10**6}, "num_points"),
+    ({"points": [[0, 0, 0]], "colour": "red"}, "colour"),
+    ([[0, 0, 0]], "object"),
+])
+def test_invalid_json_content_is_422(client, payload, needle):
+    assert needle in _error(client.post("/complete", json=payload), 422, "invalid_input")
+
+
+@pytest.mark.parametrize("token", [b"NaN", b"Infinity", b"-Infinity"])
+def test_nan_and_inf_are_422(client, token):
+    body = b'{"points": [[0.1, 0.2, 0.3], [0.1, ' + token + b', 0.3]]}'
+    assert "NaN or Inf" in _error(_post(client, body, "application/json"), 422, "invalid_input")
+    pts = np.array([[0.1, 0.2, 0.3], [np.nan, 0, 0]], np.float32)
+    _error(_post(client, pts.tobytes(), OCTET), 422, "invalid_input")
+    buf = io.BytesIO()
+    np.save(buf, pts)
+    _error(_post(client, buf.getvalue(), NPY), 422, "invalid_input")
+    _error(_post(client, ply_bytes(pts), PLY), 422, "invalid_input")
+
+
+def test_binary_shape_and_empty_are_422(client):
+    for arr in (np.zeros((5, 4), np.float32), np.zeros(6, np.float32), np.zeros((0, 3), np.float32)):
+        buf = io.BytesIO()
+        np.save(buf, arr)
+        _error(_post(client, buf.getvalue(), NPY), 422, "invalid_input")
+    _error(_post(client, b"", OCTET), 422, "invalid_input")
+    _error(_post(client, ply_bytes(np.zeros((0, 3))), PLY), 422, "invalid_input")
+
+
+@pytest.mark.parametrize("box", ["1,2,3", "1,2,3,4,5,6,x", "0,0,0,4,0,1.5,0", "0,0,0,4,2,1.5,nan", ""])
+def test_bad_query_box_is_422(client, box):
+    pts = np.zeros((3, 3), np.float32)
+    _error(_post(client, pts.tobytes(), OCTET, params={"box": box}), 422, "invalid_input")
+
+
+def test_query_options_conflicts_are_422(client):
+    # JSON bodies carry their options in the body.
+    _error(client.post("/complete", json=SMALL, params={"box": "0,0,0,4,2,1.5,0"}), 422, "invalid_input")
+    # The box once, not in the form and in the query.
+    pts = ply_bytes(np.zeros((3, 3)))
+    r = client.post("/complete", files={"file": ("s.ply", pts)}, params={"box": "0,0,0,4,2,1.5,0"},
+                    data={"box": '{"center": [0, 0, 0], "size": [4, 2, 1.5], "yaw": 0}'})
+    _error(r, 422, "invalid_input")
+    _error(client.post("/complete", files={"other": ("s.ply", pts)}), 422, "invalid_input")
+    _error(_post(client, np.zeros((3, 3), np.float32).tobytes(), OCTET, params={"num_points": "many"}), 422,
+           "invalid_input")
+
+
+# ------------------------------------------------------------------------------------------------------ 503/504
+
+
+class Gated:
+    """The real pipeline behind a gate (and an optional delay): lets a test hold inference slots."""
+
+    def __init__(self, inner, delay: float = 0.0) -> None:
+        self.inner, self.delay = inner, delay
+        self.models, self.default = inner.models, inner.default
+        self.gate = threading.Event()
+
+    def warmup(self) -> None:
+        pass
+
+    def complete(self, *args, **kwargs):
+        self.gate.wait(timeout=20)
+        time.sleep(self.delay)
+        return self.inner.complete(*args, **kwargs)
+
+
+def _wait_for(condition, timeout: float = 10.0) -> None:
+    end = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < end, "timed out waiting"
+        time.sleep(0.01)
+
+
+def test_full_queue_gives_503_with_retry_after(make_client):
+    holder = {}
+
+    def wrap(p):
+        holder["gated"] = Gated(p)
+        return holder["gated"]
+
+    with make_client(wrap=wrap, max_concurrency=1, queue_size=1, retry_after_s=3) as c:
+        queue = c.app.state.runtime.queue
+        answers: list = []
+
+        def send() -> None:
+            answers.append(c.post("/complete", json=SMALL))
+
+        first = threading.Thread(target=send)
+        first.start()
+        _wait_for(lambda: queue.running == 1)
+        second = threading.Thread(target=send)
+        second.start()
+        _wait_for(lambda: queue.admitted == 2)
+        metrics = c.get("/metrics").text
+        assert "pcs_queue_depth 1.0" in metrics and "pcs_inference_in_flight 1.0" in metrics
+        t0 = time.perf_counter()
+        r = c.post("/complete", json=SMALL)
+        assert time.perf_counter() - t0 < 2.0  # refused at once, not after waiting
+        assert "busy" in _error(r, 503, "overloaded")
+        assert r.headers["retry-after"] == "3"
+        holder["gated"].gate.set()
+        first.join(20)
+        second.join(20)
+        assert [a.status_code for a in answers] == [200, 200]
+        assert queue.admitted == 0 and queue.running == 0
+        assert 'pcs_rejected_total{reason="queue_full"} 1.0' in c.get("/metrics").text
+
+
+def test_timeout_gives_504_and_frees_the_slot(make_client):
+    def wrap(p):
+        gated = Gated(p, delay=0.6)
+        gated.gate.set()
+        return gated
+
+    with make_client(wrap=wrap, request_timeout_s=0.2, max_concurrency=1, queue_size=0) as c:
+        t0 = time.perf_counter()
+        r = c.post("/complete", json=SMALL)
+        assert time.perf_counter() - t0 < 0.55
+        assert "0.2 s" in _error(r, 504, "timeout")
+        queue = c.app.state.runtime.queue
+        # The thread still runs: its slot stays taken until it ends, then frees itself.
+        _error(c.post("/complete", json=SMALL), 503, "overloaded")
+        _wait_for(lambda: queue.admitted == 0)
+        assert c.get("/v2/health/ready").status_code == 200
+
+
+# ------------------------------------------------------------------------------------------------------ robustness
+
+
+def test_garbage_never_kills_the_server(client):
+    rng = np.random.default_rng(0)
+    kinds = ["application/json", OCTET, NPY, PLY, "multipart/form-data; boundary=b"]
+    for i in range(40):
+        body = rng.bytes(int(rng.integers(0, 300)))
+        if i % 5 == 0:
+            body = b"ply\n" + body
+        r = _post(client, body, kinds[i % len(kinds)])
+        assert r.status_code in (400, 413, 415, 422), (r.status_code, r.text)
+        assert set(r.json()) == {"error"}
+    assert client.get("/v2/health/ready").status_code == 200
+    assert client.post("/complete", json=SMALL).status_code == 200
+    assert client.app.state.runtime.queue.admitted == 0

@@ -1,0 +1,247 @@
+"""Operations through the real app: probes, models, metrics, request ids and JSON logs, OpenAPI, start-up
+failures; plus the no-torch import, the CLI and the Dockerfile's structure."""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from model_core.data.ply import read_ply, write_ply
+from model_core.pipelines.completion import ModelLoadError
+from service.app import create_app
+from service.cli import main as cli_main
+
+ROOT = Path(__file__).resolve().parents[2]
+MODELS = ROOT / "models"
+
+SMALL = {"points": [[0.1, 0.0, 0.0], [0.0, 0.1, 0.0]], "num_points": 16}
+
+
+@pytest.mark.parametrize("path", ["/v2/health/live", "/healthz"])
+def test_live(client, path):
+    r = client.get(path)
+    assert r.status_code == 200 and r.json()["status"] == "live"
+
+
+@pytest.mark.parametrize("path", ["/v2/health/ready", "/readyz"])
+def test_ready(client, path):
+    r = client.get(path)
+    assert r.status_code == 200 and r.json() == {"status": "ready", "ready": True}
+
+
+def test_not_ready_outside_the_lifespan(make_settings):
+    app = create_app(make_settings())
+    c = TestClient(app)  # no `with`: the lifespan has not run, nothing is loaded
+    r = c.get("/v2/health/ready")
+    assert r.status_code == 503 and r.json()["error"]["code"] == "not_ready"
+    assert c.get("/v2/health/live").status_code == 200
+    assert c.post("/complete", json=SMALL).status_code == 503
+
+
+def test_models(client):
+    manifest = json.loads((MODELS / "manifest.json").read_text())["models"]
+    r = client.get("/v2/models")
+    assert r.status_code == 200
+    names = [m["name"] for m in r.json()["models"]]
+    assert names == sorted(k for k, v in manifest.items() if v["task"] == "completion")
+    one = client.get("/v2/models/s2unet").json()
+    entry = manifest["s2unet"]
+    assert one["sha256"] == entry["sha256"] and one["version"] == entry["version"]
+    assert one["inputs"] == entry["inputs"] and one["outputs"] == entry["outputs"]
+    assert one["frame"] == entry["frame"] and one["metrics"] == entry["metrics"]
+
+
+def test_metrics_count_requests_by_route_and_status(client):
+    client.post("/complete", json=SMALL)
+    client.post("/complete", json={"points": []})
+    client.get("/v2/models/nope")
+    text = client.get("/metrics").text
+    assert re.search(r'pcs_requests_total\{method="POST",route="/complete",status="200"\} [1-9]', text)
+    assert re.search(r'pcs_requests_total\{method="POST",route="/complete",status="422"\} [1-9]', text)
+    assert re.search(r'pcs_requests_total\{method="GET",route="/v2/models/\{name\}",status="404"\} [1-9]', text)
+    for name in ("pcs_request_duration_seconds_bucket", 'pcs_inference_duration_seconds_bucket{le="0.005",'
+                 'model="s2unet"}', "pcs_queue_depth", "pcs_inference_in_flight", "pcs_http_requests_in_flight",
+                 "pcs_ready 1.0"):
+        assert name in text, name
+
+
+def test_request_id_is_echoed_or_made(client):
+    r = client.post("/complete", json=SMALL, headers={"X-Request-ID": "abc-123"})
+    assert r.headers["x-request-id"] == "abc-123"
+    made = client.get("/v2/health/live").headers["x-request-id"]
+    assert re.fullmatch(r"[0-9a-f]{32}", made)
+    # Errors, including those raised before routing, carry it too.
+    assert client.post("/complete", content=b"x", headers={"Content-Type": "text/plain",
+                                                           "X-Request-ID": "e-1"}).headers["x-request-id"] == "e-1"
+    assert re.fullmatch(r"[0-9a-f]{32}", client.get("/v2/health/live",
+                                                    headers={"X-Request-ID": "bad id\n"}).headers["x-request-id"])
+
+
+class _Collect(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__()
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(self.format(record))
+
+
+def test_access_log_is_json_with_the_request_id(client):
+    logger = logging.getLogger("service")
+    handler = _Collect()
+    handler.setFormatter(next(h.formatter for h in logger.handlers if getattr(h, "_pcs_json", False)))
+    logger.addHandler(handler)
+    level = logger.level
+    logger.setLevel(logging.INFO)
+    try:
+        client.post("/complete", json=SMALL, headers={"X-Request-ID": "log-me"})
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
+    entries = [json.loads(line) for line in handler.lines]
+    access = [e for e in entries if e.get("logger") == "service.access"]
+    assert access and access[-1]["request_id"] == "log-me"
+    assert access[-1]["route"] == "/complete" and access[-1]["status"] == 200 and access[-1]["duration_ms"] > 0
+
+
+def test_openapi_documents_routes_and_examples(client):
+    spec = client.get("/openapi.json").json()
+    for path in ("/complete", "/complete/batch", "/complete/kitti", "/v2/health/live", "/v2/health/ready",
+                 "/v2/models", "/v2/models/{name}", "/metrics"):
+        assert path in spec["paths"], path
+    body = spec["paths"]["/complete"]["post"]["requestBody"]["content"]
+    assert {"application/json", "application/octet-stream", "application/x-npy", "application/x-ply",
+            "multipart/form-data"} <= set(body)
+    schemas = spec["components"]["schemas"]
+    assert body["application/json"]["schema"]["$ref"].split("/")[-1] in schemas
+    assert {"CompleteRequest", "BatchRequest", "BoxIn", "ErrorResponse"} <= set(schemas)
+    assert spec["paths"]["/complete"]["post"]["responses"]["413"]["content"]["application/json"]["schema"]
+    # The documented examples work as they are.
+    for example in body["application/json"]["examples"].values():
+        assert client.post("/complete", json=example["value"]).status_code == 200
+    batch_example = schemas["BatchRequest"]["examples"][0]
+    assert client.post("/complete/batch", json=batch_example).status_code == 200
+    assert client.get("/docs").status_code == 200
+
+
+def test_corrupt_model_fails_start_up(tmp_path, make_settings):
+    shutil.copytree(MODELS, tmp_path / "models")
+    onnx = tmp_path / "models" / "pcn.onnx"
+    data = bytearray(onnx.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    onnx.write_bytes(bytes(data))
+    app = create_app(make_settings(model_dir=tmp_path / "models"))
+    with pytest.raises(ModelLoadError, match=r"model 'pcn': sha256 of .*pcn\.onnx is [0-9a-f]{64}, manifest says"), \
+            TestClient(app):
+        pass
+    assert app.state.runtime is None
+
+
+def test_missing_model_fails_start_up(tmp_path, make_settings):
+    shutil.copytree(MODELS, tmp_path / "models")
+    (tmp_path / "models" / "s2unet.onnx").unlink()
+    with pytest.raises(ModelLoadError, match=r"model 's2unet': file .*s2unet\.onnx is missing"), \
+            TestClient(create_app(make_settings(model_dir=tmp_path / "models"))):
+        pass
+    with pytest.raises(ModelLoadError, match="no manifest.json"), TestClient(create_app(make_settings(model_dir=tmp_path))):
+        pass
+
+
+def test_bad_settings_are_refused(make_settings):
+    for bad in ({"max_concurrency": 0}, {"request_timeout_s": 0}, {"port": 70000}, {"log_level": "LOUD"},
+                {"queue_size": -1}):
+        with pytest.raises(ValueError):
+            make_settings(**bad)
+
+
+def test_settings_come_from_the_environment(monkeypatch):
+    from service.settings import Settings
+
+    monkeypatch.setenv("PCS_MAX_POINTS", "1234")
+    monkeypatch.setenv("PCS_API_KEY", "k")
+    monkeypatch.setenv("PCS_MODEL_DIR", "/somewhere")
+    s = Settings()
+    assert s.max_points == 1234 and s.api_key.get_secret_value() == "k" and str(s.model_dir) == "/somewhere"
+    assert Settings.model_fields["max_body_bytes"].default == 64 * 1024 * 1024
+    assert Settings.model_fields["max_points"].default == 200_000
+
+
+def test_service_never_imports_torch():
+    code = ("import sys, service.app, service.cli; "
+            "from fastapi.testclient import TestClient; "
+            "assert 'torch' not in sys.modules, sorted(m for m in sys.modules if m.startswith('torch'))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                          env={"PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_cli_complete_models(tmp_path, car_scan, capsys):
+    pts, box = car_scan
+    write_ply(tmp_path / "scan.ply", pts)
+    rc = cli_main(["complete", str(tmp_path / "scan.ply"), "-o", str(tmp_path / "done.ply"), "--box",
+                   ",".join(map(str, box)), "--num-points", "256", "--models-dir", str(MODELS), "--threads", "1"])
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["frame"] == "sensor" and report["num_points"] == 256
+    out = read_ply(tmp_path / "done.ply").points
+    assert out.shape == (256, 3) and np.linalg.norm(out.mean(0) - np.array(box[:3])) < box[3]
+    assert cli_main(["complete", str(tmp_path / "scan.ply"), "-o", str(tmp_path / "done.npy"),
+                     "--num-points", "32", "--models-dir", str(MODELS), "--model", "pcn"]) == 0
+    assert np.load(tmp_path / "done.npy").shape == (32, 3)
+    capsys.readouterr()
+    assert cli_main(["models", "--models-dir", str(MODELS), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert {r["name"] for r in rows} >= {"s2unet", "pcn"} and all(r["state"] == "ok" for r in rows)
+    assert cli_main(["complete", str(tmp_path / "scan.ply"), "-o", str(tmp_path / "x.ply"), "--box", "1,2",
+                     "--models-dir", str(MODELS)]) == 1
+    assert "box" in capsys.readouterr().err
+
+
+def _stages(text: str) -> list[list[str]]:
+    """Dockerfile instructions (continuations joined), split into stages at FROM."""
+    lines, current = [], ""
+    for raw in text.splitlines():
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        current += " " + line.rstrip("\\").strip() if current else line.rstrip("\\").strip()
+        if not line.endswith("\\"):
+            lines.append(current)
+            current = ""
+    stages: list[list[str]] = []
+    for line in lines:
+        if line.upper().startswith("FROM "):
+            stages.append([])
+        if stages:
+            stages[-1].append(line)
+    return stages
+
+
+def test_dockerfile_structure():
+    stages = _stages((ROOT / "Dockerfile").read_text())
+    assert len(stages) >= 2, "multi-stage"
+    runtime = stages[-1]
+    assert re.match(r"FROM python:3\.11-slim", runtime[0])
+    text = "\n".join(runtime)
+    installs = [i for i in runtime if i.upper().startswith("RUN") and "pip install" in i]
+    assert installs and all("[serve]" in i for i in installs), "runtime installs the serve extra"
+    assert not re.search(r"torch|\[train\]|\[dev\]|build-essential|gcc|g\+\+", text, re.I)
+    assert any(i.upper().startswith("COPY") and "--from=" in i for i in runtime)
+    assert any(i.upper().startswith("COPY") and "models/" in i for i in runtime)
+    users = [i.split()[1] for i in runtime if i.upper().startswith("USER ")]
+    assert users and users[-1] not in ("root", "0")
+    cmd = [i for i in runtime if i.upper().startswith("CMD")][-1]
+    argv = json.loads(cmd[3:].strip())  # exec form
+    assert argv[0] == "uvicorn" and "service.app:app" in argv
+    health = [i for i in runtime if i.upper().startswith("HEALTHCHECK")]
+    assert health and "/v2/health/ready" in health[0] and "urllib" in health[0]
+    assert any("AS builder" in s[0] or " as builder" in s[0].lower() for s in stages[:-1])
