@@ -10,6 +10,7 @@ import logging
 import re
 import time
 import uuid
+from collections.abc import MutableMapping
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -92,7 +93,7 @@ class RequestContextMiddleware:
             request_id.reset(token)
 
 
-def _route_of(scope: dict[str, Any]) -> str:
+def _route_of(scope: MutableMapping[str, Any]) -> str:
     """The route template (``/v2/models/{name}``), never the raw path, so metric labels stay few."""
     route = scope.get("route")
     path = getattr(route, "path_format", None) or getattr(route, "path", None)

@@ -10,8 +10,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-EXAMPLE_POINTS = [[10.2, 3.1, -0.9], [10.4, 2.6, -0.7], [11.1, 3.3, -1.2], [9.9, 2.9, -0.4], [10.8, 2.4, -1.0]]
-EXAMPLE_BOX = {"center": [10.5, 3.0, -0.8], "size": [4.2, 1.8, 1.5], "yaw": 0.3}
+EXAMPLE_POINTS: Any = [[10.2, 3.1, -0.9], [10.4, 2.6, -0.7], [11.1, 3.3, -1.2], [9.9, 2.9, -0.4], [10.8, 2.4, -1.0]]
+EXAMPLE_BOX: Any = {"center": [10.5, 3.0, -0.8], "size": [4.2, 1.8, 1.5], "yaw": 0.3}
 
 
 class BoxIn(BaseModel):

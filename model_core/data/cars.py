@@ -83,7 +83,7 @@ def generate_car(seed: int, cfg: CarDataConfig) -> dict:
 def _write_shard(path: Path, cars: list[dict]) -> None:
     partials = [p for car in cars for p in car["partials"]]
     lengths = np.array([len(p) for p in partials], dtype=np.int64)
-    np.savez_compressed(
+    np.savez(  # uncompressed: zlib on 40 MB of float32 per shard costs more than the generation
         path,
         gt=np.stack([c["gt"] for c in cars]),
         size=np.stack([c["size"] for c in cars]),
@@ -182,19 +182,28 @@ class CarShards:
         self.partial_car = np.concatenate(car)
         self.partial_src = np.concatenate(src)
         self.partial_range = np.concatenate(rng_m)
+        self._by_source = [np.flatnonzero(self.partial_src == 0), np.flatnonzero(self.partial_src == 1)]
 
     def __len__(self) -> int:
         return len(self.partials)
 
-    def sample(self, rng: np.random.Generator, sparsify: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-        """A random (partial (N, 3), gt (16384, 3)); with probability `sparsify` a depth view is thinned to a
-        log-uniform 8..2048 points, so that the sparse regime of real LiDAR crops is well covered."""
-        q = int(rng.integers(len(self.partials)))
+    def sample(
+        self, rng: np.random.Generator, lidar_share: float = 0.6, thin: float = 0.4
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A random (partial (N, 3), gt (16384, 3)) for training.
+
+        A LiDAR partial is drawn with probability `lidar_share` (the service's inputs are LiDAR crops), else a depth
+        view. With probability `thin` the partial is thinned to a log-uniform 2 .. N points, so that the sparse
+        regime of real crops (many KITTI cars have under 50 points) is well covered.
+        """
+        pool = self._by_source[0] if rng.random() < lidar_share and len(self._by_source[0]) else self._by_source[1]
+        if len(pool) == 0:
+            pool = np.arange(len(self.partials))
+        q = int(pool[rng.integers(len(pool))])
         partial = self.partials[q]
-        if self.partial_src[q] == 1 and rng.random() < sparsify:
-            n = int(np.exp(rng.uniform(np.log(8), np.log(2048))))
-            if n < len(partial):
-                partial = partial[rng.choice(len(partial), n, replace=False)]
+        if len(partial) > 2 and rng.random() < thin:
+            n = int(np.exp(rng.uniform(np.log(2), np.log(min(len(partial), 2048)))))
+            partial = partial[rng.choice(len(partial), n, replace=False)]
         return partial, self.gt[self.partial_car[q]]
 
     def iter_partials(self) -> Iterator[tuple[int, np.ndarray, int]]:

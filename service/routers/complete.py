@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
+import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from starlette.responses import JSONResponse, Response
 
+from model_core.geometry.boxes import Box3D
 from service import codecs
 from service.codecs import JSON, MULTIPART, NPY, OCTET, PLY, Job
 from service.deps import AnswerType, ApiKey, BoxQuery, JsonOnly, ModelQuery, NumPointsQuery, RuntimeDep, SettingsDep
@@ -61,7 +64,7 @@ _ANSWERS = {
 }
 
 
-def _pick(name: str, form_value: object, query_value: object) -> object:
+def _pick(name: str, form_value: Box3D | None, query_value: Box3D | None) -> Box3D | None:
     if form_value is not None and query_value is not None:
         raise InvalidInput(f"{name}: given both as a form field and in the query string; give it once")
     return form_value if form_value is not None else query_value
@@ -85,7 +88,9 @@ async def _job_from_request(request: Request, kind: str, max_points: int, box: s
         form_box = codecs.parse_box_json(raw) if raw else None
     else:
         body = await request.body()
-        decode = {OCTET: codecs.decode_octet, NPY: codecs.decode_npy, PLY: codecs.decode_ply}[kind]
+        decoders: dict[str, Callable[[bytes, int], np.ndarray]] = {
+            OCTET: codecs.decode_octet, NPY: codecs.decode_npy, PLY: codecs.decode_ply}
+        decode = decoders[kind]
         points = await run_in_threadpool(decode, body, max_points)
     query_box = codecs.parse_box_query(box) if box is not None else None
     return Job(points, _pick("box", form_box, query_box), model, num_points or 16384)

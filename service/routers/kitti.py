@@ -72,8 +72,8 @@ async def complete_kitti(
     name = runtime.check_options(model, num_points)
     async with runtime.queue.admit() as ticket:
         form = await codecs.read_form(request, max_files=3)
-        files = [await codecs.form_file(form, field).read() for field in ("velodyne", "label", "calib")]
-        labels, objects = await run_in_threadpool(_decode_frame, *files, settings.max_points, classes)
+        velodyne, label, calib = [await codecs.form_file(form, f).read() for f in ("velodyne", "label", "calib")]
+        labels, objects = await run_in_threadpool(_decode_frame, velodyne, label, calib, settings.max_points, classes)
         jobs = [Job(np.ascontiguousarray(pts, dtype=np.float32), box, model, num_points)
                 for _, box, pts in objects if len(pts) >= min_points]
         t0 = time.perf_counter()

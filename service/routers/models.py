@@ -14,8 +14,9 @@ router = APIRouter(tags=["models"], dependencies=[ApiKey])
 
 
 def _info(name: str, entry: dict[str, Any]) -> ModelInfo:
-    fields = {k: entry.get(k) for k in ("task", "arch", "file", "sha256", "inputs", "outputs", "frame",
-                                       "max_input_points", "default_output_points", "training_data")}
+    fields: dict[str, Any] = {k: entry.get(k) for k in ("task", "arch", "file", "sha256", "inputs", "outputs",
+                                                        "frame", "max_input_points", "default_output_points",
+                                                        "training_data")}
     return ModelInfo(name=name, version=str(entry.get("version", "0")), metrics=entry.get("metrics") or {}, **fields)
 
 

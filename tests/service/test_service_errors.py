@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import io
-import pickle
 import threading
 import time
 
@@ -302,3 +301,22 @@ def test_garbage_never_kills_the_server(client):
     assert client.get("/v2/health/ready").status_code == 200
     assert client.post("/complete", json=SMALL).status_code == 200
     assert client.app.state.runtime.queue.admitted == 0
+
+
+class Broken(Gated):
+    def complete(self, *args, **kwargs):
+        raise RuntimeError("the runtime fell over")
+
+
+def test_unexpected_errors_are_500_in_the_same_shape(pipeline, make_settings):
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    app = create_app(make_settings(), pipeline_factory=lambda s: Broken(pipeline))
+    with TestClient(app, raise_server_exceptions=False) as c:
+        r = c.post("/complete", json=SMALL)
+        assert _error(r, 500, "internal") == "internal server error"  # no internals leak out
+        assert c.app.state.runtime.queue.admitted == 0
+        assert c.get("/v2/health/ready").status_code == 200
+        assert 'route="/complete",status="500"' in c.get("/metrics").text

@@ -152,7 +152,8 @@ def test_missing_model_fails_start_up(tmp_path, make_settings):
     with pytest.raises(ModelLoadError, match=r"model 's2unet': file .*s2unet\.onnx is missing"), \
             TestClient(create_app(make_settings(model_dir=tmp_path / "models"))):
         pass
-    with pytest.raises(ModelLoadError, match="no manifest.json"), TestClient(create_app(make_settings(model_dir=tmp_path))):
+    app = create_app(make_settings(model_dir=tmp_path))
+    with pytest.raises(ModelLoadError, match="no manifest.json"), TestClient(app):
         pass
 
 
@@ -245,3 +246,11 @@ def test_dockerfile_structure():
     health = [i for i in runtime if i.upper().startswith("HEALTHCHECK")]
     assert health and "/v2/health/ready" in health[0] and "urllib" in health[0]
     assert any("AS builder" in s[0] or " as builder" in s[0].lower() for s in stages[:-1])
+
+
+def test_every_setting_is_documented():
+    from service.settings import Settings
+
+    text = (ROOT / "docs" / "service.md").read_text()
+    missing = [f"PCS_{name.upper()}" for name in Settings.model_fields if f"`PCS_{name.upper()}`" not in text]
+    assert not missing, missing
