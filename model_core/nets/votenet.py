@@ -194,8 +194,9 @@ class ProposalHead(nn.Module):
 class VoteNet(nn.Module):
     """points (B, N, 3 + F) and fps_idx (B, M1) int64 (first M1 FPS indices of the input) -> VoteNetOutput."""
 
-    def __init__(self, cfg: VoteNetConfig = VoteNetConfig()) -> None:
+    def __init__(self, cfg: VoteNetConfig | None = None) -> None:
         super().__init__()
+        cfg = VoteNetConfig() if cfg is None else cfg
         self.cfg = cfg
         self.backbone = Backbone(cfg)
         self.voting = Voting(cfg.seed_dim)

@@ -1,0 +1,11 @@
+"""End-to-end benchmark of the completion service: `python -m bench [--quick]`.
+
+One run starts a real uvicorn server on 127.0.0.1 with the shipped models, measures POST /complete latency and
+throughput at several client counts, input sizes and body formats, measures the model alone (ONNX Runtime vs
+PyTorch eager on the same S2U-Net, and the full CompletionPipeline), computes the ratios of issue 4's targets from
+that one run and writes `docs/results/bench.json` and `docs/performance.md`.
+
+Modules: `stats` (percentiles, summaries), `targets` (ratios and met/missed), `report` (machine description and
+markdown), `clouds` (the synthetic input), `server` (the uvicorn subprocess), `load` (HTTP clients), `model`
+(model-only timings), `__main__` (the command line).
+"""

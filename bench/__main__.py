@@ -1,0 +1,157 @@
+"""`python -m bench [--quick] [--out docs/results/bench.json] [--md docs/performance.md]`: see bench/__init__.py."""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from bench.clouds import partial_cloud
+from bench.load import FORMATS, check_answer, encode_body, run_cell
+from bench.model import ort_vs_eager, pipeline_only
+from bench.report import machine_info, render_markdown
+from bench.server import Server
+from bench.targets import LATENCY_SLACK, REF_POINTS, compute_ratios, evaluate_targets, overload_facts
+
+ROOT = Path(__file__).resolve().parents[1]
+SIZES = (50, 500, 2048, 10_000)
+QUICK_SIZES = (50, 2048)
+CLIENTS = (1, 4, 16)
+NUM_POINTS = 16384
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
+    p.add_argument("--quick", action="store_true", help="a < 1 min smoke run: 2 sizes, few requests and runs")
+    p.add_argument("--out", type=Path, default=None,
+                   help="results JSON (default docs/results/bench.json; with --quick docs/results/bench-quick.json)")
+    p.add_argument("--md", type=Path, default=None,
+                   help="markdown report to (re)write (default docs/performance.md; with --quick none)")
+    p.add_argument("--models", type=Path, default=ROOT / "models", help="models folder (manifest.json + .onnx)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="PCS_THREADS of the server, and the threads of the model-only runs (default 1)")
+    p.add_argument("--concurrency", type=int, default=2, help="PCS_MAX_CONCURRENCY of the server (default 2)")
+    p.add_argument("--queue-size", type=int, default=8, help="PCS_QUEUE_SIZE of the server (default 8)")
+    p.add_argument("--requests", type=int, default=None, help="answers per cell (default 40, quick 6)")
+    p.add_argument("--requests-10k", type=int, default=None, help="answers per 10,000-point cell (default 20)")
+    p.add_argument("--cell-time", type=float, default=None, help="time limit of a cell in s (default 20, quick 6)")
+    p.add_argument("--model-runs", type=int, default=None, help="timed runs of the model-only parts (default 20)")
+    p.add_argument("--retry-cap", type=float, default=1.0, help="longest wait on a 503's Retry-After, s")
+    a = p.parse_args(argv)
+    a.sizes = QUICK_SIZES if a.quick else SIZES
+    a.requests = a.requests or (6 if a.quick else 40)
+    a.requests_10k = a.requests_10k or (6 if a.quick else 20)
+    a.cell_time = a.cell_time or (6.0 if a.quick else 20.0)
+    a.model_runs = a.model_runs or (5 if a.quick else 20)
+    if a.out is None:
+        a.out = ROOT / "docs" / "results" / ("bench-quick.json" if a.quick else "bench.json")
+    if a.md is None and not a.quick:
+        a.md = ROOT / "docs" / "performance.md"
+    for name in ("threads", "concurrency", "requests", "requests_10k", "model_runs"):
+        if getattr(a, name) < 1:
+            p.error(f"--{name.replace('_', '-')}: expected >= 1, got {getattr(a, name)}")
+    if a.queue_size < 0:
+        p.error(f"--queue-size: expected >= 0, got {a.queue_size}")
+    return a
+
+
+def log(msg: str) -> None:
+    print(f"[bench {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def _rel(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    a = parse_args(argv)
+    t_all = time.perf_counter()
+    clouds = {n: partial_cloud(n, seed=n) for n in a.sizes}
+    ref = clouds.get(REF_POINTS, partial_cloud(REF_POINTS, seed=REF_POINTS))
+    warnings: list[str] = []
+    bad_answers = 0
+
+    log(f"model alone: ONNX Runtime vs PyTorch eager, {REF_POINTS} points, {a.threads} thread(s), "
+        f"{a.model_runs} runs")
+    model_only = ort_vs_eager(a.models, ROOT, ref, a.threads, a.model_runs)
+    log(f"  ORT p50 {model_only['ort_ms']['p50']:.1f} ms, eager p50 {model_only['eager_ms']['p50']:.1f} ms "
+        f"({model_only['weights']})")
+    log("pipeline alone: " + ", ".join(map(str, a.sizes)) + " points")
+    pipe = pipeline_only(a.models, clouds, a.threads, a.model_runs, NUM_POINTS)
+    log("  p50 ms: " + ", ".join(f"{n}: {s['p50']:.1f}" for n, s in pipe.items()))
+
+    env = {"PCS_MODEL_DIR": _rel(a.models),  # the server runs in the repository root "PCS_THREADS": str(a.threads),
+           "PCS_MAX_CONCURRENCY": str(a.concurrency), "PCS_QUEUE_SIZE": str(a.queue_size),
+           "PCS_LOG_LEVEL": "WARNING", "OMP_NUM_THREADS": str(a.threads)}
+    cells: list[dict] = []
+    with Server(env, cwd=ROOT) as srv:
+        log(f"server ready at {srv.url} after {srv.startup_s:.1f} s")
+        for n in a.sizes:
+            for fmt in FORMATS:
+                body, headers = encode_body(clouds[n], fmt)
+                for c in CLIENTS:
+                    # every client sends at least once, so C clients really are C requests at once
+                    budget = max(c, a.requests_10k if n >= 10_000 else a.requests)
+                    cell = run_cell(srv.url + "/complete", body, headers, c, budget, a.cell_time, a.retry_cap)
+                    first = cell.pop("_first_ok")
+                    cell = {"format": fmt, "points": n, "body_bytes": len(body), **cell}
+                    if first is not None:
+                        problem = check_answer(fmt, first[0], first[1], NUM_POINTS)
+                        if problem:
+                            bad_answers += 1
+                            warnings.append(f"{fmt} {n} pts {c} clients: {problem}")
+                    lat = cell["latency_ms"]
+                    log(f"  {fmt:6s} {n:5d} pts {c:2d} clients: p50 {lat['p50'] or 0:7.1f} ms "
+                        f"p99 {lat['p99'] or 0:7.1f} ms {cell['throughput_rps']:5.2f} req/s {cell['status']}")
+                    if cell["unexpected_5xx_count"] or cell["transport_error_count"]:
+                        msg = (f"{fmt} {n} pts {c} clients: {cell['unexpected_5xx_count']} unexpected 5xx "
+                               f"{cell['unexpected_5xx'][:3]}, {cell['transport_error_count']} transport errors "
+                               f"{cell['transport_errors'][:3]}")
+                        warnings.append(msg)
+                        log("!!! " + msg)
+                    if cell["timed_out"]:
+                        warnings.append(f"{fmt} {n} pts {c} clients: hit the {a.cell_time:g} s cell limit")
+                    cells.append(cell)
+        server = {"env": env, "capacity": a.concurrency + a.queue_size, "startup_s": srv.startup_s,
+                  "command": " ".join(srv.command[1:])}
+
+    ratios = compute_ratios(model_only, pipe, cells, REF_POINTS)
+    overload = overload_facts(cells, a.concurrency + a.queue_size, a.concurrency)
+    targets = evaluate_targets(ratios, overload)
+    results = {
+        "meta": {"date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
+                 "command": "python -m bench" + "".join(" " + shlex.quote(x) for x in argv),
+                 "machine": machine_info(), "server": server, "quick": a.quick, "sizes": list(a.sizes),
+                 "clients": list(CLIENTS), "requests": a.requests, "requests_10k": a.requests_10k,
+                 "cell_time_s": a.cell_time, "retry_cap_s": a.retry_cap, "num_points": NUM_POINTS,
+                 "ref_points": REF_POINTS, "latency_slack": LATENCY_SLACK, "json_out": _rel(a.out),
+                 "duration_s": time.perf_counter() - t_all},
+        "model_only": model_only, "pipeline_ms": pipe, "http": cells, "ratios": ratios, "overload": overload,
+        "targets": targets, "warnings": warnings,
+    }
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(results, indent=2) + "\n")
+    log(f"wrote {a.out}")
+    if a.md is not None:
+        a.md.parent.mkdir(parents=True, exist_ok=True)
+        a.md.write_text(render_markdown(results))
+        log(f"wrote {a.md}")
+    for t in targets:
+        v = "-" if t["value"] is None else f"{t['value']:.2f}"
+        log(f"target {t['id']:16s} {v:>7s} {t['op']} {t['threshold']:g}: "
+            f"{ {True: 'met', False: 'MISSED', None: 'not measured'}[t['met']] }")
+    log(f"done in {results['meta']['duration_s']:.0f} s")
+    bad = overload["other_5xx"] + overload["transport_errors"] + bad_answers
+    return 2 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

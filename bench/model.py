@@ -1,0 +1,143 @@
+"""The model alone: ONNX Runtime vs PyTorch eager on the same S2U-Net weights, and the full CompletionPipeline.
+
+The torch module is rebuilt from the manifest entry's `config` with `model_core.train.completion.build_model`.
+Its weights come from the training checkpoint when that checkpoint is the one that was exported (outputs agree
+with ONNX Runtime to `PARITY_TOL`), otherwise from the ONNX file's own initializers, copied back by name; either
+way the two runtimes are checked to agree to `PARITY_TOL` before anything is timed.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.stats import summarize
+
+PARITY_TOL = 1e-4
+CHECKPOINTS = ("runs/s2unet/last.pt",)
+
+
+def time_runs(fn: Callable[[], Any], runs: int, warmup: int = 2) -> list[float]:
+    """Wall times (ms) of `runs` calls of `fn` after `warmup` untimed calls."""
+    if runs < 1:
+        raise ValueError(f"runs: expected >= 1, got {runs}")
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def state_dict_from_onnx(onnx_path: str | Path, template: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The ONNX initializers as arrays keyed like the torch `template` state dict (name -> tensor).
+
+    The exporter keeps parameter names but stores identical initializers once: a duplicate (e.g. a second
+    zero-initialised attention `gamma`) becomes an `Identity` node from the kept initializer to the duplicate's
+    name, and some values become `Constant` nodes; both are followed here.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    graph = onnx.load(str(onnx_path)).graph
+    values = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    for node in graph.node:  # graph order: an Identity's input is defined before it
+        if node.op_type == "Identity" and node.input[0] in values:
+            values[node.output[0]] = values[node.input[0]]
+        elif node.op_type == "Constant" and node.attribute and node.attribute[0].name == "value":
+            values[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
+    out = {k: values[k] for k, t in template.items() if k in values and values[k].shape == tuple(t.shape)}
+    missing = sorted(set(template) - set(out))
+    if missing:
+        raise ValueError(f"onnx_path: no initializer of the right shape in {onnx_path} for {missing}")
+    return out
+
+
+def _ort_session(path: Path, threads: int):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def _max_diff(a: list[np.ndarray], b: list[np.ndarray]) -> float:
+    return max(float(np.abs(x - y).max()) for x, y in zip(a, b, strict=True))
+
+
+def torch_module(entry: dict, onnx_path: Path, session, x: np.ndarray, root: Path):
+    """(module, weights source, max |ORT - torch|) for the manifest `entry`, weights checked against ONNX."""
+    import torch
+
+    from model_core.train.completion import build_model
+
+    ref = session.run(["coarse", "dense"], {"points": x})
+    tried = []
+    for rel in CHECKPOINTS:
+        path = root / rel
+        if not path.exists():
+            continue
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+            net = build_model(entry["arch"], entry["config"])
+            net.load_state_dict(ckpt["model"])
+        except Exception as e:  # a checkpoint of another config: fall back
+            tried.append(f"{rel}: {type(e).__name__}: {e}")
+            continue
+        with torch.inference_mode():
+            diff = _max_diff(ref, [t.numpy() for t in net.eval()(torch.from_numpy(x))])
+        if diff <= PARITY_TOL:
+            return net.eval(), f"checkpoint {rel}", diff
+        tried.append(f"{rel}: outputs differ from {onnx_path.name} by {diff:.2e} (not the exported weights)")
+    net = build_model(entry["arch"], entry["config"])
+    weights = state_dict_from_onnx(onnx_path, net.state_dict())
+    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in weights.items()})
+    with torch.inference_mode():
+        diff = _max_diff(ref, [t.numpy() for t in net.eval()(torch.from_numpy(x))])
+    if diff > PARITY_TOL:
+        raise RuntimeError(f"parity: torch rebuilt from {onnx_path.name} differs from ONNX Runtime by {diff:.2e}")
+    source = f"ONNX initializers of {onnx_path.name}" + (f" ({'; '.join(tried)})" if tried else "")
+    return net, source, diff
+
+
+def ort_vs_eager(models_dir: Path, root: Path, points: np.ndarray, threads: int, runs: int,
+                 name: str = "s2unet") -> dict:
+    """Median ONNX Runtime and PyTorch eager times of one forward pass on `points` (N, 3), same threads."""
+    import torch
+
+    entry = json.loads((models_dir / "manifest.json").read_text())["models"][name]
+    path = models_dir / entry["file"]
+    x = points[None].astype(np.float32)  # (1, N, 3)
+    torch.set_num_threads(threads)
+    session = _ort_session(path, threads)
+    net, source, diff = torch_module(entry, path, session, x, root)
+    tx = torch.from_numpy(x)
+
+    def eager() -> None:
+        with torch.inference_mode():
+            net(tx)
+
+    ort_ms = time_runs(lambda: session.run(["coarse", "dense"], {"points": x}), runs)
+    eager_ms = time_runs(eager, runs)
+    return {"model": name, "version": entry.get("version"), "input_points": int(len(points)), "threads": threads,
+            "runs": runs, "weights": source, "max_abs_diff": diff, "ort_ms": summarize(ort_ms),
+            "eager_ms": summarize(eager_ms), "torch_threads": torch.get_num_threads()}
+
+
+def pipeline_only(models_dir: Path, clouds: dict[int, np.ndarray], threads: int, runs: int,
+                  num_points: int = 16384, name: str = "s2unet") -> dict[str, dict]:
+    """CompletionPipeline.complete (input FPS cap, ONNX Runtime, FPS to `num_points`) per input size, in ms."""
+    from model_core.pipelines.completion import CompletionPipeline
+
+    pipe = CompletionPipeline(models_dir, threads=threads, names=(name,))
+    pipe.warmup()
+    return {str(n): summarize(time_runs(lambda p=pts: pipe.complete(p, model=name, num_points=num_points), runs))
+            for n, pts in clouds.items()}

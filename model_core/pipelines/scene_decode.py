@@ -1,0 +1,215 @@
+"""Numpy side of the scene detector (no torch: the serving path runs the ONNX graph between these functions).
+
+Before the graph: :func:`height_above_floor` (the extra input feature) and :func:`fps_indices` (the one farthest
+point sampling, outside the graph). After it: :func:`decode_boxes` turns head outputs into boxes and
+:func:`nms_3d` removes duplicates with ``model_core.geometry.box_iou_3d``.
+
+Heading bins (VoteNet's ``angle2class``): NH bins of width ``2 pi / NH`` centred on ``c * 2 pi / NH``; the residual
+is the angle minus the bin centre, in ``[-pi / NH, pi / NH)``. Sizes: one size class per semantic class, residual
+= size - the class mean size (``mean_sizes (NS, 3)``, stored with the model's config).
+
+Shapes: N points, M samples, P proposals, NH heading bins, NS size classes, NC classes, K boxes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from model_core.geometry.boxes import Box3D, box_iou_3d
+from model_core.geometry.validation import as_points, check_count
+
+__all__ = [
+    "DecodedBoxes",
+    "height_above_floor",
+    "fps_indices",
+    "angle_to_class",
+    "class_to_angle",
+    "decode_boxes",
+    "nms_3d",
+]
+
+
+class DecodedBoxes(NamedTuple):
+    """P decoded proposals.
+
+    center (P, 3), size (P, 3) (forward, left, up) > 0, heading (P,) in [-pi, pi), label (P,) int64 class id,
+    score (P,) objectness probability, class_prob (P,) probability of ``label``.
+    ``boxes`` gives them as (P, 7) [cx, cy, cz, l, w, h, heading] (``Box3D.to_array`` order).
+    """
+
+    center: np.ndarray
+    size: np.ndarray
+    heading: np.ndarray
+    label: np.ndarray
+    score: np.ndarray
+    class_prob: np.ndarray
+
+    @property
+    def boxes(self) -> np.ndarray:
+        return np.concatenate([self.center, self.size, self.heading[:, None]], axis=1)
+
+
+def height_above_floor(xyz: np.ndarray, percentile: float = 1.0) -> np.ndarray:
+    """(N, 1) float32 height above the floor, floor = the ``percentile``-th percentile of z (VoteNet / RfD-Net)."""
+    pts = as_points(xyz, "xyz")
+    return (pts[:, 2:3] - np.percentile(pts[:, 2], percentile)).astype(np.float32)
+
+
+def fps_indices(xyz: np.ndarray, m: int) -> np.ndarray:
+    """(M,) int64: the first ``m`` indices of an exact FPS over ``xyz (N, 3)``, the detector's ``fps_idx``.
+
+    Uses fpsample's QuickFPS (exact, ~40x faster than the plain loop; its start point is a deterministic function
+    of the cloud). A cloud with fewer than ``m`` points is padded by cycling its FPS order, so the graph always
+    gets ``m`` centres (duplicated centres give duplicated, harmless groups).
+    """
+    from model_core.geometry.sampling import farthest_point_sampling_bucket
+
+    pts = as_points(xyz, "xyz")
+    m = check_count(m, "m", 1)
+    idx = farthest_point_sampling_bucket(pts, m)
+    if len(idx) < m:
+        idx = np.resize(idx, m)  # cycles
+    return idx.astype(np.int64)
+
+
+def angle_to_class(angle: np.ndarray, num_bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Headings (radians, any range) -> (bin (…,) int64, residual (…,) in [-pi/NH, pi/NH))."""
+    per = 2 * math.pi / num_bins
+    shifted = np.mod(np.asarray(angle, dtype=np.float64) + per / 2, 2 * math.pi)
+    cls = np.minimum(np.floor(shifted / per).astype(np.int64), num_bins - 1)
+    return cls, shifted - (cls * per + per / 2)
+
+
+def class_to_angle(cls: np.ndarray, residual: np.ndarray, num_bins: int) -> np.ndarray:
+    """Inverse of :func:`angle_to_class`, wrapped to [-pi, pi)."""
+    angle = np.asarray(cls, dtype=np.float64) * (2 * math.pi / num_bins) + np.asarray(residual, dtype=np.float64)
+    return np.mod(angle + math.pi, 2 * math.pi) - math.pi
+
+
+def _softmax(x: np.ndarray) -> np.ndarray:
+    e = np.exp(x - x.max(axis=-1, keepdims=True))
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def _take(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    return np.take_along_axis(a, idx[:, None], axis=1)[:, 0]
+
+
+def decode_boxes(
+    center: np.ndarray,
+    heading_scores: np.ndarray,
+    heading_residuals: np.ndarray,
+    size_scores: np.ndarray,
+    size_residuals: np.ndarray,
+    sem_scores: np.ndarray,
+    objectness: np.ndarray,
+    mean_sizes: np.ndarray,
+    min_size: float = 1e-3,
+) -> DecodedBoxes:
+    """Head outputs of one scene (the ``VoteNetOutput`` fields without the batch axis) -> boxes.
+
+    Args:
+        center: (P, 3); heading_scores, heading_residuals: (P, NH), residuals in radians; size_scores: (P, NS);
+        size_residuals: (P, NS, 3) metres; sem_scores: (P, NC) logits; objectness: (P, 2) logits;
+        mean_sizes: (NS, 3); min_size: sizes are clipped below at this (a residual can push a size to <= 0).
+    Returns:
+        :class:`DecodedBoxes`; heading = best bin centre + that bin's residual, size = the best size class's mean +
+        its residual, label = argmax of the class scores, score = softmax(objectness)[:, 1].
+    """
+    center = as_points(center, "center", min_points=0)
+    p = len(center)
+    nh = np.asarray(heading_scores).shape[-1] if np.ndim(heading_scores) == 2 else -1
+    ms = np.asarray(mean_sizes, dtype=np.float64)
+    ns = len(ms) if ms.ndim == 2 and ms.shape[1] == 3 else -1
+    expected = {
+        "heading_scores": (p, nh),
+        "heading_residuals": (p, nh),
+        "size_scores": (p, ns),
+        "size_residuals": (p, ns, 3),
+        "objectness": (p, 2),
+    }
+    arrays = {
+        "heading_scores": heading_scores,
+        "heading_residuals": heading_residuals,
+        "size_scores": size_scores,
+        "size_residuals": size_residuals,
+        "objectness": objectness,
+    }
+    if nh < 1 or ns < 1:
+        raise ValueError(
+            f"heading_scores, mean_sizes: expected (P, NH) and (NS, 3) arrays, got shapes "
+            f"{np.shape(heading_scores)} and {ms.shape}"
+        )
+    for name, shape in expected.items():
+        if np.shape(arrays[name]) != shape:
+            raise ValueError(f"{name}: expected shape {shape} (P = {p} proposals), got {np.shape(arrays[name])}")
+    sem = np.asarray(sem_scores, dtype=np.float64)
+    if sem.ndim != 2 or len(sem) != p or sem.shape[1] < 1:
+        raise ValueError(f"sem_scores: expected a ({p}, NC) array, got shape {sem.shape}")
+    hs, hr = np.asarray(heading_scores, np.float64), np.asarray(heading_residuals, np.float64)
+    ss, sr = np.asarray(size_scores, np.float64), np.asarray(size_residuals, np.float64)
+    h_cls = hs.argmax(axis=1)
+    heading = class_to_angle(h_cls, _take(hr, h_cls), nh)
+    s_cls = ss.argmax(axis=1)
+    size = np.maximum(ms[s_cls] + sr[np.arange(p), s_cls], min_size)  # (P, 3)
+    sem_p = _softmax(sem)
+    label = sem_p.argmax(axis=1)
+    score = _softmax(np.asarray(objectness, np.float64))[:, 1]
+    return DecodedBoxes(center, size, heading, label.astype(np.int64), score, _take(sem_p, label))
+
+
+def _bev_radius(boxes: np.ndarray) -> np.ndarray:
+    return 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])  # (K,) half diagonal of the footprint
+
+
+def nms_3d(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.25, labels: np.ndarray | None = None) -> np.ndarray:
+    """Greedy 3D non-maximum suppression with oriented-box IoU (``geometry.box_iou_3d``).
+
+    Boxes are visited by descending score; a box is dropped when its IoU with an already kept box exceeds
+    ``iou``. With ``labels`` only boxes of the same label suppress each other (VoteNet's per-class NMS). Pairs
+    whose footprint circles or z ranges do not meet are skipped before the exact IoU (it is 0 there).
+
+    Args:
+        boxes: (K, 7) [cx, cy, cz, l, w, h, heading]; scores: (K,); iou: threshold in [0, 1];
+        labels: optional (K,) ints.
+    Returns:
+        (K',) int64 indices of the kept boxes, by descending score.
+    """
+    b = np.asarray(boxes, dtype=np.float64)
+    if b.ndim != 2 or b.shape[1] != 7:
+        raise ValueError(f"boxes: expected a (K, 7) array [cx, cy, cz, l, w, h, heading], got shape {b.shape}")
+    s = np.asarray(scores, dtype=np.float64)
+    if s.shape != (len(b),):
+        raise ValueError(f"scores: expected shape ({len(b)},), got {s.shape}")
+    if not 0.0 <= float(iou) <= 1.0:
+        raise ValueError(f"iou: expected a threshold in [0, 1], got {iou}")
+    lab = np.zeros(len(b), dtype=np.int64) if labels is None else np.asarray(labels)
+    if lab.shape != (len(b),):
+        raise ValueError(f"labels: expected shape ({len(b)},), got {lab.shape}")
+    if len(b) == 0:
+        return np.zeros(0, dtype=np.int64)
+    order = np.argsort(-s, kind="stable")
+    radius = _bev_radius(b)
+    cache: dict[int, Box3D] = {}
+
+    def box(i: int) -> Box3D:
+        if i not in cache:
+            cache[i] = Box3D(center=b[i, :3], size=np.maximum(b[i, 3:6], 1e-9), yaw=float(b[i, 6]))
+        return cache[i]
+
+    keep: list[int] = []
+    for i in order:
+        if keep:
+            k = np.asarray(keep)
+            near = (
+                (lab[k] == lab[i])
+                & (np.hypot(*(b[k, :2] - b[i, :2]).T) < radius[k] + radius[i])
+                & (np.abs(b[k, 2] - b[i, 2]) < (b[k, 5] + b[i, 5]) / 2)
+            )
+            if any(box_iou_3d(box(int(j)), box(int(i))) > iou for j in k[near]):
+                continue
+        keep.append(int(i))
+    return np.asarray(keep, dtype=np.int64)

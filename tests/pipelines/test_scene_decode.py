@@ -1,0 +1,147 @@
+"""Facts about the numpy side of the detector: heading bins, decoding inverts the target encoding, 3D NMS, the FPS
+indices fed to the graph, and that none of it imports torch."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from model_core.geometry.boxes import Box3D, box_iou_3d
+from model_core.pipelines.scene_decode import (
+    angle_to_class,
+    class_to_angle,
+    decode_boxes,
+    fps_indices,
+    height_above_floor,
+    nms_3d,
+)
+
+MEAN_SIZES = np.array(
+    [[0.726, 1.245, 0.664], [0.579, 0.551, 0.849], [0.338, 1.067, 1.338], [0.894, 1.692, 0.765],
+     [0.279, 0.366, 0.456], [0.567, 0.960, 1.000], [0.164, 0.607, 0.476], [0.516, 0.853, 0.439]]
+)  # fmt: skip
+
+
+def test_heading_bins_round_trip():
+    angles = np.linspace(-3 * math.pi, 3 * math.pi, 1001)
+    cls, res = angle_to_class(angles, 12)
+    assert cls.min() >= 0 and cls.max() <= 11
+    assert (np.abs(res) <= math.pi / 12 + 1e-12).all()
+    back = class_to_angle(cls, res, 12)
+    np.testing.assert_allclose(np.cos(back), np.cos(angles), atol=1e-9)
+    np.testing.assert_allclose(np.sin(back), np.sin(angles), atol=1e-9)
+    assert (back >= -math.pi).all() and (back < math.pi).all()
+    assert angle_to_class(np.array([0.0]), 12)[0][0] == 0  # bin 0 is centred on heading 0
+
+
+def _one_hot_logits(idx: np.ndarray, n: int) -> np.ndarray:
+    out = np.full((len(idx), n), -10.0)
+    out[np.arange(len(idx)), idx] = 10.0
+    return out
+
+
+def test_decode_inverts_the_target_encoding():
+    """Head outputs built from a box's targets (its bins as one-hot logits, its residuals) decode to that box."""
+    from model_core.losses.votenet import scene_targets
+    from model_core.nets.votenet import VoteNetConfig
+
+    cfg = VoteNetConfig()
+    rng = np.random.default_rng(0)
+    k = 8
+    cls = np.arange(k)
+    boxes = np.concatenate(
+        [
+            rng.uniform(-3, 3, (k, 3)),
+            MEAN_SIZES[cls] * rng.uniform(0.7, 1.3, (k, 3)),
+            rng.uniform(-math.pi, math.pi, (k, 1)),
+            cls[:, None],
+        ],
+        axis=1,
+    )
+    xyz = boxes[:, :3] + 0.01
+    t = scene_targets(xyz, np.arange(k), boxes, cfg)
+    np.testing.assert_allclose(xyz + t["vote_offset"], boxes[:, :3], atol=1e-5)
+    nh, ns = cfg.num_heading_bins, cfg.num_classes
+    heading_res = np.zeros((k, nh))
+    heading_res[np.arange(k), t["heading_class"]] = t["heading_residual"]
+    size_res = rng.normal(size=(k, ns, 3))  # the other classes' residuals must not matter
+    size_res[np.arange(k), t["size_class"]] = t["size_residual"]
+    dec = decode_boxes(
+        center=t["box_center"],
+        heading_scores=_one_hot_logits(t["heading_class"], nh),
+        heading_residuals=heading_res,
+        size_scores=_one_hot_logits(t["size_class"], ns),
+        size_residuals=size_res,
+        sem_scores=_one_hot_logits(t["sem_class"], ns),
+        objectness=_one_hot_logits(np.ones(k, dtype=int), 2),
+        mean_sizes=np.asarray(cfg.mean_sizes),
+    )
+    np.testing.assert_allclose(dec.center, boxes[:, :3], atol=1e-5)
+    np.testing.assert_allclose(dec.size, boxes[:, 3:6], atol=1e-5)
+    np.testing.assert_allclose(np.cos(dec.heading - boxes[:, 6]), 1.0, atol=1e-9)
+    np.testing.assert_array_equal(dec.label, cls)
+    assert (dec.score > 0.99).all() and (dec.class_prob > 0.99).all()
+    assert dec.boxes.shape == (k, 7)
+
+
+def test_decode_rejects_mismatched_shapes():
+    p = 4
+    args = dict(
+        center=np.zeros((p, 3)), heading_scores=np.zeros((p, 12)), heading_residuals=np.zeros((p, 12)),
+        size_scores=np.zeros((p, 8)), size_residuals=np.zeros((p, 8, 3)), sem_scores=np.zeros((p, 8)),
+        objectness=np.zeros((p, 2)), mean_sizes=MEAN_SIZES,
+    )  # fmt: skip
+    assert len(decode_boxes(**args).score) == p
+    with pytest.raises(ValueError, match="size_residuals: expected shape"):
+        decode_boxes(**{**args, "size_residuals": np.zeros((p, 8))})
+    with pytest.raises(ValueError, match="objectness: expected shape"):
+        decode_boxes(**{**args, "objectness": np.zeros((p + 1, 2))})
+
+
+def test_nms_removes_a_duplicate_and_keeps_a_disjoint_box():
+    a = np.array([0.0, 0.0, 0.5, 1.0, 0.8, 1.0, 0.3])
+    dup = a + np.array([0.05, -0.03, 0.0, 0.05, 0.0, 0.0, 0.05])
+    far = np.array([3.0, 0.0, 0.5, 1.0, 0.8, 1.0, 0.0])
+    assert box_iou_3d(Box3D.from_array(a), Box3D.from_array(dup)) > 0.25
+    keep = nms_3d(np.stack([dup, far, a]), np.array([0.8, 0.5, 0.9]), iou=0.25)
+    np.testing.assert_array_equal(keep, [2, 1])  # by descending score; the duplicate is gone
+    # per-class NMS: the same overlap with different labels keeps both
+    keep = nms_3d(np.stack([dup, far, a]), np.array([0.8, 0.5, 0.9]), iou=0.25, labels=np.array([1, 0, 0]))
+    np.testing.assert_array_equal(keep, [2, 0, 1])
+    assert nms_3d(np.zeros((0, 7)), np.zeros(0)).shape == (0,)
+
+
+def test_nms_rejects_bad_input():
+    with pytest.raises(ValueError, match=r"boxes: expected a \(K, 7\)"):
+        nms_3d(np.zeros((3, 8)), np.zeros(3))
+    with pytest.raises(ValueError, match="scores: expected shape"):
+        nms_3d(np.zeros((3, 7)), np.zeros(2))
+
+
+def test_fps_indices_are_an_fps_and_pad_small_clouds():
+    from model_core.geometry.sampling import farthest_point_sampling_naive
+
+    xyz = np.random.default_rng(1).uniform(0, 2, (500, 3))
+    idx = fps_indices(xyz, 64)
+    assert idx.shape == (64,) and idx.dtype == np.int64
+    np.testing.assert_array_equal(idx, farthest_point_sampling_naive(xyz, 64, start_index=int(idx[0])))
+    small = fps_indices(xyz[:10], 32)
+    assert small.shape == (32,) and set(small.tolist()) == set(range(10))
+    np.testing.assert_array_equal(small[10:20], small[:10])  # cycles its FPS order
+
+
+def test_height_above_floor():
+    z = np.linspace(-0.2, 2.0, 1000)
+    h = height_above_floor(np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=1))
+    assert h.shape == (1000, 1) and h.dtype == np.float32
+    assert np.mean(h < 0) == pytest.approx(0.01, abs=0.002)
+
+
+def test_scene_decode_does_not_import_torch():
+    code = "import sys, model_core.pipelines.scene_decode; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
