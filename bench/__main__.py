@@ -12,7 +12,7 @@ from pathlib import Path
 
 from bench.clouds import partial_cloud
 from bench.load import FORMATS, check_answer, encode_body, run_cell
-from bench.model import ort_vs_eager, pipeline_only
+from bench.model import load_pipeline, ort_vs_eager, time_pipeline
 from bench.report import machine_info, render_markdown
 from bench.server import Server
 from bench.targets import LATENCY_SLACK, REF_POINTS, compute_ratios, evaluate_targets, overload_facts
@@ -36,16 +36,16 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="PCS_THREADS of the server, and the threads of the model-only runs (default 1)")
     p.add_argument("--concurrency", type=int, default=2, help="PCS_MAX_CONCURRENCY of the server (default 2)")
     p.add_argument("--queue-size", type=int, default=8, help="PCS_QUEUE_SIZE of the server (default 8)")
-    p.add_argument("--requests", type=int, default=None, help="answers per cell (default 40, quick 6)")
-    p.add_argument("--requests-10k", type=int, default=None, help="answers per 10,000-point cell (default 20)")
-    p.add_argument("--cell-time", type=float, default=None, help="time limit of a cell in s (default 20, quick 6)")
+    p.add_argument("--requests", type=int, default=None, help="answers per cell (default 50, quick 6)")
+    p.add_argument("--requests-10k", type=int, default=None, help="answers per 10,000-point cell (default 25)")
+    p.add_argument("--cell-time", type=float, default=None, help="time limit of a cell in s (default 15, quick 6)")
     p.add_argument("--model-runs", type=int, default=None, help="timed runs of the model-only parts (default 20)")
     p.add_argument("--retry-cap", type=float, default=1.0, help="longest wait on a 503's Retry-After, s")
     a = p.parse_args(argv)
     a.sizes = QUICK_SIZES if a.quick else SIZES
-    a.requests = a.requests or (6 if a.quick else 40)
-    a.requests_10k = a.requests_10k or (6 if a.quick else 20)
-    a.cell_time = a.cell_time or (6.0 if a.quick else 20.0)
+    a.requests = a.requests or (6 if a.quick else 50)
+    a.requests_10k = a.requests_10k or (6 if a.quick else 25)
+    a.cell_time = a.cell_time or (6.0 if a.quick else 15.0)
     a.model_runs = a.model_runs or (5 if a.quick else 20)
     if a.out is None:
         a.out = ROOT / "docs" / "results" / ("bench-quick.json" if a.quick else "bench.json")
@@ -84,17 +84,21 @@ def main(argv: list[str] | None = None) -> int:
     model_only = ort_vs_eager(a.models, ROOT, ref, a.threads, a.model_runs)
     log(f"  ORT p50 {model_only['ort_ms']['p50']:.1f} ms, eager p50 {model_only['eager_ms']['p50']:.1f} ms "
         f"({model_only['weights']})")
-    log("pipeline alone: " + ", ".join(map(str, a.sizes)) + " points")
-    pipe = pipeline_only(a.models, clouds, a.threads, a.model_runs, NUM_POINTS)
-    log("  p50 ms: " + ", ".join(f"{n}: {s['p50']:.1f}" for n, s in pipe.items()))
+    pipeline = load_pipeline(a.models, a.threads)
+    pipe: dict[str, dict] = {}
 
-    env = {"PCS_MODEL_DIR": _rel(a.models),  # the server runs in the repository root "PCS_THREADS": str(a.threads),
+    # the server runs in the repository root, so a models folder inside it is given relative to it
+    env = {"PCS_MODEL_DIR": _rel(a.models), "PCS_THREADS": str(a.threads),
            "PCS_MAX_CONCURRENCY": str(a.concurrency), "PCS_QUEUE_SIZE": str(a.queue_size),
            "PCS_LOG_LEVEL": "WARNING", "OMP_NUM_THREADS": str(a.threads)}
     cells: list[dict] = []
     with Server(env, cwd=ROOT) as srv:
         log(f"server ready at {srv.url} after {srv.startup_s:.1f} s")
         for n in a.sizes:
+            # the reference right before the HTTP cells of the same size (the server idles meanwhile), so that
+            # a drift in the machine's load hits both sides of the end-to-end ratio alike
+            pipe[str(n)] = time_pipeline(pipeline, clouds[n], a.model_runs, NUM_POINTS)
+            log(f"  pipeline alone {n:5d} pts: p50 {pipe[str(n)]['p50']:7.1f} ms")
             for fmt in FORMATS:
                 body, headers = encode_body(clouds[n], fmt)
                 for c in CLIENTS:

@@ -132,12 +132,16 @@ def ort_vs_eager(models_dir: Path, root: Path, points: np.ndarray, threads: int,
             "eager_ms": summarize(eager_ms), "torch_threads": torch.get_num_threads()}
 
 
-def pipeline_only(models_dir: Path, clouds: dict[int, np.ndarray], threads: int, runs: int,
-                  num_points: int = 16384, name: str = "s2unet") -> dict[str, dict]:
-    """CompletionPipeline.complete (input FPS cap, ONNX Runtime, FPS to `num_points`) per input size, in ms."""
+def load_pipeline(models_dir: Path, threads: int, name: str = "s2unet"):
+    """A warmed-up CompletionPipeline with only model `name`, `threads` ONNX Runtime threads (as the server)."""
     from model_core.pipelines.completion import CompletionPipeline
 
     pipe = CompletionPipeline(models_dir, threads=threads, names=(name,))
     pipe.warmup()
-    return {str(n): summarize(time_runs(lambda p=pts: pipe.complete(p, model=name, num_points=num_points), runs))
-            for n, pts in clouds.items()}
+    return pipe
+
+
+def time_pipeline(pipe, points: np.ndarray, runs: int, num_points: int = 16384, name: str = "s2unet") -> dict:
+    """Summary (ms) of CompletionPipeline.complete on `points` (N, 3): input FPS cap, ONNX Runtime, FPS to
+    `num_points`, fidelity; the model-only reference of the end-to-end ratios."""
+    return summarize(time_runs(lambda: pipe.complete(points, model=name, num_points=num_points), runs))

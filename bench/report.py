@@ -131,7 +131,8 @@ def render_markdown(results: dict) -> str:
           f"times); worst ratio here: {fmt_num(ov['worst_p99_over_bound'], 2)}. 503s at {ov['clients']} clients: "
           f"{ov['count_503']}, missing Retry-After: {ov['retry_after_missing']}, other 5xx: {ov['other_5xx']}, "
           f"transport errors: {ov['transport_errors']}.",
-          "- Model alone and pipeline alone run in the benchmark process before the server starts, so nothing "
-          "else of the benchmark competes with them.",
+          "- The model alone (ORT vs eager) runs in the benchmark process before the server starts; the pipeline "
+          "alone runs in the benchmark process (same thread count as the server) right before the HTTP cells of the "
+          "same input size, while the server idles, so a drift in the machine's load hits both sides of the ratio.",
           ""]
     return "\n".join(L)

@@ -22,12 +22,17 @@ from torch import nn
 
 
 def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(B, M, 3), (B, N, 3) -> (B, M, N) squared distances by |a|^2 + |b|^2 - 2 a.b (a matmul, clamped at 0).
+    """(B, M, 3), (B, N, 3) -> (B, M, N) squared distances |a|^2 - 2 a.b + |b|^2 as one matmul.
 
-    Fast, but with float32 rounding of about 1e-7 * |p|^2: callers centre the points first (see ball_query).
+    The terms ride along as extra coordinates, [a, |a|^2, 1] . [-2b, 1, |b|^2], so the (M, N) matrix is written
+    once (the ball query over the raw input is the most expensive step of the detector). Float32 rounding is about
+    1e-7 * |p|^2 and the result can be slightly negative: callers centre the points first (see ball_query).
     """
-    d = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1).unsqueeze(1) - 2.0 * torch.bmm(a, b.transpose(1, 2))
-    return d.clamp_min(0.0)  # (B, M, N)
+    aa = (a * a).sum(-1, keepdim=True)  # (B, M, 1)
+    bb = (b * b).sum(-1, keepdim=True)  # (B, N, 1)
+    left = torch.cat([a, aa, torch.ones_like(aa)], dim=2)  # (B, M, 5)
+    right = torch.cat([-2.0 * b, torch.ones_like(bb), bb], dim=2)  # (B, N, 5)
+    return torch.bmm(left, right.transpose(1, 2))  # (B, M, N)
 
 
 def gather_points(xyz: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -42,31 +47,41 @@ def gather_features(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(features, 2, flat).reshape(b, c, *idx.shape[1:])
 
 
-def _ball_query_chunk(xyz: torch.Tensor, centres: torch.Tensor, radius: float, k: int) -> torch.Tensor:
-    b, m = centres.shape[0], centres.shape[1]
-    d2 = square_distance(centres, xyz)  # (B, m, N)
-    order = torch.cumsum(torch.ones_like(d2[:1, :1]), dim=2) - 1.0  # (1, 1, N): 0, 1, ..., N-1 (float, exact)
-    n = order[:, :, -1:] + 1.0  # (1, 1, 1) = N, kept a tensor so the ONNX graph stays dynamic in N
-    key = torch.where(d2 <= radius * radius, order, n)  # (B, m, N): index if inside else N
-    key = torch.cat([key, n.expand(b, m, k)], dim=2)  # (B, m, N + K): at least K entries even when N < K
-    vals, pos = key.topk(k, dim=2, largest=False, sorted=True)  # (B, m, K): hits first, by ascending index
-    hit = vals < n
-    nearest = d2.argmin(dim=2, keepdim=True)  # (B, m, 1), used only when the ball is empty
-    first = torch.where(hit[:, :, :1], pos[:, :, :1], nearest)
-    return torch.where(hit, pos, first)
+def _ball_query_chunk(xyz: torch.Tensor, centres: torch.Tensor, radius: float, k: int, nearest: bool) -> torch.Tensor:
+    d2 = square_distance(centres, xyz)  # (B, m, N')
+    r2 = radius * radius
+    if nearest:
+        vals, pos = d2.topk(k, dim=2, largest=False, sorted=True)  # (B, m, K) ascending distance
+        hit = vals <= r2
+        first = pos[:, :, :1]  # the nearest point, inside or not
+    else:
+        order = torch.cumsum(torch.ones_like(d2[:1, :1]), dim=2) - 1.0  # (1, 1, N'): 0, 1, ..., N'-1, exact in float
+        n = order[:, :, -1:] + 1.0  # (1, 1, 1) = N', a tensor so that the ONNX graph stays dynamic in N
+        key = torch.where(d2 <= r2, order, n)  # (B, m, N'): the index if inside, else N'
+        vals, pos = key.topk(k, dim=2, largest=False, sorted=True)  # (B, m, K): hits first, ascending index
+        hit = vals < n
+        first = torch.where(hit[:, :, :1], pos[:, :, :1], torch.zeros_like(pos[:, :, :1]))  # empty ball -> 0
+    return torch.where(hit, pos, first)  # pad with the first hit
 
 
-def ball_query(xyz: torch.Tensor, centres: torch.Tensor, radius: float, k: int, chunk: int = 256) -> torch.Tensor:
+def ball_query(
+    xyz: torch.Tensor, centres: torch.Tensor, radius: float, k: int, chunk: int = 256, nearest: bool = False
+) -> torch.Tensor:
     """The first ``k`` points (by index) within ``radius`` of each centre, padded with the first hit.
 
     As VoteNet's CUDA ``ball_query``: indices ascending, a point at exactly ``radius`` counts, a ball with fewer
-    than ``k`` hits repeats its first hit (duplicates do not change a max-pool). One difference: a ball with no
-    hit gets the nearest point in every slot (the CUDA op leaves zeros); in the networks every centre is one of
-    the reference points, so this never happens there. ``k`` may exceed ``N``.
+    than ``k`` hits repeats its first hit (duplicates do not change a max-pool), an empty ball gets index 0 in
+    every slot (in the networks every centre is one of the reference points, so no ball is empty). ``k`` may
+    exceed ``N``. With ``nearest=True`` the ``k`` *nearest* points inside the ball are taken instead, in ascending
+    distance (as ``geometry.sampling.ball_query``; an empty ball gets the nearest point): independent of the
+    point order and about 1.5x faster (one elementwise pass fewer over the distance matrix), but for a dense
+    cloud the group shrinks to the k nearest neighbours instead of a subset spread over the ball.
 
-    Built from a distance matrix and ``topk`` over the key ``index if inside else N``, in chunks of ``chunk``
-    centres (memory O(B * chunk * N)). Points are centred on the reference mean first, which keeps float32
-    rounding near the radius at about 1e-7 * (scene extent)^2.
+    Built from one distance matrix (a single matmul) and one ``topk`` (over the key ``index if inside else N``),
+    in chunks of ``chunk`` centres: memory O(B * chunk * N). ``k`` far dummy points are appended to the
+    reference set so that ``topk`` always has ``k`` candidates; they are never inside a ball. Points are
+    centred on the reference mean first, which keeps float32 rounding near the radius at about
+    1e-7 * (scene extent)^2.
 
     Args:
         xyz: (B, N, 3) reference points, N >= 1; centres: (B, M, 3); radius > 0; k >= 1.
@@ -75,8 +90,10 @@ def ball_query(xyz: torch.Tensor, centres: torch.Tensor, radius: float, k: int, 
     """
     origin = xyz.mean(dim=1, keepdim=True)  # (B, 1, 3)
     xyz, centres = xyz - origin, centres - origin
+    far = torch.full_like(xyz[:, :1], 1e4).expand(-1, k, -1)  # (B, K, 3) dummies, d^2 ~ 3e8 from any centre
+    xyz = torch.cat([xyz, far], dim=1)  # (B, N + K, 3)
     m = centres.shape[1]
-    parts = [_ball_query_chunk(xyz, centres[:, s : s + chunk], radius, k) for s in range(0, m, chunk)]
+    parts = [_ball_query_chunk(xyz, centres[:, s : s + chunk], radius, k, nearest) for s in range(0, m, chunk)]
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
 
@@ -145,10 +162,17 @@ class SetAbstraction(nn.Module):
     """
 
     def __init__(
-        self, num_centres: int, radius: float, k: int, in_channels: int, mlp: tuple[int, ...], chunk: int = 256
+        self,
+        num_centres: int,
+        radius: float,
+        k: int,
+        in_channels: int,
+        mlp: tuple[int, ...],
+        chunk: int = 256,
+        nearest: bool = False,
     ) -> None:
         super().__init__()
-        self.num_centres, self.radius, self.k, self.chunk = num_centres, radius, k, chunk
+        self.num_centres, self.radius, self.k, self.chunk, self.nearest = num_centres, radius, k, chunk, nearest
         self.mlp = shared_mlp_2d((in_channels + 3, *mlp))
 
     def forward(
@@ -157,7 +181,7 @@ class SetAbstraction(nn.Module):
         """xyz (B, N, 3), features (B, C, N) or None, centres (B, M, 3) or None -> (centres, (B, C_out, M))."""
         if centres is None:
             centres = xyz[:, : self.num_centres]  # (B, M, 3), FPS prefix
-        idx = ball_query(xyz, centres, self.radius, self.k, self.chunk)  # (B, M, K)
+        idx = ball_query(xyz, centres, self.radius, self.k, self.chunk, self.nearest)  # (B, M, K)
         grouped = group(xyz, features, centres, idx, self.radius)  # (B, 3 + C, M, K)
         return centres, self.mlp(grouped).max(dim=3).values  # (B, C_out, M)
 

@@ -15,6 +15,7 @@ Shapes: B batch, N input points, M query points, H hidden width, C embedding wid
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import cast
 
 import torch
 from torch import nn
@@ -80,10 +81,9 @@ class CBatchNorm1d(nn.Module):
         self.bn = nn.BatchNorm1d(channels, affine=False)
         self.gamma = nn.Conv1d(c_dim, channels, 1)
         self.beta = nn.Conv1d(c_dim, channels, 1)
-        nn.init.zeros_(self.gamma.weight)
-        nn.init.ones_(self.gamma.bias)
-        nn.init.zeros_(self.beta.weight)
-        nn.init.zeros_(self.beta.bias)
+        for conv, bias in ((self.gamma, 1.0), (self.beta, 0.0)):
+            nn.init.zeros_(conv.weight)
+            nn.init.constant_(cast(torch.Tensor, conv.bias), bias)
 
     def forward(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """x (B, C_x, M), z (B, C) -> (B, C_x, M)."""

@@ -3,7 +3,10 @@
 Layer sizes follow REFERENCES.md §2 (paper widths in :meth:`VoteNetConfig.paper`); the **default widths are half**
 of the paper's everywhere (SA MLPs [32,32,64] / [64,64,128] x 3, FP [128,128] x 2, 128-d seeds, aggregation
 [64,64,64], head 64): about a quarter of the multiply-adds, so that training on synthetic scenes and inference
-within the 3 s budget fit on 2 CPU cores. Point counts, radii and neighbour counts are the paper's.
+within the 3 s budget fit on 2 CPU cores. Point counts, radii and neighbour counts are the paper's. Measured on
+one (shared) core at 50,000 input points: half widths ~1.0 s in PyTorch and ~1.0 s in ONNX Runtime, paper widths
+~1.6 s in PyTorch; most of it is SA1's ball query over the raw points (2048 x N distances), so the cost grows
+linearly with N and the pipeline should subsample large scans (VoteNet used 40k points on ScanNet).
 
 FPS outside the graph (see ``model_core.nets.pointnet2``): the caller passes ``fps_idx (B, M1)``, the first
 ``M1 = sa_points[0]`` indices of one FPS over the input. SA1's centres are those points; SA2, SA3, SA4 take the
@@ -13,7 +16,7 @@ centres, i.e. the input points ``fps_idx[:, :1024]``.
 Proposal sampling: VoteNet's default ('vote_fps') runs FPS over the votes, which are computed inside the graph,
 so it cannot be moved out. We use VoteNet's 'seed_fps' mode instead: proposals are grouped around the votes of
 the seeds picked by FPS over the *seeds*; the seeds are already FPS-ordered, so those are simply the first
-``num_proposals`` votes. Each proposal groups all votes within ``agg_radius`` of its centre vote.
+``num_proposals`` votes. Each proposal groups up to ``agg_samples`` votes within ``agg_radius`` of its centre.
 
 Input: ``points (B, N, 3 + F)`` = xyz (z up, metres) + F per-point features, F = 1 (height above the floor) by
 default, F = 4 with rgb / 255 appended. Output: :class:`VoteNetOutput`, heading residuals in radians and size
@@ -63,6 +66,7 @@ class VoteNetConfig:
     num_heading_bins: int = 12  # NH
     mean_sizes: tuple[tuple[float, float, float], ...] = SCANNET_MEAN_SIZES  # (NS, 3); NS = NC, size class = class
     query_chunk: int = 256  # centres per ball-query chunk (memory O(chunk * N))
+    nearest_in_ball: bool = False  # False: first k by index (VoteNet's CUDA op); True: k nearest (see ball_query)
 
     def __post_init__(self) -> None:
         if len(self.sa_points) != 4 or len(self.sa_radii) != 4 or len(self.sa_samples) != 4 or len(self.sa_mlps) != 4:
@@ -126,7 +130,7 @@ class Backbone(nn.Module):
         super().__init__()
         chans, sas = cfg.in_features, []
         for m, r, k, mlp in zip(cfg.sa_points, cfg.sa_radii, cfg.sa_samples, cfg.sa_mlps, strict=True):
-            sas.append(SetAbstraction(m, r, k, chans, mlp, cfg.query_chunk))
+            sas.append(SetAbstraction(m, r, k, chans, mlp, cfg.query_chunk, cfg.nearest_in_ball))
             chans = mlp[-1]
         self.sa = nn.ModuleList(sas)
         c2, c3, c4 = cfg.sa_mlps[1][-1], cfg.sa_mlps[2][-1], cfg.sa_mlps[3][-1]
@@ -168,7 +172,13 @@ class ProposalHead(nn.Module):
         nh, ns = cfg.num_heading_bins, cfg.num_classes
         self.nh, self.ns, self.nc = nh, ns, cfg.num_classes
         self.aggregate = SetAbstraction(
-            cfg.num_proposals, cfg.agg_radius, cfg.agg_samples, cfg.seed_dim, cfg.agg_mlp, cfg.query_chunk
+            cfg.num_proposals,
+            cfg.agg_radius,
+            cfg.agg_samples,
+            cfg.seed_dim,
+            cfg.agg_mlp,
+            cfg.query_chunk,
+            cfg.nearest_in_ball,
         )
         w = cfg.head_width
         self.head = nn.Sequential(

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from model_core.geometry.sampling import ball_query as sampling_ball_query
 from model_core.geometry.sampling import farthest_point_sampling, farthest_point_sampling_naive
 from model_core.losses.shape_prior import retrieval_loss, sign_loss
 from model_core.nets.pointnet2 import ball_query, gather_features, three_nn_interpolate
@@ -31,13 +32,13 @@ TINY_PRIOR = ShapePriorConfig(c_dim=16, encoder_hidden=32, decoder_hidden=32)
 
 
 def _ball_query_reference(xyz: np.ndarray, centres: np.ndarray, radius: float, k: int) -> np.ndarray:
-    """Brute force, float64: first k indices with d <= radius, padded with the first hit; empty ball -> nearest."""
+    """Brute force, float64: first k indices with d <= radius, padded with the first hit; empty ball -> 0 (CUDA)."""
     out = np.empty((len(centres), k), dtype=np.int64)
     for i, c in enumerate(centres):
         d = np.linalg.norm(xyz - c, axis=1)
         hits = np.flatnonzero(d <= radius)[:k]
         if len(hits) == 0:
-            hits = np.array([int(np.argmin(d))])
+            hits = np.array([0])
         out[i] = np.concatenate([hits, np.full(k - len(hits), hits[0])])
     return out
 
@@ -61,29 +62,27 @@ def _settle_batch_norm(net: torch.nn.Module, *inputs) -> torch.nn.Module:
 # ---------------------------------------------------------------------------------------------- PointNet++ ops
 
 
+@pytest.mark.parametrize("nearest", [False, True], ids=["first-by-index", "nearest"])
 @pytest.mark.parametrize(("n", "m", "radius", "k", "chunk"), [(200, 37, 0.25, 8, 16), (30, 10, 0.6, 40, 256)])
-def test_ball_query_matches_brute_force(n, m, radius, k, chunk):
+def test_ball_query_matches_brute_force(n, m, radius, k, chunk, nearest):
     rng = np.random.default_rng(n)
     xyz = rng.uniform(0, 1, (n, 3))
-    centres = np.concatenate([xyz[: m - 1], [[5.0, 5.0, 5.0]]])  # the last ball is empty -> nearest point
+    centres = np.concatenate([xyz[: m - 1], [[5.0, 5.0, 5.0]]])  # the last ball is empty
     d = np.linalg.norm(centres[:, None] - xyz[None], axis=2)
     assert np.abs(d - radius).min() > 1e-5  # no pair so close to the radius that float32 could flip it
-    ref = _ball_query_reference(xyz, centres, radius, k)
-    got = ball_query(
-        torch.tensor(xyz[None], dtype=torch.float32),
-        torch.tensor(centres[None], dtype=torch.float32),
-        radius,
-        k,
-        chunk=chunk,
-    )
+    # nearest mode is geometry.sampling.ball_query (cKDTree): k nearest inside, empty ball -> nearest point
+    ref = sampling_ball_query(centres, xyz, radius, k) if nearest else _ball_query_reference(xyz, centres, radius, k)
+    t = lambda a: torch.tensor(a[None], dtype=torch.float32)  # noqa: E731
+    got = ball_query(t(xyz), t(centres), radius, k, chunk=chunk, nearest=nearest)
     assert got.shape == (1, m, k) and got.dtype == torch.int64
     np.testing.assert_array_equal(got[0].numpy(), ref)
 
 
 def test_ball_query_point_on_the_radius_counts():
-    xyz = torch.tensor([[[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.9, 0.0, 0.0]]])
-    idx = ball_query(xyz, xyz[:, :1], radius=0.5, k=4)
-    assert idx[0, 0].tolist() == [0, 1, 0, 0]
+    xyz = torch.tensor([[[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [1.0, 0.0, 0.0]]])  # exact in float32, also centred
+    assert ball_query(xyz, xyz[:, :1], radius=0.5, k=4)[0, 0].tolist() == [0, 1, 0, 0]
+    assert ball_query(xyz, xyz[:, 2:], radius=0.5, k=4)[0, 0].tolist() == [1, 2, 1, 1]
+    assert ball_query(xyz, xyz[:, 2:], radius=0.5, k=4, nearest=True)[0, 0].tolist() == [2, 1, 2, 2]
 
 
 def test_three_nn_interpolation_matches_numpy():
@@ -140,20 +139,28 @@ def test_votenet_output_shapes(n):
     torch.testing.assert_close(out.proposal_xyz, out.vote_xyz[:, :p])  # 'seed_fps' proposals
 
 
-def test_votenet_is_invariant_to_input_order_when_balls_are_not_truncated():
-    """Ball query keeps the first k hits by index, so order matters only when a ball holds more than k points."""
-    n = 40
-    # every ball can hold all of its reference points: N = 40 inputs, then 32, 16, 8 centres and 16 votes
-    cfg = replace(TINY, sa_points=(32, 16, 8, 4), sa_samples=(n, 32, 16, 8), num_proposals=8, agg_samples=16)
+def _assert_order_invariant(cfg: VoteNetConfig, n: int) -> None:
     net = _settle_batch_norm(VoteNet(cfg), *_scene(n, seed=3, cfg=cfg))
     pts, idx = _scene(n, seed=4, cfg=cfg)
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
     inverse = torch.argsort(perm)  # new position of each old point
     with torch.no_grad():
         ref = net(pts, idx)
-        got = net(pts[:, perm], inverse[idx])
+        got = net(pts[:, perm], inverse[idx])  # the same points and the same FPS centres, in another order
     for a, b in zip(ref, got, strict=True):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+
+
+def test_votenet_is_invariant_to_input_order_when_balls_are_not_truncated():
+    """First-k-by-index grouping depends on the order only when a ball holds more than k points."""
+    n = 40  # every ball can hold all its reference points: 40 inputs, then 32, 16, 8 centres and 16 votes
+    _assert_order_invariant(
+        replace(TINY, sa_points=(32, 16, 8, 4), sa_samples=(n, 32, 16, 8), num_proposals=8, agg_samples=16), n
+    )
+
+
+def test_votenet_with_nearest_grouping_is_invariant_to_input_order():
+    _assert_order_invariant(replace(TINY, nearest_in_ball=True), 300)
 
 
 def test_votenet_config_round_trip_and_checkpoint():
@@ -175,9 +182,11 @@ def test_votenet_config_rejects_bad_layouts():
     assert VoteNetConfig.paper().seed_dim == 256 and VoteNetConfig().seed_dim == 128
 
 
-def test_votenet_onnx_parity(tmp_path):
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # the TorchScript exporter, as in export/completion.py
+@pytest.mark.parametrize("nearest", [False, True], ids=["first-by-index", "nearest"])
+def test_votenet_onnx_parity(tmp_path, nearest):
     ort = pytest.importorskip("onnxruntime")
-    net = _settle_batch_norm(VoteNet(TINY), *_scene(200, seed=6))
+    net = _settle_batch_norm(VoteNet(replace(TINY, nearest_in_ball=nearest)), *_scene(200, seed=6))
     path = tmp_path / "votenet.onnx"
     torch.onnx.export(
         net,
@@ -235,6 +244,7 @@ def test_cbn_starts_as_plain_batch_norm():
     torch.testing.assert_close(cbn(x, z), cbn.bn(x))
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_shape_prior_onnx_parity(tmp_path):
     ort = pytest.importorskip("onnxruntime")
     prior = ShapePrior(TINY_PRIOR)

@@ -1,0 +1,255 @@
+"""The benchmark's pure helpers: statistics, target logic, markdown, bodies. No server, nothing timed."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bench.__main__ import parse_args
+from bench.clouds import partial_cloud
+from bench.load import check_answer, encode_body
+from bench.report import cpu_model, fmt_num, render_markdown
+from bench.server import free_port, server_env
+from bench.stats import percentile, summarize, throughput
+from bench.targets import (
+    compute_ratios,
+    evaluate_targets,
+    find_cell,
+    latency_bound_ms,
+    overload_facts,
+    ratio,
+)
+
+
+def naive_percentile(values, q):
+    """Linear interpolation between order statistics, written out."""
+    xs = sorted(values)
+    pos = (len(xs) - 1) * q / 100
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, len(xs) - 1)
+    return xs[lo] + (xs[hi] - xs[lo]) * (pos - lo)
+
+
+@pytest.mark.parametrize("q", [0, 50, 95, 99, 100])
+def test_percentile_matches_naive_reference(q):
+    values = np.random.default_rng(3).exponential(100.0, size=57).tolist()
+    assert percentile(values, q) == pytest.approx(naive_percentile(values, q))
+
+
+def test_percentile_refuses_bad_input():
+    with pytest.raises(ValueError, match="values: expected at least one sample"):
+        percentile([], 50)
+    with pytest.raises(ValueError, match="values: expected finite"):
+        percentile([1.0, float("nan")], 50)
+    with pytest.raises(ValueError, match=r"q: expected a percentile in \[0, 100\]"):
+        percentile([1.0], 101)
+
+
+def test_summarize_orders_statistics_and_handles_no_samples():
+    s = summarize([5.0, 1.0, 3.0, 2.0, 4.0])
+    assert s["n"] == 5 and s["p50"] == 3.0 and s["min"] == 1.0 and s["max"] == 5.0
+    assert s["min"] <= s["p50"] <= s["p95"] <= s["p99"] <= s["max"]
+    empty = summarize([])
+    assert empty["n"] == 0 and empty["p50"] is None and empty["p99"] is None
+
+
+def test_throughput():
+    assert throughput(30, 10.0) == 3.0
+    with pytest.raises(ValueError, match="wall_s: expected a positive duration"):
+        throughput(3, 0.0)
+    with pytest.raises(ValueError, match="completed: expected a count >= 0"):
+        throughput(-1, 1.0)
+
+
+def _cell(fmt, points, clients, p50, rps, status=None, p99=None, other=0, transport=0, missing=0):
+    return {"format": fmt, "points": points, "clients": clients, "status": status or {"200": 10},
+            "latency_ms": {"p50": p50, "p95": p50, "p99": p99 if p99 is not None else p50},
+            "throughput_rps": rps, "retry_after_missing": missing, "unexpected_5xx_count": other,
+            "transport_error_count": transport, "timed_out": False}
+
+
+def _run(**over):
+    cells = [
+        _cell("binary", 2048, 1, 110.0, 9.0), _cell("binary", 2048, 4, 220.0, 16.2),
+        _cell("binary", 2048, 16, 500.0, 16.0, {"200": 40, "503": 12}, p99=900.0),
+        _cell("json", 2048, 1, 140.0, 7.0), _cell("json", 2048, 4, 260.0, 12.0),
+        _cell("json", 2048, 16, 600.0, 12.0, {"200": 40, "503": 9}, p99=1000.0),
+    ]
+    model_only = {"ort_ms": {"p50": 50.0}, "eager_ms": {"p50": 200.0}}
+    pipeline = {"2048": {"p50": 100.0, "p95": 101.0, "p99": 102.0}}
+    for k, v in over.items():
+        if k == "model_only":
+            model_only = v
+        elif k == "cells":
+            cells = v
+    return model_only, pipeline, cells
+
+
+def test_ratios_and_targets_met():
+    model_only, pipeline, cells = _run()
+    r = compute_ratios(model_only, pipeline, cells)
+    assert r["ort_speedup"] == pytest.approx(4.0)
+    assert r["binary_e2e_over_pipeline"] == pytest.approx(1.10)
+    assert r["json_e2e_over_pipeline"] == pytest.approx(1.40)
+    assert r["binary_scaling_4_over_1"] == pytest.approx(1.8)
+    ov = overload_facts(cells, capacity=10, max_concurrency=2)
+    assert ov["count_503"] == 21 and ov["expect_503"]
+    # bound = 2 * ceil(10 / 2) * p50(1 client): binary 1100 ms, json 1400 ms
+    assert ov["worst_p99_over_bound"] == pytest.approx(900.0 / 1100.0)
+    rows = evaluate_targets(r, ov)
+    assert {t["id"] for t in rows} == {"ort_speedup", "binary_overhead", "json_overhead", "scaling",
+                                       "overload_503", "no_other_5xx", "bounded_latency"}
+    assert all(t["met"] is True for t in rows), rows
+
+
+def test_targets_missed_and_not_measured():
+    slow_ort = {"ort_ms": {"p50": 100.0}, "eager_ms": {"p50": 150.0}}
+    model_only, pipeline, cells = _run(model_only=slow_ort)
+    cells = [c for c in cells if not (c["format"] == "binary" and c["clients"] == 4)]
+    cells[0]["unexpected_5xx_count"] = 1
+    for c in cells:
+        c["status"].pop("503", None)
+    r = compute_ratios(model_only, pipeline, cells)
+    rows = {t["id"]: t for t in evaluate_targets(r, overload_facts(cells, 10, 2))}
+    assert rows["ort_speedup"]["met"] is False
+    assert rows["scaling"]["met"] is None and rows["scaling"]["value"] is None
+    assert rows["overload_503"]["met"] is False
+    assert rows["no_other_5xx"]["met"] is False
+
+
+def test_no_503_target_when_capacity_holds_every_client():
+    _, _, cells = _run()
+    rows = evaluate_targets(compute_ratios(*_run()), overload_facts(cells, capacity=32, max_concurrency=2))
+    assert "overload_503" not in {t["id"] for t in rows}
+
+
+def test_small_helpers():
+    _, _, cells = _run()
+    assert find_cell(cells, "json", 2048, 4)["throughput_rps"] == 12.0
+    assert find_cell(cells, "json", 50, 4) is None
+    assert ratio(1.0, 0.0) is None and ratio(None, 1.0) is None and ratio(3.0, 2.0) == 1.5
+    assert latency_bound_ms(100.0, capacity=10, max_concurrency=2) == 1000.0
+    assert latency_bound_ms(100.0, capacity=3, max_concurrency=2, slack=1.0) == 200.0
+    with pytest.raises(ValueError, match="capacity, max_concurrency"):
+        latency_bound_ms(1.0, 0, 1)
+    assert fmt_num(None) == "-" and fmt_num(3) == "3" and fmt_num(1.234, 2) == "1.23"
+
+
+def test_cpu_model():
+    text = "processor\t: 0\nvendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) CPU @ 2.20GHz\n"
+    assert cpu_model(text) == "Intel(R) Xeon(R) CPU @ 2.20GHz"
+    assert cpu_model("processor : 0\n") == "unknown"
+
+
+def _results():
+    model_only, pipeline, cells = _run()
+    model_only = {"version": "1", "input_points": 2048, "threads": 1, "runs": 20, "weights": "checkpoint x",
+                  "max_abs_diff": 1e-7, "ort_ms": {"p50": 50.0, "p95": 52.0, "min": 49.0},
+                  "eager_ms": {"p50": 200.0, "p95": 210.0, "min": 190.0}}
+    ratios = compute_ratios(model_only, pipeline, cells)
+    ov = overload_facts(cells, 10, 2)
+    return {
+        "meta": {"date": "2026-01-01 00:00:00 UTC", "command": "python -m bench", "json_out": "docs/results/b.json",
+                 "machine": {"cpu": "Test CPU", "usable_cores": 2, "logical_cores": 2, "os": "Linux",
+                             "load_average": [0.1, 0.2, 0.3], "python": "3.11.7",
+                             "packages": {"onnxruntime": "1.23.2", "torch": "2.13.0"}},
+                 "server": {"env": {"PCS_THREADS": "1"}, "capacity": 10, "startup_s": 2.0},
+                 "ref_points": 2048, "num_points": 16384, "requests": 40, "requests_10k": 20, "cell_time_s": 20.0,
+                 "retry_cap_s": 1.0, "latency_slack": 2.0},
+        "model_only": model_only, "pipeline_ms": pipeline, "http": cells, "ratios": ratios, "overload": ov,
+        "targets": evaluate_targets(ratios, ov), "warnings": ["something odd"],
+    }
+
+
+def test_render_markdown_has_every_section_and_is_deterministic():
+    res = _results()
+    md = render_markdown(res)
+    assert md.startswith("# Performance\n") and md.endswith("\n")
+    for heading in ("## Targets", "## Server settings", "## Model alone", "## POST /complete, binary",
+                    "## POST /complete, JSON", "## Method"):
+        assert heading in md
+    assert "Test CPU" in md and "onnxruntime 1.23.2" in md and "`python -m bench`" in md
+    assert "something odd" in md and "| `PCS_THREADS` | `1` |" in md
+    assert md.count("| met |") == len(res["targets"])
+    # one row per cell in the HTTP tables
+    assert md.count("| 2048 | 16 |") == 2
+    assert render_markdown(res) == md
+
+
+def test_bodies_and_answer_checks():
+    pts = partial_cloud(50, seed=1)
+    body, headers = encode_body(pts, "binary")
+    assert headers["Content-Type"] == headers["Accept"] == "application/octet-stream"
+    assert np.array_equal(np.frombuffer(body, dtype="<f4").reshape(-1, 3), pts)
+    body, headers = encode_body(pts, "json")
+    assert np.allclose(json.loads(body)["points"], pts, atol=1e-6)
+    with pytest.raises(ValueError, match="fmt: expected one of"):
+        encode_body(pts, "xml")
+    out = np.zeros((16, 3), dtype="<f4")
+    assert check_answer("binary", out.tobytes(), {}, 16) is None
+    assert "bytes" in check_answer("binary", out.tobytes()[:-12], {}, 16)
+    assert check_answer("json", json.dumps({"points": out.tolist()}).encode(), {}, 16) is None
+    assert "shape" in check_answer("json", json.dumps({"points": out[:3].tolist()}).encode(), {}, 16)
+
+
+def test_partial_cloud_is_seeded_and_in_the_canonical_box():
+    a, b = partial_cloud(500, seed=7), partial_cloud(500, seed=7)
+    assert a.shape == (500, 3) and a.dtype == np.float32 and np.array_equal(a, b)
+    assert not np.array_equal(a, partial_cloud(500, seed=8))
+    assert np.abs(a).max(axis=0) == pytest.approx([0.5, 0.2, 0.2], abs=0.02)
+    assert (a[:, 2] > -0.05).all()
+    with pytest.raises(ValueError, match="n: expected an integer >= 1"):
+        partial_cloud(0)
+
+
+def test_server_env_and_port():
+    env = server_env({"PCS_THREADS": "1"}, base={"PATH": "/bin"})
+    assert env == {"PATH": "/bin", "PCS_THREADS": "1"}
+    with pytest.raises(ValueError, match="settings: expected PCS_"):
+        server_env({"HOME": "/"}, base={})
+    assert 0 < free_port() < 65536
+
+
+def test_parse_args_defaults():
+    full, quick = parse_args([]), parse_args(["--quick"])
+    assert full.sizes == (50, 500, 2048, 10_000) and full.md.name == "performance.md"
+    assert full.out.name == "bench.json" and full.requests == 50 and full.model_runs >= 20
+    assert quick.md is None and quick.out.name == "bench-quick.json" and len(quick.sizes) == 2
+    assert parse_args(["--threads", "2", "--concurrency", "1"]).threads == 2
+    with pytest.raises(SystemExit):
+        parse_args(["--threads", "0"])
+
+
+def test_state_dict_from_onnx_follows_identity_aliases(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+
+    from bench.model import state_dict_from_onnx
+
+    w = numpy_helper.from_array(np.array([0.5], dtype=np.float32), name="up0.gamma")
+    graph = helper.make_graph(
+        [helper.make_node("Identity", ["up0.gamma"], ["up1.gamma"]),
+         helper.make_node("Mul", ["x", "up0.gamma"], ["y0"]), helper.make_node("Mul", ["y0", "up1.gamma"], ["y"])],
+        "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])], initializer=[w])
+    path = tmp_path / "m.onnx"
+    onnx.save(helper.make_model(graph), str(path))
+    template = {"up0.gamma": np.zeros(1), "up1.gamma": np.zeros(1)}
+    out = state_dict_from_onnx(path, template)
+    assert out["up0.gamma"][0] == out["up1.gamma"][0] == 0.5
+    with pytest.raises(ValueError, match=r"onnx_path: no initializer .* \['up2.gamma'\]"):
+        state_dict_from_onnx(path, {**template, "up2.gamma": np.zeros(1)})
+    with pytest.raises(ValueError, match="up0.gamma"):
+        state_dict_from_onnx(path, {"up0.gamma": np.zeros(2)})
+
+
+def test_time_runs_calls_warmup_then_runs():
+    from bench.model import time_runs
+
+    calls = []
+    times = time_runs(lambda: calls.append(1), runs=4, warmup=2)
+    assert len(calls) == 6 and len(times) == 4 and all(t >= 0 for t in times)
+    with pytest.raises(ValueError, match="runs: expected >= 1"):
+        time_runs(lambda: None, runs=0)
