@@ -244,6 +244,16 @@ def icp(source: np.ndarray, target: np.ndarray, cfg: RegistrationConfig) -> np.n
     return post @ np.asarray(result.transformation) @ pre
 
 
+def translation_error_at(T: np.ndarray, T_gt: np.ndarray, origin: np.ndarray) -> float:
+    """Translation error (eq. 5) with both transforms expressed in a frame centred at `origin` (the car).
+
+    With the sensor as origin, a rotation error of 1 degree alone moves a car 20 m away by 35 cm, so the sensor-frame
+    translation would mostly re-count the rotation error; the paper's numbers (7 deg with 14 cm) are only possible
+    in an object-centred frame. (R_est - R_gt) origin + t_est - t_gt is the displacement error at the car.
+    """
+    return float(np.linalg.norm((T[:3, :3] - T_gt[:3, :3]) @ origin + T[:3, 3] - T_gt[:3, 3]))
+
+
 def simulate_pair(seed: int, cfg: RegistrationConfig):
     """Two LiDAR frames of one static car from a moving sensor: (points1, box1, points2, box2, T_2_to_1)."""
     from model_core.synth.scanners import random_vehicle_placement, scan_vehicle_lidar
@@ -273,41 +283,44 @@ def simulate_pair(seed: int, cfg: RegistrationConfig):
     raise RuntimeError(f"seed {seed}: no pair with >= 10 points in both frames")
 
 
-def evaluate_registration(
-    pipe, names, cfg: RegistrationConfig = RegistrationConfig(), seed_base: int = 9_500_000
-):
+BOX_NOISE = {  # (centre sigma m, yaw sigma deg, size sigma) per box, REFERENCES.md §1 "Boxes in the wild"
+    "label": (0.03, 1.0, 0.02),  # human labels: a few cm, about a degree
+    "detector": (0.10, 3.0, 0.04),  # detector / tracker boxes: ~10 cm, a few degrees
+}
+
+
+def evaluate_registration(pipe, names, cfg: RegistrationConfig = RegistrationConfig(), seed_base: int = 9_500_000,
+                          noise: str = "label"):
+    """ICP on partial pairs, on completed pairs (each frame completed in its own noisy box), and the relative pose
+    read off the two noisy boxes alone ("boxes": what a completion that merely follows its box would give)."""
+    from dataclasses import replace
+
     from tqdm import tqdm
 
-    errors: dict[str, list[tuple[float, float]]] = {"partial": [], **{n: [] for n in names}}
-    for i in tqdm(range(cfg.pairs), desc="registration pairs"):
+    sc, sy, ss = BOX_NOISE[noise]
+    cfg = replace(cfg, box_sigma_center=sc, box_sigma_yaw_deg=sy, box_sigma_size=ss)
+    errors: dict[str, list[tuple[float, float]]] = {"partial": [], "boxes": [], **{n: [] for n in names}}
+    for i in tqdm(range(cfg.pairs), desc=f"registration pairs ({noise} boxes)"):
         p1, box1, p2, box2, T_gt, rng = simulate_pair(seed_base + i, cfg)
-        clouds = {"partial": (p1, p2)}
         nb1, nb2 = _noisy(box1, cfg, rng), _noisy(box2, cfg, rng)
+        estimates = {"partial": icp(p2, p1, cfg), "boxes": _pose(nb1) @ np.linalg.inv(_pose(nb2))}
         for name in names:
-            clouds[name] = (_complete(pipe, name, p1, nb1, rng), _complete(pipe, name, p2, nb2, rng))
-        for name, (c1, c2) in clouds.items():
-            T = icp(c2, c1, cfg)
-            errors[name].append(
-                (rotation_error_deg(T[:3, :3], T_gt[:3, :3]), float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3])))
-            )
+            c1, c2 = _complete(pipe, name, p1, nb1, rng), _complete(pipe, name, p2, nb2, rng)
+            estimates[name] = icp(c2, c1, cfg)
+        for name, T in estimates.items():
+            rot = rotation_error_deg(T[:3, :3], T_gt[:3, :3])
+            errors[name].append((rot, translation_error_at(T, T_gt, box1.center)))
     summary = {}
     for name, errs in errors.items():
         e = np.array(errs)
-        summary[name] = {
-            "rotation_deg": float(e[:, 0].mean()),
-            "translation_cm": float(e[:, 1].mean() * 100),
-            "rotation_deg_median": float(np.median(e[:, 0])),
-            "translation_cm_median": float(np.median(e[:, 1]) * 100),
-            "pairs": len(e),
-        }
-    for name in names:
-        summary[name]["translation_change_pct"] = 100 * (
-            summary[name]["translation_cm"] / summary["partial"]["translation_cm"] - 1
-        )
-        summary[name]["rotation_change_pct"] = 100 * (
-            summary[name]["rotation_deg"] / summary["partial"]["rotation_deg"] - 1
-        )
-    return {"summary": summary, "config": cfg.__dict__}
+        summary[name] = {"rotation_deg": float(e[:, 0].mean()), "translation_cm": float(e[:, 1].mean() * 100),
+                         "rotation_deg_median": float(np.median(e[:, 0])),
+                         "translation_cm_median": float(np.median(e[:, 1]) * 100), "pairs": len(e)}
+    base = summary["partial"]
+    for name in ["boxes", *names]:
+        summary[name]["translation_change_pct"] = 100 * (summary[name]["translation_cm"] / base["translation_cm"] - 1)
+        summary[name]["rotation_change_pct"] = 100 * (summary[name]["rotation_deg"] / base["rotation_deg"] - 1)
+    return {"summary": summary, "config": cfg.__dict__, "box_noise": noise}
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -356,22 +369,19 @@ def markdown_report(result: dict) -> str:
                     f"{r['extent_gap_h_m']:+.3f} |"
                 )
         lines.append("")
-    reg = result.get("registration")
-    if reg:
+    for key, reg in result.get("registration", {}).items():
         s = reg["summary"]
-        lines += [
-            f"## Registration between consecutive frames ({s['partial']['pairs']} pairs)",
-            "",
-            "| clouds | rotation error (deg) | translation error (cm) | median rot | median trans | "
-            "change rot | change trans |",
-            "|---|---|---|---|---|---|---|",
-        ]
+        c = reg["config"]
+        lines += [f"## Registration between consecutive frames: {key} boxes ({s['partial']['pairs']} pairs)", "",
+                  f"Box noise per frame: centre sigma {c['box_sigma_center'] * 100:.0f} cm, yaw sigma "
+                  f"{c['box_sigma_yaw_deg']:.0f} deg, size sigma {c['box_sigma_size'] * 100:.0f}%. 'boxes' = the "
+                  "relative pose of the two noisy boxes, no ICP.", "",
+                  "| clouds | rotation error (deg) | translation error (cm) | median rot | median trans | "
+                  "change rot | change trans |", "|---|---|---|---|---|---|---|"]
         for name, r in s.items():
-            lines.append(
-                f"| {name} | {r['rotation_deg']:.3f} | {r['translation_cm']:.2f} | "
-                f"{r['rotation_deg_median']:.3f} | {r['translation_cm_median']:.2f} | "
-                f"{r.get('rotation_change_pct', 0):+.1f}% | {r.get('translation_change_pct', 0):+.1f}% |"
-            )
+            lines.append(f"| {name} | {r['rotation_deg']:.3f} | {r['translation_cm']:.2f} | "
+                         f"{r['rotation_deg_median']:.3f} | {r['translation_cm_median']:.2f} | "
+                         f"{r.get('rotation_change_pct', 0):+.1f}% | {r.get('translation_change_pct', 0):+.1f}% |")
         lines.append("")
     return "\n".join(lines)
 
@@ -397,7 +407,8 @@ def run(
         result["real"] = {"summary": real["summary"], "rows": real["rows"]}
     if "registration" in parts:
         reg_names = [n for n in names if n != "input"]
-        result["registration"] = evaluate_registration(pipe, reg_names, RegistrationConfig(pairs=pairs))
+        result["registration"] = {noise: evaluate_registration(pipe, reg_names, RegistrationConfig(pairs=pairs),
+                                                               noise=noise) for noise in BOX_NOISE}
     out_path = Path(out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.with_suffix(".json").write_text(json.dumps(result, indent=2))
