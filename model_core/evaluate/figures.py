@@ -62,8 +62,9 @@ def training_curves(logs: dict[str, str | Path], path: str | Path) -> Path:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for name, log in logs.items():
-        with open(log) as f:
-            rows = [r for r in csv.DictReader(f) if r["step"] != "step"]
+        with open(log) as f:  # a resumed run may repeat steps since its last checkpoint: keep the latest rows
+            rows = list({int(r["step"]): r for r in csv.DictReader(f) if r["step"] != "step"}.values())
+        rows.sort(key=lambda r: int(r["step"]))
         step = np.array([int(r["step"]) for r in rows])
         for ax, key in zip(axes, ("emd_coarse", "cd_fine"), strict=True):
             v = np.array([float(r[key]) for r in rows])

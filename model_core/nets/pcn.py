@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -43,8 +44,12 @@ class PointNetEncoder(nn.Module):
         x = points.transpose(1, 2)  # (B, 3, N)
         f = self.mlp1(x)  # (B, 256, N)
         g = f.max(dim=2, keepdim=True).values  # (B, 256, 1)
-        f = torch.cat([f, g.expand_as(f)], dim=1)  # (B, 512, N)
-        f = self.mlp2(f)  # (B, latent, N)
+        # mlp2's first layer acts on [f | g] (512); being linear it splits into the per-point part and the global
+        # part, computed once per sample instead of once per point (same weights, same result, ~1/3 fewer FLOPs)
+        first = self.mlp2[0]
+        w = first.weight[:, :, 0]  # (512, 512)
+        h = F.conv1d(f, w[:, :256, None], first.bias) + torch.matmul(w[:, 256:], g)  # (B, 512, N)
+        f = self.mlp2[2](torch.relu(h))  # (B, latent, N)
         return f.max(dim=2).values  # (B, latent)
 
 

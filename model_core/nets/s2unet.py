@@ -18,6 +18,7 @@ import math
 from dataclasses import asdict, dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from model_core.nets.pcn import CoarseDecoder, PointNetEncoder
@@ -48,8 +49,16 @@ def grid_codes(r: int, scale: float) -> torch.Tensor:
     return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=0)
 
 
+def pointwise(conv: nn.Conv1d, x: torch.Tensor) -> torch.Tensor:
+    """Apply a 1x1 Conv1d's weights to every point of a (B, C, P, r) tensor: one GEMM over all P*r points."""
+    return F.conv2d(x, conv.weight.unsqueeze(-1), conv.bias)  # (B, C_out, P, r)
+
+
 class GroupAttention(nn.Module):
-    """SAGAN self-attention within groups: x (G, C, L) -> (G, C, L); f, g at C/4, h at C, gamma starts at 0."""
+    """SAGAN self-attention within each coarse point's r copies: x (B, C, P, r) -> (B, C, P, r).
+
+    f, g at C/4 and h at C channels; beta = softmax(g^T f) is an (r x r) map per group; gamma starts at 0.
+    """
 
     def __init__(self, c: int) -> None:
         super().__init__()
@@ -59,43 +68,55 @@ class GroupAttention(nn.Module):
         self.gamma = nn.Parameter(torch.zeros(1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        f, g, h = self.f(x), self.g(x), self.h(x)  # (G, C/4, L), (G, C/4, L), (G, C, L)
-        beta = torch.softmax(torch.bmm(g.transpose(1, 2), f), dim=-1)  # (G, L, L)
-        return self.gamma * torch.bmm(h, beta.transpose(1, 2)) + x  # (G, C, L)
+        f, g, h = pointwise(self.f, x), pointwise(self.g, x), pointwise(self.h, x)  # (B, C/4|C/4|C, P, r)
+        beta = torch.softmax(g.permute(0, 2, 3, 1) @ f.permute(0, 2, 1, 3), dim=-1)  # (B, P, r, r)
+        out = h.permute(0, 2, 1, 3) @ beta.transpose(2, 3)  # (B, P, C, r)
+        return self.gamma * out.permute(0, 2, 1, 3) + x  # (B, C, P, r)
 
 
 class UpFeature(nn.Module):
-    """PU-GAN up_block: duplicate each point feature r times, append a grid code, attend within the r copies."""
+    """PU-GAN up_block: duplicate each point feature r times, append a grid code, attend within the r copies.
+
+    The first layer acts on [feature | code]; being linear, it splits into a per-point part (computed once per
+    coarse point, before duplication) and a per-copy part (r values), which is what keeps it cheap.
+    """
 
     def __init__(self, c: int, r: int, grid_scale: float) -> None:
         super().__init__()
         self.r = r
         self.register_buffer("codes", grid_codes(r, grid_scale), persistent=False)
-        self.mix = nn.Sequential(nn.Conv1d(c + 2, c, 1), nn.ReLU())
+        self.mix = nn.Sequential(nn.Conv1d(c + 2, c, 1), nn.ReLU())  # on [feature (C) | code (2)]
         self.attention = GroupAttention(c)
         self.out = nn.Sequential(nn.Conv1d(c, 2 * c, 1), nn.ReLU(), nn.Conv1d(2 * c, c, 1), nn.ReLU())
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
-        b, c, p = feat.shape
-        r = self.r
-        x = feat.permute(0, 2, 1).reshape(b * p, c, 1).expand(b * p, c, r)  # (B*P, C, r)
-        codes = self.codes.unsqueeze(0).expand(b * p, 2, r)  # (B*P, 2, r)
-        x = self.mix(torch.cat([x, codes], dim=1))  # (B*P, C, r)
-        x = self.out(self.attention(x))  # (B*P, C, r)
-        return x.view(b, p, c, r).permute(0, 2, 1, 3)  # (B, C, P, r)
+        c = feat.shape[1]
+        w = self.mix[0].weight[:, :, 0]  # (C, C+2)
+        per_point = F.conv1d(feat, w[:, :c, None], self.mix[0].bias)  # (B, C, P)
+        per_copy = w[:, c:] @ self.codes  # (C, r)
+        x = torch.relu(per_point.unsqueeze(3) + per_copy.unsqueeze(0).unsqueeze(2))  # (B, C, P, r)
+        x = self.attention(x)  # (B, C, P, r)
+        x = torch.relu(pointwise(self.out[0], x))  # (B, 2C, P, r)
+        return torch.relu(pointwise(self.out[2], x))  # (B, C, P, r)
 
 
 class DownFeature(nn.Module):
-    """PU-GAN down_block: regroup the r copies of each point into one (r*C)-wide feature and reduce it to C."""
+    """PU-GAN down_block: regroup the r copies of each point into one (r*C)-wide feature and reduce it to C.
+
+    The regrouping + 1x1 conv is done as one (1 x r) convolution over the copies, with no transpose.
+    """
 
     def __init__(self, c: int, r: int) -> None:
         super().__init__()
         self.reduce = nn.Sequential(nn.Conv1d(r * c, 2 * c, 1), nn.ReLU(), nn.Conv1d(2 * c, c, 1), nn.ReLU())
 
     def forward(self, dense: torch.Tensor) -> torch.Tensor:
-        b, c, p, r = dense.shape
-        x = dense.permute(0, 3, 1, 2).reshape(b, r * c, p)  # (B, r*C, P)
-        return self.reduce(x)  # (B, C, P)
+        _, c, _, r = dense.shape
+        first = self.reduce[0]
+        # input channel j*C + c of the regrouped feature is channel c of copy j
+        w = first.weight.view(-1, r, c).permute(0, 2, 1).unsqueeze(2)  # (2C, C, 1, r)
+        x = torch.relu(F.conv2d(dense, w, first.bias).squeeze(3))  # (B, 2C, P)
+        return self.reduce[3](self.reduce[2](x))  # (B, C, P)
 
 
 class UpDownUp(nn.Module):
