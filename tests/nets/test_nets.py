@@ -67,7 +67,7 @@ def test_grid_codes_are_distinct_and_in_range():
 def test_group_attention_starts_as_identity():
     """gamma is initialised to 0, so a fresh attention block passes its input through (SAGAN)."""
     att = GroupAttention(16)
-    x = torch.randn(3, 16, 18)
+    x = torch.randn(2, 16, 5, 18)  # (B, C, P, r)
     torch.testing.assert_close(att(x), x)
 
 
@@ -88,3 +88,42 @@ def test_build_model_rejects_unknown_arch():
 
     with pytest.raises(ValueError, match="arch"):
         build_model("pointnet")
+
+
+def test_attention_stays_within_each_coarse_points_group():
+    """Changing one coarse point's copies must not change any other group's output (no dense M x M map)."""
+    att = GroupAttention(16)
+    with torch.no_grad():
+        att.gamma.fill_(1.0)
+        x = torch.randn(1, 16, 6, 18)
+        y = x.clone()
+        y[:, :, 2] += torch.randn(1, 16, 18)
+        a, b = att(x), att(y)
+    changed = (a - b).abs().amax(dim=(0, 1, 3)) > 1e-6  # (P,)
+    assert changed.tolist() == [False, False, True, False, False, False]
+
+
+def test_split_linear_layers_equal_the_naive_concatenation():
+    """Up/down operators and the encoder split their first linear layer; compare with the naive concat form."""
+    from model_core.nets.pcn import PointNetEncoder
+    from model_core.nets.s2unet import DownFeature, UpFeature
+
+    torch.manual_seed(0)
+    c, r, p = 8, 6, 5
+    up = UpFeature(c, r, 0.2)
+    feat = torch.randn(2, c, p)
+    naive = torch.cat([feat.unsqueeze(3).expand(2, c, p, r), up.codes.view(1, 2, 1, r).expand(2, 2, p, r)], dim=1)
+    mixed = torch.relu(torch.nn.functional.conv2d(naive, up.mix[0].weight.unsqueeze(-1), up.mix[0].bias))
+    expected = up.out(up.attention(mixed).permute(0, 2, 1, 3).reshape(2 * p, c, r))  # Conv1d over (B*P, C, r)
+    torch.testing.assert_close(up(feat), expected.view(2, p, c, r).permute(0, 2, 1, 3), atol=1e-5, rtol=0)
+
+    down = DownFeature(c, r)
+    dense = torch.randn(2, c, p, r)
+    regrouped = dense.permute(0, 3, 1, 2).reshape(2, r * c, p)  # channel j*C + c = channel c of copy j
+    torch.testing.assert_close(down(dense), down.reduce(regrouped), atol=1e-5, rtol=0)
+
+    enc = PointNetEncoder(64)
+    pts = torch.randn(2, 30, 3)
+    f = enc.mlp1(pts.transpose(1, 2))
+    cat = torch.cat([f, f.max(dim=2, keepdim=True).values.expand_as(f)], dim=1)
+    torch.testing.assert_close(enc(pts), enc.mlp2(cat).max(dim=2).values, atol=1e-5, rtol=0)
