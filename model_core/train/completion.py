@@ -2,8 +2,8 @@
 
 Loss (paper eq. 3): EMD(coarse, subsampled GT) + gamma * CD-L1(fine, GT), gamma ramped like PCN's alpha.
 To fit a CPU budget the fine stage is run on a random subset of coarse points each step (both networks expand
-every coarse point independently of the others, so this is an unbiased sample of the full fine loss) and the
-ground truth is a random subset of the 16384 points (`TrainConfig`). Checkpoints hold the model config, the
+every coarse point independently of the others) and compared with the region of the ground truth those coarse
+points stand for (`expanded_region`); the coarse EMD uses a random subset of the 16384 GT points (`TrainConfig`). Checkpoints hold the model config, the
 weights, the optimiser and the step, and are resumed automatically.
 
 Shapes: B batch, N input points, P coarse points, M fine points, G ground-truth points.
@@ -40,7 +40,7 @@ class TrainConfig:
     decay_every: int = 600
     lr_min: float = 1e-6
     input_points: int = 256  # inputs resampled to this many points while training (any N at inference)
-    gt_points: int = 2048  # random GT subset for the fine Chamfer term
+    gt_points: int = 2048  # GT points in each loss term: a random subset (EMD), the expanded region's points (CD)
     coarse_subset: int = 128  # coarse points expanded per step
     emd_subset: int = 512  # points per cloud in the training EMD
     gamma_ramp: tuple[tuple[int, float], ...] = (
@@ -131,7 +131,7 @@ def jitter_pair(inp: np.ndarray, gt: np.ndarray, cfg: TrainConfig, rng: np.rando
 
 
 def make_batch(data: CarShards, cfg: TrainConfig, rng: np.random.Generator):
-    """(inputs (B, N, 3), gt (B, G, 3), coarse GT (B, P_gt, 3)) as float32 tensors."""
+    """(inputs (B, N, 3), full ground truth (B, 16384, 3)) as float32 tensors, jittered alike."""
     inputs, gts = [], []
     for _ in range(cfg.batch_size):
         partial, gt = data.sample(rng)
@@ -139,11 +139,33 @@ def make_batch(data: CarShards, cfg: TrainConfig, rng: np.random.Generator):
             partial = partial[rng.choice(len(partial), cfg.input_points, replace=False)]
         else:  # duplicates change nothing for a max-pooled encoder; this only packs the batch
             partial = partial[rng.choice(len(partial), cfg.input_points, replace=True)]
-        gt = gt[rng.choice(len(gt), cfg.gt_points, replace=False)]
         partial, gt = jitter_pair(partial, gt, cfg, rng)
         inputs.append(partial)
         gts.append(gt)
     return torch.from_numpy(np.stack(inputs)), torch.from_numpy(np.stack(gts))
+
+
+def expanded_region(gt: torch.Tensor, coarse: torch.Tensor, subset: torch.Tensor, m: int,
+                    rng: np.random.Generator) -> torch.Tensor:
+    """The ground-truth points that the expanded coarse points stand for: (B, m, 3).
+
+    When only a subset of coarse points is expanded, the fine Chamfer term must compare them with the part of the
+    surface they cover, not with the whole car (which would pull every point's copies towards far-away gaps).
+    A GT point belongs to the region when its nearest coarse point is in `subset`; the region is resampled to m
+    points (with replacement when smaller).
+    """
+    from scipy.spatial import cKDTree
+
+    keep = np.zeros(coarse.shape[1], dtype=bool)
+    keep[subset.cpu().numpy()] = True
+    out = []
+    for g, c in zip(gt.cpu().numpy(), coarse.detach().cpu().numpy(), strict=True):
+        owner = cKDTree(c).query(g)[1]  # (G,)
+        region = g[keep[owner]]
+        if len(region) == 0:  # degenerate coarse cloud early in training: fall back to the whole car
+            region = g
+        out.append(region[rng.choice(len(region), m, replace=len(region) < m)])
+    return torch.from_numpy(np.stack(out)).to(gt.device)
 
 
 def _dist_setup() -> tuple[int, int, torch.device]:
@@ -210,8 +232,9 @@ def train(
         inputs, gt = (t.to(device) for t in make_batch(data, cfg, rng))
         subset = torch.randperm(num_coarse, device=device)[: cfg.coarse_subset]
         coarse, fine = net(inputs, subset)
-        emd = emd_subset(coarse, gt, cfg.emd_subset).mean()
-        cd = chamfer(fine, gt).mean()
+        gt_sub = gt[:, torch.from_numpy(rng.choice(gt.shape[1], cfg.gt_points, replace=False)).to(device)]
+        emd = emd_subset(coarse, gt_sub, cfg.emd_subset).mean()
+        cd = chamfer(fine, expanded_region(gt, coarse, subset, cfg.gt_points, rng)).mean()
         loss = emd + gamma * cd
         opt.zero_grad(set_to_none=True)
         loss.backward()
