@@ -89,6 +89,21 @@ def manifest_entry(
     }
 
 
+def metrics_for(result: dict[str, Any], name: str) -> dict[str, Any]:
+    """The headline numbers of one model from an evaluation JSON (`python -m model_core.evaluate completion`)."""
+    out: dict[str, Any] = {"source": "docs/results/completion.json"}
+    syn = result.get("synthetic", {}).get("summary", {}).get(name)
+    if syn:
+        out["synthetic_test"] = syn["all"]
+    real = result.get("real", {}).get("summary", {}).get(name)
+    if real:
+        out["real"] = real
+    reg = {noise: r["summary"][name] for noise, r in result.get("registration", {}).items() if name in r["summary"]}
+    if reg:
+        out["registration"] = reg
+    return out
+
+
 def update_manifest(models_dir: Path, name: str, entry: dict[str, Any]) -> Path:
     path = models_dir / MANIFEST
     manifest = json.loads(path.read_text()) if path.exists() else {"models": {}}
@@ -117,9 +132,7 @@ def export_completion(
     worst = max(diffs.values())
     if worst > 1e-4:
         raise RuntimeError(f"parity: ONNX Runtime and PyTorch differ by {worst:.2e} (> 1e-4): {diffs}")
-    metrics = None
-    if metrics_file:
-        metrics = json.loads(Path(metrics_file).read_text()).get("models", {}).get(name)
+    metrics = metrics_for(json.loads(Path(metrics_file).read_text()), name) if metrics_file else None
     entry = manifest_entry(name, model, out, ckpt, version, metrics, diffs)
     update_manifest(out.parent, name, entry)
     return entry

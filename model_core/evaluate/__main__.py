@@ -29,7 +29,10 @@ def main(argv: list[str] | None = None) -> None:
     comp.add_argument("--out", default="docs/results/completion")
     comp.add_argument("--cars", type=int, default=500)
     comp.add_argument("--pairs", type=int, default=200)
-    comp.add_argument("--parts", nargs="+", default=["synthetic", "real", "registration"])
+    comp.add_argument("--parts", nargs="+", default=["synthetic", "real", "registration", "figures"])
+    comp.add_argument("--figures-dir", default="docs/img")
+    comp.add_argument("--runs", nargs="*", default=["s2unet=runs/s2unet", "pcn=runs/pcn"],
+                      help="name=run-folder pairs whose train_log.csv is plotted")
     args = parser.parse_args(argv)
     from model_core.evaluate.completion import markdown_report, run
 
@@ -37,6 +40,15 @@ def main(argv: list[str] | None = None) -> None:
         args.models_dir, args.models, args.data, args.real, args.out, args.cars, args.pairs, tuple(args.parts)
     )
     print(markdown_report(result))
+    if "figures" in args.parts:
+        from model_core.evaluate.completion import make_figures
+        from model_core.pipelines.completion import CompletionPipeline
+
+        learned = [n for n in args.models if n != "input"]
+        runs = dict(r.split("=", 1) for r in args.runs)
+        paths = make_figures(CompletionPipeline(args.models_dir, names=tuple(learned)), learned, args.data,
+                             args.real, args.figures_dir, runs)
+        print("figures:", *map(str, paths))
 
 
 if __name__ == "__main__":

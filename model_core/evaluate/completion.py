@@ -414,3 +414,44 @@ def run(
     out_path.with_suffix(".json").write_text(json.dumps(result, indent=2))
     out_path.with_suffix(".md").write_text(markdown_report(result))
     return result
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# pictures
+
+
+def make_figures(pipe, names: list[str], data_dir: str | None, real_root: str | None, out_dir: str | Path,
+                 runs: dict[str, str] | None = None, seed: int = 0) -> list[Path]:
+    """Side-by-side renders (input | each model | GT) for 6 synthetic and 6 real cars, and training curves."""
+    from model_core.evaluate.figures import comparison_figure, training_curves
+
+    out_dir = Path(out_dir)
+    rng = np.random.default_rng(seed)
+    written = []
+    columns = ["input", *names]
+    if data_dir:
+        from model_core.data.cars import CarShards
+
+        data = CarShards(data_dir, split="test")
+        picks = pick_test_partials(data, 24, seed)
+        wanted = [0, 4, 1, 5, 2, 3]  # two < 50, two 50-300, one 300-1000, one > 1000 (round-robin buckets)
+        rows = []
+        for i in wanted:
+            car, partial = picks[i]
+            outs = [_complete(pipe, n, partial, None, rng) for n in names]
+            rows.append((f"synthetic {data.body_type[car]}", [partial, *outs, data.gt[car]]))
+        written.append(comparison_figure(rows, [*columns, "ground truth"], out_dir / "completion_synthetic.png"))
+    if real_root and Path(real_root).exists():
+        cars = sorted(real_cars(Path(real_root)), key=lambda c: len(c[2]))
+        kitti = [c for c in cars if c[0] == "kitti" and len(c[2]) >= 5]
+        chosen = [kitti[int(q * (len(kitti) - 1))] for q in (0.0, 0.15, 0.35, 0.55, 0.8, 1.0)]
+        rows = []
+        for dataset, car_id, points, box in chosen:
+            outs = [to_canonical(_complete(pipe, n, points, box, rng), box) for n in names]
+            rows.append((f"{dataset} {car_id}", [to_canonical(points, box), *outs]))
+        written.append(comparison_figure(rows, columns, out_dir / "completion_kitti.png"))
+    if runs:
+        logs = {n: Path(r) / "train_log.csv" for n, r in runs.items() if (Path(r) / "train_log.csv").exists()}
+        if logs:
+            written.append(training_curves(logs, out_dir / "training_curves.png"))
+    return written
