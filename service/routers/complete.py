@@ -139,6 +139,6 @@ async def complete_batch(request: Request, runtime: RuntimeDep, settings: Settin
         results = await ticket.run(lambda: runtime.complete_many(jobs))
 
     def encode() -> JSONResponse:
-        return JSONResponse({"items": [codecs.result_json(r, {"queue": ticket.wait_ms}) for r in results]})
+        return codecs.FastJSONResponse({"items": [codecs.result_json(r, {"queue": ticket.wait_ms}) for r in results]})
 
     return await run_in_threadpool(encode)
