@@ -165,6 +165,10 @@ def _load_json(body: bytes) -> Any:
 
     try:
         return orjson.loads(body)
+    except json.JSONDecodeError:
+        pass  # strict JSON failed; json also reads NaN / Infinity, which validation then rejects with a 422
+    try:
+        return json.loads(body)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise MalformedInput(f"body: not valid JSON ({e})") from e
 
