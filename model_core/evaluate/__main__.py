@@ -33,7 +33,11 @@ def main(argv: list[str] | None = None) -> None:
     comp.add_argument("--figures-dir", default="docs/img")
     comp.add_argument("--runs", nargs="*", default=["s2unet=runs/s2unet", "pcn=runs/pcn"],
                       help="name=run-folder pairs whose train_log.csv is plotted")
+    _scene_parser(sub)
     args = parser.parse_args(argv)
+    if args.task == "scene":
+        _scene(args)
+        return
     from model_core.evaluate.completion import markdown_report, run
 
     result = run(
@@ -49,6 +53,26 @@ def main(argv: list[str] | None = None) -> None:
         paths = make_figures(CompletionPipeline(args.models_dir, names=tuple(learned)), learned, args.data,
                              args.real, args.figures_dir, runs)
         print("figures:", *map(str, paths))
+
+
+def _scene_parser(sub) -> None:
+    scene = sub.add_parser("scene", help="detection AP and shape quality on held-out synthetic scenes")
+    scene.add_argument("--detector", required=True, help="checkpoint of `python -m model_core.train scene-detector`")
+    scene.add_argument("--prior", required=True, help="checkpoint of `python -m model_core.train shape-prior`")
+    scene.add_argument("--weak", nargs="*", default=[], help="name=checkpoint pairs of `... train scene-weak` runs")
+    scene.add_argument("--data", required=True, help="scene dataset folder")
+    scene.add_argument("--split", default="test")
+    scene.add_argument("--scenes", type=int, default=50)
+    scene.add_argument("--mesh-resolution", type=int, default=32)
+    scene.add_argument("--out", default="docs/results/scene")
+
+
+def _scene(args) -> None:
+    from model_core.evaluate.scene import markdown_report, run
+
+    weak = dict(w.split("=", 1) for w in args.weak)
+    result = run(args.detector, args.prior, weak, args.data, args.out, args.scenes, args.split, args.mesh_resolution)
+    print(markdown_report(result))
 
 
 if __name__ == "__main__":

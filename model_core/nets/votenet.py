@@ -188,6 +188,12 @@ class ProposalHead(nn.Module):
 
     def forward(self, vote_xyz: torch.Tensor, vote_feat: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(B, S, 3), (B, C, S) -> proposal_xyz, objectness, center, heading scores/residuals, size ..., sem."""
+        return self.forward_with_features(vote_xyz, vote_feat)[0]
+
+    def forward_with_features(
+        self, vote_xyz: torch.Tensor, vote_feat: torch.Tensor
+    ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
+        """As :meth:`forward`, plus the aggregated proposal features (B, C', P), C' = agg_mlp[-1]."""
         xyz, feat = self.aggregate(vote_xyz, vote_feat)  # (B, P, 3), (B, C', P)
         net = self.head(feat).transpose(1, 2)  # (B, P, D)
         b, p = net.shape[0], net.shape[1]
@@ -198,7 +204,8 @@ class ProposalHead(nn.Module):
         size_scores = net[:, :, i : i + ns]
         size_res = net[:, :, i + ns : i + 4 * ns].reshape(b, p, ns, 3) * self.mean_sizes  # (B, P, NS, 3)
         sem = net[:, :, i + 4 * ns :]
-        return xyz, net[:, :, :2], xyz + net[:, :, 2:5], heading_scores, heading_res, size_scores, size_res, sem
+        heads = (xyz, net[:, :, :2], xyz + net[:, :, 2:5], heading_scores, heading_res, size_scores, size_res, sem)
+        return heads, feat
 
 
 class VoteNet(nn.Module):
@@ -213,9 +220,17 @@ class VoteNet(nn.Module):
         self.proposal = ProposalHead(cfg)
 
     def forward(self, points: torch.Tensor, fps_idx: torch.Tensor) -> VoteNetOutput:
+        return self.forward_with_features(points, fps_idx)[0]
+
+    def forward_with_features(self, points: torch.Tensor, fps_idx: torch.Tensor) -> tuple[VoteNetOutput, torch.Tensor]:
+        """As :meth:`forward`, plus the proposal features (B, C', P) the head reads (C' = ``agg_mlp[-1]``).
+
+        The skip-propagation shape encoder takes these; ``forward`` (and so the ONNX graph) is unchanged.
+        """
         seed_xyz, seed_feat = self.backbone(points, fps_idx)  # (B, S, 3), (B, C, S)
         vote_xyz, vote_feat = self.voting(seed_xyz, seed_feat)  # (B, S, 3), (B, C, S)
-        return VoteNetOutput(seed_xyz, vote_xyz, *self.proposal(vote_xyz, vote_feat))
+        heads, feat = self.proposal.forward_with_features(vote_xyz, vote_feat)
+        return VoteNetOutput(seed_xyz, vote_xyz, *heads), feat
 
     def config_dict(self) -> dict:
         return {"arch": "votenet", **asdict(self.cfg)}

@@ -1,0 +1,405 @@
+"""Scene reconstruction metrics and the synthetic evaluation: detection AP, shape quality per class and method.
+
+Detection (VoteNet's ``eval_det``): per class, all detections of all scenes sorted by score (objectness x class
+probability), each matched greedily to the unmatched GT box of its scene and class with the highest 3D IoU; a
+match needs IoU > threshold (strictly, as VoteNet), else the detection is a false positive. AP is the VOC
+all-points area under the precision / recall curve (precision made monotone from the right). Classes without
+GT boxes get NaN and are left out of the mean.
+
+Shape quality (per matched detection; metres, unsquared unless said otherwise):
+- :func:`point_to_mesh_distance`: mean distance from the scan points inside the predicted box to the mesh
+  surface (the main figure, also computable on real scans);
+- :func:`mesh_chamfer`: symmetric Chamfer (mean of the two one-way mean distances) between surface samples of
+  the predicted and the ground-truth mesh (synthetic only);
+- :func:`volumetric_iou`: IoU of the two solids, by uniform samples in their joint bounds and ray-parity
+  occupancy (synthetic only);
+- :func:`paper_cd_x1000`: **the paper's own form, not a standard Chamfer** (REFERENCES.md §2): squared distance
+  from each scan point inside the 1.2x enlarged box to the nearest mesh *vertex*, x1000, averaged over the
+  points (or over a zero-padded array of ``pad_to`` slots, as the paper's code does). Reported in its own
+  column only.
+
+:func:`run` evaluates a detector, the class-mean and box baselines and any number of weakly supervised encoders on
+held-out synthetic scenes, with ground-truth meshes rebuilt from the scene seeds (``synth.scenes.make_scene``).
+
+Shapes: N points, K boxes, P detections, V vertices, F faces.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from model_core.geometry.boxes import Box3D, box_iou_3d, points_in_box
+from model_core.geometry.validation import as_points, as_rng, check_count
+
+# ----------------------------------------------------------------------------------------------------------
+# detection
+
+
+def average_precision(recall: np.ndarray, precision: np.ndarray) -> float:
+    """VOC all-points AP: area under the monotone (from the right) precision envelope of ``recall (D,)``."""
+    rec = np.concatenate([[0.0], np.asarray(recall, dtype=np.float64), [1.0]])
+    prec = np.concatenate([[0.0], np.asarray(precision, dtype=np.float64), [0.0]])
+    prec = np.maximum.accumulate(prec[::-1])[::-1]
+    i = np.flatnonzero(rec[1:] != rec[:-1])
+    return float(((rec[i + 1] - rec[i]) * prec[i + 1]).sum())
+
+
+def _check_scene_lists(pred: list, gt: list) -> None:
+    if not isinstance(pred, list | tuple) or not isinstance(gt, list | tuple) or len(pred) != len(gt):
+        raise ValueError("pred, gt: expected two lists with one entry per scene, of the same length")
+
+
+def detection_ap(
+    pred: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    gt: list[tuple[np.ndarray, np.ndarray]],
+    iou_threshold: float = 0.25,
+    num_classes: int = 8,
+) -> dict[str, Any]:
+    """Per-class AP and mAP over scenes.
+
+    Args:
+        pred: per scene (boxes (P, 7) [cx, cy, cz, l, w, h, heading], labels (P,), scores (P,));
+        gt: per scene (boxes (K, 7), labels (K,)); iou_threshold: a match needs IoU > this.
+    Returns:
+        {"ap": [NC floats, NaN without GT], "mAP": mean over classes with GT, "num_gt": [NC], "num_pred": [NC]}.
+    """
+    _check_scene_lists(pred, gt)
+    aps, n_gt, n_pred = [], [], []
+    for c in range(num_classes):
+        dets: list[tuple[float, int, np.ndarray]] = []
+        gts: list[list[Box3D]] = []
+        for s, ((pb, pl, ps), (gb, gl)) in enumerate(zip(pred, gt, strict=True)):
+            pb, gb = np.asarray(pb, np.float64).reshape(-1, 7), np.asarray(gb, np.float64).reshape(-1, 7)
+            dets += [(float(sc), s, b) for b, sc in zip(pb[np.asarray(pl) == c], np.asarray(ps)[np.asarray(pl) == c],
+                                                        strict=True)]
+            gts.append([Box3D.from_array(b) for b in gb[np.asarray(gl) == c]])
+        npos = sum(len(g) for g in gts)
+        n_gt.append(npos)
+        n_pred.append(len(dets))
+        if npos == 0:
+            aps.append(math.nan)
+            continue
+        dets.sort(key=lambda d: -d[0])
+        used = [np.zeros(len(g), dtype=bool) for g in gts]
+        tp = np.zeros(len(dets))
+        for j, (_, s, b) in enumerate(dets):
+            if not gts[s]:
+                continue
+            box = Box3D.from_array(b)
+            ious = np.array([box_iou_3d(box, g) for g in gts[s]])
+            k = int(ious.argmax())
+            if ious[k] > iou_threshold and not used[s][k]:
+                tp[j], used[s][k] = 1.0, True
+        ctp, cfp = np.cumsum(tp), np.cumsum(1.0 - tp)
+        rec = ctp / npos
+        prec = ctp / np.maximum(ctp + cfp, np.finfo(np.float64).eps)
+        aps.append(average_precision(rec, prec))
+    valid = [a for a in aps if not math.isnan(a)]
+    return {"ap": aps, "mAP": float(np.mean(valid)) if valid else math.nan, "num_gt": n_gt, "num_pred": n_pred}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# shape metrics
+
+
+def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest points (m, F, 3) on triangles (F, 3) x3 to points (m, 1, 3) (Ericson, Real-Time Collision Det.)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
+    bp = p - b
+    d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
+    cp = p - c
+    d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = vb / denom
+        w = vc / denom
+        out = a + ab * v[..., None] + ac * w[..., None]  # interior
+        t_ab = d1 / (d1 - d3)
+        t_ac = d2 / (d2 - d6)
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+    cases = [  # Ericson's early returns in reverse order: a later case takes precedence
+        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), b + (c - b) * np.nan_to_num(t_bc)[..., None]),  # edge bc
+        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + ac * np.nan_to_num(t_ac)[..., None]),  # edge ac
+        ((d6 >= 0) & (d5 <= d6), np.broadcast_to(c, out.shape)),  # vertex c
+        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + ab * np.nan_to_num(t_ab)[..., None]),  # edge ab
+        ((d3 >= 0) & (d4 <= d3), np.broadcast_to(b, out.shape)),  # vertex b
+        ((d1 <= 0) & (d2 <= 0), np.broadcast_to(a, out.shape)),  # vertex a
+    ]
+    for mask, value in cases:
+        out = np.where(mask[..., None], value, out)
+    return out
+
+
+def point_to_mesh_distance_naive(points: np.ndarray, mesh: trimesh.Trimesh, chunk: int = 64) -> np.ndarray:
+    """(N,) exact unsigned distance from ``points (N, 3)`` to the triangles of ``mesh``, brute force (reference)."""
+    pts = as_points(points, "points", min_points=0)
+    tri = np.asarray(mesh.triangles, dtype=np.float64)  # (F, 3, 3)
+    a, b, c = tri[:, 0][None], tri[:, 1][None], tri[:, 2][None]
+    out = np.empty(len(pts))
+    for s in range(0, len(pts), chunk):
+        p = pts[s : s + chunk, None, :]  # (m, 1, 3)
+        q = _closest_on_triangles(p, a, b, c)  # (m, F, 3)
+        out[s : s + chunk] = np.sqrt(((q - p) ** 2).sum(-1).min(axis=1))
+    return out
+
+
+def point_to_mesh_distances(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
+    """(N,) exact unsigned distance from each point to the mesh surface (Open3D's BVH ray-casting scene)."""
+    import open3d as o3d
+
+    pts = as_points(points, "points", min_points=0)
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError("mesh: expected a non-empty trimesh.Trimesh")
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32))
+    return scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy().astype(np.float64)
+
+
+def point_to_mesh_distance(points: np.ndarray, mesh: trimesh.Trimesh) -> float:
+    """Mean unsquared distance (metres) from ``points (N, 3)``, N >= 1, to the surface of ``mesh``."""
+    return float(point_to_mesh_distances(as_points(points, "points", min_points=1), mesh).mean())
+
+
+def mesh_chamfer(a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 10_000, seed: int = 0) -> float:
+    """Symmetric Chamfer distance (metres, unsquared): (mean_p d(p, B) + mean_q d(q, A)) / 2, ``n`` samples each.
+
+    Distances are from surface samples of one mesh to the exact surface of the other.
+    """
+    n = check_count(n, "n")
+    rng = as_rng(seed)
+    pa, _ = trimesh.sample.sample_surface(a, n, seed=int(rng.integers(2**31)))
+    pb, _ = trimesh.sample.sample_surface(b, n, seed=int(rng.integers(2**31)))
+    return float((point_to_mesh_distances(pa, b).mean() + point_to_mesh_distances(pb, a).mean()) / 2)
+
+
+def _occupancy(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32))
+    occ = scene.compute_occupancy(o3d.core.Tensor(points.astype(np.float32)), nsamples=3)
+    return occ.numpy() > 0.5
+
+
+def volumetric_iou(a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 100_000, seed: int = 0) -> float:
+    """Volume IoU of two closed meshes from ``n`` uniform samples in their joint bounding box (ray parity, 3 rays)."""
+    n = check_count(n, "n")
+    for name, m in (("a", a), ("b", b)):
+        if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
+            raise ValueError(f"{name}: expected a non-empty trimesh.Trimesh")
+    lo = np.minimum(a.bounds[0], b.bounds[0])
+    hi = np.maximum(a.bounds[1], b.bounds[1])
+    pts = as_rng(seed).uniform(lo, hi, size=(n, 3))
+    ia, ib = _occupancy(a, pts), _occupancy(b, pts)
+    union = (ia | ib).sum()
+    return float((ia & ib).sum() / union) if union else 0.0
+
+
+def paper_cd_x1000(
+    points: np.ndarray, box: np.ndarray, vertices: np.ndarray, scale: float = 1.2, pad_to: int | None = None
+) -> float:
+    """**The paper's metric, not a standard Chamfer**: squared distance from each scan point inside the ``scale``
+    (1.2x) enlarged box to the nearest mesh *vertex*, x1000.
+
+    Averaged over those points, or with ``pad_to`` summed and divided by ``pad_to`` (the paper's code averages a
+    zero-padded array of 50,000 slots). It grows with point density and rewards coarse meshes near the scan;
+    report it only in its own, labelled column. 0 when no point is inside.
+    """
+    from scipy.spatial import cKDTree
+
+    pts = as_points(points, "points", min_points=0)
+    verts = as_points(vertices, "vertices", min_points=1)
+    inside = pts[points_in_box(pts, Box3D.from_array(box), scale)]
+    if len(inside) == 0:
+        return 0.0
+    d2 = cKDTree(verts).query(inside)[0] ** 2
+    denom = len(d2) if pad_to is None else check_count(pad_to, "pad_to", minimum=len(d2))
+    return float(1000.0 * d2.sum() / denom)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# evaluation on held-out synthetic scenes
+
+
+def match_detections(
+    boxes: np.ndarray, labels: np.ndarray, scores: np.ndarray, gt_boxes: np.ndarray, gt_labels: np.ndarray,
+    iou_threshold: float = 0.25,
+) -> list[tuple[int, int]]:
+    """Greedy one-to-one (detection, GT) pairs of the same class with IoU >= ``iou_threshold``, by score."""
+    used: set[int] = set()
+    pairs = []
+    for i in np.argsort(-np.asarray(scores), kind="stable"):
+        box = Box3D.from_array(boxes[i])
+        best, best_iou = -1, iou_threshold
+        for k in np.flatnonzero(np.asarray(gt_labels) == labels[i]):
+            if int(k) in used:
+                continue
+            iou = box_iou_3d(box, Box3D.from_array(gt_boxes[k]))
+            if iou >= best_iou:
+                best, best_iou = int(k), iou
+        if best >= 0:
+            used.add(best)
+            pairs.append((int(i), best))
+    return pairs
+
+
+def _decode_mesh(prior: Any, z: Any, box: np.ndarray, resolution: int, extent: float) -> trimesh.Trimesh:
+    import torch
+
+    from model_core.pipelines.scene_objects import grid_points, mesh_from_grid
+
+    grid = torch.from_numpy(grid_points(resolution, extent))[None]
+    with torch.no_grad():
+        values = prior.decoder(grid, z.reshape(1, -1)).numpy()[0]
+    return mesh_from_grid(values, box, extent)
+
+
+def _shape_metrics(mesh: trimesh.Trimesh, gt_mesh: trimesh.Trimesh, xyz: np.ndarray, box: np.ndarray,
+                   n_samples: int, seed: int) -> dict[str, float]:
+    if len(mesh.faces) == 0:
+        return {"point_to_mesh": math.nan, "chamfer": math.nan, "iou": 0.0, "paper_cd_x1000": math.nan,
+                "empty_mesh": 1.0}
+    in_box = xyz[points_in_box(xyz, Box3D.from_array(box))]
+    return {
+        "point_to_mesh": point_to_mesh_distance(in_box, mesh) if len(in_box) else math.nan,
+        "chamfer": mesh_chamfer(mesh, gt_mesh, n_samples, seed),
+        "iou": volumetric_iou(mesh, gt_mesh, 10 * n_samples, seed),
+        "paper_cd_x1000": paper_cd_x1000(xyz, box, mesh.vertices),
+        "empty_mesh": 0.0,
+    }
+
+
+def run(
+    detector_ckpt: str | Path,
+    prior_ckpt: str | Path,
+    weak: dict[str, str | Path],
+    data_dir: str | Path,
+    out: str | Path,
+    scenes: int = 50,
+    split: str = "test",
+    mesh_resolution: int = 32,
+    extent: float = 0.55,
+    ap_score_threshold: float = 0.05,
+    mesh_score_threshold: float = 0.5,
+    n_samples: int = 2000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Detection AP and per-class shape quality on ``scenes`` held-out synthetic scenes; writes out.json / out.md.
+
+    Methods: "box" (the predicted box as a mesh), "class_mean" (the prior's class-mean embedding decoded into the
+    box), and each ``weak`` entry name -> checkpoint of ``train.scene.train_weak``. Shapes are scored on
+    detections with objectness > ``mesh_score_threshold`` matched to a GT object (same class, IoU >= 0.25).
+    """
+    import torch
+
+    from model_core.data.scenes import SceneShards
+    from model_core.pipelines.scene_objects import box_mesh, group_object_points
+    from model_core.synth.furniture import CLASSES
+    from model_core.synth.scenes import make_scene
+    from model_core.train.scene import detect_scene, load_detector, load_shape_prior, load_weak
+
+    detector, det_ckpt = load_detector(detector_ckpt)
+    prior, _ = load_shape_prior(prior_ckpt)
+    encoders = {name: load_weak(path) for name, path in weak.items()}
+    num_points = int(det_ckpt.get("train_config", {}).get("num_points", 16384))
+    data = SceneShards(data_dir, split)
+    n = min(check_count(scenes, "scenes"), len(data))
+    rng = np.random.default_rng(seed)
+    pred_ap, gts, rows = [], [], []
+    for i in range(n):
+        vert, gt_boxes, _, _ = data[i]
+        xyz = vert[:, :3].astype(np.float64)
+        det = detect_scene(detector, vert[:, :3], None, num_points, rng, ap_score_threshold, 0.25, 256)
+        pred_ap.append((det.boxes, det.labels, det.scores * det.class_prob))
+        gts.append((gt_boxes[:, :7], gt_boxes[:, 7].astype(np.int64)))
+        keep = np.flatnonzero(det.scores > mesh_score_threshold)
+        pairs = match_detections(det.boxes[keep], det.labels[keep], det.scores[keep], gt_boxes[:, :7],
+                                 gt_boxes[:, 7].astype(np.int64))
+        if not pairs:
+            continue
+        scene = make_scene(int(data.seeds[i]))
+        for j, k in pairs:
+            d = int(keep[j])
+            box, label = det.boxes[d], int(det.labels[d])
+            gt_mesh = scene.objects[k].mesh
+            pts = torch.from_numpy(group_object_points(xyz, box, 2048, 1.0, rng))[None]
+            meshes = {"box": box_mesh(box),
+                      "class_mean": _decode_mesh(prior, prior.class_means[label], box, mesh_resolution, extent)}
+            for name, (enc, enc_prior, ckpt) in encoders.items():
+                with torch.no_grad():
+                    if ckpt["weak"]["variant"] == "sp":
+                        z = enc(pts, torch.from_numpy(det.features[d])[None])
+                    else:
+                        z = enc(pts)
+                meshes[name] = _decode_mesh(enc_prior, z, box, mesh_resolution, extent)
+            for method, mesh in meshes.items():
+                rows.append({"scene": i, "class": CLASSES[label], "method": method,
+                             **_shape_metrics(mesh, gt_mesh, xyz, box, n_samples, seed)})
+    result = {
+        "scenes": n,
+        "split": split,
+        "classes": list(CLASSES),
+        "ap25": detection_ap(pred_ap, gts, 0.25, len(CLASSES)),
+        "ap50": detection_ap(pred_ap, gts, 0.5, len(CLASSES)),
+        "shapes": _aggregate(rows, list(CLASSES)),
+        "rows": rows,
+    }
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=1, default=float))
+    out.with_suffix(".md").write_text(markdown_report(result))
+    return result
+
+
+def _aggregate(rows: list[dict], classes: list[str]) -> dict[str, dict[str, dict[str, float]]]:
+    """method -> metric -> class (and 'overall') -> mean over matched detections (NaN-free means)."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    metrics = ("point_to_mesh", "chamfer", "iou", "paper_cd_x1000", "empty_mesh")  # empty meshes: NaN distances
+    for method in dict.fromkeys(r["method"] for r in rows):
+        out[method] = {}
+        for m in metrics:
+            per = {}
+            for c in [*classes, "overall"]:
+                vals = [r[m] for r in rows if r["method"] == method and (c == "overall" or r["class"] == c)]
+                vals = [v for v in vals if not math.isnan(v)]
+                per[c] = float(np.mean(vals)) if vals else math.nan
+            out[method][m] = per
+    return out
+
+
+def _fmt(v: float, scale: float = 1.0) -> str:
+    return "-" if v is None or math.isnan(v) else f"{v * scale:.3f}"
+
+
+def markdown_report(result: dict[str, Any]) -> str:
+    """Tables: AP per class at 0.25 / 0.5, then one table per shape metric (methods x classes)."""
+    classes = result["classes"]
+    lines = [f"# Scene reconstruction, {result['scenes']} synthetic {result['split']} scenes", "",
+             "| | " + " | ".join(classes) + " | mAP |", "|---" * (len(classes) + 2) + "|"]
+    for key, name in (("ap25", "AP@0.25"), ("ap50", "AP@0.5")):
+        ap = result[key]
+        lines.append(f"| {name} | " + " | ".join(_fmt(a) for a in ap["ap"]) + f" | {_fmt(ap['mAP'])} |")
+    titles = {
+        "point_to_mesh": "Mean distance from in-box scan points to the mesh surface (mm)",
+        "chamfer": "Mesh-to-GT-mesh Chamfer, unsquared, symmetric mean (mm)",
+        "iou": "Volumetric IoU with the GT mesh",
+        "paper_cd_x1000": "The paper's form (NOT a Chamfer distance): squared distance from scan points in the 1.2x "
+        "box "
+        "to the nearest mesh vertex, x1000",
+    }
+    scale = {"point_to_mesh": 1000.0, "chamfer": 1000.0, "iou": 1.0, "paper_cd_x1000": 1.0}
+    for m, title in titles.items():
+        lines += ["", f"## {title}", "", "| method | " + " | ".join(classes) + " | overall |",
+                  "|---" * (len(classes) + 2) + "|"]
+        for method, per in result["shapes"].items():
+            vals = " | ".join(_fmt(per[m][c], scale[m]) for c in [*classes, "overall"])
+            lines.append(f"| {method} | {vals} |")
+    return "\n".join(lines) + "\n"

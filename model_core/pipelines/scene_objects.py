@@ -1,0 +1,108 @@
+"""Numpy side of per-object scene reconstruction: group and align an object's points, mesh a decoded grid.
+
+Between the detector and the shape prior (REFERENCES.md §2): the scan points within ``radius`` (1.0 m) of a
+detected box centre are rotated into the box frame (x forward along the heading, y left, z up) and each axis is
+divided by the box size, so the object's own points land in the **unit box** ``[-0.5, 0.5]^3`` where the prior
+was trained (``synth.furniture.sdf_samples``); neighbours and floor inside the ball land outside it. After the
+decoder: marching cubes at level 0 on a grid over ``[-extent, extent]^3`` (default 32^3 over [-0.55, 0.55]^3),
+then the unit-box mesh is scaled per axis to the box, rotated by the heading and translated.
+
+No torch here: the caller evaluates the decoder on :func:`grid_points`. Boxes are (7,) [cx, cy, cz, l, w, h,
+heading] (``DecodedBoxes.boxes`` rows). Shapes: N scene points, M object points, R grid resolution.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from model_core.geometry.transforms import rotation_z
+from model_core.geometry.validation import as_points, as_rng, as_vector, check_count, check_positive
+
+__all__ = ["to_unit_box", "from_unit_box", "group_object_points", "grid_points", "mesh_from_grid", "box_mesh"]
+
+
+def _box(box: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    b = as_vector(box, "box", 7)
+    if (b[3:6] <= 0).any():
+        raise ValueError(f"box: expected sizes l, w, h > 0 in columns 3-5, got {b[3:6].tolist()}")
+    return b[:3], b[3:6], rotation_z(float(b[6]))
+
+
+def to_unit_box(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """(N, 3) scene points -> (N, 3) unit box frame of ``box``: R^T (p - c) / size, per axis."""
+    c, s, r = _box(box)
+    return (as_points(xyz, "xyz", min_points=0) - c) @ r / s
+
+
+def from_unit_box(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`to_unit_box`: (N, 3) unit box points -> scene frame, R (p * size) + c."""
+    c, s, r = _box(box)
+    return (as_points(xyz, "xyz", min_points=0) * s) @ r.T + c
+
+
+def group_object_points(
+    xyz: np.ndarray,
+    box: np.ndarray,
+    num_points: int = 2048,
+    radius: float = 1.0,
+    seed: int | np.random.Generator | None = 0,
+    crop_scale: float | None = None,
+) -> np.ndarray:
+    """The scan points near a detected box, aligned to its unit box frame: ``(num_points, 3)`` float32.
+
+    Points within ``radius`` of the box centre (the paper's grouping), or, with ``crop_scale``, only those also
+    inside the box enlarged by that factor; resampled to ``num_points`` (without replacement when there are
+    enough, else with). An empty group gives ``num_points`` copies of the box centre (the origin).
+    """
+    pts = as_points(xyz, "xyz", min_points=0)
+    num_points = check_count(num_points, "num_points")
+    radius = check_positive(radius, "radius")
+    rng = as_rng(seed)
+    c, _, _ = _box(box)
+    near = pts[((pts - c) ** 2).sum(axis=1) <= radius * radius]
+    local = to_unit_box(near, box)
+    if crop_scale is not None:
+        local = local[(np.abs(local) <= 0.5 * check_positive(crop_scale, "crop_scale")).all(axis=1)]
+    if len(local) == 0:
+        return np.zeros((num_points, 3), dtype=np.float32)
+    pick = rng.choice(len(local), num_points, replace=len(local) < num_points)
+    return local[pick].astype(np.float32)
+
+
+def grid_points(resolution: int = 32, extent: float = 0.55) -> np.ndarray:
+    """(R^3, 3) float32 grid over [-extent, extent]^3 in C order (x slowest), for the decoder."""
+    r = check_count(resolution, "resolution", minimum=2)
+    axis = np.linspace(-check_positive(extent, "extent"), extent, r, dtype=np.float32)
+    return np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def mesh_from_grid(values: np.ndarray, box: np.ndarray | None = None, extent: float = 0.55) -> trimesh.Trimesh:
+    """Marching cubes at level 0 of decoder values on :func:`grid_points` (negative inside), placed in ``box``.
+
+    Args:
+        values: (R^3,) or (R, R, R) decoder outputs tanh(f); box: (7,) or None to stay in the unit box frame.
+    Returns:
+        the mesh with outward normals (empty when the values do not cross 0).
+    """
+    from skimage.measure import marching_cubes
+
+    v = np.asarray(values, dtype=np.float32)
+    r = round(v.size ** (1 / 3))
+    if r < 2 or r**3 != v.size:
+        raise ValueError(f"values: expected R^3 grid values with R >= 2, got {v.size} values")
+    v = v.reshape(r, r, r)
+    if not (v.min() < 0.0 < v.max()):
+        return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
+    step = 2 * extent / (r - 1)
+    verts, faces, _, _ = marching_cubes(v, level=0.0, spacing=(step, step, step), gradient_direction="descent")
+    verts = verts - extent
+    if box is not None:
+        verts = from_unit_box(verts, box)
+    return trimesh.Trimesh(verts, faces, process=False)
+
+
+def box_mesh(box: np.ndarray) -> trimesh.Trimesh:
+    """The box itself as a closed 12-triangle mesh in the scene frame (the 'box alone' baseline)."""
+    unit = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    return trimesh.Trimesh(from_unit_box(unit.vertices, box), unit.faces, process=False)

@@ -1,0 +1,173 @@
+"""Smoke tests of the scene trainers: each runs 2 steps on 2 tiny scenes / a few tiny shapes and writes a checkpoint
+that reloads (tiny configs, CPU, one thread)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from model_core.data.scenes import VERSION, SceneShards
+from model_core.nets.shape_prior import ResPointNetEncoder
+from model_core.nets.skip_propagation import SkipPropagationEncoder
+from model_core.synth.scenes import ScanData, save_scene_npz
+from model_core.train.scene import (
+    DetectorTrainConfig,
+    augment_scene,
+    load_detector,
+    load_shape_prior,
+    load_weak,
+    train_detector,
+    train_shape_prior,
+    train_weak,
+)
+
+DETECTOR_TOML = """
+[train]
+steps = 2
+batch_size = 2
+num_points = 600
+checkpoint_every = 1
+log_every = 1
+threads = 1
+
+[model]
+sa_points = [64, 32, 16, 8]
+sa_radii = [0.3, 0.5, 0.8, 1.2]
+sa_samples = [16, 8, 8, 8]
+sa_mlps = [[8, 8, 16], [16, 16, 16], [16, 16, 16], [16, 16, 16]]
+fp_mlps = [[16, 16], [16, 16]]
+num_proposals = 16
+agg_mlp = [16, 16]
+head_width = 16
+"""
+
+PRIOR_TOML = """
+[train]
+steps = 2
+batch_size = 2
+shapes_per_class = 1
+classes = ["table", "chair", "bookshelf", "sofa", "trash_bin", "cabinet", "display", "bathtub"]
+n_surface = 64
+n_near = 32
+n_uniform = 32
+pool_factor = 1
+log_every = 1
+threads = 1
+
+[model]
+c_dim = 8
+encoder_hidden = 16
+decoder_hidden = 16
+decoder_blocks = 2
+"""
+
+WEAK_TOML = """
+[train]
+steps = 2
+batch_size = 3
+score_threshold = 0.0
+object_points = 32
+cache_points = 48
+log_every = 1
+threads = 1
+"""
+
+
+def _tiny_scene(rng: np.random.Generator) -> ScanData:
+    """A 4 m x 4 m floor with 3 boxes of points (random classes, headings), 600 points in all."""
+    boxes = np.array([[-1.0, -1.0, 0.4, 0.6, 0.5, 0.8, 0.3, 1], [1.0, 0.5, 0.35, 1.2, 0.7, 0.7, -1.0, 0],
+                      [0.0, 1.2, 0.6, 0.4, 1.0, 1.2, 2.0, 2]], dtype=np.float32)
+    xyz, ins = [rng.uniform([-2, -2, 0], [2, 2, 0.01], (300, 3))], [np.full(300, -1)]
+    for k, b in enumerate(boxes):
+        local = rng.uniform(-0.5, 0.5, (100, 3)) * b[3:6]
+        c, s = math.cos(b[6]), math.sin(b[6])
+        xyz.append(local @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T + b[:3])
+        ins.append(np.full(100, k))
+    xyz, ins = np.concatenate(xyz), np.concatenate(ins)
+    sem = np.where(ins >= 0, boxes[np.maximum(ins, 0), 7], -1).astype(np.int64)
+    vert = np.concatenate([xyz, rng.uniform(0, 255, (len(xyz), 3))], axis=1).astype(np.float32)
+    return ScanData(vert=vert, ins_label=ins.astype(np.int64), sem_label=sem, boxes=boxes)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scenes")
+    (root / "train").mkdir()
+    rng = np.random.default_rng(0)
+    files = []
+    for seed in (0, 1):
+        save_scene_npz(root / f"train/{seed:07d}.npz", _tiny_scene(rng), room_size=np.array([4, 4, 2.5]))
+        files.append(f"train/{seed:07d}.npz")
+    manifest = {"version": VERSION, "config": {}, "files": {"train": files},
+                "scenes": {"train": [{"file": f, "seed": i} for i, f in enumerate(files)]}}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    return root
+
+
+@pytest.fixture(scope="module")
+def detector_run(scenes, tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("det")
+    (out / "c.toml").write_text(DETECTOR_TOML)
+    return train_detector(scenes, out / "run", out / "c.toml")
+
+
+@pytest.fixture(scope="module")
+def prior_run(tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("prior")
+    (out / "c.toml").write_text(PRIOR_TOML)
+    return train_shape_prior(out / "run", out / "c.toml")
+
+
+def test_augment_keeps_points_in_their_boxes(scenes):
+    vert, boxes, ins, _ = SceneShards(scenes)[0]
+    cfg = DetectorTrainConfig()
+    for seed in range(4):
+        xyz, b = augment_scene(vert[:, :3], boxes, cfg, np.random.default_rng(seed))
+        for k in range(len(b)):
+            local = (xyz[ins == k] - b[k, :3]) @ np.array(
+                [[math.cos(b[k, 6]), -math.sin(b[k, 6]), 0], [math.sin(b[k, 6]), math.cos(b[k, 6]), 0], [0, 0, 1]]
+            )
+            assert np.all(np.abs(local) <= b[k, 3:6] / 2 + 1e-4)
+
+
+def test_detector_checkpoint_reloads(detector_run):
+    model, ckpt = load_detector(detector_run)
+    assert ckpt["step"] == 2 and model.cfg.sa_points == (64, 32, 16, 8)
+    log = (detector_run.parent / "train_log.csv").read_text().splitlines()
+    assert log[0].startswith("step,lr,loss") and len(log) == 3
+    assert np.isfinite([float(x) for x in log[-1].split(",")]).all()
+
+
+def test_detector_resumes(scenes, detector_run):
+    cfg = detector_run.parent.parent / "c.toml"
+    path = train_detector(scenes, detector_run.parent, cfg, steps=3)
+    assert load_detector(path)[1]["step"] == 3
+
+
+def test_shape_prior_checkpoint_has_class_means(prior_run):
+    prior, ckpt = load_shape_prior(prior_run)
+    assert ckpt["step"] == 2 and prior.cfg.c_dim == 8
+    assert prior.class_means.shape == (8, 8) and prior.class_means.abs().sum() > 0
+    emb = torch.load(prior_run.parent / "embeddings.pt", weights_only=False)
+    assert emb["embeddings"].shape == (8, 8)
+    torch.testing.assert_close(prior.class_means, emb["embeddings"][emb["labels"].argsort()])  # 1 shape per class
+
+
+@pytest.mark.parametrize(("variant", "target"), [("pe", "mean"), ("sp", "random")])
+def test_weak_checkpoint_reloads(variant, target, detector_run, prior_run, scenes, tmp_path):
+    (tmp_path / "c.toml").write_text(WEAK_TOML)
+    path = train_weak(variant, target, detector_run, prior_run, scenes, tmp_path / "run", tmp_path / "c.toml")
+    encoder, prior, ckpt = load_weak(path)
+    assert ckpt["step"] == 2 and ckpt["weak"]["variant"] == variant and ckpt["weak"]["detections"] > 0
+    assert isinstance(encoder, SkipPropagationEncoder if variant == "sp" else ResPointNetEncoder)
+    ref, _ = load_shape_prior(prior_run)
+    for name, value in ref.decoder.state_dict().items():  # the decoder is the prior's, untouched
+        torch.testing.assert_close(prior.decoder.state_dict()[name], value)
+    dets = np.load(tmp_path / "run" / "detections.npz")
+    assert dets["points"].shape[1:] == (48, 3) and dets["features"].shape[1] == 16
