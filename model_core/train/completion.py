@@ -3,8 +3,8 @@
 Loss (paper eq. 3): EMD(coarse, subsampled GT) + gamma * CD-L1(fine, GT), gamma ramped like PCN's alpha.
 To fit a CPU budget the fine stage is run on a random subset of coarse points each step (both networks expand
 every coarse point independently of the others) and compared with the region of the ground truth those coarse
-points stand for (`expanded_region`); the coarse EMD uses a random subset of the 16384 GT points (`TrainConfig`). Checkpoints hold the model config, the
-weights, the optimiser and the step, and are resumed automatically.
+points stand for (`expanded_region`); the coarse EMD uses a random subset of the 16384 GT points (`TrainConfig`).
+Checkpoints hold the model config, the weights, the optimiser and the step, and are resumed automatically.
 
 Shapes: B batch, N input points, P coarse points, M fine points, G ground-truth points.
 """
