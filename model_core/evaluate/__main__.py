@@ -31,6 +31,8 @@ def main(argv: list[str] | None = None) -> None:
     comp.add_argument("--pairs", type=int, default=200)
     comp.add_argument("--parts", nargs="+", default=["synthetic", "real", "registration", "figures"])
     comp.add_argument("--figures-dir", default="docs/img")
+    comp.add_argument("--curve-note", nargs="*", default=[], metavar="STEP:TEXT",
+                      help="mark a step on the training curves (e.g. a change of loss)")
     comp.add_argument("--runs", nargs="*", default=["s2unet=runs/s2unet", "pcn=runs/pcn"],
                       help="name=run-folder pairs whose train_log.csv is plotted")
     _scene_parser(sub)
@@ -51,7 +53,8 @@ def main(argv: list[str] | None = None) -> None:
         learned = [n for n in args.models if n != "input"]
         runs = dict(r.split("=", 1) for r in args.runs)
         paths = make_figures(CompletionPipeline(args.models_dir, names=tuple(learned)), learned, args.data,
-                             args.real, args.figures_dir, runs)
+                             args.real, args.figures_dir, runs,
+                             notes={int(n.split(":", 1)[0]): n.split(":", 1)[1] for n in args.curve_note})
         print("figures:", *map(str, paths))
 
 

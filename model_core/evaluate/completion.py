@@ -421,7 +421,7 @@ def run(
 
 
 def make_figures(pipe, names: list[str], data_dir: str | None, real_root: str | None, out_dir: str | Path,
-                 runs: dict[str, str] | None = None, seed: int = 0) -> list[Path]:
+                 runs: dict[str, str] | None = None, seed: int = 0, notes: dict[int, str] | None = None) -> list[Path]:
     """Side-by-side renders (input | each model | GT) for 6 synthetic and 6 real cars, and training curves."""
     from model_core.evaluate.figures import comparison_figure, training_curves
 
@@ -453,5 +453,5 @@ def make_figures(pipe, names: list[str], data_dir: str | None, real_root: str | 
     if runs:
         logs = {n: Path(r) / "train_log.csv" for n, r in runs.items() if (Path(r) / "train_log.csv").exists()}
         if logs:
-            written.append(training_curves(logs, out_dir / "training_curves.png"))
+            written.append(training_curves(logs, out_dir / "training_curves.png", notes))
     return written

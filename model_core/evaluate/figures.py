@@ -53,8 +53,9 @@ def comparison_figure(rows: Sequence[tuple[str, Sequence[np.ndarray | None]]], c
     return path
 
 
-def training_curves(logs: dict[str, str | Path], path: str | Path) -> Path:
-    """Plot EMD(coarse) and CD(fine) against step for each run's train_log.csv."""
+def training_curves(logs: dict[str, str | Path], path: str | Path, notes: dict[int, str] | None = None) -> Path:
+    """Plot EMD(coarse) and CD(fine) against step for each run's train_log.csv; `notes` marks steps (a change of
+    loss, a restart) with a dashed line and a label."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -71,6 +72,11 @@ def training_curves(logs: dict[str, str | Path], path: str | Path) -> Path:
             k = max(1, len(v) // 50)  # moving average over ~2% of the run
             smooth = np.convolve(v, np.ones(k) / k, mode="valid")
             ax.plot(step[k - 1 :], smooth, label=name)
+    for ax in axes:
+        for step_at, text in (notes or {}).items():
+            ax.axvline(step_at, color="grey", ls="--", lw=0.8)
+            ax.annotate(text, (step_at, 0.98), xycoords=("data", "axes fraction"), fontsize=7, ha="left", va="top",
+                        xytext=(3, 0), textcoords="offset points", color="dimgrey")
     for ax, title in zip(axes, ("EMD(coarse, GT) (training approx.)", "CD-L1(fine, GT)"), strict=True):
         ax.set_title(title)
         ax.set_xlabel("step")
