@@ -88,7 +88,20 @@ def synthetic_metrics(
     return out
 
 
-def evaluate_synthetic(pipe, names, data_dir, n_cars: int = 500, seed: int = 0, split: str = "test") -> dict:
+def _car_metrics(task: tuple) -> tuple[int, int, dict[str, dict[str, float]]]:
+    """Metrics of every model's completion of one car (runs in a worker process)."""
+    car, n_in, preds, gt, area = task
+    rng = np.random.default_rng(car)
+    seeds = make_seeds(gt, 1000, seed=car)
+    return car, n_in, {name: synthetic_metrics(pred, gt, area, seeds, rng) for name, pred in preds.items()}
+
+
+def evaluate_synthetic(pipe, names, data_dir, n_cars: int = 500, seed: int = 0, split: str = "test",
+                       workers: int = 2) -> dict:
+    """Complete one partial per held-out car with every model (in this process, ONNX Runtime) and score the
+    completions in `workers` processes (exact EMD and the uniformity disks dominate the cost)."""
+    from multiprocessing import Pool
+
     from tqdm import tqdm
 
     from model_core.data.cars import CarShards
@@ -96,18 +109,18 @@ def evaluate_synthetic(pipe, names, data_dir, n_cars: int = 500, seed: int = 0, 
     data = CarShards(data_dir, split=split)
     picks = pick_test_partials(data, n_cars, seed)
     rng = np.random.default_rng(seed)
+
+    def tasks():
+        for car, partial in picks:
+            preds = {name: _complete(pipe, name, partial, None, rng) for name in names}
+            yield car, len(partial), preds, data.gt[car].astype(np.float64), float(data.area[car])
+
     rows: dict[str, list[dict]] = {n: [] for n in names}
-    examples = []
-    for car, partial in tqdm(picks, desc="synthetic cars"):
-        gt = data.gt[car].astype(np.float64)
-        seeds = make_seeds(gt, 1000, seed=car)
-        for name in names:
-            pred = _complete(pipe, name, partial, None, rng)
-            m = synthetic_metrics(pred, gt, float(data.area[car]), seeds, rng)
-            rows[name].append({"bucket": bucket_of(len(partial)), "n": len(partial), **m})
-        if len(examples) < 64:
-            examples.append({"car": car, "partial": partial, "gt": gt})
-    return {"rows": rows, "n_cars": len(picks), "examples": examples}
+    with Pool(workers) as pool:
+        for _car, n_in, metrics in tqdm(pool.imap(_car_metrics, tasks()), total=len(picks), desc="synthetic cars"):
+            for name, m in metrics.items():
+                rows[name].append({"bucket": bucket_of(n_in), "n": n_in, **m})
+    return {"rows": rows, "n_cars": len(picks)}
 
 
 def summarise(rows: dict[str, list[dict]]) -> dict:
