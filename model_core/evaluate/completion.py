@@ -72,17 +72,14 @@ def pick_test_partials(data, n_cars: int, seed: int = 0) -> list[tuple[int, np.n
     return picks
 
 
-def synthetic_metrics(
-    pred: np.ndarray, gt: np.ndarray, area: float, seeds: np.ndarray, rng
-) -> dict[str, float]:
-    sub_p = pred[rng.choice(len(pred), 2048, replace=False)]
-    sub_g = gt[rng.choice(len(gt), 2048, replace=False)]
-    out = {
-        "cd_l1": chamfer_l1(pred, gt) * 1e3,
-        "cd_l2": chamfer_l2(pred, gt) * 1e4,
-        "fscore": fscore(pred, gt, 0.01).f,
-        "emd": emd_exact(sub_p, sub_g) * 1e2,
-    }
+def synthetic_metrics(pred: np.ndarray, gt: np.ndarray, area: float, seeds: np.ndarray, rng,
+                      with_emd: bool = True) -> dict[str, float]:
+    out = {"cd_l1": chamfer_l1(pred, gt) * 1e3, "cd_l2": chamfer_l2(pred, gt) * 1e4,
+           "fscore": fscore(pred, gt, 0.01).f}
+    if with_emd:  # exact Hungarian on 2048 points: ~0.3-1 s each, the evaluation's dominant cost
+        sub_p = pred[rng.choice(len(pred), 2048, replace=False)]
+        sub_g = gt[rng.choice(len(gt), 2048, replace=False)]
+        out["emd"] = emd_exact(sub_p, sub_g) * 1e2
     for p in UNIFORMITY_P:
         out[f"uniformity_{p * 100:.1f}%"] = uniformity_pugan(pred, seeds, area, p)
     return out
@@ -90,16 +87,17 @@ def synthetic_metrics(
 
 def _car_metrics(task: tuple) -> tuple[int, int, dict[str, dict[str, float]]]:
     """Metrics of every model's completion of one car (runs in a worker process)."""
-    car, n_in, preds, gt, area = task
+    car, n_in, preds, gt, area, with_emd = task
     rng = np.random.default_rng(car)
     seeds = make_seeds(gt, 1000, seed=car)
-    return car, n_in, {name: synthetic_metrics(pred, gt, area, seeds, rng) for name, pred in preds.items()}
+    return car, n_in, {name: synthetic_metrics(pred, gt, area, seeds, rng, with_emd) for name, pred in preds.items()}
 
 
 def evaluate_synthetic(pipe, names, data_dir, n_cars: int = 500, seed: int = 0, split: str = "test",
-                       workers: int = 2) -> dict:
+                       workers: int = 2, emd_cars: int = 200) -> dict:
     """Complete one partial per held-out car with every model (in this process, ONNX Runtime) and score the
-    completions in `workers` processes (exact EMD and the uniformity disks dominate the cost)."""
+    completions in `workers` processes. The exact EMD is computed for the first `emd_cars` cars only (cars are
+    assigned to the input-size buckets round-robin, so every bucket gets a quarter of them)."""
     from multiprocessing import Pool
 
     from tqdm import tqdm
@@ -111,9 +109,9 @@ def evaluate_synthetic(pipe, names, data_dir, n_cars: int = 500, seed: int = 0, 
     rng = np.random.default_rng(seed)
 
     def tasks():
-        for car, partial in picks:
+        for i, (car, partial) in enumerate(picks):
             preds = {name: _complete(pipe, name, partial, None, rng) for name in names}
-            yield car, len(partial), preds, data.gt[car].astype(np.float64), float(data.area[car])
+            yield car, len(partial), preds, data.gt[car].astype(np.float64), float(data.area[car]), i < emd_cars
 
     rows: dict[str, list[dict]] = {n: [] for n in names}
     with Pool(workers) as pool:
@@ -124,15 +122,21 @@ def evaluate_synthetic(pipe, names, data_dir, n_cars: int = 500, seed: int = 0, 
 
 
 def summarise(rows: dict[str, list[dict]]) -> dict:
-    """Mean of every metric per model, overall and per input-size bucket."""
+    """Mean of every metric per model, overall and per input-size bucket (over the rows that have the metric;
+    `count` rows in all, `emd_count` of them with the EMD)."""
+
+    def means(sel: list[dict]) -> dict:
+        keys = sorted({k for r in sel for k in r} - {"bucket", "n"})
+        out = {k: float(np.mean([r[k] for r in sel if k in r])) for k in keys if any(k in r for r in sel)}
+        return out | {"count": len(sel), "emd_count": sum("emd" in r for r in sel)}
+
     summary = {}
     for name, items in rows.items():
-        keys = [k for k in items[0] if k not in ("bucket", "n")]
-        per = {"all": {k: float(np.mean([r[k] for r in items])) for k in keys} | {"count": len(items)}}
+        per = {"all": means(items)}
         for _, _, b in BUCKETS:
             sel = [r for r in items if r["bucket"] == b]
             if sel:
-                per[b] = {k: float(np.mean([r[k] for r in sel])) for k in keys} | {"count": len(sel)}
+                per[b] = means(sel)
         summary[name] = per
     return summary
 
@@ -352,14 +356,14 @@ def markdown_report(result: dict) -> str:
             "",
         ]
         keys = ["cd_l1", "cd_l2", "fscore", "emd", "uniformity_0.4%", "uniformity_0.8%", "uniformity_1.2%"]
-        lines += ["| bucket | model | n | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 3)]
+        lines += ["| bucket | model | n (EMD n) | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 3)]
         for bucket in ["all"] + [b for _, _, b in BUCKETS]:
             for name, per in syn["summary"].items():
                 if bucket in per:
                     row = per[bucket]
                     lines.append(
-                        f"| {bucket} | {name} | {row['count']} | "
-                        + " | ".join(f"{row[k]:.4g}" for k in keys)
+                        f"| {bucket} | {name} | {row['count']} ({row['emd_count']}) | "
+                        + " | ".join(f"{row[k]:.4g}" if k in row else "-" for k in keys)
                         + " |"
                     )
         lines.append("")
