@@ -33,7 +33,11 @@ def test_json_canonical_answer_shape(client):
     body = r.json()
     assert body["frame"] == "canonical"
     assert body["num_points"] == 256 and np.asarray(body["points"]).shape == (256, 3)
-    assert body["model"] == {"name": "s2unet", "version": "0-untrained"}
+    from model_core.pipelines.completion import read_manifest
+    from tests.service.conftest import MODELS
+
+    shipped = read_manifest(MODELS)["models"]["s2unet"]["version"]
+    assert body["model"] == {"name": "s2unet", "version": shipped}
     assert body["quality"]["input_points"] == 40 and body["quality"]["fidelity"] >= 0
     assert {"inference", "total", "queue", "decode"} <= set(body["timing_ms"])
     assert r.headers["content-type"].startswith("application/json")
