@@ -288,7 +288,7 @@ def form_file(form, field: str) -> UploadFile:
 # ------------------------------------------------------------------------------------------------ answers
 
 
-def _rounded(points: np.ndarray) -> np.ndarray:
+def rounded(points: np.ndarray) -> np.ndarray:
     # 1e-6 (a micrometre in the sensor frame) keeps the JSON short; binary answers carry the exact float32.
     return np.round(np.asarray(points, dtype=np.float64), 6)
 
@@ -305,7 +305,7 @@ class FastJSONResponse(JSONResponse):
 def result_json(result: CompletionResult, extra_timing: dict[str, float] | None = None) -> dict[str, Any]:
     """The ``CompleteResponse`` dict of one result."""
     return {
-        "points": _rounded(result.points),
+        "points": rounded(result.points),
         "num_points": int(len(result.points)),
         "frame": result.frame,
         "model": {"name": result.model, "version": result.version},

@@ -25,7 +25,7 @@ from model_core.geometry.frames import from_canonical, to_canonical
 from model_core.geometry.metrics import chamfer_l1, chamfer_l2, emd_exact, fidelity, fscore, uniformity_pugan
 from model_core.geometry.metrics import uniformity_seeds as make_seeds
 from model_core.geometry.sampling import resample
-from model_core.geometry.transforms import rotation_error_deg
+from model_core.geometry.transforms import invert_rigid, rigid, rotation_error_deg, rotation_z
 from model_core.pipelines.completion import CompletionPipeline
 
 BUCKETS = ((1, 49, "<50"), (50, 299, "50-300"), (300, 999, "300-1000"), (1000, 10**9, ">1000"))
@@ -226,11 +226,8 @@ class RegistrationConfig:
 
 
 def _pose(box: Box3D) -> np.ndarray:
-    c, s = math.cos(box.yaw), math.sin(box.yaw)
-    T = np.eye(4)
-    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-    T[:3, 3] = box.center
-    return T
+    """(4, 4) box frame -> sensor frame."""
+    return rigid(rotation_z(box.yaw), box.center)
 
 
 def _noisy(box: Box3D, cfg: RegistrationConfig, rng) -> Box3D:
@@ -284,14 +281,9 @@ def simulate_pair(seed: int, cfg: RegistrationConfig):
         step = rng.uniform(cfg.move_min, cfg.move_max)
         heading = rng.uniform(-math.pi, math.pi)  # direction the sensor moves in
         dyaw = math.radians(rng.uniform(-cfg.turn_deg, cfg.turn_deg))
-        motion = np.eye(4)  # sensor-2 pose in sensor-1 coordinates
-        motion[:3, :3] = [
-            [math.cos(dyaw), -math.sin(dyaw), 0],
-            [math.sin(dyaw), math.cos(dyaw), 0],
-            [0, 0, 1],
-        ]
-        motion[:2, 3] = step * np.array([math.cos(heading), math.sin(heading)])
-        pose2 = np.linalg.inv(motion) @ _pose(box1)
+        shift = step * np.array([math.cos(heading), math.sin(heading), 0.0])
+        motion = rigid(rotation_z(dyaw), shift)  # sensor-2 pose in sensor-1 coordinates
+        pose2 = invert_rigid(motion) @ _pose(box1)
         box2 = Box3D(center=pose2[:3, 3], size=size, yaw=box1.yaw - dyaw)
         p1 = scan_vehicle_lidar(mesh, box1, rng=rng).points
         p2 = scan_vehicle_lidar(mesh, box2, rng=rng).points

@@ -35,19 +35,11 @@ import torch
 from torch import nn
 
 from model_core.nets.pointnet2 import FeaturePropagation, SetAbstraction, gather_points, shared_mlp_1d
+from model_core.synth.furniture import CLASS_MEAN_SIZES, CLASSES
 
-# Mean box sizes (forward, left, up) in metres per class, table .. bathtub: RfD-Net's ScanNet means
-# (../shared/real-data/meta/rfdnet_scannet_means_8cls.npz, listed in MANIFEST.md).
-SCANNET_MEAN_SIZES: tuple[tuple[float, float, float], ...] = (
-    (0.726, 1.245, 0.664),  # table
-    (0.579, 0.551, 0.849),  # chair
-    (0.338, 1.067, 1.338),  # bookshelf
-    (0.894, 1.692, 0.765),  # sofa
-    (0.279, 0.366, 0.456),  # trash_bin
-    (0.567, 0.960, 1.000),  # cabinet
-    (0.164, 0.607, 0.476),  # display
-    (0.516, 0.853, 0.439),  # bathtub
-)
+# Mean box sizes (forward, left, up) in metres per class, table .. bathtub: RfD-Net's ScanNet means, kept once in
+# the furniture generator (which draws its sizes around them).
+SCANNET_MEAN_SIZES: tuple[tuple[float, float, float], ...] = tuple(CLASS_MEAN_SIZES[c] for c in CLASSES)
 
 
 @dataclass(frozen=True)

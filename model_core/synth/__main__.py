@@ -18,7 +18,6 @@ Everything is deterministic in ``--seed``; the whole run takes about a minute on
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -40,12 +39,6 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def real_data_root() -> Path:
-    """``$PCS_REAL_DATA`` if set, else ``../shared/real-data`` next to the repository."""
-    env = os.environ.get("PCS_REAL_DATA")
-    return Path(env) if env else Path(__file__).resolve().parents[2].parent / "shared" / "real-data"
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -290,6 +283,8 @@ def gallery(out: str | Path = "docs/img", sim_cars: int = 400, seed: int = 0) ->
         raise ValueError(f"sim_cars: expected an int >= 1, got {sim_cars!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    from model_core.synth.lidar_stats import real_data_root
+
     index = real_data_root() / "kitti" / "cars" / "index.json"
     written: dict[str, Path] = {}
     rows: list = []

@@ -107,7 +107,7 @@ def points_vs_range_plot(sim: list[tuple[float, int]], real: list[tuple[float, i
     plt.close(fig)
 
 
-def _real_data_root() -> Path:
+def real_data_root() -> Path:
     env = os.environ.get("PCS_REAL_DATA")
     return Path(env) if env else Path(__file__).resolve().parents[2].parent / "shared" / "real-data"
 
@@ -119,7 +119,7 @@ def main() -> None:  # pragma: no cover - command line
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     sim = simulate_points_vs_range(args.n, args.seed)
-    index = _real_data_root() / "kitti" / "cars" / "index.json"
+    index = real_data_root() / "kitti" / "cars" / "index.json"
     real = real_points_vs_range(index) if index.exists() else []
     points_vs_range_plot(sim, real, args.out)
     edges = [0, 10, 15, 20, 30, 40, 50, 60, 80]

@@ -26,6 +26,7 @@ import numpy as np
 import trimesh
 
 from model_core.geometry.boxes import Box3D
+from model_core.geometry.transforms import rotation_z
 from model_core.geometry.validation import check_count, check_nonnegative, check_positive
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -91,11 +92,6 @@ def _cast(meshes: list[trimesh.Trimesh], origins: np.ndarray, dirs: np.ndarray) 
         t[sel[ok]] = np.sum(n[ok] * (v0[ok] - origins[sel[ok]]), axis=1) / denom[ok]
         normal[sel] = n
     return _Hits(t=t, geometry=geometry, primitive=primitive, normal=normal)
-
-
-def _rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -237,7 +233,7 @@ def _box_params(box: Any) -> tuple[np.ndarray, np.ndarray, float]:
 def _azimuth_sector(center: np.ndarray, size: np.ndarray, yaw: float, margin: float) -> tuple[float, float]:
     """Azimuth interval [start, start + width] (rad) covering the box seen from the origin, plus margin."""
     l, w, _ = size
-    corners = np.array([[l, w], [l, -w], [-l, -w], [-l, w]]) / 2 @ _rot_z(yaw)[:2, :2].T + center[:2]  # (4, 2)
+    corners = np.array([[l, w], [l, -w], [-l, -w], [-l, w]]) / 2 @ rotation_z(yaw)[:2, :2].T + center[:2]  # (4, 2)
     if np.linalg.norm(center[:2]) <= np.hypot(l, w) / 2 + margin:  # sensor next to or inside the box
         return -np.pi, 2 * np.pi
     ref = np.arctan2(center[1], center[0])
@@ -293,7 +289,7 @@ def scan_vehicle_lidar(
         return LidarScan(empty, np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool), 0)
 
     # cast in the box frame: p_box = R^T (p - c)
-    rot = _rot_z(yaw)
+    rot = rotation_z(yaw)
     origin_box = -center @ rot  # (3,)
     dirs_box = dirs @ rot  # (R, 3)
     hits = _cast([mesh], np.broadcast_to(origin_box, dirs_box.shape), dirs_box)

@@ -102,7 +102,7 @@ async def complete_kitti(
     def encode() -> JSONResponse:
         for entry, result in out:
             if result is not None:
-                entry["points"] = np.round(result.points.astype(np.float64), 6).tolist()
+                entry["points"] = codecs.rounded(result.points).tolist()
         return JSONResponse({"frame": "velodyne", "model": {"name": name, "version": version},
                              "objects": [e for e, _ in out],
                              "timing_ms": {"queue": ticket.wait_ms, "inference": infer_ms}})
