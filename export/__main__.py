@@ -1,9 +1,14 @@
-"""`python -m export completion --checkpoint runs/s2unet/last.pt --out models/s2unet.onnx [--name s2unet]`."""
+"""`python -m export completion --checkpoint runs/s2unet/last.pt --out models/s2unet.onnx [--name s2unet]`.
+
+`python -m export scene --detector runs/votenet/last.pt --prior runs/shape_prior/last.pt --weak <weak run>/last.pt`
+writes models/votenet.onnx, shape_encoder.onnx, shape_decoder.onnx and their manifest entries.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -15,7 +20,24 @@ def main(argv: list[str] | None = None) -> None:
     comp.add_argument("--name", default=None, help="manifest name (default: the architecture)")
     comp.add_argument("--version", default="1")
     comp.add_argument("--metrics", default=None, help="evaluation JSON whose numbers go into the manifest")
+    scene = sub.add_parser("scene", help="export the scene detector, shape encoder and decoder + manifest entries")
+    scene.add_argument("--detector", required=True, help="checkpoint of `python -m model_core.train scene-detector`")
+    scene.add_argument("--prior", required=True, help="checkpoint of `python -m model_core.train shape-prior`")
+    scene.add_argument("--weak", default=None, help="checkpoint of `... train scene-weak` (the served encoder; "
+                       "default: the prior's own encoder)")
+    scene.add_argument("--models-dir", default="models")
+    scene.add_argument("--version", default="1")
+    scene.add_argument("--metrics", default=None, help="evaluation JSON (`python -m model_core.evaluate scene`) "
+                       "whose headline numbers go into the manifest")
     args = parser.parse_args(argv)
+    if args.task == "scene":
+        from export.scene import export_scene, metrics_for
+
+        metrics = metrics_for(json.loads(Path(args.metrics).read_text()), args.weak) if args.metrics else None
+        entries = export_scene(args.detector, args.prior, args.weak, args.models_dir, args.version, metrics)
+        print(json.dumps({k: {f: e[f] for f in ("arch", "file", "sha256", "parity_max_abs_diff")}
+                          for k, e in entries.items()}, indent=2))
+        return
     from export.completion import export_completion
 
     entry = export_completion(args.checkpoint, args.out, args.name, args.version, args.metrics)

@@ -18,17 +18,20 @@ from fastapi.openapi.utils import get_openapi
 from pydantic.json_schema import models_json_schema
 
 from model_core.pipelines.completion import CompletionPipeline, ModelLoadError
+from model_core.pipelines.scene import ScenePipeline
 from service import errors, logs
 from service.metrics import Metrics
 from service.middleware import BodyLimitMiddleware, RequestContextMiddleware
-from service.routers import complete, health, kitti, metrics, models
+from service.routers import complete, health, kitti, metrics, models, scene
 from service.runtime import Runtime
+from service.scene_io import SceneRequest
 from service.schemas import BatchRequest, CompleteRequest
 from service.settings import Settings
 
 log = logging.getLogger("service.app")
 
-DESCRIPTION = """Sparse LiDAR vehicle completion (S2U-Net, PCN) over ONNX Runtime.
+DESCRIPTION = """Sparse LiDAR vehicle completion (S2U-Net, PCN) and indoor scene reconstruction (VoteNet + a
+weakly-supervised shape prior) over ONNX Runtime.
 
 Send the points of one vehicle (JSON, float32 octet-stream, .npy, PLY or a multipart upload), with its box in the
 sensor frame (x forward, y left, z up, metres) or already in the canonical object frame; get back a dense completion
@@ -43,7 +46,8 @@ def _openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
         if app.openapi_schema is None:
             schema = get_openapi(title=app.title, version=app.version, description=app.description,
                                  routes=app.routes)
-            _, defs = models_json_schema([(CompleteRequest, "validation"), (BatchRequest, "validation")],
+            _, defs = models_json_schema([(CompleteRequest, "validation"), (BatchRequest, "validation"),
+                                                 (SceneRequest, "validation")],
                                          ref_template="#/components/schemas/{model}")
             schema.setdefault("components", {}).setdefault("schemas", {}).update(defs.get("$defs", {}))
             app.openapi_schema = schema
@@ -53,9 +57,11 @@ def _openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
 
 
 def create_app(settings: Settings | None = None,
-               pipeline_factory: Callable[[Settings], CompletionPipeline] | None = None) -> FastAPI:
-    """An app for ``settings`` (default: from the environment). ``pipeline_factory`` builds the pipeline
-    (default: ``CompletionPipeline(settings.model_dir, settings.threads)``)."""
+               pipeline_factory: Callable[[Settings], CompletionPipeline] | None = None,
+               scene_factory: Callable[[Settings], ScenePipeline | None] | None = None) -> FastAPI:
+    """An app for ``settings`` (default: from the environment). ``pipeline_factory`` builds the completion
+    pipeline (default: ``CompletionPipeline(settings.model_dir, settings.threads)``), ``scene_factory`` the scene
+    pipeline (default: a ``ScenePipeline`` when the manifest has scene models, else None)."""
     settings = settings or Settings()
     logs.configure(settings.log_level)
     app_metrics = Metrics()
@@ -63,7 +69,8 @@ def create_app(settings: Settings | None = None,
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         try:
-            runtime = await run_in_threadpool(Runtime.load, settings, app_metrics, pipeline_factory)
+            runtime = await run_in_threadpool(Runtime.load, settings, app_metrics, pipeline_factory,
+                                             scene_factory)
         except ModelLoadError as e:
             log.critical("start-up failed: %s", e, extra={"model_dir": str(settings.model_dir)})
             raise
@@ -85,7 +92,7 @@ def create_app(settings: Settings | None = None,
     app.state.metrics = app_metrics
     app.state.runtime = None
     errors.install(app)
-    for router in (complete.router, kitti.router, models.router, health.router, metrics.router):
+    for router in (complete.router, kitti.router, scene.router, models.router, health.router, metrics.router):
         app.include_router(router)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(RequestContextMiddleware, metrics=app_metrics)

@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from model_core.pipelines.completion import CompletionPipeline, CompletionResult, read_manifest
+from model_core.pipelines.scene import TASKS as SCENE_TASKS
+from model_core.pipelines.scene import ScenePipeline, SceneResult
 from service.codecs import Job
 from service.errors import InferenceTimeout, InvalidInput, NotFound, NotReady, Overloaded
 from service.metrics import Metrics
@@ -122,14 +124,28 @@ class InferenceQueue:
         self._executor.shutdown(wait=True, cancel_futures=True)
 
 
+def _default_scene(settings: Settings) -> ScenePipeline | None:
+    manifest = read_manifest(settings.model_dir)
+    if not any(e.get("task") in SCENE_TASKS for e in manifest.get("models", {}).values()):
+        return None
+    return ScenePipeline(settings.model_dir, threads=settings.threads, max_input_points=settings.max_scene_points)
+
+
 class Runtime:
     """The loaded models plus the queue; built (and warmed up) in the app's lifespan."""
 
-    def __init__(self, settings: Settings, pipeline: CompletionPipeline, metrics: Metrics) -> None:
+    def __init__(self, settings: Settings, pipeline: CompletionPipeline, metrics: Metrics,
+                 scene: ScenePipeline | None = None) -> None:
         self.settings = settings
         self.pipeline = pipeline
+        self.scene = scene
         self.metrics = metrics
         self.manifest = read_manifest(settings.model_dir)
+        self._scene_models = {}
+        if scene is not None:
+            self._scene_models = {s.name: s for s in (scene.detector, scene.encoder, scene.decoder)}
+            for name, model in self._scene_models.items():
+                metrics.model_info.labels(name, model.version, model.entry.get("sha256", "")).set(1)
         self.queue = InferenceQueue(settings.max_concurrency, settings.queue_size, settings.request_timeout_s,
                                     settings.retry_after_s, metrics)
         self.ready = False
@@ -138,15 +154,22 @@ class Runtime:
 
     @classmethod
     def load(cls, settings: Settings, metrics: Metrics,
-             pipeline_factory: Callable[[Settings], CompletionPipeline] | None = None) -> Runtime:
-        """Load (sha256-checked) and warm up every completion model; ModelLoadError on a bad model folder."""
+             pipeline_factory: Callable[[Settings], CompletionPipeline] | None = None,
+             scene_factory: Callable[[Settings], ScenePipeline | None] | None = None) -> Runtime:
+        """Load (sha256-checked) and warm up every model; ModelLoadError on a bad model folder.
+
+        The scene models are loaded when the manifest has scene entries (``/reconstruct-scene`` answers 404
+        without them)."""
         t0 = time.perf_counter()
         factory = pipeline_factory or (lambda s: CompletionPipeline(s.model_dir, threads=s.threads))
         pipeline = factory(settings)
+        scene = (scene_factory or _default_scene)(settings)
         t1 = time.perf_counter()
         if settings.warmup:
             pipeline.warmup()
-        runtime = cls(settings, pipeline, metrics)
+            if scene is not None:
+                scene.warmup()
+        runtime = cls(settings, pipeline, metrics, scene)
         log.info("models loaded", extra={"models": sorted(pipeline.models), "model_dir": str(Path(settings.model_dir)),
                                           "load_ms": round((t1 - t0) * 1e3, 1),
                                           "warmup_ms": round((time.perf_counter() - t1) * 1e3, 1)})
@@ -158,10 +181,10 @@ class Runtime:
                            headers={"Retry-After": str(self.settings.retry_after_s)})
 
     def model_names(self) -> list[str]:
-        return sorted(self.pipeline.models)
+        return sorted([*self.pipeline.models, *self._scene_models])
 
     def model_entry(self, name: str) -> dict[str, Any]:
-        if name not in self.pipeline.models:
+        if name not in self.pipeline.models and name not in self._scene_models:
             raise NotFound(f"model: no model named {name!r}; have {self.model_names()}")
         return self.manifest["models"][name]
 
@@ -189,6 +212,24 @@ class Runtime:
 
     def complete_many(self, jobs: list[Job]) -> list[CompletionResult]:
         return [self.complete_one(job) for job in jobs]
+
+    def require_scene(self) -> ScenePipeline:
+        if self.scene is None:
+            raise NotFound("reconstruct-scene: no scene models are loaded (the manifest in "
+                           f"{self.settings.model_dir} has no {', '.join(SCENE_TASKS)} entries)")
+        return self.scene
+
+    def reconstruct(self, points: Any, options: Any) -> SceneResult:
+        """Blocking: one scan through the scene pipeline (call it from the queue's thread pool)."""
+        scene = self.require_scene()
+        t0 = time.perf_counter()
+        try:
+            result = scene.reconstruct(points, options.score_threshold, options.max_objects, options.mesh_resolution)
+        except ValueError as e:
+            raise InvalidInput(str(e)) from e
+        self.metrics.inference.labels("scene").observe(time.perf_counter() - t0)
+        self.metrics.points_in.observe(len(points))
+        return result
 
     def close(self) -> None:
         self.ready = False

@@ -36,6 +36,7 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(1, ge=1, le=3600, description="Retry-After seconds sent with 503")
     max_body_bytes: int = Field(64 * MIB, ge=1024, description="largest request body, counted on the stream")
     max_points: int = Field(200_000, ge=1, description="most input points in one cloud (or one KITTI scan)")
+    max_scene_points: int = Field(500_000, ge=1, description="most points in one /reconstruct-scene scan")
     max_batch_items: int = Field(64, ge=1, le=10_000, description="most clouds in one /complete/batch request")
     api_key: SecretStr | None = Field(None, description="when set, /complete* and /v2/models* need it")
     host: str = Field("127.0.0.1", description="bind address of `pcserve serve`")

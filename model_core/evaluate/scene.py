@@ -330,10 +330,12 @@ def run(
             d = int(keep[j])
             box, label = det.boxes[d], int(det.labels[d])
             gt_mesh = scene.objects[k].mesh
-            pts = torch.from_numpy(group_object_points(xyz, box, 2048, 1.0, rng))[None]
             meshes = {"box": box_mesh(box),
                       "class_mean": _decode_mesh(prior, prior.class_means[label], box, mesh_resolution, extent)}
             for name, (enc, enc_prior, ckpt) in encoders.items():
+                wcfg = ckpt.get("train_config", {})
+                pts = torch.from_numpy(group_object_points(xyz, box, int(wcfg.get("object_points", 2048)),
+                                                           float(wcfg.get("group_radius", 1.0)), rng))[None]
                 with torch.no_grad():
                     if ckpt["weak"]["variant"] == "sp":
                         z = enc(pts, torch.from_numpy(det.features[d])[None])
@@ -350,6 +352,7 @@ def run(
         "ap25": detection_ap(pred_ap, gts, 0.25, len(CLASSES)),
         "ap50": detection_ap(pred_ap, gts, 0.5, len(CLASSES)),
         "shapes": _aggregate(rows, list(CLASSES)),
+        "weak": {name: str(path) for name, path in weak.items()},
         "rows": rows,
     }
     out = Path(out)

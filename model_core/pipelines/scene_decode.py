@@ -25,6 +25,8 @@ __all__ = [
     "DecodedBoxes",
     "height_above_floor",
     "fps_indices",
+    "subsample_indices",
+    "detector_input",
     "angle_to_class",
     "class_to_angle",
     "decode_boxes",
@@ -73,6 +75,21 @@ def fps_indices(xyz: np.ndarray, m: int) -> np.ndarray:
     if len(idx) < m:
         idx = np.resize(idx, m)  # cycles
     return idx.astype(np.int64)
+
+
+def detector_input(xyz: np.ndarray, rgb: np.ndarray | None, m1: int) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N, 4 or 7) = xyz + height [+ rgb / 255], fps_idx (M1,)) for one scene, as the network reads it."""
+    feats = [xyz.astype(np.float32), height_above_floor(xyz)]
+    if rgb is not None:
+        feats.append((rgb / 255.0).astype(np.float32))
+    return np.concatenate(feats, axis=1), fps_indices(xyz, m1)
+
+
+def subsample_indices(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
+    """(m,) indices into n points: without replacement when n >= m, else all of them plus random repeats."""
+    if n >= m:
+        return rng.choice(n, m, replace=False)
+    return np.concatenate([rng.permutation(n), rng.choice(n, m - n, replace=True)])
 
 
 def angle_to_class(angle: np.ndarray, num_bins: int) -> tuple[np.ndarray, np.ndarray]:

@@ -52,7 +52,7 @@ from model_core.losses.votenet import collate_targets, scene_targets, votenet_lo
 from model_core.nets.shape_prior import ResPointNetEncoder, ShapePrior, ShapePriorConfig
 from model_core.nets.skip_propagation import SkipPropagationConfig, SkipPropagationEncoder
 from model_core.nets.votenet import VoteNet, VoteNetConfig
-from model_core.pipelines.scene_decode import decode_boxes, fps_indices, height_above_floor, nms_3d
+from model_core.pipelines.scene_decode import decode_boxes, detector_input, nms_3d, subsample_indices
 from model_core.pipelines.scene_objects import group_object_points
 from model_core.synth.furniture import CLASSES
 from model_core.train.completion import _dist_setup
@@ -88,7 +88,8 @@ class ShapePriorTrainConfig:
     classes: tuple[str, ...] = CLASSES
     shapes_per_class: int = 48  # training shapes: make_furniture(cls, shape_seed_base + i)
     shape_seed_base: int = 20_000_000  # away from the seeds the scene generator draws
-    n_surface: int = 2048  # encoder input per step
+    n_surface: int = 2048  # surface samples per shape and step in the pool (x pool_factor cached)
+    encoder_points: int = 0  # encoder input per shape and step, drawn from the surface pool (0 = n_surface)
     n_near: int = 1024  # queries per step: surface + N(0, 0.05^2)
     n_uniform: int = 1024  # queries per step: uniform in [-0.5, 0.5]^3
     pool_factor: int = 4  # cached samples per shape = pool_factor x the per-step counts
@@ -328,21 +329,6 @@ def augment_scene(
     return pts.astype(np.float32), b.astype(np.float32)
 
 
-def detector_input(xyz: np.ndarray, rgb: np.ndarray | None, m1: int) -> tuple[np.ndarray, np.ndarray]:
-    """(points (N, 4 or 7) = xyz + height [+ rgb / 255], fps_idx (M1,)) for one scene, as the network reads it."""
-    feats = [xyz.astype(np.float32), height_above_floor(xyz)]
-    if rgb is not None:
-        feats.append((rgb / 255.0).astype(np.float32))
-    return np.concatenate(feats, axis=1), fps_indices(xyz, m1)
-
-
-def subsample_indices(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
-    """(m,) indices into n points: without replacement when n >= m, else all of them plus random repeats."""
-    if n >= m:
-        return rng.choice(n, m, replace=False)
-    return np.concatenate([rng.permutation(n), rng.choice(n, m - n, replace=True)])
-
-
 def detector_batch(
     data: SceneShards, cfg: DetectorTrainConfig, model_cfg: VoteNetConfig, rng: np.random.Generator
 ) -> tuple[torch.Tensor, torch.Tensor, Any]:
@@ -423,11 +409,12 @@ def _shape_pool(cls: str, seed: int, cfg: ShapePriorTrainConfig, cache: Path) ->
 def prior_batch(
     pools: list[dict[str, np.ndarray]], cfg: ShapePriorTrainConfig, rng: np.random.Generator, shapes: np.ndarray
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(surface (B, n_surface, 3), queries (B, n_near + n_uniform, 3), signs (B, M)) resampled from the pools."""
+    """(surface (B, encoder_points, 3), queries (B, n_near + n_uniform, 3), signs (B, M)) resampled from the pools."""
     surf, qs, signs = [], [], []
+    n_enc = cfg.encoder_points or cfg.n_surface
     for i in shapes:
         p = pools[int(i)]
-        surf.append(p["surface"][rng.choice(len(p["surface"]), cfg.n_surface, replace=False)])
+        surf.append(p["surface"][rng.choice(len(p["surface"]), n_enc, replace=False)])
         a = rng.choice(len(p["near"]), cfg.n_near, replace=False)
         b = rng.choice(len(p["uniform"]), cfg.n_uniform, replace=False)
         qs.append(np.concatenate([p["near"][a], p["uniform"][b]]))
@@ -480,7 +467,7 @@ def train_shape_prior(out_dir: str | Path, config_path: str | Path | None = None
                        model.config_dict(), {}, rank, world, device)
     if rank == 0:
         model.eval()
-        emb = encode_pools(model.encoder, pools, cfg.n_surface, device)  # (S, C)
+        emb = encode_pools(model.encoder, pools, cfg.encoder_points or cfg.n_surface, device)  # (S, C)
         lab = torch.from_numpy(labels)
         for k in range(len(CLASSES)):
             if (lab == k).any():

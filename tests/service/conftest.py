@@ -16,6 +16,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from model_core.pipelines.completion import CompletionPipeline
+from model_core.pipelines.scene import ScenePipeline
 from service.app import create_app
 from service.settings import Settings
 
@@ -29,6 +30,13 @@ ClientFactory = Callable[..., AbstractContextManager[TestClient]]
 @pytest.fixture(scope="session")
 def pipeline() -> CompletionPipeline:
     p = CompletionPipeline(MODELS, threads=1)
+    p.warmup()
+    return p
+
+
+@pytest.fixture(scope="session")
+def scene_pipeline() -> ScenePipeline:
+    p = ScenePipeline(MODELS, threads=1)
     p.warmup()
     return p
 
@@ -47,7 +55,7 @@ def make_settings() -> Callable[..., Settings]:
 
 
 @pytest.fixture(scope="session")
-def make_client(pipeline: CompletionPipeline) -> ClientFactory:
+def make_client(pipeline: CompletionPipeline, scene_pipeline: ScenePipeline) -> ClientFactory:
     """``with make_client(max_points=10, wrap=fn) as client:`` an app with other settings over the shared
     pipeline (``wrap(pipeline)`` may put a test double around it)."""
 
@@ -56,7 +64,8 @@ def make_client(pipeline: CompletionPipeline) -> ClientFactory:
         def build(_: Settings):
             return wrap(pipeline) if wrap is not None else pipeline
 
-        with TestClient(create_app(settings(**overrides), pipeline_factory=build)) as client:
+        with TestClient(create_app(settings(**overrides), pipeline_factory=build,
+                                   scene_factory=lambda _: scene_pipeline)) as client:
             yield client
 
     return factory

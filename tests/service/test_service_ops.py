@@ -52,7 +52,7 @@ def test_models(client):
     r = client.get("/v2/models")
     assert r.status_code == 200
     names = [m["name"] for m in r.json()["models"]]
-    assert names == sorted(k for k, v in manifest.items() if v["task"] == "completion")
+    assert names == sorted(manifest)  # completion and scene models alike
     one = client.get("/v2/models/s2unet").json()
     entry = manifest["s2unet"]
     assert one["sha256"] == entry["sha256"] and one["version"] == entry["version"]

@@ -1,0 +1,231 @@
+"""Scene reconstruction pipeline over ONNX Runtime: an indoor scan in, detected objects with boxes and meshes out.
+
+The same object serves ``POST /reconstruct-scene``, the real-scan evaluation and the benchmark. No torch here:
+onnxruntime, numpy, scikit-image and trimesh only.
+
+Way of a request (REFERENCES.md §2, ``docs/scene.md``):
+
+1. validate; a random subset of ``detector.num_points`` points (seeded, so an answer is reproducible) is what
+   the detector sees, the density it was trained at; scans of up to ``max_input_points`` are accepted;
+2. height above the floor as the extra feature, the one FPS outside the graph (``scene_decode``);
+3. the VoteNet graph; boxes decoded, per-class 3D NMS, objectness > ``score_threshold``, at most ``max_objects``;
+4. for each box, the full-resolution scan points within ``group_radius`` of its centre, in its unit box frame
+   (``scene_objects.group_object_points``), resampled to the encoder's input size;
+5. the shape encoder (the weakly-supervised one) gives each object an embedding; the decoder is evaluated on a
+   ``mesh_resolution``^3 grid; marching cubes at 0 and the mesh is placed in the box. An object whose decoded
+   field has no 0 crossing falls back to the class-mean embedding, then to the box itself (``mesh_source``).
+
+Models: three manifest entries with ``task`` "scene-detector", "scene-encoder" and "scene-decoder" (written by
+``python -m export scene``), each sha256-checked. Shapes: N points, K objects, R grid resolution.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from model_core.pipelines.completion import MANIFEST, ModelLoadError, read_manifest, sha256_file
+from model_core.pipelines.scene_decode import decode_boxes, detector_input, nms_3d, subsample_indices
+from model_core.pipelines.scene_objects import box_mesh, grid_points, group_object_points, mesh_from_grid
+
+TASKS = ("scene-detector", "scene-encoder", "scene-decoder")
+MAX_MESH_RESOLUTION = 64  # 64^3 = 262,144 decoder queries per object
+MIN_MESH_RESOLUTION = 8
+MAX_OBJECTS = 128
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    label: str
+    label_id: int
+    score: float  # objectness probability
+    class_prob: float  # probability of the label
+    box: np.ndarray  # (7,) [cx, cy, cz, l, w, h, heading] in the caller's frame
+    mesh: trimesh.Trimesh  # in the caller's frame
+    mesh_source: str  # "encoder" | "class_mean" | "box"
+
+
+@dataclass(frozen=True)
+class SceneResult:
+    objects: list[SceneObject]
+    num_points: int  # points received
+    detector_points: int  # points the detector saw
+    model: dict[str, str]  # role -> "name:version"
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+class _Session:
+    """One sha256-checked ONNX Runtime session of a manifest entry."""
+
+    def __init__(self, name: str, entry: dict[str, Any], models_dir: Path, threads: int) -> None:
+        import onnxruntime as ort
+
+        path = models_dir / entry["file"]
+        if not path.exists():
+            raise ModelLoadError(f"model {name!r}: file {path} is missing")
+        digest = sha256_file(path)
+        if digest != entry.get("sha256"):
+            raise ModelLoadError(f"model {name!r}: sha256 of {path} is {digest}, manifest says {entry.get('sha256')}")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types for corrupt files
+            raise ModelLoadError(f"model {name!r}: onnxruntime cannot load {path}: {e}") from e
+        self.name = name
+        self.entry = entry
+        self.version = str(entry.get("version", "0"))
+        self.inputs = [i.name for i in self.session.get_inputs()]
+
+    def run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        return self.session.run(None, feeds)
+
+
+def _check_int(value: Any, name: str, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not lo <= value <= hi:
+        raise ValueError(f"{name}: expected an integer in [{lo}, {hi}], got {value!r}")
+    return int(value)
+
+
+def _check_scene_points(points: Any, max_points: int) -> np.ndarray:
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"points: expected an (N, 3) or (N, 6) array of numbers ({e})") from None
+    if pts.ndim != 2 or pts.shape[1] not in (3, 6):
+        raise ValueError(f"points: expected shape (N, 3) xyz or (N, 6) xyz rgb, got {pts.shape}")
+    if not 1 <= len(pts) <= max_points:
+        raise ValueError(f"points: expected 1 to {max_points} points, got {len(pts)}")
+    if not np.isfinite(pts).all():
+        raise ValueError("points: expected finite numbers (found NaN or inf)")
+    return pts
+
+
+class ScenePipeline:
+    """Detector + shape encoder + decoder of a models folder, loaded once (sha256-checked)."""
+
+    def __init__(self, models_dir: str | Path, threads: int = 2, max_input_points: int = 500_000) -> None:
+        models_dir = Path(models_dir)
+        manifest = read_manifest(models_dir)
+        found: dict[str, tuple[str, dict]] = {}
+        for name, entry in manifest.get("models", {}).items():
+            if entry.get("task") in TASKS:
+                if entry["task"] in found:
+                    raise ModelLoadError(f"models: two {entry['task']} entries in {MANIFEST} "
+                                         f"({found[entry['task']][0]!r}, {name!r})")
+                found[entry["task"]] = (name, entry)
+        missing = [t for t in TASKS if t not in found]
+        if missing:
+            raise ModelLoadError(f"models: no {', '.join(missing)} entry in {models_dir / MANIFEST}")
+        self.detector, self.encoder, self.decoder = (_Session(*found[t], models_dir, threads) for t in TASKS)
+        det = self.detector.entry["config"]
+        self.classes: list[str] = list(det["classes"])
+        self.mean_sizes = np.asarray(det["mean_sizes"], dtype=np.float64)
+        self.num_points = int(det["num_points"])  # detector input (training density)
+        self.fps_points = int(det["sa_points"][0])
+        self.use_color = bool(det.get("use_color", False))
+        enc = self.encoder.entry["config"]
+        self.encoder_points = int(enc["num_points"])
+        self.group_radius = float(enc.get("group_radius", 1.0))
+        self.uses_features = "features" in self.encoder.inputs
+        dec = self.decoder.entry["config"]
+        self.class_means = np.asarray(dec["class_means"], dtype=np.float32)  # (NC, C)
+        self.extent = float(dec.get("extent", 0.55))
+        self.max_input_points = int(max_input_points)
+        self._grids: dict[int, np.ndarray] = {}
+
+    @property
+    def model_versions(self) -> dict[str, str]:
+        return {s.entry["task"]: f"{s.name}:{s.version}" for s in (self.detector, self.encoder, self.decoder)}
+
+    def warmup(self) -> None:
+        rng = np.random.default_rng(0)
+        pts = rng.uniform([-2, -2, 0], [2, 2, 2], size=(2000, 3))
+        self.reconstruct(pts, score_threshold=0.0, max_objects=1, mesh_resolution=16)
+
+    def _grid(self, r: int) -> np.ndarray:
+        if r not in self._grids:
+            self._grids[r] = grid_points(r, self.extent)[None]
+        return self._grids[r]
+
+    def detect(self, pts: np.ndarray, score_threshold: float, max_objects: int, nms_iou: float = 0.25,
+               seed: int = 0) -> dict[str, np.ndarray]:
+        """Detections of one scan: boxes (K, 7), labels, scores, class_prob, features (K, C_f)."""
+        rng = np.random.default_rng(seed)
+        keep = subsample_indices(len(pts), self.num_points, rng)
+        xyz = pts[keep, :3]
+        rgb = pts[keep, 3:6] if (self.use_color and pts.shape[1] == 6) else None
+        if self.use_color and rgb is None:
+            rgb = np.full((len(xyz), 3), 127.5)
+        model_in, fps_idx = detector_input(xyz, rgb, self.fps_points)
+        out = dict(zip(self.detector.entry["outputs"], self.detector.run(
+            {"points": model_in[None].astype(np.float32), "fps_idx": fps_idx[None]}), strict=True))
+        o = {k: v[0] for k, v in out.items()}
+        dec = decode_boxes(o["center"], o["heading_scores"], o["heading_residuals"], o["size_scores"],
+                           o["size_residuals"], o["sem_scores"], o["objectness"], self.mean_sizes)
+        order = nms_3d(dec.boxes, dec.score, nms_iou, labels=dec.label)
+        order = order[dec.score[order] > score_threshold][:max_objects]
+        return {"boxes": dec.boxes[order], "labels": dec.label[order], "scores": dec.score[order],
+                "class_prob": dec.class_prob[order], "features": o["features"][order]}
+
+    def embed(self, xyz: np.ndarray, boxes: np.ndarray, features: np.ndarray, seed: int = 0) -> np.ndarray:
+        """(K, C) embeddings of the grouped, aligned points of each box."""
+        if len(boxes) == 0:
+            return np.zeros((0, self.class_means.shape[1]), dtype=np.float32)
+        rng = np.random.default_rng(seed)
+        groups = np.stack([group_object_points(xyz, b, self.encoder_points, self.group_radius, rng) for b in boxes])
+        feeds = {"points": groups.astype(np.float32)}
+        if self.uses_features:
+            feeds["features"] = features.astype(np.float32)
+        return self.encoder.run(feeds)[0]
+
+    def decode(self, z: np.ndarray, resolution: int) -> np.ndarray:
+        """(R^3,) decoder values of one embedding on the grid (negative inside)."""
+        return self.decoder.run({"queries": self._grid(resolution), "z": z[None].astype(np.float32)})[0][0]
+
+    def reconstruct(
+        self,
+        points: Any,
+        score_threshold: float = 0.5,
+        max_objects: int = 64,
+        mesh_resolution: int = 32,
+        seed: int = 0,
+    ) -> SceneResult:
+        """Detect and mesh every object of one scan: points (N, 3) xyz or (N, 6) xyz rgb (0-255), z up, metres.
+
+        score_threshold in [0, 1]; max_objects 1..``MAX_OBJECTS``; mesh_resolution ``MIN``..``MAX_MESH_RESOLUTION``.
+        """
+        t0 = time.perf_counter()
+        pts = _check_scene_points(points, self.max_input_points)
+        if isinstance(score_threshold, bool) or not isinstance(score_threshold, int | float) or not (
+            0.0 <= score_threshold <= 1.0
+        ):
+            raise ValueError(f"score_threshold: expected a number in [0, 1], got {score_threshold!r}")
+        max_objects = _check_int(max_objects, "max_objects", 1, MAX_OBJECTS)
+        mesh_resolution = _check_int(mesh_resolution, "mesh_resolution", MIN_MESH_RESOLUTION, MAX_MESH_RESOLUTION)
+        det = self.detect(pts, float(score_threshold), max_objects, seed=seed)
+        t1 = time.perf_counter()
+        xyz = pts[:, :3]
+        z = self.embed(xyz, det["boxes"], det["features"], seed=seed)
+        t2 = time.perf_counter()
+        objects = []
+        for k in range(len(det["boxes"])):
+            box, label = det["boxes"][k], int(det["labels"][k])
+            mesh, source = mesh_from_grid(self.decode(z[k], mesh_resolution), box, self.extent), "encoder"
+            if len(mesh.faces) == 0:
+                mesh, source = mesh_from_grid(self.decode(self.class_means[label], mesh_resolution), box,
+                                              self.extent), "class_mean"
+            if len(mesh.faces) == 0:
+                mesh, source = box_mesh(box), "box"
+            objects.append(SceneObject(self.classes[label], label, float(det["scores"][k]),
+                                       float(det["class_prob"][k]), box.astype(np.float64), mesh, source))
+        t3 = time.perf_counter()
+        timing = {"detect": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3, "mesh": (t3 - t2) * 1e3,
+                  "total": (t3 - t0) * 1e3}
+        return SceneResult(objects, len(pts), min(len(pts), self.num_points), self.model_versions, timing)

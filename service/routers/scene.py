@@ -1,0 +1,95 @@
+"""``POST /reconstruct-scene``: an indoor scan in, every detected object with its label, box and mesh out."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from starlette.responses import JSONResponse, Response
+
+from service import codecs, scene_io
+from service.codecs import JSON, MULTIPART, NPY, OCTET, PLY
+from service.deps import ApiKey, RuntimeDep, SettingsDep, accepting
+from service.errors import InvalidInput, UnsupportedMediaType, responses
+from service.scene_io import GLB, SCENE_ANSWER_TYPES, SceneOptions
+
+router = APIRouter(tags=["scene reconstruction"], dependencies=[ApiKey])
+
+SceneAnswer = Annotated[str, Depends(accepting(*SCENE_ANSWER_TYPES))]
+_BINARY = {"schema": {"type": "string", "format": "binary"}}
+_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "One indoor scan (z up, metres). JSON, or a binary body with the options in the query string.",
+        "content": {
+            JSON: {"schema": {"$ref": "#/components/schemas/SceneRequest"}},
+            OCTET: {**_BINARY, "description": "little-endian float32, N x 3 (12 bytes a point)"},
+            NPY: {**_BINARY, "description": "a .npy file of an (N, 3) array (no pickles)"},
+            PLY: {**_BINARY, "description": "a PLY file, ascii or binary (vertices; colours are ignored)"},
+            MULTIPART: {"schema": {"type": "object", "required": ["file"], "properties": {
+                "file": {"type": "string", "format": "binary", "description": "the scan; the extension picks the "
+                         "reader: .ply .npy .pcd .xyz .txt .csv .bin"}}}},
+        },
+    }
+}
+_ANSWERS = {
+    200: {"description": "The objects. JSON; `model/gltf-binary`: one node `<label>_<i>` per object with extras "
+                         "{label, score, box}; `application/x-ply`: one mesh with per-vertex object_id and label.",
+          "content": {GLB: _BINARY, PLY: _BINARY}},
+    **responses(400, 401, 404, 406, 413, 415, 422, 503, 504),
+}
+
+
+async def _read(request: Request, kind: str, max_points: int, query: dict) -> tuple[np.ndarray, SceneOptions]:
+    if kind == JSON:
+        if any(v is not None for v in query.values()):
+            raise InvalidInput(f"{', '.join(k for k, v in query.items() if v is not None)}: with a JSON body put "
+                               "the options in the body, not the query string")
+        return await run_in_threadpool(scene_io.decode_scene_json, await request.body(), max_points)
+    options = scene_io.options_from({k: v for k, v in query.items() if v is not None}, "query")
+    if kind == MULTIPART:
+        form = await codecs.read_form(request, max_files=1)
+        upload = codecs.form_file(form, "file")
+        data, filename = await upload.read(), upload.filename or "upload"
+        return await run_in_threadpool(codecs.decode_file, data, filename, max_points), options
+    decoders: dict[str, Callable[[bytes, int], np.ndarray]] = {
+        OCTET: codecs.decode_octet, NPY: codecs.decode_npy, PLY: codecs.decode_ply}
+    return await run_in_threadpool(decoders[kind], await request.body(), max_points), options
+
+
+@router.post("/reconstruct-scene", summary="Detect and mesh the objects of an indoor scan", openapi_extra=_BODY,
+             responses=_ANSWERS, response_class=JSONResponse)
+async def reconstruct_scene(
+    request: Request,
+    runtime: RuntimeDep,
+    settings: SettingsDep,
+    answer: SceneAnswer,
+    score_threshold: Annotated[float | None, Query(description="for non-JSON bodies (default 0.5)")] = None,
+    max_objects: Annotated[int | None, Query(description="for non-JSON bodies (default 64)")] = None,
+    mesh_resolution: Annotated[int | None, Query(description="for non-JSON bodies (default 32)")] = None,
+) -> Response:
+    """Detect tables, chairs, bookshelves, sofas, trash bins, cabinets, displays and bathtubs in one scan and
+    mesh each one with the shape prior.
+
+    Points are in the scan's frame, z up, metres; boxes and meshes come back in the same frame (box `center`,
+    `size` = (forward, left, up), `heading` about +z in radians). Scans of up to `PCS_MAX_SCENE_POINTS`
+    (default 500,000) points are accepted; the detector sees a random subset of the size it was trained at
+    (`detector_points` in the answer), the meshes use every point near each box.
+    """
+    scene = runtime.require_scene()
+    kind = codecs.media_type(request.headers.get("content-type"))
+    if kind not in codecs.BODY_TYPES:
+        raise UnsupportedMediaType(f"Content-Type: {kind or 'none'} is not read here; "
+                                   f"send one of {', '.join(codecs.BODY_TYPES)}")
+    query = {"score_threshold": score_threshold, "max_objects": max_objects, "mesh_resolution": mesh_resolution}
+    async with runtime.queue.admit() as ticket:
+        t0 = time.perf_counter()
+        points, options = await _read(request, kind, settings.max_scene_points, query)
+        decode_ms = (time.perf_counter() - t0) * 1e3
+        result = await ticket.run(lambda: runtime.reconstruct(points, options))
+    timing = {"decode": decode_ms, "queue": ticket.wait_ms}
+    return await run_in_threadpool(scene_io.encode_scene, result, answer, scene.classes, timing)

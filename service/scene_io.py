@@ -1,0 +1,165 @@
+"""Bodies and answers of ``POST /reconstruct-scene``, as pure functions of bytes and results.
+
+Request: JSON ``{"points": [[x, y, z] or [x, y, z, r, g, b], ...], "score_threshold": 0.5, "max_objects": 64,
+"mesh_resolution": 32}`` (only ``points`` required), or an octet-stream / npy / PLY / multipart body as for
+``/complete`` with the options in the query string. The detector reads xyz only (it was trained without colour),
+so colours are checked and then dropped.
+
+Answers, by ``Accept``: JSON (objects with label, score, box and mesh), ``model/gltf-binary`` (a GLB scene, one node
+``<label>_<i>`` per object with ``extras`` {label, score, box}) or ``application/x-ply`` (all meshes in one, with a
+per-vertex ``object_id`` and ``label`` id). Errors follow ``service.codecs``: undecodable 400, unusable 422, too many
+points 413.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from starlette.responses import Response
+
+from model_core.pipelines.scene import MAX_MESH_RESOLUTION, MAX_OBJECTS, MIN_MESH_RESOLUTION, SceneResult
+from service.codecs import JSON, PLY, FastJSONResponse, _load_json, rounded
+from service.errors import InvalidInput, TooManyPoints
+
+GLB = "model/gltf-binary"
+SCENE_ANSWER_TYPES = (JSON, GLB, PLY)
+
+
+class SceneOptions(BaseModel):
+    """Everything of a scene request but the points; every field bounded, so no request asks for unbounded work."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    score_threshold: float = Field(0.5, ge=0.0, le=1.0, description="objectness above which an object is kept")
+    max_objects: int = Field(64, ge=1, le=MAX_OBJECTS, description="most objects in the answer, by score")
+    mesh_resolution: int = Field(32, ge=MIN_MESH_RESOLUTION, le=MAX_MESH_RESOLUTION,
+                                 description="marching-cubes grid per object (R^3 decoder queries)")
+
+
+class SceneRequest(SceneOptions):
+    """``POST /reconstruct-scene`` JSON body; only ``points`` is required."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"points": [[0.1, 0.2, 0.0], [0.5, 0.1, 0.4], [1.2, -0.3, 0.8]], "score_threshold": 0.5}]})
+
+    points: list[list[float]] = Field(description="(N, 3) x y z or (N, 6) x y z r g b; z up, metres", min_length=1)
+
+
+def check_scene_points(values: Any, max_points: int, name: str = "points") -> np.ndarray:
+    """(N, 3) float32 xyz from an (N, 3) or (N, 6) array; InvalidInput (422) or TooManyPoints (413) otherwise."""
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except (ValueError, TypeError) as e:
+        raise InvalidInput(f"{name}: expected an (N, 3) or (N, 6) array of numbers ({e})") from e
+    if arr.size == 0:
+        raise InvalidInput(f"{name}: expected at least one point, got an empty cloud")
+    if arr.ndim != 2 or arr.shape[1] not in (3, 6):
+        raise InvalidInput(f"{name}: expected (N, 3) x y z or (N, 6) x y z r g b, got shape {arr.shape}")
+    if arr.shape[0] > max_points:
+        raise TooManyPoints(f"{name}: {arr.shape[0]} points, at most {max_points} are accepted")
+    finite = np.isfinite(arr).all(axis=1)
+    if not finite.all():
+        raise InvalidInput(f"{name}: {int((~finite).sum())} point(s) with NaN or Inf "
+                           f"(first at index {int(np.flatnonzero(~finite)[0])})")
+    return arr[:, :3].astype(np.float32)
+
+
+def options_from(values: dict[str, Any], where: str = "body") -> SceneOptions:
+    try:
+        return SceneOptions.model_validate(values)
+    except ValidationError as e:
+        raise InvalidInput("; ".join(f"{where}.{'.'.join(map(str, err['loc']))}: {err['msg']}"
+                                     for err in e.errors()[:3])) from e
+
+
+def decode_scene_json(body: bytes, max_points: int) -> tuple[np.ndarray, SceneOptions]:
+    if body.count(b"[") > max_points + 8:  # every point opens a bracket: refuse before building lists
+        raise TooManyPoints(f"points: more than {max_points} points, at most {max_points} are accepted")
+    obj = _load_json(body)
+    if not isinstance(obj, dict):
+        raise InvalidInput(f"body: expected a JSON object with 'points', got {type(obj).__name__}")
+    if "points" not in obj:
+        raise InvalidInput("body.points: field required")
+    options = options_from({k: v for k, v in obj.items() if k != "points"})
+    return check_scene_points(obj["points"], max_points, "body.points"), options
+
+
+# ------------------------------------------------------------------------------------------------ answers
+
+
+def _box_json(box: np.ndarray) -> dict[str, Any]:
+    b = np.asarray(box, dtype=np.float64)
+    return {"center": np.round(b[:3], 6).tolist(), "size": np.round(b[3:6], 6).tolist(),
+            "heading": round(float(b[6]), 6)}
+
+
+def scene_json(result: SceneResult, extra_timing: dict[str, float] | None = None) -> dict[str, Any]:
+    return {
+        "objects": [{"id": i, "label": o.label, "score": round(o.score, 6), "class_prob": round(o.class_prob, 6),
+                     "box": _box_json(o.box), "mesh_source": o.mesh_source,
+                     "mesh": {"vertices": rounded(o.mesh.vertices),
+                              "faces": np.asarray(o.mesh.faces, dtype=np.int64)}}
+                    for i, o in enumerate(result.objects)],
+        "num_points": result.num_points,
+        "detector_points": result.detector_points,
+        "model": result.model,
+        "timing_ms": {**result.timing_ms, **(extra_timing or {})},
+    }
+
+
+def scene_glb(result: SceneResult) -> bytes:
+    """A GLB scene: one node ``<label>_<i>`` per object, its mesh in the scan frame, ``extras`` {label, score, box}."""
+    import trimesh
+
+    scene = trimesh.Scene()
+    for i, o in enumerate(result.objects):
+        name = f"{o.label}_{i}"
+        scene.add_geometry(o.mesh.copy(), node_name=name, geom_name=name,
+                           metadata={"label": o.label, "score": round(o.score, 6), "box": _box_json(o.box),
+                                     "mesh_source": o.mesh_source})
+    scene.metadata["model"] = result.model
+    return scene.export(file_type="glb")
+
+
+def scene_ply(result: SceneResult, class_names: list[str]) -> bytes:
+    """All meshes in one binary PLY: vertices with ``object_id`` and ``label`` (class id), and their faces.
+
+    The header comment lists ``label`` ids with their class names.
+    """
+    from plyfile import PlyData, PlyElement
+
+    verts, faces, offset = [], [], 0
+    for i, o in enumerate(result.objects):
+        v = np.asarray(o.mesh.vertices, dtype=np.float32)
+        rows = np.empty(len(v), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("object_id", "<i4"),
+                                       ("label", "u1")])
+        rows["x"], rows["y"], rows["z"] = v[:, 0], v[:, 1], v[:, 2]
+        rows["object_id"], rows["label"] = i, o.label_id
+        verts.append(rows)
+        faces.extend((np.asarray(o.mesh.faces, dtype=np.int32) + offset).tolist())
+        offset += len(v)
+    vertex = np.concatenate(verts) if verts else np.empty(0, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                                                    ("object_id", "<i4"), ("label", "u1")])
+    face = np.empty(len(faces), dtype=[("vertex_indices", "i4", (3,))])
+    if faces:
+        face["vertex_indices"] = np.asarray(faces, dtype=np.int32)
+    comments = ["labels: " + " ".join(f"{k}={c}" for k, c in enumerate(class_names))]
+    buf = io.BytesIO()
+    PlyData([PlyElement.describe(vertex, "vertex"), PlyElement.describe(face, "face")], text=False,
+            comments=comments).write(buf)
+    return buf.getvalue()
+
+
+def encode_scene(result: SceneResult, kind: str, class_names: list[str],
+                 extra_timing: dict[str, float] | None = None) -> Response:
+    headers = {"X-Num-Objects": str(len(result.objects)), "X-Num-Points": str(result.num_points)}
+    if kind == JSON:
+        return FastJSONResponse(scene_json(result, extra_timing), headers=headers)
+    if kind == GLB:
+        return Response(scene_glb(result), media_type=GLB, headers=headers)
+    if kind == PLY:
+        return Response(scene_ply(result, class_names), media_type=PLY, headers=headers)
+    raise ValueError(f"kind: expected one of {SCENE_ANSWER_TYPES}, got {kind!r}")

@@ -1,0 +1,166 @@
+"""Scene export and the ONNX scene pipeline: tiny random-weight checkpoints in the trainers' format are exported,
+the manifest entries carry what serving needs, the ONNX pipeline agrees with the PyTorch detector and encoder, and
+bad inputs or a tampered model are refused with a clear error."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from model_core.nets.shape_prior import ShapePrior, ShapePriorConfig
+from model_core.nets.skip_propagation import SkipPropagationConfig, SkipPropagationEncoder
+from model_core.nets.votenet import VoteNet, VoteNetConfig
+from model_core.pipelines.completion import ModelLoadError
+
+pytest.importorskip("onnxruntime")
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # the TorchScript exporter
+
+TINY = VoteNetConfig(sa_points=(64, 32, 16, 8), sa_radii=(0.3, 0.5, 0.8, 1.2), sa_samples=(16, 8, 8, 8),
+                     sa_mlps=((8, 8, 16), (16, 16, 16), (16, 16, 16), (16, 16, 16)), fp_mlps=((16, 16), (16, 16)),
+                     num_proposals=16, agg_mlp=(16, 16), head_width=16)
+TINY_PRIOR = ShapePriorConfig(c_dim=8, encoder_hidden=16, decoder_hidden=16, decoder_blocks=2)
+
+
+def _room(seed: int = 0, n: int = 3000) -> np.ndarray:
+    """A 4 m x 4 m floor and three boxes of points: (n, 3)."""
+    rng = np.random.default_rng(seed)
+    parts = [rng.uniform([-2, -2, 0], [2, 2, 0.01], (n // 2, 3))]
+    for c in ([-1, -1, 0.4], [1, 0.5, 0.35], [0, 1.2, 0.6]):
+        parts.append(np.asarray(c) + rng.uniform(-0.35, 0.35, (n // 6, 3)))
+    return np.concatenate(parts)
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    torch.manual_seed(0)
+    root = tmp_path_factory.mktemp("ckpt")
+    det = VoteNet(TINY).eval()
+    torch.save({"model": det.state_dict(), "model_config": det.config_dict(), "step": 1,
+                "train_config": {"num_points": 600, "use_color": False}}, root / "det.pt")
+    prior = ShapePrior(TINY_PRIOR).eval()
+    prior.class_means.copy_(torch.randn(8, 8))
+    state = {"model": prior.state_dict(), "model_config": prior.config_dict()}
+    torch.save({**state, "step": 1, "train_config": {"n_surface": 64, "encoder_points": 48}}, root / "prior.pt")
+    sp = SkipPropagationEncoder(SkipPropagationConfig(16, 16, 8)).eval()
+    torch.nn.init.normal_(sp.fc_feat_out.weight)  # so that the features matter
+    torch.save({"model": sp.state_dict(), "model_config": sp.config_dict(), "step": 1, "prior": state,
+                "weak": {"variant": "sp", "target": "mean"},
+                "train_config": {"object_points": 40, "group_radius": 1.0}}, root / "weak_sp.pt")
+    return root
+
+
+@pytest.fixture(scope="module")
+def models(checkpoints, tmp_path_factory):
+    from export.scene import export_scene
+
+    out = tmp_path_factory.mktemp("models")
+    entries = export_scene(checkpoints / "det.pt", checkpoints / "prior.pt", checkpoints / "weak_sp.pt", out)
+    return out, entries
+
+
+def test_manifest_entries_carry_what_serving_needs(models):
+    out, entries = models
+    manifest = json.loads((out / "manifest.json").read_text())["models"]
+    assert {m["task"] for m in manifest.values()} == {"scene-detector", "scene-encoder", "scene-decoder"}
+    det, enc, dec = manifest["votenet"], manifest["shape-encoder"], manifest["shape-decoder"]
+    assert det["config"]["num_points"] == 600 and det["config"]["sa_points"][0] == 64
+    assert len(det["config"]["classes"]) == 8 and len(det["config"]["mean_sizes"]) == 8
+    assert enc["config"] == {"variant": "sp", "num_points": 40, "group_radius": 1.0, "c_dim": 8}
+    assert np.asarray(dec["config"]["class_means"]).shape == (8, 8)
+    for e in manifest.values():
+        assert (out / e["file"]).exists() and max(e["parity_max_abs_diff"].values()) <= 1e-3
+
+
+def test_pipeline_detections_match_pytorch(models, checkpoints):
+    from model_core.pipelines.scene import ScenePipeline
+    from model_core.train.scene import detect_scene, load_detector
+
+    pipe = ScenePipeline(models[0], threads=1)
+    xyz = _room(1)
+    got = pipe.detect(xyz, score_threshold=0.0, max_objects=64, seed=3)
+    ref = detect_scene(load_detector(checkpoints / "det.pt")[0], xyz, None, 600, np.random.default_rng(3),
+                       score_threshold=0.0, nms_iou=0.25, max_objects=64)
+    assert len(got["boxes"]) == len(ref.boxes) > 0
+    np.testing.assert_allclose(got["boxes"], ref.boxes, atol=1e-3)
+    np.testing.assert_array_equal(got["labels"], ref.labels)
+    np.testing.assert_allclose(got["features"], ref.features, atol=1e-3)
+
+
+def test_pipeline_embeddings_match_pytorch(models, checkpoints):
+    from model_core.pipelines.scene import ScenePipeline
+    from model_core.pipelines.scene_objects import group_object_points
+    from model_core.train.scene import load_weak
+
+    pipe = ScenePipeline(models[0], threads=1)
+    xyz = _room(2)
+    boxes = np.array([[-1, -1, 0.4, 0.7, 0.7, 0.7, 0.3], [1, 0.5, 0.35, 0.7, 0.7, 0.7, -2.0]])
+    feats = np.random.default_rng(0).normal(size=(2, 16)).astype(np.float32)
+    z = pipe.embed(xyz, boxes, feats, seed=5)
+    enc, _, _ = load_weak(checkpoints / "weak_sp.pt")
+    rng = np.random.default_rng(5)
+    pts = np.stack([group_object_points(xyz, b, 40, 1.0, rng) for b in boxes])
+    with torch.no_grad():
+        ref = enc(torch.from_numpy(pts), torch.from_numpy(feats)).numpy()
+    np.testing.assert_allclose(z, ref, atol=1e-4)
+
+
+def test_reconstruct_gives_closed_meshes_inside_their_boxes(models):
+    from model_core.pipelines.scene import ScenePipeline
+    from model_core.pipelines.scene_objects import to_unit_box
+
+    pipe = ScenePipeline(models[0], threads=1)
+    res = pipe.reconstruct(_room(3), score_threshold=0.0, max_objects=5, mesh_resolution=12)
+    assert 1 <= len(res.objects) <= 5 and res.num_points == 3000 and res.detector_points == 600
+    assert set(res.timing_ms) == {"detect", "encode", "mesh", "total"}
+    for obj in res.objects:
+        assert obj.label in pipe.classes and 0.0 <= obj.score <= 1.0
+        assert obj.mesh_source in ("encoder", "class_mean", "box") and len(obj.mesh.faces) > 0
+        local = to_unit_box(obj.mesh.vertices, obj.box)
+        assert np.all(np.abs(local) <= 0.55 + 1e-6)  # the grid's extent, scaled to the box
+    again = pipe.reconstruct(_room(3), score_threshold=0.0, max_objects=5, mesh_resolution=12)
+    np.testing.assert_array_equal([o.box for o in again.objects], [o.box for o in res.objects])  # reproducible
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"points": np.zeros((10, 4))}, "shape"), ({"points": np.full((10, 3), np.nan)}, "finite"),
+     ({"points": np.zeros((0, 3))}, "1 to"), ({"mesh_resolution": 65}, "mesh_resolution"),
+     ({"mesh_resolution": 4}, "mesh_resolution"), ({"max_objects": 0}, "max_objects"),
+     ({"max_objects": 10_000}, "max_objects"), ({"score_threshold": 1.5}, "score_threshold"),
+     ({"score_threshold": "high"}, "score_threshold"), ({"points": [["a", "b", "c"]]}, "numbers")],
+)
+def test_reconstruct_rejects_bad_input(models, kwargs, match):
+    from model_core.pipelines.scene import ScenePipeline
+
+    pipe = ScenePipeline(models[0], threads=1, max_input_points=5000)
+    args = {"points": _room(0)[:100], **kwargs}
+    with pytest.raises(ValueError, match=match):
+        pipe.reconstruct(args.pop("points"), **args)
+
+
+def test_too_many_points_is_refused(models):
+    from model_core.pipelines.scene import ScenePipeline
+
+    with pytest.raises(ValueError, match="1 to 2000"):
+        ScenePipeline(models[0], threads=1, max_input_points=2000).reconstruct(_room(0, 3000))
+
+
+def test_tampered_or_missing_models_are_refused(models, tmp_path):
+    from model_core.pipelines.scene import ScenePipeline
+
+    bad = tmp_path / "m"
+    shutil.copytree(models[0], bad)
+    with (bad / "shape_decoder.onnx").open("ab") as f:
+        f.write(b"\0")
+    with pytest.raises(ModelLoadError, match="sha256"):
+        ScenePipeline(bad)
+    manifest = json.loads((bad / "manifest.json").read_text())
+    del manifest["models"]["votenet"]
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelLoadError, match="scene-detector"):
+        ScenePipeline(bad)
+

@@ -1,0 +1,182 @@
+"""``POST /reconstruct-scene`` through the real app and the shipped scene models: every body format, every answer
+format, the bounds on the options and the error shape for bad input."""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+
+import numpy as np
+import pytest
+import trimesh
+
+from model_core.data.ply import ply_bytes
+from model_core.pipelines.scene_objects import to_unit_box
+
+GLB = "model/gltf-binary"
+
+
+@pytest.fixture(scope="module")
+def room() -> np.ndarray:
+    """A scanned synthetic room (the data engine's scanner), 20,000 points (N, 6) xyz rgb."""
+    from model_core.data.scenes import SceneDataConfig, generate_scene
+
+    scan, _ = generate_scene(987_654, SceneDataConfig(max_points=20_000, n_poses=3))
+    return scan.vert.astype(np.float32)
+
+
+def _post(client, room, accept="application/json", **options):
+    body = {"points": np.round(room, 4).tolist(), "mesh_resolution": 16, "score_threshold": 0.05, **options}
+    return client.post("/reconstruct-scene", json=body, headers={"Accept": accept})
+
+
+def test_json_answer_has_labelled_boxes_and_meshes_inside_them(client, room):
+    r = _post(client, room)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["num_points"] == len(room) and out["detector_points"] <= len(room)
+    assert set(out["model"]) == {"scene-detector", "scene-encoder", "scene-decoder"}
+    assert {"detect", "encode", "mesh", "total", "decode", "queue"} <= set(out["timing_ms"])
+    assert 1 <= len(out["objects"]) <= 64
+    labels = {"table", "chair", "bookshelf", "sofa", "trash_bin", "cabinet", "display", "bathtub"}
+    for obj in out["objects"]:
+        assert obj["label"] in labels and 0.05 < obj["score"] <= 1.0
+        box = np.array([*obj["box"]["center"], *obj["box"]["size"], obj["box"]["heading"]])
+        assert (box[3:6] > 0).all() and -np.pi <= box[6] <= np.pi
+        v, f = np.asarray(obj["mesh"]["vertices"]), np.asarray(obj["mesh"]["faces"])
+        assert v.shape[1] == 3 and f.shape[1] == 3 and f.max() < len(v)
+        if obj["mesh_source"] != "box":
+            assert np.abs(to_unit_box(v, box)).max() <= 0.55 + 1e-4
+    scores = [o["score"] for o in out["objects"]]
+    assert scores == sorted(scores, reverse=True)
+
+
+def test_options_bound_the_answer(client, room):
+    out = _post(client, room, max_objects=2).json()
+    assert len(out["objects"]) <= 2
+    none = _post(client, room, score_threshold=1.0).json()
+    assert none["objects"] == []
+
+
+def test_same_scan_same_answer(client, room):
+    a, b = _post(client, room).json(), _post(client, room).json()
+    assert [o["box"] for o in a["objects"]] == [o["box"] for o in b["objects"]]
+
+
+def test_colour_columns_are_accepted_and_ignored(client, room):
+    with_rgb, xyz = _post(client, room).json(), _post(client, room[:, :3]).json()
+    assert [o["box"] for o in with_rgb["objects"]] == [o["box"] for o in xyz["objects"]]
+
+
+def test_glb_answer_has_one_named_node_per_object(client, room):
+    r = _post(client, room, accept=GLB)
+    assert r.status_code == 200 and r.headers["content-type"] == GLB
+    body = r.content
+    assert body[:4] == b"glTF"
+    n = struct.unpack("<I", body[12:16])[0]
+    gltf = json.loads(body[20 : 20 + n])
+    nodes = [nd for nd in gltf["nodes"] if "mesh" in nd]
+    assert len(nodes) == int(r.headers["X-Num-Objects"]) >= 1
+    for i, nd in enumerate(nodes):
+        assert nd["name"] == f"{nd['extras']['label']}_{i}"
+        assert set(nd["extras"]) >= {"label", "score", "box"}
+    scene = trimesh.load(io.BytesIO(body), file_type="glb")
+    assert len(scene.geometry) == len(nodes)
+
+
+def test_ply_answer_carries_object_ids_and_labels(client, room):
+    from plyfile import PlyData
+
+    r = _post(client, room, accept="application/x-ply")
+    assert r.status_code == 200
+    ply = PlyData.read(io.BytesIO(r.content))
+    v = ply["vertex"]
+    k = int(r.headers["X-Num-Objects"])
+    assert set(np.unique(v["object_id"])) == set(range(k))
+    assert v["label"].max() < 8 and len(ply["face"]) > 0
+    assert any(c.startswith("labels: 0=table") for c in ply.comments)
+
+
+@pytest.mark.parametrize("kind", ["octet", "npy", "ply", "multipart"])
+def test_binary_bodies_match_json(client, room, kind):
+    xyz = np.round(room[:, :3], 4).astype(np.float32)
+    ref = _post(client, xyz).json()
+    params = {"mesh_resolution": 16, "score_threshold": 0.05}
+    if kind == "octet":
+        r = client.post("/reconstruct-scene", params=params, content=xyz.tobytes(),
+                        headers={"Content-Type": "application/octet-stream"})
+    elif kind == "npy":
+        buf = io.BytesIO()
+        np.save(buf, xyz)
+        r = client.post("/reconstruct-scene", params=params, content=buf.getvalue(),
+                        headers={"Content-Type": "application/x-npy"})
+    elif kind == "ply":
+        r = client.post("/reconstruct-scene", params=params, content=ply_bytes(xyz),
+                        headers={"Content-Type": "application/x-ply"})
+    else:
+        r = client.post("/reconstruct-scene", params=params, files={"file": ("room.ply", ply_bytes(xyz))})
+    assert r.status_code == 200, r.text
+    assert [o["box"] for o in r.json()["objects"]] == [o["box"] for o in ref["objects"]]
+
+
+@pytest.mark.parametrize(
+    ("body", "status", "needle"),
+    [
+        ({"points": [[0, 0, 0, 1]]}, 422, "(N, 3) x y z or (N, 6)"),
+        ({"points": []}, 422, "at least one point"),
+        ({}, 422, "points: field required"),
+        ({"points": [[0, 0, 0]], "mesh_resolution": 65}, 422, "mesh_resolution"),
+        ({"points": [[0, 0, 0]], "mesh_resolution": 4}, 422, "mesh_resolution"),
+        ({"points": [[0, 0, 0]], "max_objects": 100000}, 422, "max_objects"),
+        ({"points": [[0, 0, 0]], "score_threshold": -1}, 422, "score_threshold"),
+        ({"points": [[0, 0, 0]], "colour": True}, 422, "colour"),
+        ({"points": [["x", 0, 0]]}, 422, "numbers"),
+        ([1, 2, 3], 422, "JSON object"),
+    ],
+)
+def test_bad_json_bodies(client, body, status, needle):
+    r = client.post("/reconstruct-scene", json=body)
+    assert r.status_code == status, r.text
+    err = r.json()["error"]
+    assert needle in err["message"] and err["code"]
+
+
+def test_nan_and_malformed(client):
+    r = client.post("/reconstruct-scene", content=b'{"points": [[0, 0, NaN]]}',
+                    headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and "NaN" in r.json()["error"]["message"]
+    r = client.post("/reconstruct-scene", content=b'{"points": [[0, 0', headers={"Content-Type": "application/json"})
+    assert r.status_code == 400
+    r = client.post("/reconstruct-scene", content=b"\0" * 13, headers={"Content-Type": "application/octet-stream"})
+    assert r.status_code == 400
+
+
+def test_query_options_with_json_and_bad_query(client):
+    r = client.post("/reconstruct-scene?mesh_resolution=16", json={"points": [[0, 0, 0]]})
+    assert r.status_code == 422 and "query string" in r.json()["error"]["message"]
+    r = client.post("/reconstruct-scene?mesh_resolution=100", content=np.zeros((4, 3), np.float32).tobytes(),
+                    headers={"Content-Type": "application/octet-stream"})
+    assert r.status_code == 422 and "mesh_resolution" in r.json()["error"]["message"]
+
+
+def test_not_acceptable_and_unsupported(client):
+    r = client.post("/reconstruct-scene", json={"points": [[0, 0, 0]]}, headers={"Accept": "image/png"})
+    assert r.status_code == 406 and "model/gltf-binary" in r.json()["error"]["message"]
+    r = client.post("/reconstruct-scene", content=b"x", headers={"Content-Type": "text/csv"})
+    assert r.status_code == 415
+
+
+def test_too_many_points_is_413(make_client):
+    with make_client(max_scene_points=100) as c:
+        r = c.post("/reconstruct-scene", json={"points": np.zeros((101, 3)).tolist()})
+        assert r.status_code == 413 and "at most 100" in r.json()["error"]["message"]
+        r = c.post("/reconstruct-scene", content=np.zeros((101, 3), np.float32).tobytes(),
+                   headers={"Content-Type": "application/octet-stream"})
+        assert r.status_code == 413
+
+
+def test_scene_models_are_listed(client):
+    names = {m["name"]: m for m in client.get("/v2/models").json()["models"]}
+    assert {"votenet", "shape-encoder", "shape-decoder"} <= set(names)
+    assert names["votenet"]["task"] == "scene-detector"
