@@ -40,6 +40,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.task == "scene":
         _scene(args)
         return
+    if args.task == "scene-real":
+        _scene_real(args)
+        return
     from model_core.evaluate.completion import markdown_report, run
 
     result = run(
@@ -68,6 +71,12 @@ def _scene_parser(sub) -> None:
     scene.add_argument("--scenes", type=int, default=50)
     scene.add_argument("--mesh-resolution", type=int, default=32)
     scene.add_argument("--out", default="docs/results/scene")
+    real = sub.add_parser("scene-real", help="the served scene pipeline on the real ScanNet scans (+ pictures)")
+    real.add_argument("--models-dir", default="models")
+    real.add_argument("--real", default=os.environ.get("PCS_REAL_DATA", str(DEFAULT_REAL)))
+    real.add_argument("--data", default=None, help="scene dataset folder: also draw held-out synthetic scenes")
+    real.add_argument("--figures-dir", default="docs/img")
+    real.add_argument("--out", default="docs/results/scene_real")
 
 
 def _scene(args) -> None:
@@ -76,6 +85,21 @@ def _scene(args) -> None:
     weak = dict(w.split("=", 1) for w in args.weak)
     result = run(args.detector, args.prior, weak, args.data, args.out, args.scenes, args.split, args.mesh_resolution)
     print(markdown_report(result))
+
+
+def _scene_real(args) -> None:
+    import json
+
+    from model_core.evaluate.scene_real import markdown_real, run_real, synthetic_figures
+
+    result = run_real(args.models_dir, args.real, args.figures_dir)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=1, default=float))
+    out.with_suffix(".md").write_text(markdown_real(result))
+    print(markdown_real(result))
+    if args.data:
+        print("figures:", *map(str, synthetic_figures(args.models_dir, args.data, args.figures_dir)))
 
 
 if __name__ == "__main__":

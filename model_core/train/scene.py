@@ -48,7 +48,7 @@ from torch import nn
 
 from model_core.data.scenes import SceneShards
 from model_core.losses.shape_prior import retrieval_loss, sign_loss
-from model_core.losses.votenet import collate_targets, scene_targets, votenet_loss
+from model_core.losses.votenet import VoteNetLossConfig, collate_targets, scene_targets, votenet_loss
 from model_core.nets.shape_prior import ResPointNetEncoder, ShapePrior, ShapePriorConfig
 from model_core.nets.skip_propagation import SkipPropagationConfig, SkipPropagationEncoder
 from model_core.nets.votenet import VoteNet, VoteNetConfig
@@ -69,6 +69,7 @@ class DetectorTrainConfig:
     lr_decay: float = 0.1
     decay_at: tuple[int, ...] = (400, 520)  # steps at which lr is multiplied by lr_decay
     weight_decay: float = 0.0
+    heading_cls_weight: float = 0.1  # VoteNet's 0.1; more makes the 12-bin heading classifier learn in short runs
     num_points: int = 16384  # random subset per scene and step (VoteNet: 40k on ScanNet, 20k on SUN RGB-D)
     use_color: bool = False  # append rgb / 255 (then the model needs in_features = 4)
     flip: bool = True  # random flip about the x axis (y -> -y) and, independently, the y axis (x -> -x)
@@ -85,6 +86,7 @@ class ShapePriorTrainConfig:
     steps: int = 3000
     batch_size: int = 16  # shapes per step (paper: 32)
     lr: float = 1e-4  # paper: Adam 5e-5 at batch 32 over far more steps
+    lr_schedule: tuple[tuple[int, float], ...] = ()  # piecewise constant: (from step, lr) pairs override lr
     classes: tuple[str, ...] = CLASSES
     shapes_per_class: int = 48  # training shapes: make_furniture(cls, shape_seed_base + i)
     shape_seed_base: int = 20_000_000  # away from the seeds the scene generator draws
@@ -360,12 +362,13 @@ def train_detector(
     data = SceneShards(data_dir, "train")
     model = VoteNet(model_cfg).to(device)
     s = model_cfg.sa_points[1]
+    loss_cfg = VoteNetLossConfig(heading_cls=cfg.heading_cls_weight)
 
     def step_fn(net: nn.Module, step: int, rng: np.random.Generator) -> dict[str, float]:
         points, fps_idx, targets = detector_batch(data, cfg, model_cfg, rng)
         points, fps_idx = points.to(device), fps_idx.to(device)
         targets = type(targets)(*(t.to(device) for t in targets))
-        parts = votenet_loss(net(points, fps_idx), targets, fps_idx[:, :s], model_cfg)
+        parts = votenet_loss(net(points, fps_idx), targets, fps_idx[:, :s], model_cfg, loss_cfg)
         parts.total.backward()
         return {"loss": parts.total.item(), **{k: v.item() for k, v in parts._asdict().items() if k != "total"}}
 
@@ -463,7 +466,10 @@ def train_shape_prior(out_dir: str | Path, config_path: str | Path | None = None
         acc = ((pred < 0) == (signs < 0)).float().mean()
         return {"loss": loss.item(), "sign_acc": acc.item(), "z_norm": z.detach().norm(dim=1).mean().item()}
 
-    done, wall = _loop("shape prior", model, list(model.parameters()), cfg, out, step_fn, lambda s: cfg.lr,
+    def lr_fn(step: int) -> float:
+        return next((lr for start, lr in sorted(cfg.lr_schedule, reverse=True) if step >= start), cfg.lr)
+
+    done, wall = _loop("shape prior", model, list(model.parameters()), cfg, out, step_fn, lr_fn,
                        model.config_dict(), {}, rank, world, device)
     if rank == 0:
         model.eval()

@@ -49,6 +49,8 @@ PRIOR_TOML = """
 [train]
 steps = 2
 batch_size = 2
+lr_schedule = [[1, 5e-4]]
+encoder_points = 48
 shapes_per_class = 1
 classes = ["table", "chair", "bookshelf", "sofa", "trash_bin", "cabinet", "display", "bathtub"]
 n_surface = 64
@@ -154,6 +156,8 @@ def test_shape_prior_checkpoint_has_class_means(prior_run):
     prior, ckpt = load_shape_prior(prior_run)
     assert ckpt["step"] == 2 and prior.cfg.c_dim == 8
     assert prior.class_means.shape == (8, 8) and prior.class_means.abs().sum() > 0
+    log = (prior_run.parent / "train_log.csv").read_text().splitlines()
+    assert [row.split(",")[1] for row in log[1:]] == ["0.0001", "0.0005"]  # lr, then the schedule from step 1
     emb = torch.load(prior_run.parent / "embeddings.pt", weights_only=False)
     assert emb["embeddings"].shape == (8, 8)
     torch.testing.assert_close(prior.class_means, emb["embeddings"][emb["labels"].argsort()])  # 1 shape per class
