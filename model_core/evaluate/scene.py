@@ -291,11 +291,14 @@ def run(
     mesh_score_threshold: float = 0.5,
     n_samples: int = 2000,
     seed: int = 0,
+    prior_encoder: bool = True,
 ) -> dict[str, Any]:
     """Detection AP and per-class shape quality on ``scenes`` held-out synthetic scenes; writes out.json / out.md.
 
     Methods: "box" (the predicted box as a mesh), "class_mean" (the prior's class-mean embedding decoded into the
-    box), and each ``weak`` entry name -> checkpoint of ``train.scene.train_weak``. Shapes are scored on
+    box), "prior_encoder" (the prior's own encoder on the grouped scan points: no weak supervision, a reference
+    row; ``prior_encoder=False`` leaves it out) and each ``weak`` entry name -> checkpoint of
+    ``train.scene.train_weak``. Shapes are scored on
     detections with objectness > ``mesh_score_threshold`` matched to a GT object (same class, IoU >= 0.25).
     """
     import torch
@@ -307,7 +310,9 @@ def run(
     from model_core.train.scene import detect_scene, load_detector, load_shape_prior, load_weak
 
     detector, det_ckpt = load_detector(detector_ckpt)
-    prior, _ = load_shape_prior(prior_ckpt)
+    prior, prior_ck = load_shape_prior(prior_ckpt)
+    ptc = prior_ck.get("train_config", {})
+    prior_points = int(ptc.get("encoder_points") or ptc.get("n_surface", 2048))
     encoders = {name: load_weak(path) for name, path in weak.items()}
     num_points = int(det_ckpt.get("train_config", {}).get("num_points", 16384))
     data = SceneShards(data_dir, split)
@@ -332,6 +337,10 @@ def run(
             gt_mesh = scene.objects[k].mesh
             meshes = {"box": box_mesh(box),
                       "class_mean": _decode_mesh(prior, prior.class_means[label], box, mesh_resolution, extent)}
+            if prior_encoder:  # the prior's own encoder on the scan, no weak supervision (a reference row)
+                pts = torch.from_numpy(group_object_points(xyz, box, prior_points, 1.0, rng))[None]
+                with torch.no_grad():
+                    meshes["prior_encoder"] = _decode_mesh(prior, prior.encoder(pts), box, mesh_resolution, extent)
             for name, (enc, enc_prior, ckpt) in encoders.items():
                 wcfg = ckpt.get("train_config", {})
                 pts = torch.from_numpy(group_object_points(xyz, box, int(wcfg.get("object_points", 2048)),

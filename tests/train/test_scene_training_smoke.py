@@ -175,3 +175,28 @@ def test_weak_checkpoint_reloads(variant, target, detector_run, prior_run, scene
         torch.testing.assert_close(prior.decoder.state_dict()[name], value)
     dets = np.load(tmp_path / "run" / "detections.npz")
     assert dets["points"].shape[1:] == (48, 3) and dets["features"].shape[1] == 16
+
+
+def test_batch_norm_recalibration_matches_batch_statistics():
+    """After re-estimating the statistics on one batch, eval mode computes what train mode computes on it."""
+    from model_core.nets.shape_prior import ShapePrior, ShapePriorConfig
+    from model_core.train.scene import recalibrate_batch_norm
+
+    torch.manual_seed(0)
+    prior = ShapePrior(ShapePriorConfig(c_dim=8, encoder_hidden=16, decoder_hidden=16, decoder_blocks=2))
+    with torch.no_grad():
+        for p in prior.parameters():
+            p.add_(0.3 * torch.randn_like(p))  # away from the CBN identity init, so that the statistics matter
+    batch = (torch.rand(4, 64, 3) - 0.5, torch.rand(4, 512, 3) - 0.5, torch.ones(4, 512))
+    with torch.no_grad():
+        prior.train()
+        ref = prior(batch[0], batch[1])[1]
+        prior.eval()
+        stale = prior(batch[0], batch[1])[1]  # fresh running stats (0 mean, 1 var) differ from the batch's
+    recalibrate_batch_norm(prior, lambda rng: batch, 3, torch.device("cpu"))
+    assert not prior.training
+    with torch.no_grad():
+        got = prior(batch[0], batch[1])[1]
+    # up to the unbiased (running) vs biased (batch) variance, compounded over the layers
+    assert (got - ref).abs().mean() < 0.05 * (stale - ref).abs().mean()
+    assert (got - ref).abs().max() < 0.05
