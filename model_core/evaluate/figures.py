@@ -53,21 +53,34 @@ def comparison_figure(rows: Sequence[tuple[str, Sequence[np.ndarray | None]]], c
     return path
 
 
-def training_curves(logs: dict[str, str | Path], path: str | Path, notes: dict[int, str] | None = None) -> Path:
-    """Plot EMD(coarse) and CD(fine) against step for each run's train_log.csv; `notes` marks steps (a change of
-    loss, a restart) with a dashed line and a label."""
+def training_curves(
+    logs: dict[str, str | Path],
+    path: str | Path,
+    notes: dict[int, str] | None = None,
+    keys: tuple[str, ...] = ("emd_coarse", "cd_fine"),
+    titles: tuple[str, ...] = ("EMD(coarse, GT) (training approx.)", "CD-L1(fine, GT)"),
+    log_scale: bool = True,
+) -> Path:
+    """Plot the ``keys`` columns (one panel each) against step for each run's train_log.csv (runs without a
+    column are left out of its panel); `notes` marks steps (a change of loss, a restart) with a dashed line and a
+    label. Defaults: the completion runs' EMD(coarse) and CD(fine)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    if len(titles) != len(keys):
+        raise ValueError(f"titles: expected {len(keys)} titles (one per key), got {len(titles)}")
+    fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.6), squeeze=False)
+    axes = axes[0]
     for name, log in logs.items():
         with open(log) as f:  # a resumed run may repeat steps since its last checkpoint: keep the latest rows
             rows = list({int(r["step"]): r for r in csv.DictReader(f) if r["step"] != "step"}.values())
         rows.sort(key=lambda r: int(r["step"]))
         step = np.array([int(r["step"]) for r in rows])
-        for ax, key in zip(axes, ("emd_coarse", "cd_fine"), strict=True):
+        for ax, key in zip(axes, keys, strict=True):
+            if key not in rows[0]:
+                continue
             v = np.array([float(r[key]) for r in rows])
             k = max(1, len(v) // 50)  # moving average over ~2% of the run
             smooth = np.convolve(v, np.ones(k) / k, mode="valid")
@@ -77,10 +90,11 @@ def training_curves(logs: dict[str, str | Path], path: str | Path, notes: dict[i
             ax.axvline(step_at, color="grey", ls="--", lw=0.8)
             ax.annotate(text, (step_at, 0.98), xycoords=("data", "axes fraction"), fontsize=7, ha="left", va="top",
                         xytext=(3, 0), textcoords="offset points", color="dimgrey")
-    for ax, title in zip(axes, ("EMD(coarse, GT) (training approx.)", "CD-L1(fine, GT)"), strict=True):
+    for ax, title in zip(axes, titles, strict=True):
         ax.set_title(title)
         ax.set_xlabel("step")
-        ax.set_yscale("log")
+        if log_scale:
+            ax.set_yscale("log")
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()

@@ -80,7 +80,7 @@ def run_real(models_dir: str | Path, root: str | Path, figures_dir: str | Path |
     out: dict[str, Any] = {"skipped": skipped, "scenes": {}, "classes": classes}
     for sc in scenes:
         xyz = sc["xyz"]
-        det = pipe.detect(xyz, ap_score_threshold, 128)
+        det = pipe.detect(xyz, ap_score_threshold, 128, per_class_nms=True)  # VoteNet's AP protocol
         ap = detection_ap([(det["boxes"], det["labels"], det["scores"] * det["class_prob"])],
                           [(sc["gt"], sc["gt_labels"])], 0.25, len(classes))
         res = pipe.reconstruct(xyz, mesh_score_threshold, 64, mesh_resolution)

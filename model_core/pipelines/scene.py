@@ -12,7 +12,8 @@ Way of a request (REFERENCES.md §2, ``docs/scene.md``):
 4. for each box, the full-resolution scan points within ``group_radius`` of its centre, in its unit box frame
    (``scene_objects.group_object_points``), resampled to the encoder's input size;
 5. the shape encoder (the weakly-supervised one) gives each object an embedding; the decoder is evaluated on a
-   ``mesh_resolution``^3 grid; marching cubes at 0 and the mesh is placed in the box. An object whose decoded
+   ``mesh_resolution``^3 grid (densely only near the surface, found on a half-resolution grid first); marching
+   cubes at 0 and the mesh is placed in the box. An object whose decoded
    field has no 0 crossing falls back to the class-mean embedding, then to the box itself (``mesh_source``).
 
 Models: three manifest entries with ``task`` "scene-detector", "scene-encoder" and "scene-decoder" (written by
@@ -31,7 +32,7 @@ import trimesh
 
 from model_core.pipelines.completion import MANIFEST, ModelLoadError, read_manifest, sha256_file
 from model_core.pipelines.scene_decode import decode_boxes, detector_input, nms_3d, subsample_indices
-from model_core.pipelines.scene_objects import box_mesh, grid_points, group_object_points, mesh_from_grid
+from model_core.pipelines.scene_objects import box_mesh, coarse_to_fine_values, group_object_points, mesh_from_grid
 
 TASKS = ("scene-detector", "scene-encoder", "scene-decoder")
 MAX_MESH_RESOLUTION = 64  # 64^3 = 262,144 decoder queries per object
@@ -138,7 +139,6 @@ class ScenePipeline:
         self.class_means = np.asarray(dec["class_means"], dtype=np.float32)  # (NC, C)
         self.extent = float(dec.get("extent", 0.55))
         self.max_input_points = int(max_input_points)
-        self._grids: dict[int, np.ndarray] = {}
 
     @property
     def model_versions(self) -> dict[str, str]:
@@ -149,14 +149,14 @@ class ScenePipeline:
         pts = rng.uniform([-2, -2, 0], [2, 2, 2], size=(2000, 3))
         self.reconstruct(pts, score_threshold=0.0, max_objects=1, mesh_resolution=16)
 
-    def _grid(self, r: int) -> np.ndarray:
-        if r not in self._grids:
-            self._grids[r] = grid_points(r, self.extent)[None]
-        return self._grids[r]
-
     def detect(self, pts: np.ndarray, score_threshold: float, max_objects: int, nms_iou: float = 0.25,
-               seed: int = 0) -> dict[str, np.ndarray]:
-        """Detections of one scan: boxes (K, 7), labels, scores, class_prob, features (K, C_f)."""
+               seed: int = 0, per_class_nms: bool = False) -> dict[str, np.ndarray]:
+        """Detections of one scan: boxes (K, 7), labels, scores, class_prob, features (K, C_f).
+
+        NMS is class-agnostic by default (one answer per physical object: a proposal labelled chair and one
+        labelled sofa on the same seat are duplicates to a user); ``per_class_nms`` gives VoteNet's evaluation
+        protocol (NMS within each class), which the AP numbers use.
+        """
         rng = np.random.default_rng(seed)
         keep = subsample_indices(len(pts), self.num_points, rng)
         xyz = pts[keep, :3]
@@ -169,7 +169,7 @@ class ScenePipeline:
         o = {k: v[0] for k, v in out.items()}
         dec = decode_boxes(o["center"], o["heading_scores"], o["heading_residuals"], o["size_scores"],
                            o["size_residuals"], o["sem_scores"], o["objectness"], self.mean_sizes)
-        order = nms_3d(dec.boxes, dec.score, nms_iou, labels=dec.label)
+        order = nms_3d(dec.boxes, dec.score, nms_iou, labels=dec.label if per_class_nms else None)
         order = order[dec.score[order] > score_threshold][:max_objects]
         return {"boxes": dec.boxes[order], "labels": dec.label[order], "scores": dec.score[order],
                 "class_prob": dec.class_prob[order], "features": o["features"][order]}
@@ -186,8 +186,15 @@ class ScenePipeline:
         return self.encoder.run(feeds)[0]
 
     def decode(self, z: np.ndarray, resolution: int) -> np.ndarray:
-        """(R^3,) decoder values of one embedding on the grid (negative inside)."""
-        return self.decoder.run({"queries": self._grid(resolution), "z": z[None].astype(np.float32)})[0][0]
+        """(R^3,) decoder values of one embedding on the grid (negative inside), exact wherever the mesh reads
+        them: dense evaluation only near the surface (``scene_objects.coarse_to_fine_values``)."""
+        zz = z[None].astype(np.float32)
+
+        def field(q: np.ndarray) -> np.ndarray:
+            return self.decoder.run({"queries": q[None].astype(np.float32), "z": zz})[0][0]
+
+        # below 24^3 the coarse cells (> 1/10 of the box) would miss thin parts, and dense is cheap there anyway
+        return coarse_to_fine_values(field, resolution, self.extent, None if resolution >= 24 else resolution)[0]
 
     def reconstruct(
         self,

@@ -13,13 +13,23 @@ heading] (``DecodedBoxes.boxes`` rows). Shapes: N scene points, M object points,
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import trimesh
 
 from model_core.geometry.transforms import rotation_z
 from model_core.geometry.validation import as_points, as_rng, as_vector, check_count, check_positive
 
-__all__ = ["to_unit_box", "from_unit_box", "group_object_points", "grid_points", "mesh_from_grid", "box_mesh"]
+__all__ = [
+    "to_unit_box",
+    "from_unit_box",
+    "group_object_points",
+    "grid_points",
+    "coarse_to_fine_values",
+    "mesh_from_grid",
+    "box_mesh",
+]
 
 
 def _box(box: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -106,3 +116,40 @@ def box_mesh(box: np.ndarray) -> trimesh.Trimesh:
     """The box itself as a closed 12-triangle mesh in the scene frame (the 'box alone' baseline)."""
     unit = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
     return trimesh.Trimesh(from_unit_box(unit.vertices, box), unit.faces, process=False)
+
+
+def coarse_to_fine_values(
+    fn: Callable[[np.ndarray], np.ndarray], resolution: int = 32, extent: float = 0.55, coarse: int | None = None
+) -> tuple[np.ndarray, int]:
+    """Decoder values on the :func:`grid_points` grid, evaluating the decoder densely only near the surface.
+
+    ``fn`` maps (M, 3) float32 query points to (M,) values (negative inside). The field is first evaluated on a
+    ``coarse`` grid (default ``(resolution + 1) // 2``) over the same cube; a fine point is evaluated exactly
+    when the coarse cell holding it, or a neighbouring one, has corners of both signs; elsewhere it takes the
+    trilinear interpolation of the coarse values (same sign as every coarse corner around it, which is all
+    marching cubes needs there). Structures thinner than about two coarse cells with no coarse corner inside
+    can be missed. Returns (values (R^3,) in grid order, number of decoder queries made).
+    """
+    from scipy.ndimage import binary_dilation, map_coordinates
+
+    r = check_count(resolution, "resolution", minimum=2)
+    rc = (r + 1) // 2 if coarse is None else check_count(coarse, "coarse", minimum=2)
+    if rc >= r:
+        return np.asarray(fn(grid_points(r, extent)), dtype=np.float32).reshape(-1), r**3
+    vc = np.asarray(fn(grid_points(rc, extent)), dtype=np.float32).reshape(rc, rc, rc)
+    neg = vc < 0
+    cell_neg = np.zeros((rc - 1,) * 3, dtype=np.int8)  # corners inside per coarse cell
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                cell_neg += neg[dx : rc - 1 + dx, dy : rc - 1 + dy, dz : rc - 1 + dz]
+    mixed = binary_dilation((cell_neg > 0) & (cell_neg < 8), iterations=1)  # (rc-1)^3 cells near the surface
+    pos = np.arange(r) * (rc - 1) / (r - 1)  # fine index -> coarse coordinate
+    cell = np.minimum(pos.astype(np.int64), rc - 2)
+    fine_cells = mixed[np.ix_(cell, cell, cell)]  # (r, r, r) fine points in a mixed (or neighbouring) cell
+    coords = np.stack(np.meshgrid(pos, pos, pos, indexing="ij")).reshape(3, -1)
+    values = map_coordinates(vc, coords, order=1).astype(np.float32)
+    exact = np.flatnonzero(fine_cells.reshape(-1))
+    if len(exact):
+        values[exact] = np.asarray(fn(grid_points(r, extent)[exact]), dtype=np.float32).reshape(-1)
+    return values, rc**3 + len(exact)

@@ -81,7 +81,7 @@ def test_pipeline_detections_match_pytorch(models, checkpoints):
 
     pipe = ScenePipeline(models[0], threads=1)
     xyz = _room(1)
-    got = pipe.detect(xyz, score_threshold=0.0, max_objects=64, seed=3)
+    got = pipe.detect(xyz, score_threshold=0.0, max_objects=64, seed=3, per_class_nms=True)
     ref = detect_scene(load_detector(checkpoints / "det.pt")[0], xyz, None, 600, np.random.default_rng(3),
                        score_threshold=0.0, nms_iou=0.25, max_objects=64)
     assert len(got["boxes"]) == len(ref.boxes) > 0

@@ -145,3 +145,31 @@ def test_scene_decode_does_not_import_torch():
     code = "import sys, model_core.pipelines.scene_decode; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def _field(q: np.ndarray) -> np.ndarray:
+    """tanh of a signed distance: a sphere and a 6 cm slab, negative inside."""
+    sphere = np.linalg.norm(q - [0.05, 0.0, 0.0], axis=1) - 0.3
+    slab = np.maximum(np.abs(q[:, 2] + 0.2) - 0.03, np.abs(q[:, :2]).max(axis=1) - 0.4)
+    return np.tanh(10 * np.minimum(sphere, slab))
+
+
+@pytest.mark.parametrize("resolution", [32, 48])
+def test_coarse_to_fine_gives_the_dense_mesh_with_fewer_queries(resolution):
+    from model_core.pipelines.scene_objects import coarse_to_fine_values, grid_points, mesh_from_grid
+
+    dense = _field(grid_points(resolution))
+    values, queries = coarse_to_fine_values(_field, resolution)
+    assert queries < 0.6 * resolution**3
+    assert np.array_equal(values < 0, dense < 0)
+    a, b = mesh_from_grid(dense), mesh_from_grid(values)
+    assert len(a.faces) > 0
+    np.testing.assert_allclose(b.vertices, a.vertices, atol=1e-6)
+    np.testing.assert_array_equal(b.faces, a.faces)
+
+
+def test_coarse_to_fine_at_or_below_the_coarse_size_is_dense():
+    from model_core.pipelines.scene_objects import coarse_to_fine_values, grid_points
+
+    values, queries = coarse_to_fine_values(_field, 8, coarse=8)
+    assert queries == 512 and np.array_equal(values, _field(grid_points(8)).astype(np.float32))
