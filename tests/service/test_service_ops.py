@@ -177,8 +177,16 @@ def test_settings_come_from_the_environment(monkeypatch):
 
 
 def test_service_never_imports_torch():
+    """Import the app, load every shipped model and answer both routes: torch is never imported."""
     code = ("import sys, service.app, service.cli; "
             "from fastapi.testclient import TestClient; "
+            "from service.settings import Settings; "
+            "c = TestClient(service.app.create_app(Settings(warmup=False, threads=1))).__enter__(); "
+            "r = c.post('/reconstruct-scene', json={'points': [[0, 0, 0], [1, 0, 0.5], [0, 1, 1]], "
+            "'mesh_resolution': 24, 'score_threshold': 0.0, 'max_objects': 2}); "
+            "assert r.status_code == 200, r.text; "
+            "r = c.post('/complete', json={'points': [[0, 0, 0], [0.1, 0, 0]], 'num_points': 64}); "
+            "assert r.status_code == 200, r.text; "
             "assert 'torch' not in sys.modules, sorted(m for m in sys.modules if m.startswith('torch'))")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
                           env={"PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "1"})
