@@ -114,6 +114,8 @@ def scene_glb(result: SceneResult) -> bytes:
     """A GLB scene: one node ``<label>_<i>`` per object, its mesh in the scan frame, ``extras`` {label, score, box}."""
     import trimesh
 
+    if not result.objects:  # trimesh refuses to export an empty scene; an empty answer is still a valid GLB
+        return _empty_glb({"model": result.model})
     scene = trimesh.Scene()
     for i, o in enumerate(result.objects):
         name = f"{o.label}_{i}"
@@ -122,6 +124,17 @@ def scene_glb(result: SceneResult) -> bytes:
                                      "mesh_source": o.mesh_source})
     scene.metadata["model"] = result.model
     return scene.export(file_type="glb")
+
+
+def _empty_glb(extras: dict[str, Any]) -> bytes:
+    """A valid glTF 2.0 binary with one empty scene (header + a space-padded JSON chunk, no buffers)."""
+    import json
+    import struct
+
+    doc = json.dumps({"asset": {"version": "2.0", "generator": "pointcloud-service"}, "scene": 0,
+                      "scenes": [{"nodes": [], "extras": extras}]}, separators=(",", ":")).encode()
+    doc += b" " * (-len(doc) % 4)
+    return struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(doc)) + struct.pack("<I4s", len(doc), b"JSON") + doc
 
 
 def scene_ply(result: SceneResult, class_names: list[str]) -> bytes:

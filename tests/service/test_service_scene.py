@@ -180,3 +180,19 @@ def test_scene_models_are_listed(client):
     names = {m["name"]: m for m in client.get("/v2/models").json()["models"]}
     assert {"votenet", "shape-encoder", "shape-decoder"} <= set(names)
     assert names["votenet"]["task"] == "scene-detector"
+
+
+@pytest.mark.parametrize("accept", ["application/json", GLB, "application/x-ply"])
+def test_no_object_is_a_valid_empty_answer(client, room, accept):
+    """A score threshold nothing passes gives an empty but well-formed answer in every format, not an error."""
+    from plyfile import PlyData
+
+    r = _post(client, room, accept=accept, score_threshold=1.0)
+    assert r.status_code == 200, r.text
+    assert r.headers["X-Num-Objects"] == "0"
+    if accept == GLB:
+        assert len(trimesh.load(io.BytesIO(r.content), file_type="glb").geometry) == 0
+    elif accept == "application/x-ply":
+        assert len(PlyData.read(io.BytesIO(r.content))["vertex"]) == 0
+    else:
+        assert r.json()["objects"] == []
