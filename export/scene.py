@@ -93,6 +93,7 @@ def export_scene(detector_ckpt: str | Path, prior_ckpt: str | Path, weak_ckpt: s
     detector, det_ckpt = load_detector(detector_ckpt)
     det_train = det_ckpt.get("train_config", {})
     cfg = detector.cfg
+    prior, prior_ck = load_shape_prior(prior_ckpt)  # the decoder's training record (and, without weak, the prior)
     if weak_ckpt is not None:
         encoder, prior, weak = load_weak(weak_ckpt)
         variant = weak["weak"]["variant"]
@@ -101,11 +102,9 @@ def export_scene(detector_ckpt: str | Path, prior_ckpt: str | Path, weak_ckpt: s
         enc_arch = {"pe": "respointnet-pe", "sp": "skip-propagation"}[variant] + f"-{weak['weak']['target']}"
         enc_training = {"steps": weak.get("step"), "config": wcfg, "weak": weak["weak"]}
     else:
-        prior, pck = load_shape_prior(prior_ckpt)
         encoder, variant = prior.encoder, "prior"
-        enc_points = int(pck["train_config"].get("encoder_points") or pck["train_config"]["n_surface"])
-        radius, enc_arch, enc_training = 1.0, "respointnet-prior", {"steps": pck.get("step")}
-    _, prior_ck = load_shape_prior(prior_ckpt)
+        enc_points = int(prior_ck["train_config"].get("encoder_points") or prior_ck["train_config"]["n_surface"])
+        radius, enc_arch, enc_training = 1.0, "respointnet-prior", {"steps": prior_ck.get("step")}
     entries: dict[str, dict] = {}
 
     # detector

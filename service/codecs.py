@@ -104,16 +104,18 @@ def negotiate(accept: str | None, offered: tuple[str, ...] = ANSWER_TYPES) -> st
 # --------------------------------------------------------------------------------------------- validation
 
 
-def check_points(values: Any, max_points: int, name: str = "points") -> np.ndarray:
-    """(N, 3) float32 from anything array-like; InvalidInput (422) or TooManyPoints (413) otherwise."""
+def check_points(values: Any, max_points: int, name: str = "points", columns: tuple[int, ...] = (3,),
+                 shape: str = "an (N, 3) array") -> np.ndarray:
+    """(N, C) float32 from anything array-like, C one of ``columns`` (``shape`` names them in messages);
+    InvalidInput (422) or TooManyPoints (413) otherwise."""
     try:
         arr = np.asarray(values, dtype=np.float64)
     except (ValueError, TypeError) as e:
-        raise InvalidInput(f"{name}: expected an (N, 3) array of numbers ({e})") from e
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise InvalidInput(f"{name}: expected an (N, 3) array, got shape {arr.shape}")
-    if arr.shape[0] == 0:
-        raise InvalidInput(f"{name}: expected an (N, 3) array with N >= 1, got an empty cloud")
+        raise InvalidInput(f"{name}: expected {shape} of numbers ({e})") from e
+    if arr.size == 0:
+        raise InvalidInput(f"{name}: expected {shape} with at least one point (N >= 1), got an empty cloud")
+    if arr.ndim != 2 or arr.shape[1] not in columns:
+        raise InvalidInput(f"{name}: expected {shape}, got shape {arr.shape}")
     if arr.shape[0] > max_points:
         raise TooManyPoints(f"{name}: {arr.shape[0]} points, at most {max_points} are accepted")
     finite = np.isfinite(arr).all(axis=1)
@@ -160,7 +162,8 @@ def parse_box_json(text: str | bytes) -> Box3D:
 # ------------------------------------------------------------------------------------------------- bodies
 
 
-def _load_json(body: bytes) -> Any:
+def load_json(body: bytes) -> Any:
+    """A JSON request body; MalformedInput (400) when it is not JSON."""
     import orjson  # ~4x faster than json for long point lists; orjson.JSONDecodeError subclasses json's
 
     try:
@@ -199,12 +202,12 @@ def decode_json(body: bytes, max_points: int) -> Job:
     # Cheap guard before building Python lists: every point opens a bracket.
     if body.count(b"[") > max_points + 8:
         raise TooManyPoints(f"points: more than {max_points} points, at most {max_points} are accepted")
-    return job_from_object(_load_json(body), max_points)
+    return job_from_object(load_json(body), max_points)
 
 
 def decode_batch(body: bytes, max_points: int, max_items: int) -> list[Job]:
     """``POST /complete/batch`` JSON body -> Jobs in order."""
-    obj = _load_json(body)
+    obj = load_json(body)
     if not isinstance(obj, dict) or set(obj) != {"items"} or not isinstance(obj["items"], list):
         raise InvalidInput("body: expected a JSON object {\"items\": [{\"points\": ...}, ...]}")
     items = obj["items"]
@@ -283,6 +286,28 @@ def form_file(form, field: str) -> UploadFile:
     if not isinstance(value, UploadFile):
         raise InvalidInput(f"{field}: expected a file part named {field!r} in the multipart form")
     return value
+
+
+async def read_points_body(request: Request, kind: str, max_points: int) -> tuple[np.ndarray, Any]:
+    """The points of a non-JSON body of media type ``kind`` (octet-stream, npy, PLY, or a multipart form's
+    ``file`` part) and the parsed form (None unless multipart), decoding in a worker thread."""
+    from starlette.concurrency import run_in_threadpool
+
+    if kind == MULTIPART:
+        form = await read_form(request, max_files=1)
+        upload = form_file(form, "file")
+        data, filename = await upload.read(), upload.filename or "upload"
+        return await run_in_threadpool(decode_file, data, filename, max_points), form
+    decoders = {OCTET: decode_octet, NPY: decode_npy, PLY: decode_ply}
+    return await run_in_threadpool(decoders[kind], await request.body(), max_points), None
+
+
+BINARY_SCHEMA = {"schema": {"type": "string", "format": "binary"}}
+BINARY_BODY_DOCS = {  # the OpenAPI requestBody entries of the binary body types
+    OCTET: {**BINARY_SCHEMA, "description": "little-endian float32, N x 3 (12 bytes a point)"},
+    NPY: {**BINARY_SCHEMA, "description": "a .npy file of an (N, 3) array (no pickles)"},
+    PLY: {**BINARY_SCHEMA, "description": "a PLY file, ascii or binary"},
+}
 
 
 # ------------------------------------------------------------------------------------------------ answers

@@ -220,13 +220,11 @@ class Runtime:
         return self.scene
 
     def reconstruct(self, points: Any, options: Any) -> SceneResult:
-        """Blocking: one scan through the scene pipeline (call it from the queue's thread pool)."""
+        """Blocking: one scan, already checked by ``service.scene_io``, through the scene pipeline (call it from the
+        queue's thread pool)."""
         scene = self.require_scene()
         t0 = time.perf_counter()
-        try:
-            result = scene.reconstruct(points, options.score_threshold, options.max_objects, options.mesh_resolution)
-        except ValueError as e:
-            raise InvalidInput(str(e)) from e
+        result = scene.reconstruct(points, options.score_threshold, options.max_objects, options.mesh_resolution)
         self.metrics.inference.labels("scene").observe(time.perf_counter() - t0)
         self.metrics.points_in.observe(len(points))
         return result

@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.responses import Response
 
 from model_core.pipelines.scene import MAX_MESH_RESOLUTION, MAX_OBJECTS, MIN_MESH_RESOLUTION, SceneResult
-from service.codecs import JSON, PLY, FastJSONResponse, _load_json, rounded
+from service.codecs import JSON, PLY, FastJSONResponse, check_points, load_json, rounded
 from service.errors import InvalidInput, TooManyPoints
 
 GLB = "model/gltf-binary"
@@ -50,21 +50,8 @@ class SceneRequest(SceneOptions):
 
 def check_scene_points(values: Any, max_points: int, name: str = "points") -> np.ndarray:
     """(N, 3) float32 xyz from an (N, 3) or (N, 6) array; InvalidInput (422) or TooManyPoints (413) otherwise."""
-    try:
-        arr = np.asarray(values, dtype=np.float64)
-    except (ValueError, TypeError) as e:
-        raise InvalidInput(f"{name}: expected an (N, 3) or (N, 6) array of numbers ({e})") from e
-    if arr.size == 0:
-        raise InvalidInput(f"{name}: expected at least one point, got an empty cloud")
-    if arr.ndim != 2 or arr.shape[1] not in (3, 6):
-        raise InvalidInput(f"{name}: expected (N, 3) x y z or (N, 6) x y z r g b, got shape {arr.shape}")
-    if arr.shape[0] > max_points:
-        raise TooManyPoints(f"{name}: {arr.shape[0]} points, at most {max_points} are accepted")
-    finite = np.isfinite(arr).all(axis=1)
-    if not finite.all():
-        raise InvalidInput(f"{name}: {int((~finite).sum())} point(s) with NaN or Inf "
-                           f"(first at index {int(np.flatnonzero(~finite)[0])})")
-    return arr[:, :3].astype(np.float32)
+    return check_points(values, max_points, name, columns=(3, 6),
+                        shape="(N, 3) x y z or (N, 6) x y z r g b")[:, :3]
 
 
 def options_from(values: dict[str, Any], where: str = "body") -> SceneOptions:
@@ -78,7 +65,7 @@ def options_from(values: dict[str, Any], where: str = "body") -> SceneOptions:
 def decode_scene_json(body: bytes, max_points: int) -> tuple[np.ndarray, SceneOptions]:
     if body.count(b"[") > max_points + 8:  # every point opens a bracket: refuse before building lists
         raise TooManyPoints(f"points: more than {max_points} points, at most {max_points} are accepted")
-    obj = _load_json(body)
+    obj = load_json(body)
     if not isinstance(obj, dict):
         raise InvalidInput(f"body: expected a JSON object with 'points', got {type(obj).__name__}")
     if "points" not in obj:

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model_core.synth.render import save_figure
+
 
 def _display(points: np.ndarray) -> np.ndarray:
     """canonical (x fwd, y up, z) -> display (x fwd, z, y up)."""
@@ -46,11 +48,7 @@ def comparison_figure(rows: Sequence[tuple[str, Sequence[np.ndarray | None]]], c
             label = columns[j] + (f" ({len(cloud)} pts)" if cloud is not None and j == 0 else "")
             ax.set_title(f"{title}\n{label}" if j == 0 else label, fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, 110)
 
 
 def training_curves(
@@ -98,8 +96,4 @@ def training_curves(
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, 110)

@@ -64,27 +64,31 @@ def read_manifest(models_dir: str | Path) -> dict[str, Any]:
         raise ModelLoadError(f"models: {path} is not valid JSON ({e})") from e
 
 
+def open_session(name: str, entry: dict[str, Any], models_dir: str | Path, threads: int = 2) -> Any:
+    """An ONNX Runtime CPU session of manifest entry ``name``; ModelLoadError when its file is missing, does not
+    match the manifest's sha256, or onnxruntime cannot load it."""
+    import onnxruntime as ort
+
+    path = Path(models_dir) / entry["file"]
+    if not path.exists():
+        raise ModelLoadError(f"model {name!r}: file {path} is missing")
+    digest = sha256_file(path)
+    if digest != entry.get("sha256"):
+        raise ModelLoadError(f"model {name!r}: sha256 of {path} is {digest}, manifest says {entry.get('sha256')}")
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types for corrupt files
+        raise ModelLoadError(f"model {name!r}: onnxruntime cannot load {path}: {e}") from e
+
+
 class CompletionModel:
     """One ONNX completion network: points (1, N, 3) -> coarse (1, P, 3), dense (1, M_dense, 3)."""
 
     def __init__(self, name: str, entry: dict[str, Any], models_dir: str | Path, threads: int = 2) -> None:
-        import onnxruntime as ort
-
-        path = Path(models_dir) / entry["file"]
-        if not path.exists():
-            raise ModelLoadError(f"model {name!r}: file {path} is missing")
-        digest = sha256_file(path)
-        if digest != entry["sha256"]:
-            raise ModelLoadError(
-                f"model {name!r}: sha256 of {path} is {digest}, manifest says {entry['sha256']}"
-            )
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own exception types for corrupt files
-            raise ModelLoadError(f"model {name!r}: onnxruntime cannot load {path}: {e}") from e
+        self.session = open_session(name, entry, models_dir, threads)
         self.name = name
         self.entry = entry
         self.version = str(entry.get("version", "0"))

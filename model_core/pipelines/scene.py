@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from model_core.pipelines.completion import MANIFEST, ModelLoadError, read_manifest, sha256_file
+from model_core.pipelines.completion import MANIFEST, ModelLoadError, open_session, read_manifest
 from model_core.pipelines.scene_decode import decode_boxes, detector_input, nms_3d, subsample_indices
 from model_core.pipelines.scene_objects import box_mesh, coarse_to_fine_values, group_object_points, mesh_from_grid
 
@@ -64,21 +64,7 @@ class _Session:
     """One sha256-checked ONNX Runtime session of a manifest entry."""
 
     def __init__(self, name: str, entry: dict[str, Any], models_dir: Path, threads: int) -> None:
-        import onnxruntime as ort
-
-        path = models_dir / entry["file"]
-        if not path.exists():
-            raise ModelLoadError(f"model {name!r}: file {path} is missing")
-        digest = sha256_file(path)
-        if digest != entry.get("sha256"):
-            raise ModelLoadError(f"model {name!r}: sha256 of {path} is {digest}, manifest says {entry.get('sha256')}")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own exception types for corrupt files
-            raise ModelLoadError(f"model {name!r}: onnxruntime cannot load {path}: {e}") from e
+        self.session = open_session(name, entry, models_dir, threads)
         self.name = name
         self.entry = entry
         self.version = str(entry.get("version", "0"))

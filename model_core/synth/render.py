@@ -16,7 +16,7 @@ import trimesh
 
 from model_core.geometry.validation import as_points, check_count
 
-__all__ = ["VIEWS", "view_rotation", "render_mesh_grid"]
+__all__ = ["VIEWS", "view_rotation", "render_mesh_grid", "save_figure"]
 
 # name -> (azimuth, elevation) of the viewer, degrees; azimuth 0 = looking from +x (the front), 90 = from +y.
 VIEWS: dict[str, tuple[float, float]] = {
@@ -26,6 +26,17 @@ VIEWS: dict[str, tuple[float, float]] = {
     "front": (0.0, 0.0),
     "top": (-90.0, 89.0),
 }
+
+
+def save_figure(fig: Any, path: str | Path, dpi: int) -> Path:
+    """Write a matplotlib figure to ``path`` (parent folders created), close it and return the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
 
 
 def view_rotation(azimuth_deg: float, elevation_deg: float) -> np.ndarray:

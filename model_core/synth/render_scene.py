@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from model_core.synth.render import save_figure
+
 __all__ = ["plot_mesh_gallery", "plot_scan", "plot_reconstruction", "box_corners_bev", "CLASS_COLOURS"]
 
 _LIGHT = np.array([0.4, 0.3, 0.85]) / np.linalg.norm([0.4, 0.3, 0.85])
@@ -78,10 +80,7 @@ def plot_mesh_gallery(
         ax.set_yticks([])
         ax.set_zticks([])
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, 80)
 
 
 def plot_scan(
@@ -135,10 +134,7 @@ def plot_scan(
     ax3.view_init(elev=35, azim=-60)
     ax3.set_title("3D view")
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, 90)
 
 
 CLASS_COLOURS = ((0.85, 0.37, 0.01), (0.12, 0.47, 0.71), (0.55, 0.34, 0.29), (0.17, 0.63, 0.17),
@@ -208,8 +204,4 @@ def plot_reconstruction(
     ax3.view_init(elev=40, azim=-60)
     ax3.set_title("meshes from the shape prior, in their boxes", fontsize=9)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, 80)

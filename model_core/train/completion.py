@@ -168,6 +168,16 @@ def expanded_region(gt: torch.Tensor, coarse: torch.Tensor, subset: torch.Tensor
     return torch.from_numpy(np.stack(out)).to(gt.device)
 
 
+def resume(ckpt_path: Path, model: nn.Module, opt: torch.optim.Optimizer, device: torch.device) -> int:
+    """Load model and optimiser state from ``ckpt_path`` when it exists; the step to continue from (0 without)."""
+    if not ckpt_path.exists():
+        return 0
+    ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+    model.load_state_dict(ckpt["model"])
+    opt.load_state_dict(ckpt["optimizer"])
+    return int(ckpt["step"])
+
+
 def _dist_setup() -> tuple[int, int, torch.device]:
     """(rank, world size, device); initialises torch.distributed when launched by torchrun."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -207,13 +217,9 @@ def train(
 
     model = build_model(arch, model_cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    step = 0
     ckpt_path = out / "last.pt"
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        step = ckpt["step"]
+    step = resume(ckpt_path, model, opt, device)
+    if step:
         rng = np.random.default_rng([cfg.seed, rank, step])
         torch.manual_seed(cfg.seed + rank + step)
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model

@@ -55,7 +55,7 @@ from model_core.nets.votenet import VoteNet, VoteNetConfig
 from model_core.pipelines.scene_decode import decode_boxes, detector_input, nms_3d, subsample_indices
 from model_core.pipelines.scene_objects import group_object_points
 from model_core.synth.furniture import CLASSES
-from model_core.train.completion import _dist_setup
+from model_core.train.completion import _dist_setup, resume
 
 # ----------------------------------------------------------------------------------------------------------
 # configs
@@ -224,15 +224,9 @@ def _loop(
     from tqdm import tqdm
 
     opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=getattr(cfg, "weight_decay", 0.0))
-    step = 0
     ckpt_path = out / "last.pt"
-    rng = np.random.default_rng([cfg.seed, rank])
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        step = ckpt["step"]
-        rng = np.random.default_rng([cfg.seed, rank, step])
+    step = resume(ckpt_path, model, opt, device)
+    rng = np.random.default_rng([cfg.seed, rank, step] if step else [cfg.seed, rank])
     torch.manual_seed(cfg.seed + 1000 * rank + step)
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
     new_log = not (out / "train_log.csv").exists()

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 
-import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from starlette.responses import JSONResponse, Response
@@ -19,7 +17,7 @@ from service.schemas import EXAMPLE_BOX, EXAMPLE_POINTS, BatchResponse, Complete
 
 router = APIRouter(tags=["completion"], dependencies=[ApiKey])
 
-_BINARY = {"schema": {"type": "string", "format": "binary"}}
+_BINARY = codecs.BINARY_SCHEMA
 _COMPLETE_BODY = {
     "requestBody": {
         "required": True,
@@ -35,9 +33,7 @@ _COMPLETE_BODY = {
                                                        "model": "pcn", "num_points": 1024}},
                 },
             },
-            OCTET: {**_BINARY, "description": "little-endian float32, N x 3 (12 bytes a point)"},
-            NPY: {**_BINARY, "description": "a .npy file of an (N, 3) array (no pickles)"},
-            PLY: {**_BINARY, "description": "a PLY file, ascii or binary"},
+            **codecs.BINARY_BODY_DOCS,
             MULTIPART: {
                 "schema": {
                     "type": "object",
@@ -76,22 +72,13 @@ async def _job_from_request(request: Request, kind: str, max_points: int, box: s
         if box is not None or model is not None or num_points is not None:
             raise InvalidInput("box, model, num_points: with a JSON body put them in the body, not the query string")
         return await run_in_threadpool(codecs.decode_json, await request.body(), max_points)
+    points, form = await codecs.read_points_body(request, kind, max_points)
     form_box = None
-    if kind == MULTIPART:
-        form = await codecs.read_form(request, max_files=1)
-        upload = codecs.form_file(form, "file")
-        data, filename = await upload.read(), upload.filename or "upload"
-        points = await run_in_threadpool(codecs.decode_file, data, filename, max_points)
+    if form is not None:
         raw = form.get("box")
         if raw is not None and not isinstance(raw, str):
             raise InvalidInput("box: expected a text field holding the box JSON, got a file")
         form_box = codecs.parse_box_json(raw) if raw else None
-    else:
-        body = await request.body()
-        decoders: dict[str, Callable[[bytes, int], np.ndarray]] = {
-            OCTET: codecs.decode_octet, NPY: codecs.decode_npy, PLY: codecs.decode_ply}
-        decode = decoders[kind]
-        points = await run_in_threadpool(decode, body, max_points)
     query_box = codecs.parse_box_query(box) if box is not None else None
     return Job(points, _pick("box", form_box, query_box), model, num_points or 16384)
 

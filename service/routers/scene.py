@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from typing import Annotated
 
 import numpy as np
@@ -12,7 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from starlette.responses import JSONResponse, Response
 
 from service import codecs, scene_io
-from service.codecs import JSON, MULTIPART, NPY, OCTET, PLY
+from service.codecs import JSON, MULTIPART, PLY
 from service.deps import ApiKey, RuntimeDep, SettingsDep, accepting
 from service.errors import InvalidInput, UnsupportedMediaType, responses
 from service.scene_io import GLB, SCENE_ANSWER_TYPES, SceneOptions
@@ -20,15 +19,14 @@ from service.scene_io import GLB, SCENE_ANSWER_TYPES, SceneOptions
 router = APIRouter(tags=["scene reconstruction"], dependencies=[ApiKey])
 
 SceneAnswer = Annotated[str, Depends(accepting(*SCENE_ANSWER_TYPES))]
-_BINARY = {"schema": {"type": "string", "format": "binary"}}
+_BINARY = codecs.BINARY_SCHEMA
 _BODY = {
     "requestBody": {
         "required": True,
         "description": "One indoor scan (z up, metres). JSON, or a binary body with the options in the query string.",
         "content": {
             JSON: {"schema": {"$ref": "#/components/schemas/SceneRequest"}},
-            OCTET: {**_BINARY, "description": "little-endian float32, N x 3 (12 bytes a point)"},
-            NPY: {**_BINARY, "description": "a .npy file of an (N, 3) array (no pickles)"},
+            **codecs.BINARY_BODY_DOCS,
             PLY: {**_BINARY, "description": "a PLY file, ascii or binary (vertices; colours are ignored)"},
             MULTIPART: {"schema": {"type": "object", "required": ["file"], "properties": {
                 "file": {"type": "string", "format": "binary", "description": "the scan; the extension picks the "
@@ -51,14 +49,8 @@ async def _read(request: Request, kind: str, max_points: int, query: dict) -> tu
                                "the options in the body, not the query string")
         return await run_in_threadpool(scene_io.decode_scene_json, await request.body(), max_points)
     options = scene_io.options_from({k: v for k, v in query.items() if v is not None}, "query")
-    if kind == MULTIPART:
-        form = await codecs.read_form(request, max_files=1)
-        upload = codecs.form_file(form, "file")
-        data, filename = await upload.read(), upload.filename or "upload"
-        return await run_in_threadpool(codecs.decode_file, data, filename, max_points), options
-    decoders: dict[str, Callable[[bytes, int], np.ndarray]] = {
-        OCTET: codecs.decode_octet, NPY: codecs.decode_npy, PLY: codecs.decode_ply}
-    return await run_in_threadpool(decoders[kind], await request.body(), max_points), options
+    points, _ = await codecs.read_points_body(request, kind, max_points)
+    return points, options
 
 
 @router.post("/reconstruct-scene", summary="Detect and mesh the objects of an indoor scan", openapi_extra=_BODY,
