@@ -172,8 +172,9 @@ class ScenePipeline:
         return self.encoder.run(feeds)[0]
 
     def decode(self, z: np.ndarray, resolution: int) -> np.ndarray:
-        """(R^3,) decoder values of one embedding on the grid (negative inside), exact wherever the mesh reads
-        them: dense evaluation only near the surface (``scene_objects.coarse_to_fine_values``)."""
+        """(R^3,) decoder values of one embedding on the grid (negative inside): exact near the surface the
+        half-resolution grid finds, interpolated elsewhere (``scene_objects.coarse_to_fine_values``; fragments
+        smaller than its cells can be lost, see docs/scene.md)."""
         zz = z[None].astype(np.float32)
 
         def field(q: np.ndarray) -> np.ndarray:
