@@ -27,6 +27,7 @@ from torch import nn
 from model_core.data.cars import CarShards
 from model_core.losses.chamfer import chamfer
 from model_core.losses.emd import emd_subset
+from model_core.losses.repulsion import repulsion
 from model_core.nets.pcn import PCN, PCNConfig
 from model_core.nets.s2unet import S2UNet, S2UNetConfig
 
@@ -54,6 +55,9 @@ class TrainConfig:
         0.03,
     )  # yaw (rad), centre (canonical units), log-scale
     min_input_points: int = 1
+    repulsion: float = 0.0  # weight of PU-Net's repulsion loss on the expanded points (0 = off, the paper's loss)
+    repulsion_h: float = 0.014  # its length scale: sqrt(2) x the wanted spacing (~0.01 for 18k points on a car)
+    repulsion_k: int = 4  # neighbours per point
     checkpoint_every: int = 200
     log_every: int = 10
     seed: int = 0
@@ -224,10 +228,15 @@ def train(
         torch.manual_seed(cfg.seed + rank + step)
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
-    log_file = (out / "train_log.csv").open("a", newline="")
+    log_path = out / "train_log.csv"
+    header = ["step", "lr", "gamma", "loss", "emd_coarse", "cd_fine", "sec_per_step", "wall_s", "repulsion"]
+    new_log = not (log_path.exists() and log_path.stat().st_size)
+    if not new_log:  # a log from before the repulsion column keeps its columns
+        header = log_path.read_text().splitlines()[0].split(",")
+    log_file = log_path.open("a", newline="")
     log = csv.writer(log_file)
-    if step == 0 and rank == 0:
-        log.writerow(["step", "lr", "gamma", "loss", "emd_coarse", "cd_fine", "sec_per_step", "wall_s"])
+    if new_log and rank == 0:
+        log.writerow(header)
     num_coarse = model.cfg.num_coarse
     t_start, t_last = time.time(), time.time()
     bar = tqdm(total=cfg.steps, initial=step, disable=rank != 0, desc=f"train {arch}")
@@ -242,6 +251,10 @@ def train(
         emd = emd_subset(coarse, gt_sub, cfg.emd_subset).mean()
         cd = chamfer(fine, expanded_region(gt, coarse, subset, cfg.gt_points, rng)).mean()
         loss = emd + gamma * cd
+        rep = torch.zeros((), device=device)
+        if cfg.repulsion:
+            rep = repulsion(fine, cfg.repulsion_h, cfg.repulsion_k).mean()
+            loss = loss + cfg.repulsion * rep
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -259,7 +272,8 @@ def train(
                     f"{cd.item():.6f}",
                     f"{(now - t_last) / cfg.log_every:.3f}",
                     f"{now - t_start:.1f}",
-                ]
+                    f"{rep.item():.6f}",
+                ][: len(header)]
             )
             log_file.flush()
             bar.set_postfix(emd=f"{emd.item():.4f}", cd=f"{cd.item():.4f}")

@@ -53,3 +53,52 @@ def test_emd_subset_of_a_permutation_is_zero_and_rejects_bad_shapes():
         emd_subset(torch.randn(2, 10, 3), torch.randn(3, 10, 3))
     with pytest.raises(ValueError, match="a, b"):
         chamfer(torch.randn(10, 3), torch.randn(10, 3))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# repulsion (PU-Net)
+
+
+def _min_spacing(x: torch.Tensor) -> float:
+    d = torch.cdist(x[0], x[0]) + torch.eye(x.shape[1]) * 1e9
+    return float(d.min())
+
+
+def test_repulsion_spreads_a_crowded_cluster_and_ignores_a_spread_one():
+    from model_core.losses.repulsion import repulsion
+
+    g = torch.Generator().manual_seed(0)
+    crowded = (torch.rand(1, 64, 3, generator=g) * 0.01).requires_grad_(True)  # spacing far below h
+    before = _min_spacing(crowded.detach())
+    opt = torch.optim.SGD([crowded], lr=1e-3)
+    for _ in range(50):
+        opt.zero_grad()
+        repulsion(crowded, h=0.05).sum().backward()
+        opt.step()
+    assert _min_spacing(crowded.detach()) > 2 * before
+    # points on a grid of spacing 10 h feel no force
+    grid = torch.stack(torch.meshgrid(*[torch.arange(4.0)] * 3, indexing="ij"), -1).reshape(1, -1, 3) * 0.5
+    grid.requires_grad_(True)
+    repulsion(grid, h=0.05).sum().backward()
+    assert float(grid.grad.abs().max()) < 1e-12
+
+
+def test_repulsion_matches_the_dense_formula():
+    from model_core.losses.repulsion import repulsion
+
+    x = torch.rand(2, 50, 3, generator=torch.Generator().manual_seed(1))
+    d = torch.cdist(x, x)
+    knn = d.topk(5, dim=2, largest=False).values[..., 1:]  # 4 neighbours, self excluded
+    dense = (-knn * torch.exp(-(knn**2) / 0.2**2)).sum(-1).mean(-1)
+    torch.testing.assert_close(repulsion(x, h=0.2, k=4), dense, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "shape,h,k,match",
+    [((2, 10), 0.1, 4, "points"), ((1, 4, 3), 0.1, 4, "k"), ((1, 10, 3), 0.0, 4, "h"), ((1, 10, 3), 0.1, 0, "k")],
+)
+def test_repulsion_rejects_bad_arguments(shape, h, k, match):
+    from model_core.losses.repulsion import repulsion
+
+    with pytest.raises(ValueError, match=match):
+        repulsion(torch.zeros(shape), h=h, k=k)

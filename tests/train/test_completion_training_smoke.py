@@ -1,0 +1,63 @@
+"""Smoke test of the completion trainer: a tiny S2U-Net with the repulsion term trains 2 steps on 3 tiny cars,
+logs every loss term, checkpoints, and resumes where it stopped (CPU, one thread)."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from model_core.data.cars import CarDataConfig, build_cars
+from model_core.train.completion import load_checkpoint, load_config, train
+
+TOML = """
+[train]
+steps = {steps}
+batch_size = 2
+input_points = 32
+gt_points = 64
+coarse_subset = 8
+emd_subset = 32
+checkpoint_every = 1
+log_every = 1
+threads = 1
+repulsion = 0.3
+
+[model]
+num_coarse = 32
+up_ratio = 4
+latent = 64
+channels = 8
+knn = 4
+"""
+
+
+@pytest.fixture(scope="module")
+def cars(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cars")
+    build_cars(root, {"train": 3}, CarDataConfig(lidar_scans=1, depth_views=1, range_max=20.0, shard_size=3),
+               workers=1)
+    return root
+
+
+def test_s2unet_trains_with_repulsion_and_resumes(cars, tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(TOML.format(steps=2))
+    out = tmp_path / "run"
+    train("s2unet", cars, out, cfg)
+    rows = list(csv.DictReader((out / "train_log.csv").open()))
+    assert [int(r["step"]) for r in rows] == [1, 2]
+    assert all(float(r["repulsion"]) < 0 for r in rows)  # the PU-Net term is negative by construction
+    cfg.write_text(TOML.format(steps=3))
+    train("s2unet", cars, out, cfg)  # resumes at step 2, runs one more step
+    model, ckpt = load_checkpoint(out / "last.pt")
+    assert ckpt["step"] == 3 and ckpt["train_config"]["repulsion"] == 0.3
+    assert [int(r["step"]) for r in csv.DictReader((out / "train_log.csv").open())] == [1, 2, 3]
+    assert model.cfg.up_ratio == 4
+
+
+def test_config_rejects_unknown_repulsion_key(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train]\nrepulsion_weight = 1.0\n")
+    with pytest.raises(ValueError, match="repulsion_weight"):
+        load_config(bad, "s2unet")
