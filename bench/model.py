@@ -19,7 +19,7 @@ import numpy as np
 from bench.stats import summarize
 
 PARITY_TOL = 1e-4
-CHECKPOINTS = ("runs/s2unet/last.pt",)
+CHECKPOINTS = ("runs/s2unet_v2/last.pt", "runs/s2unet/last.pt")  # stage 2, stage 1 (docs/completion.md)
 
 
 def time_runs(fn: Callable[[], Any], runs: int, warmup: int = 2) -> list[float]:

@@ -35,8 +35,18 @@ def main(argv: list[str] | None = None) -> None:
                       help="mark a step on the training curves (e.g. a change of loss)")
     comp.add_argument("--runs", nargs="*", default=["s2unet=runs/s2unet", "pcn=runs/pcn"],
                       help="name=run-folder pairs whose train_log.csv is plotted")
+    ckpt = sub.add_parser("checkpoints", help="compare completion checkpoints on the validation split")
+    ckpt.add_argument("checkpoints", nargs="+")
+    ckpt.add_argument("--data", required=True, help="car dataset folder")
+    ckpt.add_argument("--split", default="val")
+    ckpt.add_argument("--cars", type=int, default=60)
     _scene_parser(sub)
     args = parser.parse_args(argv)
+    if args.task == "checkpoints":
+        from model_core.evaluate.checkpoints import compare, markdown
+
+        print(markdown(compare(args.checkpoints, args.data, args.split, args.cars)))
+        return
     if args.task == "scene":
         _scene(args)
         return

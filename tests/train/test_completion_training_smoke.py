@@ -61,3 +61,18 @@ def test_config_rejects_unknown_repulsion_key(tmp_path):
     bad.write_text("[train]\nrepulsion_weight = 1.0\n")
     with pytest.raises(ValueError, match="repulsion_weight"):
         load_config(bad, "s2unet")
+
+
+def test_checkpoint_comparison_scores_a_trained_checkpoint(cars, tmp_path):
+    from model_core.evaluate.checkpoints import METRICS, compare, markdown
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(TOML.format(steps=1))
+    ckpt = str(train("s2unet", cars, tmp_path / "run", cfg))
+    result = compare([ckpt], str(cars), split="train", n_cars=3)
+    assert result[ckpt]["all"]["count"] == 3
+    assert sum(m["count"] for g, m in result[ckpt].items() if g != "all") == 3  # each car in one bucket
+    assert all(result[ckpt]["all"][k] >= 0 for k in METRICS)
+    assert ckpt in markdown(result)
+    with pytest.raises(ValueError, match="checkpoints"):
+        compare([], str(cars))
