@@ -1,6 +1,7 @@
 """Training loop for the completion networks (S2U-Net, PCN): CPU by default, CUDA when present, DDP via torchrun.
 
 Loss (paper eq. 3): EMD(coarse, subsampled GT) + gamma * CD-L1(fine, GT), gamma ramped like PCN's alpha.
+Optionally (`repulsion` > 0, S2U-Net's stage 2 in docs/completion.md) + PU-Net's repulsion on the expanded points.
 To fit a CPU budget the fine stage is run on a random subset of coarse points each step (both networks expand
 every coarse point independently of the others) and compared with the region of the ground truth those coarse
 points stand for (`expanded_region`); the coarse EMD uses a random subset of the 16384 GT points (`TrainConfig`).
