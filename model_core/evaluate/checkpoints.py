@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from model_core.evaluate.completion import BUCKETS, OUTPUT_POINTS, bucket_of, pick_test_partials
+from model_core.evaluate.completion import OUTPUT_POINTS, bucket_of, pick_test_partials, summarise
 from model_core.geometry.metrics import chamfer_l1, uniformity_pugan, uniformity_seeds
 from model_core.geometry.sampling import farthest_point_sampling_bucket
 
@@ -32,7 +32,7 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
     data = CarShards(data_dir, split=split)
     picks = pick_test_partials(data, n_cars, 0)
     nets = {c: load_checkpoint(c)[0] for c in checkpoints}
-    rows: dict[str, list[tuple[str, list[float]]]] = {c: [] for c in checkpoints}
+    rows: dict[str, list[dict]] = {c: [] for c in checkpoints}
     for car, partial in picks:
         gt, area = data.gt[car].astype(np.float64), float(data.area[car])
         seeds = uniformity_seeds(gt, 1000, seed=car)
@@ -44,16 +44,11 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
             out = dense[0].numpy()
             if len(out) > OUTPUT_POINTS:
                 out = out[farthest_point_sampling_bucket(out, OUTPUT_POINTS)]
-            rows[c].append((bucket_of(len(partial)), [
-                chamfer_l1(out, gt) * 1e3, chamfer_l1(coarse[0].numpy(), gt) * 1e3,
-                uniformity_pugan(out, seeds, area, 0.004), uniformity_pugan(out, seeds, area, 0.012)]))
-    result = {}
-    for c, items in rows.items():
-        groups = {"all": [v for _, v in items]} | {
-            b: [v for bb, v in items if bb == b] for _, _, b in BUCKETS if any(bb == b for bb, _ in items)}
-        result[c] = {g: dict(zip(METRICS, np.mean(v, axis=0).tolist(), strict=True)) | {"count": len(v)}
-                     for g, v in groups.items()}
-    return result
+            rows[c].append({"bucket": bucket_of(len(partial)), "n": len(partial),
+                            "cd_l1": chamfer_l1(out, gt) * 1e3, "coarse_cd_l1": chamfer_l1(coarse[0].numpy(), gt) * 1e3,
+                            "uniformity_0.4%": uniformity_pugan(out, seeds, area, 0.004),
+                            "uniformity_1.2%": uniformity_pugan(out, seeds, area, 0.012)})
+    return summarise(rows)
 
 
 def markdown(result: dict[str, dict[str, dict[str, float]]]) -> str:

@@ -12,13 +12,20 @@ from __future__ import annotations
 import torch
 
 
-def nearest_indices(a: torch.Tensor, b: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
-    """For each point of a (B, N, 3), the index into b (B, M, 3) of its nearest point: (B, N) int64."""
+def knn_indices(a: torch.Tensor, b: torch.Tensor, k: int, chunk: int = 4096) -> torch.Tensor:
+    """For each point of a (B, N, 3), the indices into b (B, M, 3) of its k nearest points, nearest first:
+    (B, N, k) int64, found under no_grad in row chunks (memory O(chunk * M))."""
     out = []
     with torch.no_grad():
         for s in range(0, a.shape[1], chunk):
-            out.append(torch.cdist(a[:, s : s + chunk], b).argmin(dim=2))  # (B, chunk)
+            d = torch.cdist(a[:, s : s + chunk], b)  # (B, chunk, M)
+            out.append(d.argmin(dim=2, keepdim=True) if k == 1 else d.topk(k, dim=2, largest=False).indices)
     return torch.cat(out, dim=1)
+
+
+def nearest_indices(a: torch.Tensor, b: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
+    """For each point of a (B, N, 3), the index into b (B, M, 3) of its nearest point: (B, N) int64."""
+    return knn_indices(a, b, 1, chunk)[..., 0]
 
 
 def _gather(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -4,8 +4,8 @@ L_rep = mean over points i of  sum over the k nearest other points i' of  -|x_i'
 
 Each term is most negative at distance h / sqrt(2) and flat beyond ~2h, so points closer than h / sqrt(2) are
 pushed apart and points already far enough apart are left alone; pick h = sqrt(2) x the spacing you want.
-Neighbours are found under no_grad and the distances recomputed on gathered pairs (the same trick as
-`chamfer.py`), so no (N x N) matrix is kept for autograd.
+Neighbours are found under no_grad (`chamfer.knn_indices`) and the distances recomputed on gathered pairs, so
+no (N x N) matrix is kept for autograd.
 
 Shapes: B batch, N points, k neighbours.
 """
@@ -13,6 +13,8 @@ Shapes: B batch, N points, k neighbours.
 from __future__ import annotations
 
 import torch
+
+from model_core.losses.chamfer import knn_indices
 
 
 def repulsion(points: torch.Tensor, h: float, k: int = 4, chunk: int = 4096) -> torch.Tensor:
@@ -23,12 +25,7 @@ def repulsion(points: torch.Tensor, h: float, k: int = 4, chunk: int = 4096) -> 
         raise ValueError(f"k: expected 1 <= k < N = {points.shape[1]}, got {k}")
     if not h > 0:
         raise ValueError(f"h: expected a positive length, got {h}")
-    with torch.no_grad():
-        idx = torch.cat(
-            [torch.cdist(points[:, s : s + chunk], points).topk(k + 1, dim=2, largest=False).indices[..., 1:]
-             for s in range(0, points.shape[1], chunk)],
-            dim=1,
-        )  # (B, N, k), self excluded
+    idx = knn_indices(points, points, k + 1, chunk)[..., 1:]  # (B, N, k), self excluded
     b, n, _ = idx.shape
     nbrs = torch.gather(points, 1, idx.reshape(b, n * k, 1).expand(-1, -1, 3)).reshape(b, n, k, 3)
     d = ((nbrs - points.unsqueeze(2)) ** 2).sum(-1).add(1e-12).sqrt()  # (B, N, k)
