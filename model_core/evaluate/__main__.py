@@ -34,7 +34,8 @@ def main(argv: list[str] | None = None) -> None:
     comp.add_argument("--curve-note", nargs="*", default=[], metavar="STEP:TEXT",
                       help="mark a step on the training curves (e.g. a change of loss)")
     comp.add_argument("--runs", nargs="*", default=["s2unet=runs/s2unet", "pcn=runs/pcn"],
-                      help="name=run-folder pairs whose train_log.csv is plotted")
+                      help="name=run-folder pairs whose train_log.csv is plotted; name=stage1+stage2 joins the logs "
+                           "of consecutive stages")
     ckpt = sub.add_parser("checkpoints", help="compare completion checkpoints on the validation split")
     ckpt.add_argument("checkpoints", nargs="+")
     ckpt.add_argument("--data", required=True, help="car dataset folder")

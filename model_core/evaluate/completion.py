@@ -460,7 +460,8 @@ def make_figures(pipe, names: list[str], data_dir: str | None, real_root: str | 
             rows.append((f"{dataset} {car_id}", [to_canonical(points, box), *outs]))
         written.append(comparison_figure(rows, columns, out_dir / "completion_kitti.png"))
     if runs:
-        logs = {n: Path(r) / "train_log.csv" for n, r in runs.items() if (Path(r) / "train_log.csv").exists()}
+        logs = {n: [Path(d) / "train_log.csv" for d in r.split("+")] for n, r in runs.items()}
+        logs = {n: paths for n, paths in logs.items() if all(p.exists() for p in paths)}
         if logs:
             written.append(training_curves(logs, out_dir / "training_curves.png", notes))
     return written

@@ -51,16 +51,33 @@ def comparison_figure(rows: Sequence[tuple[str, Sequence[np.ndarray | None]]], c
     return save_figure(fig, path, 110)
 
 
+def read_train_logs(paths: list[str | Path] | str | Path) -> list[dict[str, str]]:
+    """The rows of one or more train_log.csv files of consecutive stages, as one run.
+
+    A resumed run may repeat steps since its last checkpoint: the latest row of each step is kept. A later stage
+    that started a new run at step 0 (a warm start, `TrainConfig.init_from`) is shifted to follow the one before.
+    """
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    out: list[dict[str, str]] = []
+    for log in paths:
+        with open(log) as f:
+            rows = list({int(r["step"]): r for r in csv.DictReader(f) if r["step"] != "step"}.values())
+        rows.sort(key=lambda r: int(r["step"]))
+        offset = int(out[-1]["step"]) if out and rows and int(rows[0]["step"]) <= int(out[-1]["step"]) else 0
+        out += [{**r, "step": str(int(r["step"]) + offset)} for r in rows]
+    return out
+
+
 def training_curves(
-    logs: dict[str, str | Path],
+    logs: dict[str, str | Path | list[str | Path]],
     path: str | Path,
     notes: dict[int, str] | None = None,
     keys: tuple[str, ...] = ("emd_coarse", "cd_fine"),
     titles: tuple[str, ...] = ("EMD(coarse, GT) (training approx.)", "CD-L1(fine, GT)"),
     log_scale: bool = True,
 ) -> Path:
-    """Plot the ``keys`` columns (one panel each) against step for each run's train_log.csv (runs without a
-    column are left out of its panel); `notes` marks steps (a change of loss, a restart) with a dashed line and a
+    """Plot the ``keys`` columns (one panel each) against step for each run's train_log.csv, or the logs of its
+    consecutive stages (`read_train_logs`; runs without a column are left out of its panel); `notes` marks steps (a change of loss, a restart) with a dashed line and a
     label. Defaults: the completion runs' EMD(coarse) and CD(fine)."""
     import matplotlib
 
@@ -72,9 +89,7 @@ def training_curves(
     fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.6), squeeze=False)
     axes = axes[0]
     for name, log in logs.items():
-        with open(log) as f:  # a resumed run may repeat steps since its last checkpoint: keep the latest rows
-            rows = list({int(r["step"]): r for r in csv.DictReader(f) if r["step"] != "step"}.values())
-        rows.sort(key=lambda r: int(r["step"]))
+        rows = read_train_logs(log)
         step = np.array([int(r["step"]) for r in rows])
         for ax, key in zip(axes, keys, strict=True):
             if key not in rows[0]:

@@ -33,6 +33,7 @@ class S2UNetConfig:
     knn: int = 8  # neighbours among coarse points for the local edge feature
     grid_scale: float = 0.2  # 2-D codes in [-scale, scale]^2 (PU-GAN)
     offset_scale: float = 0.1  # offsets are tanh-bounded to this radius around the coarse point
+    refine: int = 0  # width of the coarse-point refinement branch (0 = off, the paper's network; see CoarseRefine)
 
     @property
     def num_dense(self) -> int:
@@ -167,6 +168,31 @@ class CoarseFeatures(nn.Module):
         return self.fuse(torch.cat([seeds.transpose(1, 2), glob, local], dim=1))  # (B, C, P')
 
 
+class CoarseRefine(nn.Module):
+    """One shift per coarse point, shared by its r copies: [xyz | feature (C) | global code] -> width -> width -> 3.
+
+    Not in the paper (docs/completion.md, stage 3): S2U-Net's expansion sees the 1024-d shape code only through a
+    2C-wide projection, while PCN's folding MLP sees all of it at every output point; this branch gives the
+    expansion a wide path to move whole patches onto the surface, at the cost of 1024 points x width^2 per sample.
+    The per-sample part of the first layer is computed once per sample; the last layer starts at zero, so a
+    network that grows this branch computes exactly what it computed before.
+    """
+
+    def __init__(self, c: int, latent: int, width: int) -> None:
+        super().__init__()
+        self.local = nn.Conv1d(3 + c, width, 1)
+        self.glob = nn.Linear(latent, width, bias=False)
+        self.hidden = nn.Conv1d(width, width, 1)
+        self.out = nn.Conv1d(width, 3, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, seeds: torch.Tensor, feat: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
+        """seeds (B, P', 3), feat (B, C, P'), code (B, latent) -> shift (B, P', 3)."""
+        x = torch.relu(self.local(torch.cat([seeds.transpose(1, 2), feat], dim=1)) + self.glob(code).unsqueeze(2))
+        return self.out(torch.relu(self.hidden(x))).transpose(1, 2)  # (B, P', 3)
+
+
 class S2UNet(nn.Module):
     """points (B, N, 3) -> (coarse (B, P, 3), dense (B, P*r, 3)), canonical object frame; FPS to 16384 is outside."""
 
@@ -179,13 +205,17 @@ class S2UNet(nn.Module):
         self.features = CoarseFeatures(cfg)
         self.expand = UpDownUp(c, cfg.up_ratio, cfg.grid_scale)
         self.head = nn.Sequential(nn.Conv2d(c, 64, 1), nn.ReLU(), nn.Conv2d(64, 3, 1))
+        self.refine = CoarseRefine(c, cfg.latent, cfg.refine) if cfg.refine else None
 
     def forward(self, points: torch.Tensor, coarse_subset: torch.Tensor | None = None):
         """`coarse_subset` (P',) int64 expands only those coarse points (training on a budget); None = all."""
         feature = self.encoder(points)  # (B, latent)
         coarse = self.coarse(feature)  # (B, P, 3)
         seeds = coarse if coarse_subset is None else coarse[:, coarse_subset]  # (B, P', 3)
-        h = self.expand(self.features(coarse, feature, coarse_subset))  # (B, C, P', r)
+        feat = self.features(coarse, feature, coarse_subset)  # (B, C, P')
+        if self.refine is not None:
+            seeds = seeds + self.refine(seeds, feat, feature)  # (B, P', 3)
+        h = self.expand(feat)  # (B, C, P', r)
         offsets = self.cfg.offset_scale * torch.tanh(self.head(h))  # (B, 3, P', r)
         dense = seeds.unsqueeze(2) + offsets.permute(0, 2, 3, 1)  # (B, P', r, 3)
         return coarse, dense.reshape(points.shape[0], -1, 3)  # (B, P'*r, 3)

@@ -59,6 +59,7 @@ class TrainConfig:
     repulsion: float = 0.0  # weight of PU-Net's repulsion loss on the expanded points (0 = off, the paper's loss)
     repulsion_h: float = 0.014  # its length scale: sqrt(2) x the wanted spacing (~0.01 for 18k points on a car)
     repulsion_k: int = 4  # neighbours per point
+    init_from: str = ""  # warm start: a checkpoint whose matching weights start a new run (see warm_start)
     checkpoint_every: int = 200
     log_every: int = 10
     seed: int = 0
@@ -183,6 +184,21 @@ def resume(ckpt_path: Path, model: nn.Module, opt: torch.optim.Optimizer, device
     return int(ckpt["step"])
 
 
+def warm_start(path: str | Path, model: nn.Module) -> list[str]:
+    """Copy every weight of checkpoint `path` into `model` (a grown copy of the same network); the new names.
+
+    Every tensor of the checkpoint must exist in `model` with the same shape: a warm start may add layers (which keep
+    their own initialisation), never drop or resize one. The optimiser and the step start afresh.
+    """
+    state = torch.load(path, map_location="cpu", weights_only=True)["model"]
+    own = model.state_dict()
+    bad = [k for k, v in state.items() if k not in own or own[k].shape != v.shape]
+    if bad:
+        raise ValueError(f"init_from: {path} does not fit the model: {bad[:5]} missing or of another shape")
+    model.load_state_dict(state, strict=False)
+    return sorted(set(own) - set(state))
+
+
 def _dist_setup() -> tuple[int, int, torch.device]:
     """(rank, world size, device); initialises torch.distributed when launched by torchrun."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -224,6 +240,10 @@ def train(
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt_path = out / "last.pt"
     step = resume(ckpt_path, model, opt, device)
+    if not step and cfg.init_from:
+        added = warm_start(cfg.init_from, model)
+        if rank == 0:
+            print(f"warm start from {cfg.init_from}; new tensors: {added or 'none'}")
     if step:
         rng = np.random.default_rng([cfg.seed, rank, step])
         torch.manual_seed(cfg.seed + rank + step)

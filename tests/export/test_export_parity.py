@@ -16,12 +16,15 @@ from model_core.nets.s2unet import S2UNet, S2UNetConfig
     "net",
     [
         S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32)),
+        S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64)),
         PCN(PCNConfig(num_coarse=128, latent=256, fold_width=64)),
     ],
-    ids=["s2unet", "pcn"],
+    ids=["s2unet", "s2unet-refine", "pcn"],
 )
 def test_onnx_matches_pytorch(net, tmp_path):
     torch.manual_seed(0)
+    if getattr(net, "refine", None) is not None:  # a trained branch, not its all-zero start
+        torch.nn.init.normal_(net.refine.out.weight, std=0.05)
     path = export_onnx(net.eval(), tmp_path / "m.onnx")
     diffs = parity(net, path, PARITY_SIZES)
     assert set(diffs) == set(PARITY_SIZES)

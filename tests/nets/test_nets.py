@@ -56,6 +56,25 @@ def test_offsets_are_bounded_around_the_coarse_points():
     assert gap.max() <= SMALL_S2U.offset_scale * 3**0.5 + 1e-6
 
 
+def test_refine_branch_starts_as_the_network_without_it():
+    """A network grown by the refinement branch (zero last layer) computes what it computed before the growth."""
+    from dataclasses import replace
+
+    torch.manual_seed(0)
+    base = S2UNet(SMALL_S2U).eval()
+    grown = S2UNet(replace(SMALL_S2U, refine=32)).eval()
+    missing, unexpected = grown.load_state_dict(base.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("refine.") for k in missing)
+    x = torch.randn(1, 40, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(grown(x)[1], base(x)[1], atol=0, rtol=0)
+        torch.nn.init.normal_(grown.refine.out.weight, std=0.1)  # once trained, it moves whole patches
+        moved = grown(x)[1] - base(x)[1]
+    patch = moved.view(32, 16, 3)
+    assert moved.abs().max() > 1e-3
+    torch.testing.assert_close(patch, patch[:, :1].expand_as(patch))  # one shift shared by a point's copies
+
+
 def test_grid_codes_are_distinct_and_in_range():
     codes = grid_codes(18, 0.2)
     assert codes.shape == (2, 18)

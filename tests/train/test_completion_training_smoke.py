@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 
 import pytest
+import torch
 
 from model_core.data.cars import CarDataConfig, build_cars
 from model_core.train.completion import load_checkpoint, load_config, train
@@ -54,6 +55,29 @@ def test_s2unet_trains_with_repulsion_and_resumes(cars, tmp_path):
     assert ckpt["step"] == 3 and ckpt["train_config"]["repulsion"] == 0.3
     assert [int(r["step"]) for r in csv.DictReader((out / "train_log.csv").open())] == [1, 2, 3]
     assert model.cfg.up_ratio == 4
+
+
+def test_warm_start_grows_a_trained_network(cars, tmp_path):
+    """init_from copies a checkpoint into a grown network (refinement branch) and starts a new run at step 0."""
+    from model_core.train.completion import build_model, warm_start
+
+    base_cfg = tmp_path / "base.toml"
+    base_cfg.write_text(TOML.format(steps=1))
+    base = train("s2unet", cars, tmp_path / "base", base_cfg)
+    old, ckpt = load_checkpoint(base)
+    grown = build_model("s2unet", {**ckpt["model_config"], "refine": 16})
+    added = warm_start(base, grown)
+    assert added and all(k.startswith("refine.") for k in added)
+    for k, v in old.state_dict().items():
+        assert torch.equal(grown.state_dict()[k], v), k
+    with pytest.raises(ValueError, match="does not fit"):  # a smaller network cannot take a grown one's weights
+        torch.save({"model": grown.state_dict()}, tmp_path / "grown.pt")
+        warm_start(tmp_path / "grown.pt", build_model("s2unet", ckpt["model_config"]))
+
+    grown_cfg = tmp_path / "grown.toml"
+    grown_cfg.write_text(TOML.format(steps=1).replace("[model]", f'init_from = "{base}"\n\n[model]\nrefine = 16'))
+    model, ckpt = load_checkpoint(train("s2unet", cars, tmp_path / "grown", grown_cfg))
+    assert ckpt["step"] == 1 and model.cfg.refine == 16
 
 
 def test_config_rejects_unknown_repulsion_key(tmp_path):
