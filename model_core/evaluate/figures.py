@@ -77,8 +77,9 @@ def training_curves(
     log_scale: bool = True,
 ) -> Path:
     """Plot the ``keys`` columns (one panel each) against step for each run's train_log.csv, or the logs of its
-    consecutive stages (`read_train_logs`; runs without a column are left out of its panel); `notes` marks steps (a change of loss, a restart) with a dashed line and a
-    label. Defaults: the completion runs' EMD(coarse) and CD(fine)."""
+    consecutive stages (`read_train_logs`; runs without a column are left out of its panel); `notes` marks steps
+    (a change of loss, a restart) with a dashed line and a label.
+    Defaults: the completion runs' EMD(coarse) and CD(fine)."""
     import matplotlib
 
     matplotlib.use("Agg")
