@@ -19,7 +19,7 @@ import numpy as np
 from bench.stats import summarize
 
 PARITY_TOL = 1e-4
-CHECKPOINTS = ("runs/s2unet_v2/last.pt", "runs/s2unet/last.pt")  # stage 2, stage 1 (docs/completion.md)
+CHECKPOINTS = ("runs/s2unet_v3/last.pt", "runs/s2unet_v2/last.pt", "runs/s2unet/last.pt")  # stage 3, 2, 1
 
 
 def time_runs(fn: Callable[[], Any], runs: int, warmup: int = 2) -> list[float]:
