@@ -53,7 +53,8 @@ def _export(module: nn.Module, args: tuple, path: Path, inputs: list[str], outpu
     return path
 
 
-def _max_diff(path: Path, module: nn.Module, feeds: dict[str, np.ndarray]) -> float:
+def _abs_diffs(path: Path, module: nn.Module, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+    """|ONNX Runtime - PyTorch| for each output of the exported `module` on `feeds`."""
     import onnxruntime as ort
 
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -61,7 +62,11 @@ def _max_diff(path: Path, module: nn.Module, feeds: dict[str, np.ndarray]) -> fl
     with torch.no_grad():
         ref = module.eval()(*(torch.from_numpy(v) for v in feeds.values()))
     ref = ref if isinstance(ref, tuple) else (ref,)
-    return max(float(np.abs(a - b.numpy()).max()) for a, b in zip(got, ref, strict=True))
+    return [np.abs(a - b.numpy()) for a, b in zip(got, ref, strict=True)]
+
+
+def _max_diff(path: Path, module: nn.Module, feeds: dict[str, np.ndarray]) -> float:
+    return max(float(d.max()) for d in _abs_diffs(path, module, feeds))
 
 
 def _detector_parity(path: Path, graph: nn.Module, feeds: dict[str, np.ndarray], tol: float) -> tuple[float, int]:
@@ -71,12 +76,7 @@ def _detector_parity(path: Path, graph: nn.Module, feeds: dict[str, np.ndarray],
     one runtime and outside it in the other; that proposal's whole row then differs, which is an input-dependent
     tie, not an export error. Such proposals are counted (the caller bounds the count), the rest must agree.
     """
-    import onnxruntime as ort
-
-    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, feeds)
-    with torch.no_grad():
-        ref = graph.eval()(*(torch.from_numpy(v) for v in feeds.values()))
-    diffs = {k: np.abs(a - b.numpy()) for k, a, b in zip(DETECTOR_OUTPUTS, got, ref, strict=True)}
+    diffs = dict(zip(DETECTOR_OUTPUTS, _abs_diffs(path, graph, feeds), strict=True))
     per_point = ("seed_xyz", "vote_xyz")
     rows = np.stack([d.reshape(d.shape[1], -1).max(1) for k, d in diffs.items() if k not in per_point])  # (K, P)
     tied = rows.max(0) > tol  # (P,)
