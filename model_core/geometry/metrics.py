@@ -41,9 +41,13 @@ def nearest_distances(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 def _two_way(a, b) -> tuple[np.ndarray, np.ndarray]:
+    """(distance from each point of a to b, from each point of b to a), unsquared: the two Chamfer directions."""
     a = as_points(a, "a")
     b = as_points(b, "b")
     return cKDTree(b).query(a, k=1)[0], cKDTree(a).query(b, k=1)[0]
+
+
+chamfer_directions = _two_way
 
 
 def chamfer_l1(a: np.ndarray, b: np.ndarray) -> float:
