@@ -317,12 +317,14 @@ def run(
     num_points = int(det_ckpt.get("train_config", {}).get("num_points", 16384))
     data = SceneShards(data_dir, split)
     n = min(check_count(scenes, "scenes"), len(data))
-    rng = np.random.default_rng(seed)
     pred_ap, gts, rows = [], [], []
     for i in range(n):
         vert, gt_boxes, _, _ = data[i]
         xyz = vert[:, :3].astype(np.float64)
-        det = detect_scene(detector, vert[:, :3], None, num_points, rng, ap_score_threshold, 0.25, 256)
+        # one generator per scene and one per (scene, detection, method): a scene's detections and each method's
+        # grouped points do not depend on which other methods are evaluated, or in which order
+        det = detect_scene(detector, vert[:, :3], None, num_points, np.random.default_rng([seed, i]),
+                           ap_score_threshold, 0.25, 256)
         pred_ap.append((det.boxes, det.labels, det.scores * det.class_prob))
         gts.append((gt_boxes[:, :7], gt_boxes[:, 7].astype(np.int64)))
         keep = np.flatnonzero(det.scores > mesh_score_threshold)
@@ -338,11 +340,13 @@ def run(
             meshes = {"box": box_mesh(box),
                       "class_mean": _decode_mesh(prior, prior.class_means[label], box, mesh_resolution, extent)}
             if prior_encoder:  # the prior's own encoder on the scan, no weak supervision (a reference row)
+                rng = np.random.default_rng([seed, i, d])
                 pts = torch.from_numpy(group_object_points(xyz, box, prior_points, 1.0, rng))[None]
                 with torch.no_grad():
                     meshes["prior_encoder"] = _decode_mesh(prior, prior.encoder(pts), box, mesh_resolution, extent)
             for name, (enc, enc_prior, ckpt) in encoders.items():
                 wcfg = ckpt.get("train_config", {})
+                rng = np.random.default_rng([seed, i, d])
                 pts = torch.from_numpy(group_object_points(xyz, box, int(wcfg.get("object_points", 2048)),
                                                            float(wcfg.get("group_radius", 1.0)), rng))[None]
                 with torch.no_grad():

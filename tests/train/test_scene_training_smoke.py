@@ -200,3 +200,27 @@ def test_batch_norm_recalibration_matches_batch_statistics():
     # up to the unbiased (running) vs biased (batch) variance, compounded over the layers
     assert (got - ref).abs().mean() < 0.05 * (stale - ref).abs().mean()
     assert (got - ref).abs().max() < 0.05
+
+
+def test_scene_evaluation_rows_do_not_depend_on_the_other_methods(detector_run, prior_run, scenes, tmp_path,
+                                                                    monkeypatch):
+    """Adding a method (the prior's encoder, a weak encoder) leaves the detections and every other method's rows as
+    they were: each scene and each (detection, method) draws from its own generator."""
+    from model_core.evaluate import scene as scene_eval
+
+    # match the first detection to the first GT object so that the shape rows exist (the 2-step detector's boxes
+    # are not good enough for a real match); the metrics are then computed as usual
+    monkeypatch.setattr(scene_eval, "match_detections", lambda *a: [(0, 0)] if len(a[0]) else [])
+    (tmp_path / "c.toml").write_text(WEAK_TOML)
+    weak = train_weak("pe", "random", detector_run, prior_run, scenes, tmp_path / "weak", tmp_path / "c.toml")
+    kw = dict(data_dir=scenes, split="train", scenes=2, mesh_resolution=8, n_samples=200, mesh_score_threshold=-1.0)
+    alone = scene_eval.run(detector_run, prior_run, {}, out=tmp_path / "a", prior_encoder=False, **kw)
+    more = scene_eval.run(detector_run, prior_run, {"pe_random": weak}, out=tmp_path / "b", **kw)
+    assert alone["ap25"] == more["ap25"]
+    base = [r for r in more["rows"] if r["method"] in ("box", "class_mean")]
+    assert len(alone["rows"]) == len(base) >= 4  # 2 scenes x (box, class mean)
+    for a, b in zip(alone["rows"], base, strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]), (k, a[k], b[k])  # equal, or both NaN
+    assert {r["method"] for r in more["rows"]} == {"box", "class_mean", "prior_encoder", "pe_random"}
