@@ -81,6 +81,8 @@ def _scene_parser(sub) -> None:
     scene.add_argument("--split", default="test")
     scene.add_argument("--scenes", type=int, default=50)
     scene.add_argument("--mesh-resolution", type=int, default=32)
+    scene.add_argument("--seed", type=int, default=0, help="draws of the detector's input points and the groups")
+    scene.add_argument("--no-prior-encoder", action="store_true", help="leave out the prior's-encoder reference row")
     scene.add_argument("--out", default="docs/results/scene")
     real = sub.add_parser("scene-real", help="the served scene pipeline on the real ScanNet scans (+ pictures)")
     real.add_argument("--models-dir", default="models")
@@ -94,7 +96,8 @@ def _scene(args) -> None:
     from model_core.evaluate.scene import markdown_report, run
 
     weak = dict(w.split("=", 1) for w in args.weak)
-    result = run(args.detector, args.prior, weak, args.data, args.out, args.scenes, args.split, args.mesh_resolution)
+    result = run(args.detector, args.prior, weak, args.data, args.out, args.scenes, args.split, args.mesh_resolution,
+                 seed=args.seed, prior_encoder=not args.no_prior_encoder)
     print(markdown_report(result))
 
 

@@ -361,6 +361,7 @@ def run(
     result = {
         "scenes": n,
         "split": split,
+        "seed": seed,
         "classes": list(CLASSES),
         "ap25": detection_ap(pred_ap, gts, 0.25, len(CLASSES)),
         "ap50": detection_ap(pred_ap, gts, 0.5, len(CLASSES)),
@@ -398,7 +399,8 @@ def _fmt(v: float, scale: float = 1.0) -> str:
 def markdown_report(result: dict[str, Any]) -> str:
     """Tables: AP per class at 0.25 / 0.5, then one table per shape metric (methods x classes)."""
     classes = result["classes"]
-    lines = [f"# Scene reconstruction, {result['scenes']} synthetic {result['split']} scenes", "",
+    lines = [f"# Scene reconstruction, {result['scenes']} synthetic {result['split']} scenes "
+             f"(seed {result.get('seed', 0)})", "",
              "| | " + " | ".join(classes) + " | mAP |", "|---" * (len(classes) + 2) + "|"]
     for key, name in (("ap25", "AP@0.25"), ("ap50", "AP@0.5")):
         ap = result[key]
