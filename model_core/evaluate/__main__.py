@@ -54,6 +54,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.task == "scene-real":
         _scene_real(args)
         return
+    if args.task == "scene-ap":
+        _scene_ap(args)
+        return
     from model_core.evaluate.completion import markdown_report, run
 
     result = run(
@@ -84,6 +87,13 @@ def _scene_parser(sub) -> None:
     scene.add_argument("--seed", type=int, default=0, help="draws of the detector's input points and the groups")
     scene.add_argument("--no-prior-encoder", action="store_true", help="leave out the prior's-encoder reference row")
     scene.add_argument("--out", default="docs/results/scene")
+    draws = sub.add_parser("scene-ap", help="detection mAP over several draws of the detector's input points")
+    draws.add_argument("--detector", required=True, nargs="+", help="one or more detector checkpoints")
+    draws.add_argument("--data", required=True, help="scene dataset folder")
+    draws.add_argument("--split", default="val")
+    draws.add_argument("--scenes", type=int, default=20)
+    draws.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    draws.add_argument("--out", default=None, help="JSON file for the results (one entry per detector)")
     real = sub.add_parser("scene-real", help="the served scene pipeline on the real ScanNet scans (+ pictures)")
     real.add_argument("--models-dir", default="models")
     real.add_argument("--real", default=os.environ.get("PCS_REAL_DATA", str(DEFAULT_REAL)))
@@ -99,6 +109,23 @@ def _scene(args) -> None:
     result = run(args.detector, args.prior, weak, args.data, args.out, args.scenes, args.split, args.mesh_resolution,
                  seed=args.seed, prior_encoder=not args.no_prior_encoder)
     print(markdown_report(result))
+
+
+def _scene_ap(args) -> None:
+    import json
+
+    from model_core.evaluate.scene import ap_over_draws
+
+    results = [ap_over_draws(d, args.data, args.scenes, args.split, tuple(args.seeds)) for d in args.detector]
+    print("| detector | split | rooms | draws | mAP@0.25 mean (std) | min-max | mAP@0.5 mean (std) |")
+    print("|---|---|---|---|---|---|---|")
+    for r in results:
+        print(f"| {r['detector']} | {r['split']} | {r['scenes']} | {len(r['seeds'])} | {r['ap25_mean']:.3f} "
+              f"({r['ap25_std']:.3f}) | {min(r['ap25']):.3f}-{max(r['ap25']):.3f} | {r['ap50_mean']:.3f} "
+              f"({r['ap50_std']:.3f}) |")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(results, indent=1))
 
 
 def _scene_real(args) -> None:

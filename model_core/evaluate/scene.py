@@ -376,6 +376,40 @@ def run(
     return result
 
 
+def ap_over_draws(
+    detector_ckpt: str | Path, data_dir: str | Path, scenes: int = 20, split: str = "val",
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4), ap_score_threshold: float = 0.05,
+) -> dict[str, Any]:
+    """Detection AP@0.25 / @0.5 for several draws of the detector's input points (``run``'s draw for each seed).
+
+    The detector sees a random subset of each room; on 20 rooms, mAP@0.25 moves by a few hundredths from one draw to
+    the next, so detectors are compared on the mean over draws. Returns per-seed mAPs, their mean and sample std.
+    """
+    from model_core.data.scenes import SceneShards
+    from model_core.train.scene import detect_scene, load_detector
+
+    detector, det_ckpt = load_detector(detector_ckpt)
+    num_points = int(det_ckpt.get("train_config", {}).get("num_points", 16384))
+    data = SceneShards(data_dir, split)
+    rooms = [data[i] for i in range(min(check_count(scenes, "scenes"), len(data)))]
+    out: dict[str, Any] = {"detector": str(detector_ckpt), "split": split, "scenes": len(rooms), "seeds": list(seeds)}
+    out["ap25"], out["ap50"] = [], []
+    for seed in seeds:
+        pred, gts = [], []
+        for i, (vert, gt_boxes, _, _) in enumerate(rooms):
+            det = detect_scene(detector, vert[:, :3], None, num_points, np.random.default_rng([seed, i]),
+                               ap_score_threshold, 0.25, 256)
+            pred.append((det.boxes, det.labels, det.scores * det.class_prob))
+            gts.append((gt_boxes[:, :7], gt_boxes[:, 7].astype(np.int64)))
+        out["ap25"].append(detection_ap(pred, gts, 0.25, 8)["mAP"])
+        out["ap50"].append(detection_ap(pred, gts, 0.5, 8)["mAP"])
+    for key in ("ap25", "ap50"):
+        v = np.asarray(out[key], dtype=np.float64)
+        out[f"{key}_mean"] = float(v.mean())
+        out[f"{key}_std"] = float(v.std(ddof=1)) if len(v) > 1 else 0.0
+    return out
+
+
 def _aggregate(rows: list[dict], classes: list[str]) -> dict[str, dict[str, dict[str, float]]]:
     """method -> metric -> class (and 'overall') -> mean over matched detections (NaN-free means)."""
     out: dict[str, dict[str, dict[str, float]]] = {}

@@ -224,3 +224,16 @@ def test_scene_evaluation_rows_do_not_depend_on_the_other_methods(detector_run, 
         for k in a:
             assert a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]), (k, a[k], b[k])  # equal, or both NaN
     assert {r["method"] for r in more["rows"]} == {"box", "class_mean", "prior_encoder", "pe_random"}
+
+
+def test_ap_over_draws_repeats_the_evaluations_draws(detector_run, prior_run, scenes, tmp_path):
+    """Draw s of ``ap_over_draws`` is the detection of ``run(seed=s)``: same input points, same mAP."""
+    from model_core.evaluate import scene as scene_eval
+
+    draws = scene_eval.ap_over_draws(detector_run, scenes, scenes=2, split="train", seeds=(0, 3))
+    assert draws["seeds"] == [0, 3] and len(draws["ap25"]) == 2 and draws["scenes"] == 2
+    for k, seed in enumerate((0, 3)):
+        full = scene_eval.run(detector_run, prior_run, {}, scenes, tmp_path / f"r{seed}", scenes=2, split="train",
+                              mesh_resolution=8, n_samples=100, seed=seed, prior_encoder=False)
+        assert draws["ap25"][k] == full["ap25"]["mAP"] and draws["ap50"][k] == full["ap50"]["mAP"]
+    assert draws["ap25_mean"] == np.mean(draws["ap25"])
