@@ -119,7 +119,8 @@ def box_mesh(box: np.ndarray) -> trimesh.Trimesh:
 
 
 def coarse_to_fine_values(
-    fn: Callable[[np.ndarray], np.ndarray], resolution: int = 32, extent: float = 0.55, coarse: int | None = None
+    fn: Callable[[np.ndarray], np.ndarray], resolution: int = 32, extent: float = 0.55, coarse: int | None = None,
+    dilate: int = 1,
 ) -> tuple[np.ndarray, int]:
     """Decoder values on the :func:`grid_points` grid, evaluating the decoder densely only near the surface.
 
@@ -128,7 +129,9 @@ def coarse_to_fine_values(
     when the coarse cell holding it, or a neighbouring one, has corners of both signs; elsewhere it takes the
     trilinear interpolation of the coarse values (same sign as every coarse corner around it, which is all
     marching cubes needs there). Structures thinner than about two coarse cells with no coarse corner inside
-    can be missed. Returns (values (R^3,) in grid order, number of decoder queries made).
+    can be missed. ``dilate`` is how many coarse cells around the mixed ones are evaluated exactly too (the
+    "neighbouring" cells above at 1; 0 = the mixed cells only, fewer queries, more missed structure).
+    Returns (values (R^3,) in grid order, number of decoder queries made).
     """
     from scipy.ndimage import binary_dilation, map_coordinates
 
@@ -143,7 +146,9 @@ def coarse_to_fine_values(
         for dy in (0, 1):
             for dz in (0, 1):
                 cell_neg += neg[dx : rc - 1 + dx, dy : rc - 1 + dy, dz : rc - 1 + dz]
-    mixed = binary_dilation((cell_neg > 0) & (cell_neg < 8), iterations=1)  # (rc-1)^3 cells near the surface
+    mixed = (cell_neg > 0) & (cell_neg < 8)  # (rc-1)^3 cells the surface crosses
+    if check_count(dilate, "dilate", minimum=0):
+        mixed = binary_dilation(mixed, iterations=dilate)  # and their neighbours
     pos = np.arange(r) * (rc - 1) / (r - 1)  # fine index -> coarse coordinate
     cell = np.minimum(pos.astype(np.int64), rc - 2)
     fine_cells = mixed[np.ix_(cell, cell, cell)]  # (r, r, r) fine points in a mixed (or neighbouring) cell

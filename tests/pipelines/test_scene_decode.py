@@ -173,3 +173,19 @@ def test_coarse_to_fine_at_or_below_the_coarse_size_is_dense():
 
     values, queries = coarse_to_fine_values(_field, 8, coarse=8)
     assert queries == 512 and np.array_equal(values, _field(grid_points(8)).astype(np.float32))
+
+
+def test_coarse_to_fine_dilation_widens_the_exact_band():
+    """More dilation: more queries, a superset of exactly evaluated points; every exact point is the field's value."""
+    from model_core.pipelines.scene_objects import coarse_to_fine_values, grid_points
+
+    dense = _field(grid_points(32)).astype(np.float32)
+    exact, queries = {}, {}
+    for d in (0, 1, 2):
+        values, queries[d] = coarse_to_fine_values(_field, 32, dilate=d)
+        exact[d] = np.isclose(values, dense, atol=0, rtol=0)
+    assert queries[0] < queries[1] < queries[2] <= 32**3
+    assert np.all(exact[1][exact[0]]) and np.all(exact[2][exact[1]])
+    assert np.array_equal(coarse_to_fine_values(_field, 32, dilate=0)[0] < 0, dense < 0)  # smooth field: same signs
+    with pytest.raises(ValueError, match="dilate"):
+        coarse_to_fine_values(_field, 32, dilate=-1)
