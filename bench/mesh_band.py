@@ -15,13 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.scene import room
+from bench.scene import ROOT, room
 from model_core.evaluate.scene import point_to_mesh_distance
 from model_core.geometry.boxes import Box3D, points_in_box
 from model_core.pipelines.scene import ScenePipeline
 from model_core.pipelines.scene_objects import coarse_to_fine_values, grid_points, mesh_from_grid
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -277,6 +277,20 @@ def _shape_metrics(mesh: trimesh.Trimesh, gt_mesh: trimesh.Trimesh, xyz: np.ndar
     }
 
 
+def _detector_points(det_ckpt: dict) -> int:
+    """How many input points the detector was trained on (what the evaluation feeds it)."""
+    return int(det_ckpt.get("train_config", {}).get("num_points", 16384))
+
+
+def _detect_room(detector: Any, num_points: int, vert: np.ndarray, seed: int, room: int, score_threshold: float) -> Any:
+    """The evaluation's detections of one room: input points drawn by the room's own generator ``(seed, room)``,
+    per-class NMS at 0.25, up to 256 boxes (VoteNet's protocol)."""
+    from model_core.train.scene import detect_scene
+
+    return detect_scene(detector, vert[:, :3], None, num_points, np.random.default_rng([seed, room]),
+                        score_threshold, 0.25, 256)
+
+
 def run(
     detector_ckpt: str | Path,
     prior_ckpt: str | Path,
@@ -307,24 +321,23 @@ def run(
     from model_core.pipelines.scene_objects import box_mesh, group_object_points
     from model_core.synth.furniture import CLASSES
     from model_core.synth.scenes import make_scene
-    from model_core.train.scene import detect_scene, load_detector, load_shape_prior, load_weak
+    from model_core.train.scene import load_detector, load_shape_prior, load_weak
 
     detector, det_ckpt = load_detector(detector_ckpt)
     prior, prior_ck = load_shape_prior(prior_ckpt)
     ptc = prior_ck.get("train_config", {})
     prior_points = int(ptc.get("encoder_points") or ptc.get("n_surface", 2048))
     encoders = {name: load_weak(path) for name, path in weak.items()}
-    num_points = int(det_ckpt.get("train_config", {}).get("num_points", 16384))
+    num_points = _detector_points(det_ckpt)
     data = SceneShards(data_dir, split)
     n = min(check_count(scenes, "scenes"), len(data))
     pred_ap, gts, rows = [], [], []
     for i in range(n):
         vert, gt_boxes, _, _ = data[i]
         xyz = vert[:, :3].astype(np.float64)
-        # one generator per scene and one per (scene, detection, method): a scene's detections and each method's
-        # grouped points do not depend on which other methods are evaluated, or in which order
-        det = detect_scene(detector, vert[:, :3], None, num_points, np.random.default_rng([seed, i]),
-                           ap_score_threshold, 0.25, 256)
+        # one generator per scene (in _detect_room) and one per (scene, detection, method): a scene's detections and
+        # each method's grouped points do not depend on which other methods are evaluated, or in which order
+        det = _detect_room(detector, num_points, vert, seed, i, ap_score_threshold)
         pred_ap.append((det.boxes, det.labels, det.scores * det.class_prob))
         gts.append((gt_boxes[:, :7], gt_boxes[:, 7].astype(np.int64)))
         keep = np.flatnonzero(det.scores > mesh_score_threshold)
@@ -386,10 +399,11 @@ def ap_over_draws(
     the next, so detectors are compared on the mean over draws. Returns per-seed mAPs, their mean and sample std.
     """
     from model_core.data.scenes import SceneShards
-    from model_core.train.scene import detect_scene, load_detector
+    from model_core.synth.furniture import CLASSES
+    from model_core.train.scene import load_detector
 
     detector, det_ckpt = load_detector(detector_ckpt)
-    num_points = int(det_ckpt.get("train_config", {}).get("num_points", 16384))
+    num_points = _detector_points(det_ckpt)
     data = SceneShards(data_dir, split)
     rooms = [data[i] for i in range(min(check_count(scenes, "scenes"), len(data)))]
     out: dict[str, Any] = {"detector": str(detector_ckpt), "split": split, "scenes": len(rooms), "seeds": list(seeds)}
@@ -397,12 +411,11 @@ def ap_over_draws(
     for seed in seeds:
         pred, gts = [], []
         for i, (vert, gt_boxes, _, _) in enumerate(rooms):
-            det = detect_scene(detector, vert[:, :3], None, num_points, np.random.default_rng([seed, i]),
-                               ap_score_threshold, 0.25, 256)
+            det = _detect_room(detector, num_points, vert, seed, i, ap_score_threshold)
             pred.append((det.boxes, det.labels, det.scores * det.class_prob))
             gts.append((gt_boxes[:, :7], gt_boxes[:, 7].astype(np.int64)))
-        out["ap25"].append(detection_ap(pred, gts, 0.25, 8)["mAP"])
-        out["ap50"].append(detection_ap(pred, gts, 0.5, 8)["mAP"])
+        out["ap25"].append(detection_ap(pred, gts, 0.25, len(CLASSES))["mAP"])
+        out["ap50"].append(detection_ap(pred, gts, 0.5, len(CLASSES))["mAP"])
     for key in ("ap25", "ap50"):
         v = np.asarray(out[key], dtype=np.float64)
         out[f"{key}_mean"] = float(v.mean())
