@@ -57,6 +57,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.task == "scene-ap":
         _scene_ap(args)
         return
+    if args.task == "scene-served":
+        _scene_served(args)
+        return
     from model_core.evaluate.completion import markdown_report, run
 
     result = run(
@@ -94,6 +97,13 @@ def _scene_parser(sub) -> None:
     draws.add_argument("--scenes", type=int, default=20)
     draws.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     draws.add_argument("--out", default=None, help="JSON file for the results (one entry per detector)")
+    served = sub.add_parser("scene-served", help="precision / recall of the served detections' post-processing")
+    served.add_argument("--models-dir", default="models")
+    served.add_argument("--data", required=True, help="scene dataset folder")
+    served.add_argument("--split", default="val")
+    served.add_argument("--scenes", type=int, default=20)
+    served.add_argument("--seeds", type=int, nargs="+", default=[0])
+    served.add_argument("--out", default=None, help="writes <out>.md and <out>.json")
     real = sub.add_parser("scene-real", help="the served scene pipeline on the real ScanNet scans (+ pictures)")
     real.add_argument("--models-dir", default="models")
     real.add_argument("--real", default=os.environ.get("PCS_REAL_DATA", str(DEFAULT_REAL)))
@@ -126,6 +136,20 @@ def _scene_ap(args) -> None:
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(results, indent=1))
+
+
+def _scene_served(args) -> None:
+    import json
+
+    from model_core.evaluate.scene_served import markdown_served, served_variants
+
+    result = served_variants(args.models_dir, args.data, args.split, args.scenes, tuple(args.seeds))
+    print(markdown_served(result))
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".json").write_text(json.dumps(result, indent=1))
+        out.with_suffix(".md").write_text(markdown_served(result))
 
 
 def _scene_real(args) -> None:

@@ -8,7 +8,8 @@ Way of a request (REFERENCES.md §2, ``docs/scene.md``):
 1. validate; a random subset of ``detector.num_points`` points (seeded, so an answer is reproducible) is what
    the detector sees, the density it was trained at; scans of up to ``max_input_points`` are accepted;
 2. height above the floor as the extra feature, the one FPS outside the graph (``scene_decode``);
-3. the VoteNet graph; boxes decoded, per-class 3D NMS, objectness > ``score_threshold``, at most ``max_objects``;
+3. the VoteNet graph; boxes decoded, each scored by objectness x class probability, class-agnostic 3D NMS at
+   ``SERVED_NMS_IOU``, score > ``score_threshold``, at most ``max_objects`` (docs/scene.md, "Served detections");
 4. for each box, the full-resolution scan points within ``group_radius`` of its centre, in its unit box frame
    (``scene_objects.group_object_points``), resampled to the encoder's input size;
 5. the shape encoder (the weakly-supervised one) gives each object an embedding; the decoder is evaluated on a
@@ -31,20 +32,30 @@ import numpy as np
 import trimesh
 
 from model_core.pipelines.completion import MANIFEST, ModelLoadError, open_session, read_manifest
-from model_core.pipelines.scene_decode import decode_boxes, detector_input, nms_3d, subsample_indices
+from model_core.pipelines.scene_decode import (
+    DecodedBoxes,
+    decode_boxes,
+    detector_input,
+    select_detections,
+    subsample_indices,
+)
 from model_core.pipelines.scene_objects import box_mesh, coarse_to_fine_values, group_object_points, mesh_from_grid
 
 TASKS = ("scene-detector", "scene-encoder", "scene-decoder")
 MAX_MESH_RESOLUTION = 64  # 64^3 = 262,144 decoder queries per object
 MIN_MESH_RESOLUTION = 8
 MAX_OBJECTS = 128
+# Chosen on 20 validation rooms (docs/scene.md, "Served detections"): with objectness alone and NMS at 0.25 the
+# answer held 2.2 boxes per object in the room (precision 0.39); objectness x class probability with NMS at 0.1
+# keeps recall 0.77 at precision 0.76 and halves the objects to mesh.
+SERVED_NMS_IOU = 0.1
 
 
 @dataclass(frozen=True)
 class SceneObject:
     label: str
     label_id: int
-    score: float  # objectness probability
+    score: float  # objectness probability x class_prob (what score_threshold applies to)
     class_prob: float  # probability of the label
     box: np.ndarray  # (7,) [cx, cy, cz, l, w, h, heading] in the caller's frame
     mesh: trimesh.Trimesh  # in the caller's frame
@@ -135,14 +146,8 @@ class ScenePipeline:
         pts = rng.uniform([-2, -2, 0], [2, 2, 2], size=(2000, 3))
         self.reconstruct(pts, score_threshold=0.0, max_objects=1, mesh_resolution=16)
 
-    def detect(self, pts: np.ndarray, score_threshold: float, max_objects: int, nms_iou: float = 0.25,
-               seed: int = 0, per_class_nms: bool = False) -> dict[str, np.ndarray]:
-        """Detections of one scan: boxes (K, 7), labels, scores, class_prob, features (K, C_f).
-
-        NMS is class-agnostic by default (one answer per physical object: a proposal labelled chair and one
-        labelled sofa on the same seat are duplicates to a user); ``per_class_nms`` gives VoteNet's evaluation
-        protocol (NMS within each class), which the AP numbers use.
-        """
+    def proposals(self, pts: np.ndarray, seed: int = 0) -> tuple[DecodedBoxes, np.ndarray]:
+        """Every decoded proposal of one scan (before NMS or a threshold) and its feature (P, C_f)."""
         rng = np.random.default_rng(seed)
         keep = subsample_indices(len(pts), self.num_points, rng)
         xyz = pts[keep, :3]
@@ -155,10 +160,21 @@ class ScenePipeline:
         o = {k: v[0] for k, v in out.items()}
         dec = decode_boxes(o["center"], o["heading_scores"], o["heading_residuals"], o["size_scores"],
                            o["size_residuals"], o["sem_scores"], o["objectness"], self.mean_sizes)
-        order = nms_3d(dec.boxes, dec.score, nms_iou, labels=dec.label if per_class_nms else None)
-        order = order[dec.score[order] > score_threshold][:max_objects]
-        return {"boxes": dec.boxes[order], "labels": dec.label[order], "scores": dec.score[order],
-                "class_prob": dec.class_prob[order], "features": o["features"][order]}
+        return dec, o["features"]
+
+    def detect(self, pts: np.ndarray, score_threshold: float, max_objects: int, nms_iou: float = SERVED_NMS_IOU,
+               seed: int = 0, per_class_nms: bool = False) -> dict[str, np.ndarray]:
+        """Detections of one scan: boxes (K, 7), labels, scores, objectness, class_prob, features (K, C_f).
+
+        Served (default): score = objectness x class probability, class-agnostic NMS (one answer per physical
+        object: a proposal labelled chair and one labelled sofa on the same seat are duplicates to a user).
+        ``per_class_nms`` gives VoteNet's evaluation protocol instead (NMS within each class, ranked by objectness,
+        score = objectness), which the AP numbers use with ``score * class_prob`` as the ranking.
+        """
+        dec, features = self.proposals(pts, seed)
+        return select_detections(dec, features, score_threshold, max_objects, nms_iou,
+                                 score="objectness" if per_class_nms else "objectness_x_class",
+                                 per_class_nms=per_class_nms)
 
     def embed(self, xyz: np.ndarray, boxes: np.ndarray, features: np.ndarray, seed: int = 0) -> np.ndarray:
         """(K, C) embeddings of the grouped, aligned points of each box."""

@@ -230,3 +230,25 @@ def nms_3d(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.25, labels: np.
                 continue
         keep.append(int(i))
     return np.asarray(keep, dtype=np.int64)
+
+
+SCORES = ("objectness", "objectness_x_class")
+
+
+def select_detections(
+    dec: DecodedBoxes, features: np.ndarray, score_threshold: float, max_objects: int, nms_iou: float,
+    score: str = "objectness_x_class", per_class_nms: bool = False,
+) -> dict[str, np.ndarray]:
+    """NMS, threshold and cap over decoded proposals: boxes (K, 7), labels, scores, objectness, class_prob,
+    features (K, C_f), by descending score.
+
+    ``score`` is what ranks, is thresholded and comes back as ``scores``: "objectness" or "objectness_x_class"
+    (objectness x the label's probability); ``per_class_nms`` lets only boxes of one label suppress each other.
+    """
+    if score not in SCORES:
+        raise ValueError(f"score: expected one of {SCORES}, got {score!r}")
+    s = dec.score * dec.class_prob if score == "objectness_x_class" else dec.score
+    order = nms_3d(dec.boxes, s, nms_iou, labels=dec.label if per_class_nms else None)
+    order = order[s[order] > score_threshold][:max_objects]
+    return {"boxes": dec.boxes[order], "labels": dec.label[order], "scores": s[order],
+            "objectness": dec.score[order], "class_prob": dec.class_prob[order], "features": features[order]}

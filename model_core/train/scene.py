@@ -52,7 +52,7 @@ from model_core.losses.votenet import VoteNetLossConfig, collate_targets, scene_
 from model_core.nets.shape_prior import ResPointNetEncoder, ShapePrior, ShapePriorConfig
 from model_core.nets.skip_propagation import SkipPropagationConfig, SkipPropagationEncoder
 from model_core.nets.votenet import VoteNet, VoteNetConfig
-from model_core.pipelines.scene_decode import decode_boxes, detector_input, nms_3d, subsample_indices
+from model_core.pipelines.scene_decode import decode_boxes, detector_input, select_detections, subsample_indices
 from model_core.pipelines.scene_objects import group_object_points
 from model_core.synth.furniture import CLASSES
 from model_core.train.completion import _dist_setup, resume
@@ -553,10 +553,9 @@ def detect_scene(
     o = {k: v[0].cpu().numpy() for k, v in out._asdict().items()}
     dec = decode_boxes(o["center"], o["heading_scores"], o["heading_residuals"], o["size_scores"],
                        o["size_residuals"], o["sem_scores"], o["objectness"], np.asarray(detector.cfg.mean_sizes))
-    order = nms_3d(dec.boxes, dec.score, nms_iou, labels=dec.label)
-    order = order[dec.score[order] > score_threshold][:max_objects]
     f = feat[0].transpose(0, 1).cpu().numpy()  # (P, C_f)
-    return Detections(dec.boxes[order], dec.label[order], dec.score[order], dec.class_prob[order], f[order])
+    d = select_detections(dec, f, score_threshold, max_objects, nms_iou, score="objectness", per_class_nms=True)
+    return Detections(d["boxes"], d["labels"], d["scores"], d["class_prob"], d["features"])
 
 
 def _detections(

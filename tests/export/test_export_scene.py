@@ -90,6 +90,23 @@ def test_pipeline_detections_match_pytorch(models, checkpoints):
     np.testing.assert_allclose(got["features"], ref.features, atol=1e-3)
 
 
+def test_served_detections_are_scored_by_objectness_times_class_prob_and_do_not_overlap(models):
+    from model_core.geometry.boxes import Box3D, box_iou_3d
+    from model_core.pipelines.scene import SERVED_NMS_IOU, ScenePipeline
+
+    pipe = ScenePipeline(models[0], threads=1)
+    xyz = _room(4)
+    got = pipe.detect(xyz, score_threshold=0.0, max_objects=64, seed=1)
+    assert len(got["boxes"]) > 1
+    np.testing.assert_allclose(got["scores"], got["objectness"] * got["class_prob"], rtol=1e-9)
+    assert (np.diff(got["scores"]) <= 0).all()
+    boxes = [Box3D.from_array(b) for b in got["boxes"]]
+    worst = max(box_iou_3d(a, b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
+    assert worst <= SERVED_NMS_IOU + 1e-9  # class-agnostic: whatever the labels
+    above = pipe.detect(xyz, score_threshold=float(np.median(got["scores"])), max_objects=64, seed=1)
+    assert (above["scores"] > np.median(got["scores"])).all() and 0 < len(above["scores"]) < len(got["scores"])
+
+
 def test_pipeline_embeddings_match_pytorch(models, checkpoints):
     from model_core.pipelines.scene import ScenePipeline
     from model_core.pipelines.scene_objects import group_object_points

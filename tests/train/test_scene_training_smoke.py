@@ -237,3 +237,25 @@ def test_ap_over_draws_repeats_the_evaluations_draws(detector_run, prior_run, sc
                               mesh_resolution=8, n_samples=100, seed=seed, prior_encoder=False)
         assert draws["ap25"][k] == full["ap25"]["mAP"] and draws["ap50"][k] == full["ap50"]["mAP"]
     assert draws["ap25_mean"] == np.mean(draws["ap25"])
+
+
+def test_served_variants_count_boxes_and_matches_consistently(detector_run, prior_run, scenes, tmp_path):
+    """The served post-processing study on exported models: precision x boxes = recall x objects = matches, and a
+    higher threshold on the same NMS list never keeps more boxes."""
+    from export.scene import export_scene
+    from model_core.evaluate.scene_served import markdown_served, served_variants
+
+    export_scene(detector_run, prior_run, None, tmp_path / "models")
+    res = served_variants(tmp_path / "models", scenes, split="train", scenes=2, seeds=(0, 1),
+                          nms_ious=(0.5, 0.1), thresholds=(0.0, 0.3))
+    assert res["scenes"] == 2 and len(res["rows"]) == 2 * 2 * 2
+    rows = {(r["score"], r["nms_iou"], r["threshold"]): r for r in res["rows"]}
+    for r in res["rows"]:
+        assert r["objects_per_room"] == 3.0 and r["matched_per_room"] <= min(r["boxes_per_room"], 3.0)
+        assert math.isclose(r["precision"] * r["boxes_per_room"], r["matched_per_room"], abs_tol=1e-9)
+        assert math.isclose(r["recall"] * r["objects_per_room"], r["matched_per_room"], abs_tol=1e-9)
+    for score in ("objectness", "objectness_x_class"):
+        for iou in (0.5, 0.1):
+            assert rows[(score, iou, 0.0)]["boxes_per_room"] >= rows[(score, iou, 0.3)]["boxes_per_room"]
+            assert rows[(score, iou, 0.0)]["boxes_per_room"] > 0
+    assert markdown_served(res).count("\n| objectness") == 8
