@@ -33,7 +33,8 @@ class SceneOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    score_threshold: float = Field(0.5, ge=0.0, le=1.0, description="detection score (objectness x class probability) above which an object is kept")
+    score_threshold: float = Field(
+        0.5, ge=0.0, le=1.0, description="detection score (objectness x class probability) to keep an object")
     max_objects: int = Field(64, ge=1, le=MAX_OBJECTS, description="most objects in the answer, by score")
     mesh_resolution: int = Field(32, ge=MIN_MESH_RESOLUTION, le=MAX_MESH_RESOLUTION,
                                  description="marching-cubes grid per object (R^3 decoder queries)")

@@ -49,6 +49,7 @@ MAX_OBJECTS = 128
 # answer held 2.2 boxes per object in the room (precision 0.39); objectness x class probability with NMS at 0.1
 # keeps recall 0.77 at precision 0.76 and halves the objects to mesh.
 SERVED_NMS_IOU = 0.1
+VOTENET_NMS_IOU = 0.25  # the evaluation protocol's per-class NMS
 
 
 @dataclass(frozen=True)
@@ -162,15 +163,18 @@ class ScenePipeline:
                            o["size_residuals"], o["sem_scores"], o["objectness"], self.mean_sizes)
         return dec, o["features"]
 
-    def detect(self, pts: np.ndarray, score_threshold: float, max_objects: int, nms_iou: float = SERVED_NMS_IOU,
+    def detect(self, pts: np.ndarray, score_threshold: float, max_objects: int, nms_iou: float | None = None,
                seed: int = 0, per_class_nms: bool = False) -> dict[str, np.ndarray]:
         """Detections of one scan: boxes (K, 7), labels, scores, objectness, class_prob, features (K, C_f).
 
         Served (default): score = objectness x class probability, class-agnostic NMS (one answer per physical
         object: a proposal labelled chair and one labelled sofa on the same seat are duplicates to a user).
         ``per_class_nms`` gives VoteNet's evaluation protocol instead (NMS within each class, ranked by objectness,
-        score = objectness), which the AP numbers use with ``score * class_prob`` as the ranking.
+        score = objectness), which the AP numbers use with ``score * class_prob`` as the ranking. ``nms_iou``
+        defaults to ``SERVED_NMS_IOU`` served and to VoteNet's 0.25 per class.
         """
+        if nms_iou is None:
+            nms_iou = VOTENET_NMS_IOU if per_class_nms else SERVED_NMS_IOU
         dec, features = self.proposals(pts, seed)
         return select_detections(dec, features, score_threshold, max_objects, nms_iou,
                                  score="objectness" if per_class_nms else "objectness_x_class",
