@@ -12,12 +12,14 @@ import pytest
 
 from model_core.geometry.boxes import Box3D, box_iou_3d
 from model_core.pipelines.scene_decode import (
+    DecodedBoxes,
     angle_to_class,
     class_to_angle,
     decode_boxes,
     fps_indices,
     height_above_floor,
     nms_3d,
+    select_detections,
 )
 
 MEAN_SIZES = np.array(
@@ -189,3 +191,29 @@ def test_coarse_to_fine_dilation_widens_the_exact_band():
     assert np.array_equal(coarse_to_fine_values(_field, 32, dilate=0)[0] < 0, dense < 0)  # smooth field: same signs
     with pytest.raises(ValueError, match="dilate"):
         coarse_to_fine_values(_field, 32, dilate=-1)
+
+
+def _proposals() -> DecodedBoxes:
+    """Three proposals: 0 and 1 on the same seat (IoU 0.6) with different labels, 2 far away."""
+    center = np.array([[0.0, 0.0, 0.4], [0.1, 0.0, 0.4], [3.0, 0.0, 0.4]])
+    size = np.full((3, 3), 0.8)
+    return DecodedBoxes(center, size, np.zeros(3), np.array([1, 3, 1]), np.array([0.9, 0.95, 0.6]),
+                        np.array([0.9, 0.5, 0.9]))
+
+
+def test_select_detections_scores_and_class_agnostic_suppression():
+    dec, feats = _proposals(), np.arange(6.0).reshape(3, 2)
+    served = select_detections(dec, feats, 0.0, 10, 0.25)  # objectness x class, class-agnostic
+    np.testing.assert_allclose(served["scores"], [0.81, 0.54])  # 1 (0.475) is suppressed by 0 (0.81)
+    np.testing.assert_array_equal(served["labels"], [1, 1])
+    np.testing.assert_array_equal(served["features"], feats[[0, 2]])
+    np.testing.assert_allclose(served["objectness"] * served["class_prob"], served["scores"])
+    per_class = select_detections(dec, feats, 0.0, 10, 0.25, score="objectness", per_class_nms=True)
+    np.testing.assert_allclose(per_class["scores"], [0.95, 0.9, 0.6])  # other labels do not suppress
+    assert len(select_detections(dec, feats, 0.6, 10, 0.25)["scores"]) == 1  # threshold on the served score
+    assert len(select_detections(dec, feats, 0.0, 1, 0.25, per_class_nms=True)["scores"]) == 1  # the cap
+
+
+def test_select_detections_rejects_an_unknown_score():
+    with pytest.raises(ValueError, match="score: expected one of"):
+        select_detections(_proposals(), np.zeros((3, 2)), 0.0, 10, 0.25, score="confidence")
