@@ -285,10 +285,11 @@ def _detector_points(det_ckpt: dict) -> int:
 def _detect_room(detector: Any, num_points: int, vert: np.ndarray, seed: int, room: int, score_threshold: float) -> Any:
     """The evaluation's detections of one room: input points drawn by the room's own generator ``(seed, room)``,
     per-class NMS at 0.25, up to 256 boxes (VoteNet's protocol)."""
+    from model_core.pipelines.scene_decode import VOTENET_NMS_IOU
     from model_core.train.scene import detect_scene
 
     return detect_scene(detector, vert[:, :3], None, num_points, np.random.default_rng([seed, room]),
-                        score_threshold, 0.25, 256)
+                        score_threshold, VOTENET_NMS_IOU, 256)
 
 
 def run(

@@ -33,6 +33,7 @@ import trimesh
 
 from model_core.pipelines.completion import MANIFEST, ModelLoadError, open_session, read_manifest
 from model_core.pipelines.scene_decode import (
+    VOTENET_NMS_IOU,
     DecodedBoxes,
     decode_boxes,
     detector_input,
@@ -46,10 +47,9 @@ MAX_MESH_RESOLUTION = 64  # 64^3 = 262,144 decoder queries per object
 MIN_MESH_RESOLUTION = 8
 MAX_OBJECTS = 128
 # Chosen on 20 validation rooms (docs/scene.md, "Served detections"): with objectness alone and NMS at 0.25 the
-# answer held 2.2 boxes per object in the room (precision 0.39); objectness x class probability with NMS at 0.1
-# keeps recall 0.77 at precision 0.76 and halves the objects to mesh.
+# answer held 21.7 boxes for 10.5 objects a room (precision 0.41, recall 0.84); objectness x class probability with
+# class-agnostic NMS at 0.1 holds 11.8 (precision 0.71, recall 0.80), half the objects to mesh.
 SERVED_NMS_IOU = 0.1
-VOTENET_NMS_IOU = 0.25  # the evaluation protocol's per-class NMS
 
 
 @dataclass(frozen=True)

@@ -233,6 +233,7 @@ def nms_3d(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.25, labels: np.
 
 
 SCORES = ("objectness", "objectness_x_class")
+VOTENET_NMS_IOU = 0.25  # VoteNet's per-class NMS, the AP protocol
 
 
 def select_detections(

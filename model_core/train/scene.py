@@ -52,7 +52,13 @@ from model_core.losses.votenet import VoteNetLossConfig, collate_targets, scene_
 from model_core.nets.shape_prior import ResPointNetEncoder, ShapePrior, ShapePriorConfig
 from model_core.nets.skip_propagation import SkipPropagationConfig, SkipPropagationEncoder
 from model_core.nets.votenet import VoteNet, VoteNetConfig
-from model_core.pipelines.scene_decode import decode_boxes, detector_input, select_detections, subsample_indices
+from model_core.pipelines.scene_decode import (
+    VOTENET_NMS_IOU,
+    decode_boxes,
+    detector_input,
+    select_detections,
+    subsample_indices,
+)
 from model_core.pipelines.scene_objects import group_object_points
 from model_core.synth.furniture import CLASSES
 from model_core.train.completion import _dist_setup, resume
@@ -110,7 +116,7 @@ class WeakTrainConfig:
     max_scenes: int = 0  # training scenes the detector runs on (0 = all)
     num_points: int = 0  # detector input points (0 = the detector run's num_points)
     score_threshold: float = 0.5  # objectness above which a detection is used (the paper's 0.5)
-    nms_iou: float = 0.25
+    nms_iou: float = VOTENET_NMS_IOU
     max_objects: int = 64  # per scene, by score
     group_radius: float = 1.0  # metres around the box centre
     crop_scale: float = 0.0  # > 0: also keep only points inside the box enlarged by this (0 = the paper's ball)
@@ -535,7 +541,7 @@ def detect_scene(
     num_points: int,
     rng: np.random.Generator,
     score_threshold: float = 0.5,
-    nms_iou: float = 0.25,
+    nms_iou: float = VOTENET_NMS_IOU,
     max_objects: int = 64,
     device: torch.device | None = None,
 ) -> Detections:

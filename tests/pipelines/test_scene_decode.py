@@ -194,7 +194,7 @@ def test_coarse_to_fine_dilation_widens_the_exact_band():
 
 
 def _proposals() -> DecodedBoxes:
-    """Three proposals: 0 and 1 on the same seat (IoU 0.6) with different labels, 2 far away."""
+    """Three proposals: 0 and 1 on the same seat (IoU 0.78) with different labels, 2 far away."""
     center = np.array([[0.0, 0.0, 0.4], [0.1, 0.0, 0.4], [3.0, 0.0, 0.4]])
     size = np.full((3, 3), 0.8)
     return DecodedBoxes(center, size, np.zeros(3), np.array([1, 3, 1]), np.array([0.9, 0.95, 0.6]),
