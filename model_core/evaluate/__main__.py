@@ -127,12 +127,14 @@ def _scene_ap(args) -> None:
     from model_core.evaluate.scene import ap_over_draws
 
     results = [ap_over_draws(d, args.data, args.scenes, args.split, tuple(args.seeds)) for d in args.detector]
-    print("| detector | split | rooms | draws | mAP@0.25 mean (std) | min-max | mAP@0.5 mean (std) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| detector | split | rooms | draws | protocol | mAP@0.25 mean (std) | min-max | mAP@0.5 mean (std) |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in results:
-        print(f"| {r['detector']} | {r['split']} | {r['scenes']} | {len(r['seeds'])} | {r['ap25_mean']:.3f} "
-              f"({r['ap25_std']:.3f}) | {min(r['ap25']):.3f}-{max(r['ap25']):.3f} | {r['ap50_mean']:.3f} "
-              f"({r['ap50_std']:.3f}) |")
+        for protocol, s in (("VoteNet", "_votenet"), ("argmax", "")):
+            a25, a50 = f"ap25{s}", f"ap50{s}"
+            print(f"| {r['detector']} | {r['split']} | {r['scenes']} | {len(r['seeds'])} | {protocol} | "
+                  f"{r[a25 + '_mean']:.3f} ({r[a25 + '_std']:.3f}) | {min(r[a25]):.3f}-{max(r[a25]):.3f} | "
+                  f"{r[a50 + '_mean']:.3f} ({r[a50 + '_std']:.3f}) |")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(results, indent=1))

@@ -104,6 +104,40 @@ def detection_ap(
     return {"ap": aps, "mAP": float(np.mean(valid)) if valid else math.nan, "num_gt": n_gt, "num_pred": n_pred}
 
 
+AP_PROTOCOLS = ("votenet", "argmax")
+MIN_POINTS_IN_BOX = 5  # VoteNet's evaluation drops proposals with fewer input points inside
+
+
+def ap_predictions(det: Any, protocol: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One scene's (boxes, labels, scores) for :func:`detection_ap` from ``train.scene.Detections``.
+
+    "votenet" is the protocol VoteNet's published numbers use (its ``parse_predictions`` with
+    ``per_class_proposal`` and ``remove_empty_box``): proposals with fewer than ``MIN_POINTS_IN_BOX`` of the
+    detector's input points inside are dropped, and every other box is a candidate of *every* class c with score
+    objectness x p(c). "argmax" is stricter: each box counts once, for its argmax class, with objectness x p(label).
+    """
+    if protocol == "argmax":
+        return det.boxes, det.labels, det.scores * det.class_prob
+    if protocol != "votenet":
+        raise ValueError(f"protocol: expected one of {AP_PROTOCOLS}, got {protocol!r}")
+    full = np.array([points_in_box(det.points, Box3D.from_array(b)).sum() >= MIN_POINTS_IN_BOX for b in det.boxes],
+                    dtype=bool).reshape(-1)
+    probs = np.asarray(det.class_probs)[full]  # (K', NC)
+    k, nc = probs.shape
+    boxes = np.repeat(np.asarray(det.boxes).reshape(-1, 7)[full], nc, axis=0)
+    return boxes, np.tile(np.arange(nc), k), (np.asarray(det.scores)[full, None] * probs).reshape(-1)
+
+
+def protocol_aps(pred: dict[str, list], gts: list, num_classes: int) -> dict[str, Any]:
+    """{"ap25", "ap50"} for the "argmax" predictions and {"ap25_votenet", "ap50_votenet"} for "votenet"."""
+    out = {}
+    for protocol in AP_PROTOCOLS:
+        suffix = "" if protocol == "argmax" else f"_{protocol}"
+        out[f"ap25{suffix}"] = detection_ap(pred[protocol], gts, 0.25, num_classes)
+        out[f"ap50{suffix}"] = detection_ap(pred[protocol], gts, 0.5, num_classes)
+    return out
+
+
 # ----------------------------------------------------------------------------------------------------------
 # shape metrics
 
@@ -332,14 +366,16 @@ def run(
     num_points = _detector_points(det_ckpt)
     data = SceneShards(data_dir, split)
     n = min(check_count(scenes, "scenes"), len(data))
-    pred_ap, gts, rows = [], [], []
+    pred_ap: dict[str, list] = {p: [] for p in AP_PROTOCOLS}
+    gts, rows = [], []
     for i in range(n):
         vert, gt_boxes, _, _ = data[i]
         xyz = vert[:, :3].astype(np.float64)
         # one generator per scene (in _detect_room) and one per (scene, detection, method): a scene's detections and
         # each method's grouped points do not depend on which other methods are evaluated, or in which order
         det = _detect_room(detector, num_points, vert, seed, i, ap_score_threshold)
-        pred_ap.append((det.boxes, det.labels, det.scores * det.class_prob))
+        for protocol in AP_PROTOCOLS:
+            pred_ap[protocol].append(ap_predictions(det, protocol))
         gts.append((gt_boxes[:, :7], gt_boxes[:, 7].astype(np.int64)))
         keep = np.flatnonzero(det.scores > mesh_score_threshold)
         pairs = match_detections(det.boxes[keep], det.labels[keep], det.scores[keep], gt_boxes[:, :7],
@@ -377,8 +413,7 @@ def run(
         "split": split,
         "seed": seed,
         "classes": list(CLASSES),
-        "ap25": detection_ap(pred_ap, gts, 0.25, len(CLASSES)),
-        "ap50": detection_ap(pred_ap, gts, 0.5, len(CLASSES)),
+        **protocol_aps(pred_ap, gts, len(CLASSES)),
         "shapes": _aggregate(rows, list(CLASSES)),
         "weak": {name: str(path) for name, path in weak.items()},
         "rows": rows,
@@ -394,7 +429,8 @@ def ap_over_draws(
     detector_ckpt: str | Path, data_dir: str | Path, scenes: int = 20, split: str = "val",
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4), ap_score_threshold: float = 0.05,
 ) -> dict[str, Any]:
-    """Detection AP@0.25 / @0.5 for several draws of the detector's input points (``run``'s draw for each seed).
+    """Detection AP@0.25 / @0.5 for several draws of the detector's input points (``run``'s draw for each seed),
+    under both protocols of :func:`ap_predictions` ("ap25" etc.: argmax; "ap25_votenet" etc.: VoteNet's).
 
     The detector sees a random subset of each room; on 20 rooms, mAP@0.25 moves by a few hundredths from one draw to
     the next, so detectors are compared on the mean over draws. Returns per-seed mAPs, their mean and sample std.
@@ -408,16 +444,19 @@ def ap_over_draws(
     data = SceneShards(data_dir, split)
     rooms = [data[i] for i in range(min(check_count(scenes, "scenes"), len(data)))]
     out: dict[str, Any] = {"detector": str(detector_ckpt), "split": split, "scenes": len(rooms), "seeds": list(seeds)}
-    out["ap25"], out["ap50"] = [], []
+    keys = ("ap25", "ap50", "ap25_votenet", "ap50_votenet")
+    out.update({key: [] for key in keys})
     for seed in seeds:
-        pred, gts = [], []
+        pred: dict[str, list] = {p: [] for p in AP_PROTOCOLS}
+        gts = []
         for i, (vert, gt_boxes, _, _) in enumerate(rooms):
             det = _detect_room(detector, num_points, vert, seed, i, ap_score_threshold)
-            pred.append((det.boxes, det.labels, det.scores * det.class_prob))
+            for protocol in AP_PROTOCOLS:
+                pred[protocol].append(ap_predictions(det, protocol))
             gts.append((gt_boxes[:, :7], gt_boxes[:, 7].astype(np.int64)))
-        out["ap25"].append(detection_ap(pred, gts, 0.25, len(CLASSES))["mAP"])
-        out["ap50"].append(detection_ap(pred, gts, 0.5, len(CLASSES))["mAP"])
-    for key in ("ap25", "ap50"):
+        for key, ap in protocol_aps(pred, gts, len(CLASSES)).items():
+            out[key].append(ap["mAP"])
+    for key in keys:
         v = np.asarray(out[key], dtype=np.float64)
         out[f"{key}_mean"] = float(v.mean())
         out[f"{key}_std"] = float(v.std(ddof=1)) if len(v) > 1 else 0.0
@@ -450,7 +489,10 @@ def markdown_report(result: dict[str, Any]) -> str:
     lines = [f"# Scene reconstruction, {result['scenes']} synthetic {result['split']} scenes "
              f"(seed {result.get('seed', 0)})", "",
              "| | " + " | ".join(classes) + " | mAP |", "|---" * (len(classes) + 2) + "|"]
-    for key, name in (("ap25", "AP@0.25"), ("ap50", "AP@0.5")):
+    for key, name in (("ap25_votenet", "AP@0.25, VoteNet protocol"), ("ap50_votenet", "AP@0.5, VoteNet protocol"),
+                      ("ap25", "AP@0.25, argmax label"), ("ap50", "AP@0.5, argmax label")):
+        if key not in result:  # results written before the VoteNet protocol was added
+            continue
         ap = result[key]
         lines.append(f"| {name} | " + " | ".join(_fmt(a) for a in ap["ap"]) + f" | {_fmt(ap['mAP'])} |")
     titles = {

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -71,7 +72,7 @@ def run_real(models_dir: str | Path, root: str | Path, figures_dir: str | Path |
              mesh_resolution: int = 32, ap_score_threshold: float = 0.05,
              mesh_score_threshold: float = 0.5, threads: int = 2) -> dict[str, Any]:
     """AP@0.25 (classes present), GT matches and point-to-mesh distance per class on the real scans."""
-    from model_core.evaluate.scene import detection_ap, point_to_mesh_distance
+    from model_core.evaluate.scene import AP_PROTOCOLS, ap_predictions, detection_ap, point_to_mesh_distance
     from model_core.pipelines.scene import ScenePipeline
 
     pipe = ScenePipeline(models_dir, threads=threads)
@@ -81,8 +82,12 @@ def run_real(models_dir: str | Path, root: str | Path, figures_dir: str | Path |
     for sc in scenes:
         xyz = sc["xyz"]
         det = pipe.detect(xyz, ap_score_threshold, 128, per_class_nms=True)  # VoteNet's AP protocol
-        ap = detection_ap([(det["boxes"], det["labels"], det["scores"] * det["class_prob"])],
-                          [(sc["gt"], sc["gt_labels"])], 0.25, len(classes))
+        dets = SimpleNamespace(boxes=det["boxes"], labels=det["labels"], scores=det["scores"],
+                               class_prob=det["class_prob"], class_probs=det["class_probs"],
+                               points=pipe.detector_points(xyz)[:, :3])
+        gts = [(sc["gt"], sc["gt_labels"])]
+        aps = {p: detection_ap([ap_predictions(dets, p)], gts, 0.25, len(classes)) for p in AP_PROTOCOLS}
+        ap = aps["argmax"]
         res = pipe.reconstruct(xyz, mesh_score_threshold, 64, mesh_resolution)
         p2m: dict[str, list[float]] = {}
         for o in res.objects:
@@ -95,6 +100,9 @@ def run_real(models_dir: str | Path, root: str | Path, figures_dir: str | Path |
             "gt_per_class": {c: int((sc["gt_labels"] == classes.index(c)).sum()) for c in present},
             "ap25": {c: float(ap["ap"][classes.index(c)]) for c in present},
             "mAP25_present": float(np.nanmean([ap["ap"][classes.index(c)] for c in present])) if present else math.nan,
+            "ap25_votenet": {c: float(aps["votenet"]["ap"][classes.index(c)]) for c in present},
+            "mAP25_present_votenet": (float(np.nanmean([aps["votenet"]["ap"][classes.index(c)] for c in present]))
+                                      if present else math.nan),
             "matches": [{**m, "class": classes[int(sc["gt_labels"][m["gt"]])]}
                         for m in _best_matches(det["boxes"], det["labels"], sc["gt"], sc["gt_labels"])],
             "detections_over_threshold": {c: sum(o.label == c for o in res.objects) for c in classes},
@@ -116,13 +124,15 @@ def markdown_real(result: dict[str, Any]) -> str:
     lines = ["## Real ScanNet scans (evaluation only)", ""]
     if result["skipped"]:
         lines += [f"Skipped (not found): {', '.join(result['skipped'])}", ""]
-    lines += ["| scan | GT boxes (our classes) | AP@0.25 per class present | mean | point-to-mesh (mm) |",
-              "|---|---|---|---|---|"]
+    lines += ["| scan | GT boxes (our classes) | AP@0.25 per class present, VoteNet protocol | mean | "
+              "AP@0.25, argmax label | mean | point-to-mesh (mm) |", "|---|---|---|---|---|---|---|"]
     for name, e in result["scenes"].items():
         gt = ", ".join(f"{c} {n}" for c, n in e["gt_per_class"].items())
+        ap_v = ", ".join(f"{c} {v:.2f}" for c, v in e["ap25_votenet"].items())
         ap = ", ".join(f"{c} {v:.2f}" for c, v in e["ap25"].items())
         p2m = ", ".join(f"{c} {v * 1000:.0f}" for c, v in e["point_to_mesh_m"].items()) or "-"
-        lines.append(f"| {name} | {gt} | {ap} | {e['mAP25_present']:.3f} | {p2m} |")
+        lines.append(f"| {name} | {gt} | {ap_v} | {e['mAP25_present_votenet']:.3f} | {ap} | "
+                     f"{e['mAP25_present']:.3f} | {p2m} |")
     for name, e in result["scenes"].items():
         if name != "scene0470_00":
             continue

@@ -147,12 +147,15 @@ class ScenePipeline:
         pts = rng.uniform([-2, -2, 0], [2, 2, 2], size=(2000, 3))
         self.reconstruct(pts, score_threshold=0.0, max_objects=1, mesh_resolution=16)
 
+    def detector_points(self, pts: np.ndarray, seed: int = 0) -> np.ndarray:
+        """The random subset of ``pts (N, 3 or 6)`` the detector reads for ``seed`` (``num_points`` rows)."""
+        return pts[subsample_indices(len(pts), self.num_points, np.random.default_rng(seed))]
+
     def proposals(self, pts: np.ndarray, seed: int = 0) -> tuple[DecodedBoxes, np.ndarray]:
         """Every decoded proposal of one scan (before NMS or a threshold) and its feature (P, C_f)."""
-        rng = np.random.default_rng(seed)
-        keep = subsample_indices(len(pts), self.num_points, rng)
-        xyz = pts[keep, :3]
-        rgb = pts[keep, 3:6] if (self.use_color and pts.shape[1] == 6) else None
+        sub = self.detector_points(pts, seed)
+        xyz = sub[:, :3]
+        rgb = sub[:, 3:6] if (self.use_color and pts.shape[1] == 6) else None
         if self.use_color and rgb is None:
             rgb = np.full((len(xyz), 3), 127.5)
         model_in, fps_idx = detector_input(xyz, rgb, self.fps_points)

@@ -38,8 +38,9 @@ class DecodedBoxes(NamedTuple):
     """P decoded proposals.
 
     center (P, 3), size (P, 3) (forward, left, up) > 0, heading (P,) in [-pi, pi), label (P,) int64 class id,
-    score (P,) objectness probability, class_prob (P,) probability of ``label``.
-    ``boxes`` gives them as (P, 7) [cx, cy, cz, l, w, h, heading] (``Box3D.to_array`` order).
+    score (P,) objectness probability, class_prob (P,) probability of ``label``, class_probs (P, NC) every class's
+    probability (``label`` is its argmax). ``boxes`` gives them as (P, 7) [cx, cy, cz, l, w, h, heading]
+    (``Box3D.to_array`` order).
     """
 
     center: np.ndarray
@@ -48,6 +49,7 @@ class DecodedBoxes(NamedTuple):
     label: np.ndarray
     score: np.ndarray
     class_prob: np.ndarray
+    class_probs: np.ndarray
 
     @property
     def boxes(self) -> np.ndarray:
@@ -175,7 +177,7 @@ def decode_boxes(
     sem_p = _softmax(sem)
     label = sem_p.argmax(axis=1)
     score = _softmax(np.asarray(objectness, np.float64))[:, 1]
-    return DecodedBoxes(center, size, heading, label.astype(np.int64), score, _take(sem_p, label))
+    return DecodedBoxes(center, size, heading, label.astype(np.int64), score, _take(sem_p, label), sem_p)
 
 
 def _bev_radius(boxes: np.ndarray) -> np.ndarray:
@@ -241,7 +243,7 @@ def select_detections(
     score: str = "objectness_x_class", per_class_nms: bool = False,
 ) -> dict[str, np.ndarray]:
     """NMS, threshold and cap over decoded proposals: boxes (K, 7), labels, scores, objectness, class_prob,
-    features (K, C_f), by descending score.
+    class_probs (K, NC), features (K, C_f), by descending score.
 
     ``score`` is what ranks, is thresholded and comes back as ``scores``: "objectness" or "objectness_x_class"
     (objectness x the label's probability); ``per_class_nms`` lets only boxes of one label suppress each other.
@@ -252,4 +254,5 @@ def select_detections(
     order = nms_3d(dec.boxes, s, nms_iou, labels=dec.label if per_class_nms else None)
     order = order[s[order] > score_threshold][:max_objects]
     return {"boxes": dec.boxes[order], "labels": dec.label[order], "scores": s[order],
-            "objectness": dec.score[order], "class_prob": dec.class_prob[order], "features": features[order]}
+            "objectness": dec.score[order], "class_prob": dec.class_prob[order], "class_probs": dec.class_probs[order],
+            "features": features[order]}

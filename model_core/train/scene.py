@@ -524,13 +524,16 @@ def train_shape_prior(out_dir: str | Path, config_path: str | Path | None = None
 
 class Detections(NamedTuple):
     """Detections of one scene, by descending objectness: boxes (K, 7) [cx, cy, cz, l, w, h, heading], labels (K,),
-    scores (K,) objectness, class_prob (K,) probability of the label, features (K, C_f) proposal features."""
+    scores (K,) objectness, class_prob (K,) probability of the label, class_probs (K, NC) of every class,
+    features (K, C_f) proposal features, points (N, 3) the detector's input (the scene's random subset)."""
 
     boxes: np.ndarray
     labels: np.ndarray
     scores: np.ndarray
     class_prob: np.ndarray
+    class_probs: np.ndarray
     features: np.ndarray
+    points: np.ndarray
 
 
 @torch.no_grad()
@@ -561,7 +564,8 @@ def detect_scene(
                        o["size_residuals"], o["sem_scores"], o["objectness"], np.asarray(detector.cfg.mean_sizes))
     f = feat[0].transpose(0, 1).cpu().numpy()  # (P, C_f)
     d = select_detections(dec, f, score_threshold, max_objects, nms_iou, score="objectness", per_class_nms=True)
-    return Detections(d["boxes"], d["labels"], d["scores"], d["class_prob"], d["features"])
+    return Detections(d["boxes"], d["labels"], d["scores"], d["class_prob"], d["class_probs"], d["features"],
+                      xyz[keep])
 
 
 def _detections(
@@ -576,8 +580,8 @@ def _detections(
     for i in tqdm(range(n), desc="detect", disable=rank != 0):
         vert = data[i][0]
         xyz, rgb = vert[:, :3], (vert[:, 3:6] if use_color else None)
-        b, lab, sc, _, f = detect_scene(detector, xyz, rgb, num_points, rng, cfg.score_threshold, cfg.nms_iou,
-                                     cfg.max_objects)
+        det = detect_scene(detector, xyz, rgb, num_points, rng, cfg.score_threshold, cfg.nms_iou, cfg.max_objects)
+        b, lab, sc, f = det.boxes, det.labels, det.scores, det.features
         for k in range(len(b)):
             pts.append(group_object_points(xyz, b[k], cfg.cache_points, cfg.group_radius, rng,
                                            cfg.crop_scale if cfg.crop_scale > 0 else None))

@@ -197,8 +197,9 @@ def _proposals() -> DecodedBoxes:
     """Three proposals: 0 and 1 on the same seat (IoU 0.78) with different labels, 2 far away."""
     center = np.array([[0.0, 0.0, 0.4], [0.1, 0.0, 0.4], [3.0, 0.0, 0.4]])
     size = np.full((3, 3), 0.8)
+    probs = np.array([[0.05, 0.9, 0.025, 0.025], [0.4, 0.05, 0.05, 0.5], [0.05, 0.9, 0.025, 0.025]])
     return DecodedBoxes(center, size, np.zeros(3), np.array([1, 3, 1]), np.array([0.9, 0.95, 0.6]),
-                        np.array([0.9, 0.5, 0.9]))
+                        probs[np.arange(3), [1, 3, 1]], probs)
 
 
 def test_select_detections_scores_and_class_agnostic_suppression():

@@ -235,7 +235,9 @@ def test_ap_over_draws_repeats_the_evaluations_draws(detector_run, prior_run, sc
     for k, seed in enumerate((0, 3)):
         full = scene_eval.run(detector_run, prior_run, {}, scenes, tmp_path / f"r{seed}", scenes=2, split="train",
                               mesh_resolution=8, n_samples=100, seed=seed, prior_encoder=False)
-        assert draws["ap25"][k] == full["ap25"]["mAP"] and draws["ap50"][k] == full["ap50"]["mAP"]
+        for key in ("ap25", "ap50", "ap25_votenet", "ap50_votenet"):
+            assert draws[key][k] == full[key]["mAP"] or (draws[key][k] != draws[key][k] and full[key]["mAP"] !=
+                                                        full[key]["mAP"]), key  # equal, or both NaN
     assert draws["ap25_mean"] == np.mean(draws["ap25"])
 
 
