@@ -108,24 +108,26 @@ AP_PROTOCOLS = ("votenet", "argmax")
 MIN_POINTS_IN_BOX = 5  # VoteNet's evaluation drops proposals with fewer input points inside
 
 
-def ap_predictions(det: Any, protocol: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One scene's (boxes, labels, scores) for :func:`detection_ap` from ``train.scene.Detections``.
+def ap_predictions(boxes: np.ndarray, scores: np.ndarray, class_probs: np.ndarray, points: np.ndarray,
+                   protocol: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One scene's (boxes, labels, scores) for :func:`detection_ap` from its detections: boxes (K, 7), objectness
+    scores (K,), class_probs (K, NC) and the detector's input points (N, 3).
 
     "votenet" is the protocol VoteNet's published numbers use (its ``parse_predictions`` with
     ``per_class_proposal`` and ``remove_empty_box``): proposals with fewer than ``MIN_POINTS_IN_BOX`` of the
     detector's input points inside are dropped, and every other box is a candidate of *every* class c with score
     objectness x p(c). "argmax" is stricter: each box counts once, for its argmax class, with objectness x p(label).
     """
+    boxes, scores, probs = np.asarray(boxes).reshape(-1, 7), np.asarray(scores), np.asarray(class_probs)
     if protocol == "argmax":
-        return det.boxes, det.labels, det.scores * det.class_prob
+        return boxes, probs.argmax(axis=1), scores * probs.max(axis=1)
     if protocol != "votenet":
         raise ValueError(f"protocol: expected one of {AP_PROTOCOLS}, got {protocol!r}")
-    full = np.array([points_in_box(det.points, Box3D.from_array(b)).sum() >= MIN_POINTS_IN_BOX for b in det.boxes],
+    full = np.array([points_in_box(points, Box3D.from_array(b)).sum() >= MIN_POINTS_IN_BOX for b in boxes],
                     dtype=bool).reshape(-1)
-    probs = np.asarray(det.class_probs)[full]  # (K', NC)
-    k, nc = probs.shape
-    boxes = np.repeat(np.asarray(det.boxes).reshape(-1, 7)[full], nc, axis=0)
-    return boxes, np.tile(np.arange(nc), k), (np.asarray(det.scores)[full, None] * probs).reshape(-1)
+    k, nc = probs[full].shape
+    return (np.repeat(boxes[full], nc, axis=0), np.tile(np.arange(nc), k),
+            (scores[full, None] * probs[full]).reshape(-1))
 
 
 def protocol_aps(pred: dict[str, list], gts: list, num_classes: int) -> dict[str, Any]:
@@ -375,7 +377,7 @@ def run(
         # each method's grouped points do not depend on which other methods are evaluated, or in which order
         det = _detect_room(detector, num_points, vert, seed, i, ap_score_threshold)
         for protocol in AP_PROTOCOLS:
-            pred_ap[protocol].append(ap_predictions(det, protocol))
+            pred_ap[protocol].append(ap_predictions(det.boxes, det.scores, det.class_probs, det.points, protocol))
         gts.append((gt_boxes[:, :7], gt_boxes[:, 7].astype(np.int64)))
         keep = np.flatnonzero(det.scores > mesh_score_threshold)
         pairs = match_detections(det.boxes[keep], det.labels[keep], det.scores[keep], gt_boxes[:, :7],
@@ -452,7 +454,8 @@ def ap_over_draws(
         for i, (vert, gt_boxes, _, _) in enumerate(rooms):
             det = _detect_room(detector, num_points, vert, seed, i, ap_score_threshold)
             for protocol in AP_PROTOCOLS:
-                pred[protocol].append(ap_predictions(det, protocol))
+                pred[protocol].append(ap_predictions(det.boxes, det.scores, det.class_probs, det.points,
+                                                     protocol))
             gts.append((gt_boxes[:, :7], gt_boxes[:, 7].astype(np.int64)))
         for key, ap in protocol_aps(pred, gts, len(CLASSES)).items():
             out[key].append(ap["mAP"])

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -82,11 +81,10 @@ def run_real(models_dir: str | Path, root: str | Path, figures_dir: str | Path |
     for sc in scenes:
         xyz = sc["xyz"]
         det = pipe.detect(xyz, ap_score_threshold, 128, per_class_nms=True)  # VoteNet's AP protocol
-        dets = SimpleNamespace(boxes=det["boxes"], labels=det["labels"], scores=det["scores"],
-                               class_prob=det["class_prob"], class_probs=det["class_probs"],
-                               points=pipe.detector_points(xyz)[:, :3])
+        points = pipe.detector_points(xyz)[:, :3]
         gts = [(sc["gt"], sc["gt_labels"])]
-        aps = {p: detection_ap([ap_predictions(dets, p)], gts, 0.25, len(classes)) for p in AP_PROTOCOLS}
+        aps = {p: detection_ap([ap_predictions(det["boxes"], det["scores"], det["class_probs"], points, p)], gts,
+                               0.25, len(classes)) for p in AP_PROTOCOLS}
         ap = aps["argmax"]
         res = pipe.reconstruct(xyz, mesh_score_threshold, 64, mesh_resolution)
         p2m: dict[str, list[float]] = {}

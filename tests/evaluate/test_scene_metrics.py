@@ -4,7 +4,6 @@ points on a cube are at distance 0, a mesh is its own Chamfer 0 / IoU 1, the pap
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -53,30 +52,29 @@ def test_ap_duplicates_and_misses_are_false_positives():
     assert res["ap"][0] == pytest.approx(0.5)  # recall 1 reached at precision 1/2, the duplicate changes nothing
 
 
-def _detections(points: np.ndarray) -> SimpleNamespace:
+def _detections(points: np.ndarray) -> tuple:
     """Two boxes of BOXES[:2] labelled 1 and 0 (box 0 mislabelled: its GT class 0 is second with p = 0.4)."""
     probs = np.array([[0.4, 0.6, 0.0], [0.7, 0.2, 0.1]])
-    return SimpleNamespace(boxes=BOXES[:2], labels=probs.argmax(1), scores=np.array([0.9, 0.5]),
-                           class_prob=probs.max(1), class_probs=probs, points=points)
+    return BOXES[:2], np.array([0.9, 0.5]), probs, points
 
 
 def test_votenet_protocol_proposes_every_class_and_drops_empty_boxes():
     inside = np.tile(BOXES[0, :3], (MIN_POINTS_IN_BOX, 1))  # enough points in box 0, none in box 1
     det = _detections(inside)
-    boxes, labels, scores = ap_predictions(det, "votenet")
+    boxes, labels, scores = ap_predictions(*det, "votenet")
     np.testing.assert_array_equal(boxes, np.repeat(BOXES[:1], 3, axis=0))
     np.testing.assert_array_equal(labels, [0, 1, 2])
     np.testing.assert_allclose(scores, 0.9 * np.array([0.4, 0.6, 0.0]))
     gt = [(BOXES[:1], LABELS[:1])]  # a class-0 object where box 0 is
-    assert detection_ap([ap_predictions(det, "votenet")], gt, 0.25, 3)["ap"][0] == pytest.approx(1.0)
-    assert detection_ap([ap_predictions(det, "argmax")], gt, 0.25, 3)["ap"][0] == pytest.approx(0.0)
-    b, lab, sc = ap_predictions(_detections(inside[:-1]), "votenet")  # one point short: box 0 dropped too
+    assert detection_ap([ap_predictions(*det, "votenet")], gt, 0.25, 3)["ap"][0] == pytest.approx(1.0)
+    assert detection_ap([ap_predictions(*det, "argmax")], gt, 0.25, 3)["ap"][0] == pytest.approx(0.0)
+    b, lab, sc = ap_predictions(*_detections(inside[:-1]), "votenet")  # one point short: box 0 dropped too
     assert len(b) == len(lab) == len(sc) == 0
-    b, lab, sc = ap_predictions(det, "argmax")
+    b, lab, sc = ap_predictions(*det, "argmax")
     np.testing.assert_array_equal(lab, [1, 0])
     np.testing.assert_allclose(sc, [0.9 * 0.6, 0.5 * 0.7])
     with pytest.raises(ValueError, match="protocol"):
-        ap_predictions(det, "coco")
+        ap_predictions(*det, "coco")
 
 
 def test_average_precision_envelope():
