@@ -33,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     det = pipe.detect(pts, 0.5, 64)
     z = pipe.embed(pts[:, :3], det["boxes"], det["features"])
     r, ext = a.resolution, pipe.extent
-    variants = {"dense": None, "band, dilate 1 (served)": 1, "band, dilate 0": 0}
+    variants = {"dense": None, "band, dilate 1": (1, False), "band, dilate 0": (0, False),
+                "band, dilate 0, grown": (0, True), "band, dilate 1, grown": (1, True)}
     stats = {name: {"queries": 0, "flips": 0, "seconds": 0.0, "p2m": []} for name in variants}
     for k in range(len(z)):
         zz = z[k][None].astype(np.float32)
@@ -44,13 +45,13 @@ def main(argv: list[str] | None = None) -> int:
         box = det["boxes"][k]
         in_box = pts[points_in_box(pts[:, :3].astype(np.float64), Box3D.from_array(box)), :3].astype(np.float64)
         dense = None
-        for name, dilate in variants.items():
+        for name, band in variants.items():
             t = time.perf_counter()
-            if dilate is None:
+            if band is None:
                 values, n = np.asarray(field(grid_points(r, ext)), dtype=np.float32), r**3
                 dense = values
             else:
-                values, n = coarse_to_fine_values(field, r, ext, dilate=dilate)
+                values, n = coarse_to_fine_values(field, r, ext, dilate=band[0], grow=band[1])
             s = stats[name]
             s["seconds"] += time.perf_counter() - t
             s["queries"] += n

@@ -195,16 +195,18 @@ class ScenePipeline:
         return self.encoder.run(feeds)[0]
 
     def decode(self, z: np.ndarray, resolution: int) -> np.ndarray:
-        """(R^3,) decoder values of one embedding on the grid (negative inside): exact near the surface the
-        half-resolution grid finds, interpolated elsewhere (``scene_objects.coarse_to_fine_values``; fragments
-        smaller than its cells can be lost, see docs/scene.md)."""
+        """(R^3,) decoder values of one embedding on the grid (negative inside): exact in the cells of the
+        half-resolution grid the surface crosses, grown along the fine surface wherever it leaves them, and
+        interpolated elsewhere (``scene_objects.coarse_to_fine_values``; fragments the half-resolution grid never
+        touches can be lost, see docs/scene.md)."""
         zz = z[None].astype(np.float32)
 
         def field(q: np.ndarray) -> np.ndarray:
             return self.decoder.run({"queries": q[None].astype(np.float32), "z": zz})[0][0]
 
         # below 24^3 the coarse cells (> 1/10 of the box) would miss thin parts, and dense is cheap there anyway
-        return coarse_to_fine_values(field, resolution, self.extent, None if resolution >= 24 else resolution)[0]
+        coarse = None if resolution >= 24 else resolution
+        return coarse_to_fine_values(field, resolution, self.extent, coarse, dilate=0, grow=True)[0]
 
     def reconstruct(
         self,

@@ -120,7 +120,7 @@ def box_mesh(box: np.ndarray) -> trimesh.Trimesh:
 
 def coarse_to_fine_values(
     fn: Callable[[np.ndarray], np.ndarray], resolution: int = 32, extent: float = 0.55, coarse: int | None = None,
-    dilate: int = 1,
+    dilate: int = 1, grow: bool = False,
 ) -> tuple[np.ndarray, int]:
     """Decoder values on the :func:`grid_points` grid, evaluating the decoder densely only near the surface.
 
@@ -131,6 +131,9 @@ def coarse_to_fine_values(
     marching cubes needs there). Structures thinner than about two coarse cells with no coarse corner inside
     can be missed. ``dilate`` is how many coarse cells around the mixed ones are evaluated exactly too (the
     "neighbouring" cells above at 1; 0 = the mixed cells only, fewer queries, more missed structure).
+    ``grow``: after that, wherever a fine cell with corners of both signs has a corner that was interpolated (the
+    fine surface leaves the exact band), the coarse cells holding those corners are evaluated exactly too, until
+    no such cell is left: the band follows the fine surface instead of a fixed margin around the coarse one.
     Returns (values (R^3,) in grid order, number of decoder queries made).
     """
     from scipy.ndimage import binary_dilation, map_coordinates
@@ -140,13 +143,7 @@ def coarse_to_fine_values(
     if rc >= r:
         return np.asarray(fn(grid_points(r, extent)), dtype=np.float32).reshape(-1), r**3
     vc = np.asarray(fn(grid_points(rc, extent)), dtype=np.float32).reshape(rc, rc, rc)
-    neg = vc < 0
-    cell_neg = np.zeros((rc - 1,) * 3, dtype=np.int8)  # corners inside per coarse cell
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                cell_neg += neg[dx : rc - 1 + dx, dy : rc - 1 + dy, dz : rc - 1 + dz]
-    mixed = (cell_neg > 0) & (cell_neg < 8)  # (rc-1)^3 cells the surface crosses
+    mixed = _mixed_cells(vc)  # (rc-1)^3 cells the surface crosses
     if check_count(dilate, "dilate", minimum=0):
         mixed = binary_dilation(mixed, iterations=dilate)  # and their neighbours
     pos = np.arange(r) * (rc - 1) / (r - 1)  # fine index -> coarse coordinate
@@ -154,7 +151,34 @@ def coarse_to_fine_values(
     fine_cells = mixed[np.ix_(cell, cell, cell)]  # (r, r, r) fine points in a mixed (or neighbouring) cell
     coords = np.stack(np.meshgrid(pos, pos, pos, indexing="ij")).reshape(3, -1)
     values = map_coordinates(vc, coords, order=1).astype(np.float32)
-    exact = np.flatnonzero(fine_cells.reshape(-1))
-    if len(exact):
-        values[exact] = np.asarray(fn(grid_points(r, extent)[exact]), dtype=np.float32).reshape(-1)
-    return values, rc**3 + len(exact)
+    grid = grid_points(r, extent)
+    done = np.zeros(r**3, dtype=bool)  # fine points evaluated exactly
+    todo = fine_cells.reshape(-1)
+    while todo.any():
+        idx = np.flatnonzero(todo)
+        values[idx] = np.asarray(fn(grid[idx]), dtype=np.float32).reshape(-1)
+        done[idx] = True
+        if not grow:
+            break
+        fine_mixed = _mixed_cells(values.reshape(r, r, r))
+        corners = np.zeros((r, r, r), dtype=bool)
+        for dx, dy, dz in _CORNERS:
+            corners[dx : r - 1 + dx, dy : r - 1 + dy, dz : r - 1 + dz] |= fine_mixed
+        ii, jj, kk = np.unravel_index(np.flatnonzero(corners.reshape(-1) & ~done), (r, r, r))
+        reached = np.zeros_like(mixed)
+        reached[cell[ii], cell[jj], cell[kk]] = True  # coarse cells holding interpolated corners of the surface
+        todo = reached[np.ix_(cell, cell, cell)].reshape(-1) & ~done
+    return values, rc**3 + int(done.sum())
+
+
+_CORNERS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+
+
+def _mixed_cells(v: np.ndarray) -> np.ndarray:
+    """(R-1)^3 bool: the cells of an (R, R, R) grid of values whose 8 corners have both signs."""
+    r = v.shape[0]
+    neg = v < 0
+    count = np.zeros((r - 1,) * 3, dtype=np.int8)  # corners inside per cell
+    for dx, dy, dz in _CORNERS:
+        count += neg[dx : r - 1 + dx, dy : r - 1 + dy, dz : r - 1 + dz]
+    return (count > 0) & (count < 8)

@@ -193,6 +193,29 @@ def test_coarse_to_fine_dilation_widens_the_exact_band():
         coarse_to_fine_values(_field, 32, dilate=-1)
 
 
+def _thin_plate(q: np.ndarray) -> np.ndarray:
+    """A sphere with a 2 cm plate through its side: thinner than a 16^3 cell, so the coarse grid misses most of it."""
+    sphere = np.linalg.norm(q - np.array([0.1, 0.0, 0.0]), axis=1) - 0.3
+    plate = np.maximum(np.abs(q[:, 2] + 0.2) - 0.01, np.abs(q[:, :2]).max(axis=1) - 0.4)
+    return np.tanh(10 * np.minimum(sphere, plate))
+
+
+def test_growing_the_band_follows_the_fine_surface_out_of_it():
+    """Where the fine surface leaves the coarse band, growing it finds the rest: the dense grid's signs, with fewer
+    queries than a fixed 1-cell margin (which still misses part of the plate)."""
+    from model_core.pipelines.scene_objects import coarse_to_fine_values, grid_points
+
+    dense = _thin_plate(grid_points(32)).astype(np.float32)
+    fixed, n_fixed = coarse_to_fine_values(_thin_plate, 32, dilate=0)
+    margin, n_margin = coarse_to_fine_values(_thin_plate, 32, dilate=1)
+    grown, n_grown = coarse_to_fine_values(_thin_plate, 32, dilate=0, grow=True)
+    assert np.sum((fixed < 0) != (dense < 0)) > 0 and np.sum((margin < 0) != (dense < 0)) > 0
+    assert np.array_equal(grown < 0, dense < 0)
+    assert n_fixed < n_grown < n_margin
+    exact = np.isclose(grown, dense, atol=0, rtol=0)
+    assert np.all(exact[np.isclose(fixed, dense, atol=0, rtol=0)])  # grown from the fixed band, never shrunk
+
+
 def _proposals() -> DecodedBoxes:
     """Three proposals: 0 and 1 on the same seat (IoU 0.78) with different labels, 2 far away."""
     center = np.array([[0.0, 0.0, 0.4], [0.1, 0.0, 0.4], [3.0, 0.0, 0.4]])
