@@ -27,6 +27,8 @@ def main(argv: list[str] | None = None) -> None:
                        "default: the prior's own encoder)")
     scene.add_argument("--models-dir", default="models")
     scene.add_argument("--version", default="1")
+    scene.add_argument("--detector-points", type=int, default=None,
+                       help="points of a scan the served detector reads (default: its training num_points)")
     scene.add_argument("--metrics", default=None, help="evaluation JSON (`python -m model_core.evaluate scene`) "
                        "whose headline numbers go into the manifest")
     args = parser.parse_args(argv)
@@ -34,7 +36,8 @@ def main(argv: list[str] | None = None) -> None:
         from export.scene import export_scene, metrics_for
 
         metrics = metrics_for(json.loads(Path(args.metrics).read_text()), args.weak) if args.metrics else None
-        entries = export_scene(args.detector, args.prior, args.weak, args.models_dir, args.version, metrics)
+        entries = export_scene(args.detector, args.prior, args.weak, args.models_dir, args.version, metrics,
+                               detector_points=args.detector_points)
         print(json.dumps({k: {f: e[f] for f in ("arch", "file", "sha256", "parity_max_abs_diff")}
                           for k, e in entries.items()}, indent=2))
         return

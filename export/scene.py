@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from export.completion import update_manifest
+from model_core.geometry.validation import check_count
 from model_core.nets.votenet import VoteNet, VoteNetOutput
 from model_core.pipelines.completion import sha256_file
 from model_core.synth.furniture import CLASSES
@@ -105,14 +106,21 @@ def _entry(task: str, arch: str, path: Path, version: str, config: dict, inputs:
 
 def export_scene(detector_ckpt: str | Path, prior_ckpt: str | Path, weak_ckpt: str | Path | None,
                  models_dir: str | Path = "models", version: str = "1", metrics: dict | None = None,
-                 tolerance: float = 1e-3) -> dict[str, dict]:
-    """Export the detector, the served shape encoder and the decoder into ``models_dir``; returns the entries."""
+                 tolerance: float = 1e-3, detector_points: int | None = None) -> dict[str, dict]:
+    """Export the detector, the served shape encoder and the decoder into ``models_dir``; returns the entries.
+
+    ``detector_points``: how many points of a scan the served detector reads (default: its training density); the
+    manifest keeps both (``num_points`` served, ``train_num_points``).
+    """
     from model_core.train.scene import load_detector, load_shape_prior, load_weak
 
     models_dir = Path(models_dir)
     detector, det_ckpt = load_detector(detector_ckpt)
     det_train = det_ckpt.get("train_config", {})
     cfg = detector.cfg
+    train_points = int(det_train.get("num_points", 16384))
+    served_points = train_points if detector_points is None else check_count(
+        detector_points, "detector_points", minimum=cfg.sa_points[0])
     prior, prior_ck = load_shape_prior(prior_ckpt)  # the decoder's training record (and, without weak, the prior)
     if weak_ckpt is not None:
         encoder, prior, weak = load_weak(weak_ckpt)
@@ -134,7 +142,7 @@ def export_scene(detector_ckpt: str | Path, prior_ckpt: str | Path, weak_ckpt: s
                    models_dir / "votenet.onnx", ["points", "fps_idx"], list(DETECTOR_OUTPUTS),
                    {"points": {1: "N"}})
     par, tied = {}, {}
-    for n in (2500, int(det_train.get("num_points", 16384))):
+    for n in sorted({2500, train_points, served_points}):
         par[str(n)], tied[str(n)] = _detector_parity(path, graph, _scene_input(n, cfg.sa_points[0], cfg.in_features, n),
                                                      tolerance)
     if max(tied.values()) > cfg.num_proposals // 100:
@@ -146,8 +154,8 @@ def export_scene(detector_ckpt: str | Path, prior_ckpt: str | Path, weak_ckpt: s
               "sem_scores": [1, p, nc], "features": [1, p, cfg.agg_mlp[-1]]}
     entries["votenet"] = _entry(
         "scene-detector", "votenet", path, version,
-        {**detector.config_dict(), "classes": list(CLASSES), "num_points": int(det_train.get("num_points", 16384)),
-         "use_color": bool(det_train.get("use_color", False))},
+        {**detector.config_dict(), "classes": list(CLASSES), "num_points": served_points,
+         "train_num_points": train_points, "use_color": bool(det_train.get("use_color", False))},
         {"points": {"dtype": "float32", "shape": [1, "N", 3 + cfg.in_features]},
          "fps_idx": {"dtype": "int64", "shape": [1, cfg.sa_points[0]]}},
         {k: {"dtype": "float32", "shape": shapes[k]} for k in DETECTOR_OUTPUTS}, par,

@@ -89,6 +89,8 @@ def _scene_parser(sub) -> None:
     scene.add_argument("--mesh-resolution", type=int, default=32)
     scene.add_argument("--seed", type=int, default=0, help="draws of the detector's input points and the groups")
     scene.add_argument("--no-prior-encoder", action="store_true", help="leave out the prior's-encoder reference row")
+    scene.add_argument("--num-points", type=int, default=None,
+                       help="detector input points per room (default: its training num_points)")
     scene.add_argument("--out", default="docs/results/scene")
     draws = sub.add_parser("scene-ap", help="detection mAP over several draws of the detector's input points")
     draws.add_argument("--detector", required=True, nargs="+", help="one or more detector checkpoints")
@@ -96,6 +98,8 @@ def _scene_parser(sub) -> None:
     draws.add_argument("--split", default="val")
     draws.add_argument("--scenes", type=int, default=20)
     draws.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    draws.add_argument("--num-points", type=int, default=None,
+                       help="detector input points per room (default: its training num_points)")
     draws.add_argument("--out", default=None, help="JSON file for the results (one entry per detector)")
     served = sub.add_parser("scene-served", help="precision / recall of the served detections' post-processing")
     served.add_argument("--models-dir", default="models")
@@ -117,7 +121,7 @@ def _scene(args) -> None:
 
     weak = dict(w.split("=", 1) for w in args.weak)
     result = run(args.detector, args.prior, weak, args.data, args.out, args.scenes, args.split, args.mesh_resolution,
-                 seed=args.seed, prior_encoder=not args.no_prior_encoder)
+                 seed=args.seed, prior_encoder=not args.no_prior_encoder, num_points=args.num_points)
     print(markdown_report(result))
 
 
@@ -126,13 +130,16 @@ def _scene_ap(args) -> None:
 
     from model_core.evaluate.scene import ap_over_draws
 
-    results = [ap_over_draws(d, args.data, args.scenes, args.split, tuple(args.seeds)) for d in args.detector]
-    print("| detector | split | rooms | draws | protocol | mAP@0.25 mean (std) | min-max | mAP@0.5 mean (std) |")
-    print("|---|---|---|---|---|---|---|---|")
+    results = [ap_over_draws(d, args.data, args.scenes, args.split, tuple(args.seeds), num_points=args.num_points)
+               for d in args.detector]
+    print("| detector | split | rooms | input points | draws | protocol | mAP@0.25 mean (std) | min-max "
+          "| mAP@0.5 mean (std) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in results:
         for protocol, s in (("VoteNet", "_votenet"), ("argmax", "")):
             a25, a50 = f"ap25{s}", f"ap50{s}"
-            print(f"| {r['detector']} | {r['split']} | {r['scenes']} | {len(r['seeds'])} | {protocol} | "
+            print(f"| {r['detector']} | {r['split']} | {r['scenes']} | {r['num_points']} | {len(r['seeds'])} | "
+                  f"{protocol} | "
                   f"{r[a25 + '_mean']:.3f} ({r[a25 + '_std']:.3f}) | {min(r[a25]):.3f}-{max(r[a25]):.3f} | "
                   f"{r[a50 + '_mean']:.3f} ({r[a50 + '_std']:.3f}) |")
     if args.out:

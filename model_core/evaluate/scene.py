@@ -343,6 +343,7 @@ def run(
     n_samples: int = 2000,
     seed: int = 0,
     prior_encoder: bool = True,
+    num_points: int | None = None,
 ) -> dict[str, Any]:
     """Detection AP and per-class shape quality on ``scenes`` held-out synthetic scenes; writes out.json / out.md.
 
@@ -351,6 +352,7 @@ def run(
     row; ``prior_encoder=False`` leaves it out) and each ``weak`` entry name -> checkpoint of
     ``train.scene.train_weak``. Shapes are scored on
     detections with objectness > ``mesh_score_threshold`` matched to a GT object (same class, IoU >= 0.25).
+    ``num_points``: detector input points per room (default: as many as the detector was trained on).
     """
     import torch
 
@@ -365,7 +367,7 @@ def run(
     ptc = prior_ck.get("train_config", {})
     prior_points = int(ptc.get("encoder_points") or ptc.get("n_surface", 2048))
     encoders = {name: load_weak(path) for name, path in weak.items()}
-    num_points = _detector_points(det_ckpt)
+    num_points = _detector_points(det_ckpt) if num_points is None else check_count(num_points, "num_points")
     data = SceneShards(data_dir, split)
     n = min(check_count(scenes, "scenes"), len(data))
     pred_ap: dict[str, list] = {p: [] for p in AP_PROTOCOLS}
@@ -414,6 +416,8 @@ def run(
         "scenes": n,
         "split": split,
         "seed": seed,
+        "detector": str(detector_ckpt),
+        "num_points": num_points,
         "classes": list(CLASSES),
         **protocol_aps(pred_ap, gts, len(CLASSES)),
         "shapes": _aggregate(rows, list(CLASSES)),
@@ -429,10 +433,11 @@ def run(
 
 def ap_over_draws(
     detector_ckpt: str | Path, data_dir: str | Path, scenes: int = 20, split: str = "val",
-    seeds: tuple[int, ...] = (0, 1, 2, 3, 4), ap_score_threshold: float = 0.05,
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4), ap_score_threshold: float = 0.05, num_points: int | None = None,
 ) -> dict[str, Any]:
     """Detection AP@0.25 / @0.5 for several draws of the detector's input points (``run``'s draw for each seed),
     under both protocols of :func:`ap_predictions` ("ap25" etc.: argmax; "ap25_votenet" etc.: VoteNet's).
+    ``num_points``: input points per room (default: as many as the detector was trained on).
 
     The detector sees a random subset of each room; on 20 rooms, mAP@0.25 moves by a few hundredths from one draw to
     the next, so detectors are compared on the mean over draws. Returns per-seed mAPs, their mean and sample std.
@@ -442,10 +447,11 @@ def ap_over_draws(
     from model_core.train.scene import load_detector
 
     detector, det_ckpt = load_detector(detector_ckpt)
-    num_points = _detector_points(det_ckpt)
+    num_points = _detector_points(det_ckpt) if num_points is None else check_count(num_points, "num_points")
     data = SceneShards(data_dir, split)
     rooms = [data[i] for i in range(min(check_count(scenes, "scenes"), len(data)))]
-    out: dict[str, Any] = {"detector": str(detector_ckpt), "split": split, "scenes": len(rooms), "seeds": list(seeds)}
+    out: dict[str, Any] = {"detector": str(detector_ckpt), "split": split, "scenes": len(rooms), "seeds": list(seeds),
+                           "num_points": num_points}
     keys = ("ap25", "ap50", "ap25_votenet", "ap50_votenet")
     out.update({key: [] for key in keys})
     for seed in seeds:
@@ -490,7 +496,8 @@ def markdown_report(result: dict[str, Any]) -> str:
     """Tables: AP per class at 0.25 / 0.5, then one table per shape metric (methods x classes)."""
     classes = result["classes"]
     lines = [f"# Scene reconstruction, {result['scenes']} synthetic {result['split']} scenes "
-             f"(seed {result.get('seed', 0)})", "",
+             f"(seed {result.get('seed', 0)}"
+             + (f", {result['num_points']} detector input points" if "num_points" in result else "") + ")", "",
              "| | " + " | ".join(classes) + " | mAP |", "|---" * (len(classes) + 2) + "|"]
     for key, name in (("ap25_votenet", "AP@0.25, VoteNet protocol"), ("ap50_votenet", "AP@0.5, VoteNet protocol"),
                       ("ap25", "AP@0.25, argmax label"), ("ap50", "AP@0.5, argmax label")):

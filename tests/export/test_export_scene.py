@@ -75,6 +75,22 @@ def test_manifest_entries_carry_what_serving_needs(models):
         assert (out / e["file"]).exists() and max(e["parity_max_abs_diff"].values()) <= 1e-3
 
 
+def test_the_served_detector_density_is_set_at_export_and_read_by_the_pipeline(checkpoints, tmp_path):
+    """``detector_points`` changes how many scan points the served detector reads, not the graph; the training
+    density stays on record; fewer points than the detector's first FPS layer takes are refused."""
+    from export.scene import export_scene
+    from model_core.pipelines.scene import ScenePipeline
+
+    entries = export_scene(checkpoints / "det.pt", checkpoints / "prior.pt", None, tmp_path, detector_points=1500)
+    cfg = entries["votenet"]["config"]
+    assert (cfg["num_points"], cfg["train_num_points"]) == (1500, 600)
+    assert set(entries["votenet"]["parity_max_abs_diff"]) == {"600", "1500", "2500"}
+    pipe = ScenePipeline(tmp_path, threads=1)
+    assert pipe.num_points == 1500 and len(pipe.detector_points(_room(0), seed=0)) == 1500
+    with pytest.raises(ValueError, match="detector_points"):
+        export_scene(checkpoints / "det.pt", checkpoints / "prior.pt", None, tmp_path / "x", detector_points=63)
+
+
 def test_pipeline_detections_match_pytorch(models, checkpoints):
     from model_core.pipelines.scene import ScenePipeline
     from model_core.train.scene import detect_scene, load_detector
