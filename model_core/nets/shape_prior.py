@@ -127,6 +127,30 @@ class CBNDecoder(nn.Module):
         out = self.fc_out(torch.relu(self.bn(net, z)))  # (B, 1, M)
         return torch.tanh(out.squeeze(1))  # (B, M)
 
+    def forward_folded(self, queries: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """``forward`` in eval mode with every conditional batch norm folded into the conv before it (what is
+        exported): per sample, CBN(W h + b) = (a W) h + (a b + c) with a = gamma(z) / sqrt(var + eps) and
+        c = beta(z) - mean a, so each layer is one matmul with weights computed once per z, a bias and a ReLU
+        instead of a conv, a multiply, an add and a ReLU over every query point. Needs ``residual=False`` (each CBN
+        then follows a conv directly)."""
+        if self.blocks and self.blocks[0].residual:
+            raise ValueError("forward_folded: expected a decoder built with residual=False")
+        convs: list[nn.Conv1d] = [self.fc_p]
+        norms: list[CBatchNorm1d] = []
+        for block in self.blocks:
+            convs += [block.fc_0, block.fc_1]
+            norms += [block.bn_0, block.bn_1]
+        norms.append(self.bn)
+        zc = z.unsqueeze(2)  # (B, C, 1)
+        h = queries  # (B, M, C_in): points along rows, no transposes
+        for conv, cbn in zip(convs, norms, strict=True):
+            a = cbn.gamma(zc).squeeze(2) / torch.sqrt(cast(torch.Tensor, cbn.bn.running_var) + cbn.bn.eps)  # (B, W)
+            c = cbn.beta(zc).squeeze(2) - cast(torch.Tensor, cbn.bn.running_mean) * a
+            w = a.unsqueeze(2) * conv.weight.squeeze(2).unsqueeze(0)  # (B, W, C_in)
+            h = torch.relu(torch.matmul(h, w.transpose(1, 2)) + (a * cast(torch.Tensor, conv.bias) + c).unsqueeze(1))
+        out = torch.matmul(h, self.fc_out.weight.squeeze(2).t()) + cast(torch.Tensor, self.fc_out.bias)  # (B, M, 1)
+        return torch.tanh(out.squeeze(2))
+
 
 class ShapePrior(nn.Module):
     """Encoder + decoder + class-mean embeddings ``class_means (NC, C)`` (zeros until set after training)."""

@@ -237,6 +237,25 @@ def test_shape_decoder_is_per_point_in_eval_mode():
     assert prior.config_dict()["arch"] == "shape_prior"
 
 
+def test_folded_decoder_computes_the_decoder():
+    """Batch norms folded into the convs (the exported graph): the same values for a trained-looking decoder (batch
+    statistics settled, gamma/beta depending on z), several z per batch; refused for a residual decoder."""
+    prior = ShapePrior(TINY_PRIOR)
+    for cbn in [b for blk in prior.decoder.blocks for b in (blk.bn_0, blk.bn_1)] + [prior.decoder.bn]:
+        torch.nn.init.normal_(cbn.gamma.weight, std=0.3)
+        torch.nn.init.normal_(cbn.beta.weight, std=0.3)
+    surface, queries = torch.rand(3, 64, 3) - 0.5, torch.rand(3, 200, 3) - 0.5
+    _settle_batch_norm(prior, surface, queries)
+    z = torch.randn(3, TINY_PRIOR.c_dim)
+    with torch.no_grad():
+        ref, got = prior.decoder(queries, z), prior.decoder.forward_folded(queries, z)
+    assert ref.std() > 0.05  # the values vary, so agreeing means something
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=0)
+    residual = ShapePrior(ShapePriorConfig(c_dim=16, encoder_hidden=32, decoder_hidden=32, decoder_residual=True))
+    with pytest.raises(ValueError, match="residual"):
+        residual.decoder.forward_folded(queries, z)
+
+
 def test_cbn_starts_as_plain_batch_norm():
     dec = ShapePrior(TINY_PRIOR).decoder
     cbn = dec.bn
