@@ -6,7 +6,8 @@ onnxruntime, numpy, scikit-image and trimesh only.
 Way of a request (REFERENCES.md §2, ``docs/scene.md``):
 
 1. validate; a random subset of ``detector.num_points`` points (seeded, so an answer is reproducible) is what
-   the detector sees, the density it was trained at; scans of up to ``max_input_points`` are accepted;
+   the detector sees: the density chosen at export (``--detector-points``, on validation rooms; 4x the 8,192
+   points it was trained on, docs/scene.md); scans of up to ``max_input_points`` are accepted;
 2. height above the floor as the extra feature, the one FPS outside the graph (``scene_decode``);
 3. the VoteNet graph; boxes decoded, each scored by objectness x class probability, class-agnostic 3D NMS at
    ``SERVED_NMS_IOU``, score > ``score_threshold``, at most ``max_objects`` (docs/scene.md, "Served detections");
@@ -126,7 +127,7 @@ class ScenePipeline:
         det = self.detector.entry["config"]
         self.classes: list[str] = list(det["classes"])
         self.mean_sizes = np.asarray(det["mean_sizes"], dtype=np.float64)
-        self.num_points = int(det["num_points"])  # detector input (training density)
+        self.num_points = int(det["num_points"])  # detector input (served density; training: train_num_points)
         self.fps_points = int(det["sa_points"][0])
         self.use_color = bool(det.get("use_color", False))
         enc = self.encoder.entry["config"]
