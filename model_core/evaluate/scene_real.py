@@ -2,7 +2,8 @@
 
 - ``scannet/scene0470_00``: the reconstructed mesh's vertices (raw ScanNet frame, z up) and the 7 oriented
   Scan2CAD-derived boxes (5 chairs, 1 table, 1 trash bin): AP@0.25 per class present, and for each GT box the
-  best same-class detection's IoU (found = IoU >= 0.25).
+  best same-class detection's IoU (found = IoU >= 0.25); over 5 draws of the detector's input points, how many GT
+  boxes of each class are found one-to-one.
 - ``scannet/scene0000_00/01/02``: VoteNet's 50,000-point exports with axis-aligned boxes labelled by NYU40 id;
   the ids of our classes (table 7, chair 5, bookshelf 10, sofa 6, cabinet 3, bathtub 36, garbage bin 39 ->
   trash bin; no display class exists there) are kept, the rest ignored.
@@ -67,10 +68,29 @@ def _best_matches(boxes: np.ndarray, labels: np.ndarray, gt: np.ndarray, gt_labe
     return out
 
 
+def found_one_to_one(boxes: np.ndarray, labels: np.ndarray, gt: np.ndarray, gt_labels: np.ndarray,
+                     iou: float = 0.25) -> dict[int, int]:
+    """Per GT class id: how many of its GT boxes get a detection of their class at IoU >= ``iou``, each detection
+    used for at most one GT box (a maximum matching, so two GT boxes one detection straddles count once)."""
+    from scipy.optimize import linear_sum_assignment
+
+    out = {}
+    for c in sorted(set(np.asarray(gt_labels).tolist())):
+        g = [Box3D.from_array(b) for b in gt[gt_labels == c]]
+        d = [Box3D.from_array(b) for b in boxes[labels == c]]
+        ok = np.array([[box_iou_3d(a, b) >= iou for b in g] for a in d], dtype=float).reshape(len(d), len(g))
+        rows, cols = linear_sum_assignment(-ok)
+        out[int(c)] = int(ok[rows, cols].sum())
+    return out
+
+
 def run_real(models_dir: str | Path, root: str | Path, figures_dir: str | Path | None = "docs/img",
              mesh_resolution: int = 32, ap_score_threshold: float = 0.05,
-             mesh_score_threshold: float = 0.5, threads: int = 2) -> dict[str, Any]:
-    """AP@0.25 (classes present), GT matches and point-to-mesh distance per class on the real scans."""
+             mesh_score_threshold: float = 0.5, threads: int = 2,
+             seeds: tuple[int, ...] = (0, 1, 2, 3, 4)) -> dict[str, Any]:
+    """AP@0.25 (classes present), GT matches and point-to-mesh distance per class on the real scans (the answer of
+    seed 0, what the service gives), and AP@0.25 and the GT boxes found (:func:`found_one_to_one`) for each of
+    ``seeds``, the draws of the detector's input points."""
     from model_core.evaluate.scene import AP_PROTOCOLS, ap_predictions, detection_ap, point_to_mesh_distance
     from model_core.pipelines.scene import ScenePipeline
 
@@ -86,6 +106,15 @@ def run_real(models_dir: str | Path, root: str | Path, figures_dir: str | Path |
         aps = {p: detection_ap([ap_predictions(det["boxes"], det["scores"], det["class_probs"], points, p)], gts,
                                0.25, len(classes)) for p in AP_PROTOCOLS}
         ap = aps["argmax"]
+        draws = []
+        for seed in seeds:
+            d = pipe.detect(xyz, ap_score_threshold, 128, per_class_nms=True, seed=seed)
+            pd = ap_predictions(d["boxes"], d["scores"], d["class_probs"], pipe.detector_points(xyz, seed)[:, :3],
+                                "argmax")
+            ap_d = detection_ap([pd], gts, 0.25, len(classes))["ap"]
+            found = found_one_to_one(d["boxes"], d["labels"], sc["gt"], sc["gt_labels"])
+            draws.append({"seed": int(seed), "ap25": {classes[c]: float(ap_d[c]) for c in found},
+                          "found": {classes[c]: n for c, n in found.items()}})
         res = pipe.reconstruct(xyz, mesh_score_threshold, 64, mesh_resolution)
         p2m: dict[str, list[float]] = {}
         for o in res.objects:
@@ -105,6 +134,7 @@ def run_real(models_dir: str | Path, root: str | Path, figures_dir: str | Path |
                         for m in _best_matches(det["boxes"], det["labels"], sc["gt"], sc["gt_labels"])],
             "detections_over_threshold": {c: sum(o.label == c for o in res.objects) for c in classes},
             "point_to_mesh_m": {c: float(np.mean(v)) for c, v in p2m.items()},
+            "draws": draws,
             "timing_ms": res.timing_ms,
         }
         if figures_dir is not None:
@@ -139,6 +169,14 @@ def markdown_real(result: dict[str, Any]) -> str:
         for m in e["matches"]:
             lines.append(f"| {m['gt']} | {m['class']} | {m['best_iou_same_class']:.2f} | "
                          f"{m['best_iou_any_class']:.2f} | {'yes' if m['found'] else 'no'} |")
+    lines += ["", "Each draw of the detector's input points: GT boxes found (a detection of the class at IoU >= 0.25, "
+              "each detection for one GT box at most) and AP@0.25 (argmax label):", "",
+              "| scan | draw | found | AP@0.25 |", "|---|---|---|---|"]
+    for name, e in result["scenes"].items():
+        for d in e.get("draws", []):
+            found = ", ".join(f"{c} {n}/{e['gt_per_class'][c]}" for c, n in d["found"].items())
+            ap = ", ".join(f"{c} {v:.2f}" for c, v in d["ap25"].items())
+            lines.append(f"| {name} | {d['seed']} | {found} | {ap} |")
     return "\n".join(lines) + "\n"
 
 

@@ -6,12 +6,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model_core.evaluate.scene_real import load_real_scenes
-from model_core.geometry.boxes import Box3D, points_in_box
+from model_core.evaluate.scene_real import found_one_to_one, load_real_scenes
+from model_core.geometry.boxes import Box3D, box_iou_3d, points_in_box
 from model_core.synth.furniture import CLASSES
 from model_core.synth.lidar_stats import real_data_root
 
 ROOT = real_data_root()
+
+
+def test_found_counts_each_detection_for_one_gt_box_at_most():
+    """Two GT chairs side by side and one detection straddling both (IoU >= 0.25 with each): one chair found, not
+    two; a second detection on the other chair makes it two; a detection of another class finds nothing."""
+    gt = np.array([[0.0, 0, 0.4, 0.6, 0.6, 0.8, 0], [0.5, 0, 0.4, 0.6, 0.6, 0.8, 0]])
+    labels = np.array([1, 1])
+    straddle = np.array([[0.25, 0, 0.4, 0.6, 0.6, 0.8, 0]])
+    assert min(box_iou_3d(Box3D.from_array(straddle[0]), Box3D.from_array(g)) for g in gt) >= 0.25
+    assert found_one_to_one(straddle, np.array([1]), gt, labels) == {1: 1}
+    both = np.concatenate([straddle, gt[1:]])
+    assert found_one_to_one(both, np.array([1, 1]), gt, labels) == {1: 2}
+    assert found_one_to_one(gt, np.array([0, 0]), gt, labels) == {1: 0}
 
 
 def test_missing_folder_skips_every_scan(tmp_path):
