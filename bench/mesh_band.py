@@ -1,10 +1,10 @@
 """`python -m bench.mesh_band`: what the coarse-to-fine decoder evaluation saves and costs on the benchmark room.
 
 For every object the served pipeline detects in ``bench.scene.room()`` (its own detections and embeddings), the
-decoder is evaluated on the dense 32^3 grid and by ``scene_objects.coarse_to_fine_values`` with 1 (served) and 0
-dilation cells; reported per variant: decoder queries per object, grid signs that differ from the dense grid, the
-time of the decoder evaluation, and the mean point-to-mesh distance of the in-box scan points (as in
-``model_core.evaluate scene``, whose meshes come from the dense grid).
+decoder is evaluated on the dense 32^3 grid and by ``scene_objects.coarse_to_fine_values`` with 0 or 1 dilation
+cells, each with and without growing the band (served: 0, grown); reported per variant: decoder queries per
+object, grid signs that differ from the dense grid, the time of the decoder evaluation, and the mean point-to-mesh
+distance of the in-box scan points (as in ``model_core.evaluate scene``, whose meshes come from the dense grid).
 """
 
 from __future__ import annotations

@@ -253,3 +253,14 @@ def test_time_runs_calls_warmup_then_runs():
     assert len(calls) == 6 and len(times) == 4 and all(t >= 0 for t in times)
     with pytest.raises(ValueError, match="runs: expected >= 1"):
         time_runs(lambda: None, runs=0)
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_completion_width_times_each_width_and_pcn(capsys):
+    from bench.completion_width import main
+
+    assert main(["--runs", "1", "--points", "64", "--threads", "1"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("| S2U", "| PCN"))]
+    names = ["| S2U-Net, C = 64", "| S2U-Net, C = 96", "| S2U-Net, C = 128", "| PCN"]
+    assert [r.split(" | ")[0] for r in rows] == names
+    assert all(float(r.rstrip(" |").split(" | ")[-1]) > 0 for r in rows)
