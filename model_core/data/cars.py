@@ -102,9 +102,9 @@ def build_cars(
     out: str | Path, counts: dict[str, int], cfg: CarDataConfig = CarDataConfig(), workers: int = 1
 ) -> Path:
     """Generate the dataset into `out`; `counts` maps split name -> number of cars. Returns the manifest path."""
-    from multiprocessing import Pool
-
     from tqdm import tqdm
+
+    from model_core.workers import worker_map
 
     for split, n in counts.items():
         if split not in SPLIT_SEED_BASE:
@@ -114,7 +114,7 @@ def build_cars(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     shards: dict[str, list[str]] = {}
-    with Pool(workers) as pool:
+    with worker_map(workers) as imap:
         for split, n in counts.items():
             seeds = [SPLIT_SEED_BASE[split] + i for i in range(n)]
             shards[split] = []
@@ -123,7 +123,7 @@ def build_cars(
                 name = f"{split}-{k:03d}.npz"
                 cars = list(
                     tqdm(
-                        pool.imap(_generate_star, [(s, cfg) for s in chunk]),
+                        imap(_generate_star, [(s, cfg) for s in chunk]),
                         total=len(chunk),
                         desc=f"{split} shard {k}",
                     )

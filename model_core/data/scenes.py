@@ -88,11 +88,10 @@ def build_scenes(
     cfg: SceneDataConfig = SceneDataConfig(),  # noqa: B008 - frozen dataclass
 ) -> Path:
     """Generate the dataset into `out`; `counts` maps split name -> number of scenes. Returns the manifest path."""
-    from multiprocessing import Pool
-
     from tqdm import tqdm
 
     from model_core.synth.furniture import CLASSES
+    from model_core.workers import worker_map
 
     if not isinstance(counts, dict):
         raise ValueError(f"counts: expected a dict split -> number of scenes, got {type(counts).__name__}")
@@ -109,22 +108,16 @@ def build_scenes(
     files: dict[str, list[str]] = {}
     scenes: dict[str, list[dict]] = {}
     class_counts: dict[str, dict[str, int]] = {}
-    pool = Pool(workers) if workers > 1 else None
-    try:
+    with worker_map(workers) as imap:
         for split, n in counts.items():
             (out / split).mkdir(parents=True, exist_ok=True)
             jobs = [(out, split, SPLIT_SEED_BASE[split] + i, cfg) for i in range(n)]
-            it = pool.imap(_write_scene, jobs) if pool is not None else map(_write_scene, jobs)
-            rows = list(tqdm(it, total=n, desc=f"{split} scenes"))
+            rows = list(tqdm(imap(_write_scene, jobs), total=n, desc=f"{split} scenes"))
             files[split] = [r["file"] for r in rows]
             scenes[split] = [{k: r[k] for k in ("file", "seed", "n_points")} | {"n_objects": len(r["classes"])}
                              for r in rows]
             ids = np.array([c for r in rows for c in r["classes"]], dtype=np.int64)
             class_counts[split] = {c: int((ids == k).sum()) for k, c in enumerate(CLASSES)}
-    finally:
-        if pool is not None:
-            pool.close()
-            pool.join()
     manifest = {
         "version": VERSION,
         "config": asdict(cfg),

@@ -98,11 +98,10 @@ def evaluate_synthetic(pipe, names, data_dir, n_cars: int = 500, seed: int = 0, 
     """Complete one partial per held-out car with every model (in this process, ONNX Runtime) and score the
     completions in `workers` processes. The exact EMD is computed for the first `emd_cars` cars only (cars are
     assigned to the input-size buckets round-robin, so every bucket gets a quarter of them)."""
-    from multiprocessing import Pool
-
     from tqdm import tqdm
 
     from model_core.data.cars import CarShards
+    from model_core.workers import worker_map
 
     data = CarShards(data_dir, split=split)
     picks = pick_test_partials(data, n_cars, seed)
@@ -114,8 +113,8 @@ def evaluate_synthetic(pipe, names, data_dir, n_cars: int = 500, seed: int = 0, 
             yield car, len(partial), preds, data.gt[car].astype(np.float64), float(data.area[car]), i < emd_cars
 
     rows: dict[str, list[dict]] = {n: [] for n in names}
-    with Pool(workers) as pool:
-        for _car, n_in, metrics in tqdm(pool.imap(_car_metrics, tasks()), total=len(picks), desc="synthetic cars"):
+    with worker_map(workers) as imap:
+        for _car, n_in, metrics in tqdm(imap(_car_metrics, tasks()), total=len(picks), desc="synthetic cars"):
             for name, m in metrics.items():
                 rows[name].append({"bucket": bucket_of(n_in), "n": n_in, **m})
     return {"rows": rows, "n_cars": len(picks)}
