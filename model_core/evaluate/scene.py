@@ -313,8 +313,11 @@ def _shape_metrics(mesh: trimesh.Trimesh, gt_mesh: trimesh.Trimesh, xyz: np.ndar
     }
 
 
-def _detector_points(det_ckpt: dict) -> int:
-    """How many input points the detector was trained on (what the evaluation feeds it)."""
+def _detector_points(det_ckpt: dict, num_points: int | None = None) -> int:
+    """Input points per room the evaluation feeds the detector: ``num_points``, or by default as many as it was
+    trained on."""
+    if num_points is not None:
+        return check_count(num_points, "num_points")
     return int(det_ckpt.get("train_config", {}).get("num_points", 16384))
 
 
@@ -367,7 +370,7 @@ def run(
     ptc = prior_ck.get("train_config", {})
     prior_points = int(ptc.get("encoder_points") or ptc.get("n_surface", 2048))
     encoders = {name: load_weak(path) for name, path in weak.items()}
-    num_points = _detector_points(det_ckpt) if num_points is None else check_count(num_points, "num_points")
+    num_points = _detector_points(det_ckpt, num_points)
     data = SceneShards(data_dir, split)
     n = min(check_count(scenes, "scenes"), len(data))
     pred_ap: dict[str, list] = {p: [] for p in AP_PROTOCOLS}
@@ -447,7 +450,7 @@ def ap_over_draws(
     from model_core.train.scene import load_detector
 
     detector, det_ckpt = load_detector(detector_ckpt)
-    num_points = _detector_points(det_ckpt) if num_points is None else check_count(num_points, "num_points")
+    num_points = _detector_points(det_ckpt, num_points)
     data = SceneShards(data_dir, split)
     rooms = [data[i] for i in range(min(check_count(scenes, "scenes"), len(data)))]
     out: dict[str, Any] = {"detector": str(detector_ckpt), "split": split, "scenes": len(rooms), "seeds": list(seeds),

@@ -107,8 +107,8 @@ def run_real(models_dir: str | Path, root: str | Path, figures_dir: str | Path |
                                0.25, len(classes)) for p in AP_PROTOCOLS}
         ap = aps["argmax"]
         draws = []
-        for seed in seeds:
-            d = pipe.detect(xyz, ap_score_threshold, 128, per_class_nms=True, seed=seed)
+        for seed in seeds:  # seed 0 is the detection above (the pipeline's default draw)
+            d = det if seed == 0 else pipe.detect(xyz, ap_score_threshold, 128, per_class_nms=True, seed=seed)
             pd = ap_predictions(d["boxes"], d["scores"], d["class_probs"], pipe.detector_points(xyz, seed)[:, :3],
                                 "argmax")
             ap_d = detection_ap([pd], gts, 0.25, len(classes))["ap"]
