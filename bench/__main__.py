@@ -82,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     log(f"model alone: ONNX Runtime vs PyTorch eager, {REF_POINTS} points, {a.threads} thread(s), "
         f"{a.model_runs} runs")
     model_only = ort_vs_eager(a.models, ROOT, ref, a.threads, a.model_runs)
-    log(f"  ORT p50 {model_only['ort_ms']['p50']:.1f} ms, eager p50 {model_only['eager_ms']['p50']:.1f} ms "
+    int8 = f", ORT int8 p50 {model_only['ort_int8_ms']['p50']:.1f} ms" if "ort_int8_ms" in model_only else ""
+    log(f"  ORT p50 {model_only['ort_ms']['p50']:.1f} ms{int8}, eager p50 {model_only['eager_ms']['p50']:.1f} ms "
         f"({model_only['weights']})")
     pipeline = load_pipeline(a.models, a.threads)
     pipe: dict[str, dict] = {}

@@ -108,12 +108,31 @@ def torch_module(entry: dict, onnx_path: Path, session, x: np.ndarray, root: Pat
     return net, source, diff
 
 
+def time_interleaved(fns: dict[str, Callable[[], Any]], runs: int, warmup: int = 2) -> dict[str, list[float]]:
+    """Wall times (ms) of each function, called in turn `runs` times (after `warmup` untimed rounds), so that a
+    drift in the machine's load hits every function alike."""
+    if runs < 1:
+        raise ValueError(f"runs: expected >= 1, got {runs}")
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    out: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(runs):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            out[k].append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
 def ort_vs_eager(models_dir: Path, root: Path, points: np.ndarray, threads: int, runs: int,
                  name: str = "s2unet") -> dict:
-    """Median ONNX Runtime and PyTorch eager times of one forward pass on `points` (N, 3), same threads."""
+    """Median ONNX Runtime and PyTorch eager times of one forward pass on `points` (N, 3), same threads, timed in
+    turn; with the int8 quantisation of the same model (`<name>_int8`, export/quantize.py) when it is shipped."""
     import torch
 
-    entry = json.loads((models_dir / "manifest.json").read_text())["models"][name]
+    entries = json.loads((models_dir / "manifest.json").read_text())["models"]
+    entry = entries[name]
     path = models_dir / entry["file"]
     x = points[None].astype(np.float32)  # (1, N, 3)
     torch.set_num_threads(threads)
@@ -125,11 +144,19 @@ def ort_vs_eager(models_dir: Path, root: Path, points: np.ndarray, threads: int,
         with torch.inference_mode():
             net(tx)
 
-    ort_ms = time_runs(lambda: session.run(["coarse", "dense"], {"points": x}), runs)
-    eager_ms = time_runs(eager, runs)
+    fns = {"ort_ms": lambda: session.run(["coarse", "dense"], {"points": x}), "eager_ms": eager}
+    int8 = entries.get(f"{name}_int8")
+    out: dict[str, Any] = {}
+    if int8 is not None and int8.get("quantized_from", {}).get("sha256") == entry["sha256"]:
+        quant = _ort_session(models_dir / int8["file"], threads)
+        fns["ort_int8_ms"] = lambda: quant.run(["coarse", "dense"], {"points": x})
+        dense = session.run(["dense"], {"points": x})[0]
+        out["int8"] = {"model": f"{name}_int8", "file": int8["file"],
+                       "mean_abs_diff": float(np.abs(quant.run(["dense"], {"points": x})[0] - dense).mean())}
+    times = time_interleaved(fns, runs)
     return {"model": name, "version": entry.get("version"), "input_points": int(len(points)), "threads": threads,
-            "runs": runs, "weights": source, "max_abs_diff": diff, "ort_ms": summarize(ort_ms),
-            "eager_ms": summarize(eager_ms), "torch_threads": torch.get_num_threads()}
+            "runs": runs, "weights": source, "max_abs_diff": diff, "torch_threads": torch.get_num_threads(),
+            **{k: summarize(v) for k, v in times.items()}, **out}
 
 
 def load_pipeline(models_dir: Path, threads: int, name: str = "s2unet"):

@@ -20,12 +20,26 @@ def cpu_model(cpuinfo: str) -> str:
     return "unknown"
 
 
+INT8_FLAGS = ("avx2", "avx512_vnni", "avx_vnni", "amx_int8")  # the int8 GEMM paths of ONNX Runtime's MLAS
+
+
+def cpu_flags(cpuinfo: str, wanted: tuple[str, ...] = INT8_FLAGS) -> list[str]:
+    """Which of `wanted` the first `flags` line of a /proc/cpuinfo text lists (the int8 speed depends on them)."""
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "flags":
+            have = set(value.split())
+            return [f for f in wanted if f in have]
+    return []
+
+
 def machine_info() -> dict:
-    """CPU model, core counts, load, OS, Python and package versions of this machine."""
+    """CPU model and int8 instruction sets, core counts, load, OS, Python and package versions of this machine."""
     try:
-        cpu = cpu_model(Path("/proc/cpuinfo").read_text())
+        text = Path("/proc/cpuinfo").read_text()
+        cpu, flags = cpu_model(text), cpu_flags(text)
     except OSError:
-        cpu = platform.processor() or "unknown"
+        cpu, flags = platform.processor() or "unknown", []
     try:
         usable = len(os.sched_getaffinity(0))
     except AttributeError:
@@ -36,7 +50,7 @@ def machine_info() -> dict:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             versions[name] = None
-    return {"cpu": cpu, "logical_cores": os.cpu_count(), "usable_cores": usable,
+    return {"cpu": cpu, "int8_flags": flags, "logical_cores": os.cpu_count(), "usable_cores": usable,
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
             "os": platform.platform(), "python": sys.version.split()[0], "packages": versions}
 
@@ -68,7 +82,7 @@ def render_markdown(results: dict) -> str:
          f"- date: {meta['date']}",
          f"- command: `{meta['command']}`",
          f"- machine: {mach['cpu']}, {mach['usable_cores']} usable of {mach['logical_cores']} logical cores, "
-         f"{mach['os']}",
+         f"{mach['os']}; int8 instructions: {', '.join(mach.get('int8_flags') or []) or 'none found'}",
          "- load average at start: " + (", ".join(f"{x:.2f}" for x in mach["load_average"])
                                         if mach.get("load_average") else "-"),
          f"- python {mach['python']}, " + ", ".join(f"{k} {v}" for k, v in mach["packages"].items() if v), "",
@@ -88,9 +102,16 @@ def render_markdown(results: dict) -> str:
           f"{mo['threads']} thread(s) for both runtimes, medians of {mo['runs']} runs after 2 warm-up runs. "
           f"Torch weights: {mo['weights']}; outputs agree to {mo['max_abs_diff']:.1e}.", "",
           "| runtime | p50 ms | p95 ms | min ms |", "|---|---|---|---|"]
-    for label, key in (("ONNX Runtime", "ort_ms"), ("PyTorch eager", "eager_ms")):
-        s = mo[key]
-        L.append(f"| {label} | {fmt_num(s['p50'])} | {fmt_num(s['p95'])} | {fmt_num(s['min'])} |")
+    for label, key in (("ONNX Runtime, fp32", "ort_ms"), ("ONNX Runtime, int8", "ort_int8_ms"),
+                       ("PyTorch eager, fp32", "eager_ms")):
+        if key in mo:
+            s = mo[key]
+            L.append(f"| {label} | {fmt_num(s['p50'])} | {fmt_num(s['p95'])} | {fmt_num(s['min'])} |")
+    if "int8" in mo:
+        L += ["", f"int8: `{mo['int8']['file']}`, static quantisation of the same weights (export/quantize.py); "
+              f"mean |int8 - fp32| of the dense output on this input {mo['int8']['mean_abs_diff']:.1e} (canonical "
+              "units; its quality on the held-out cars is in docs/completion.md). The three runtimes are timed in "
+              "turn, one call each per round."]
     L += ["", "Full pipeline (`CompletionPipeline.complete`: input FPS cap, ONNX Runtime, FPS to "
           f"{meta['num_points']} points, fidelity), the model-only reference of the end-to-end ratios:", "",
           "| input points | p50 ms | p95 ms | p99 ms |", "|---|---|---|---|"]

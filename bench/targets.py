@@ -46,6 +46,7 @@ def compute_ratios(model_only: dict, pipeline_ms: dict[str, dict], cells: list[d
     pipe = (pipeline_ms.get(str(ref_points)) or {}).get("p50")
     out = {
         "ort_speedup": ratio(model_only["eager_ms"]["p50"], model_only["ort_ms"]["p50"]),
+        "ort_int8_speedup": ratio(model_only["eager_ms"]["p50"], (model_only.get("ort_int8_ms") or {}).get("p50")),
         "binary_e2e_over_pipeline": ratio(_p50(find_cell(cells, "binary", ref_points, 1)), pipe),
         "json_e2e_over_pipeline": ratio(_p50(find_cell(cells, "json", ref_points, 1)), pipe),
     }
@@ -98,8 +99,10 @@ def _target(tid: str, text: str, value: float | None, op: str, threshold: float)
 def evaluate_targets(ratios: dict[str, float | None], overload: dict) -> list[dict]:
     """One row per target: {id, target, value, op, threshold, met (True / False / None when not measured)}."""
     rows = [
-        _target("ort_speedup", "ONNX Runtime vs PyTorch eager speed-up (same S2U-Net, input, threads)",
+        _target("ort_speedup", "ONNX Runtime vs PyTorch eager speed-up (same S2U-Net, input, threads; fp32 graph)",
                 ratios["ort_speedup"], ">=", ORT_SPEEDUP_MIN),
+        _target("ort_int8_speedup", "ONNX Runtime vs PyTorch eager speed-up, the same S2U-Net weights quantised "
+                "to int8 (export/quantize.py)", ratios.get("ort_int8_speedup"), ">=", ORT_SPEEDUP_MIN),
         _target("binary_overhead", "binary end-to-end median / pipeline-only median (1 client)",
                 ratios["binary_e2e_over_pipeline"], "<=", BINARY_OVERHEAD_MAX),
         _target("json_overhead", "JSON end-to-end median / pipeline-only median (1 client)",

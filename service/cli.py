@@ -95,7 +95,7 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", required=True, help=f"output file ({' '.join(OUTPUTS)})")
     c.add_argument("--box", help="cx,cy,cz,l,w,h,yaw: the input is in the sensor frame (else canonical); "
                                 "write --box=-3,... when it starts with a minus")
-    c.add_argument("--model", help="s2unet (default) or pcn")
+    c.add_argument("--model", help="s2unet (default), s2unet_int8 or pcn")
     c.add_argument("--num-points", type=int, default=16384, help="points in the output (default 16384)")
     c.add_argument("--models-dir", help="models folder (default PCS_MODEL_DIR or ./models)")
     c.add_argument("--threads", type=int, help="ONNX Runtime threads (default PCS_THREADS)")

@@ -34,6 +34,7 @@ class S2UNetConfig:
     grid_scale: float = 0.2  # 2-D codes in [-scale, scale]^2 (PU-GAN)
     offset_scale: float = 0.1  # offsets are tanh-bounded to this radius around the coarse point
     refine: int = 0  # width of the coarse-point refinement branch (0 = off, the paper's network; see CoarseRefine)
+    head_context: int = 0  # width of the per-patch context of the output head (0 = off, the paper's; HeadContext)
 
     @property
     def num_dense(self) -> int:
@@ -153,14 +154,14 @@ class CoarseFeatures(nn.Module):
     def forward(
         self, coarse: torch.Tensor, feature: torch.Tensor, subset: torch.Tensor | None
     ) -> torch.Tensor:
-        b, p, _ = coarse.shape
+        b = coarse.shape[0]
         seeds = coarse if subset is None else coarse[:, subset]  # (B, P', 3)
         k = self.k
         d = torch.cdist(seeds, coarse)  # (B, P', P)
         idx = d.topk(k, dim=2, largest=False).indices  # (B, P', K)
-        nbrs = torch.gather(
-            coarse.unsqueeze(1).expand(b, seeds.shape[1], p, 3), 2, idx.unsqueeze(-1).expand(-1, -1, -1, 3)
-        )  # (B, P', K, 3)
+        # one flat gather of P'*K rows (not a (B, P', P, 3) expansion of the coarse cloud)
+        flat = idx.reshape(b, -1, 1).expand(-1, -1, 3)  # (B, P'*K, 3)
+        nbrs = torch.gather(coarse, 1, flat).view(b, seeds.shape[1], k, 3)  # (B, P', K, 3)
         centre = seeds.unsqueeze(2).expand_as(nbrs)  # (B, P', K, 3)
         edge = torch.cat([centre, nbrs - centre], dim=3).permute(0, 3, 1, 2)  # (B, 6, P', K)
         local = self.edge(edge).max(dim=3).values  # (B, C, P')
@@ -193,6 +194,29 @@ class CoarseRefine(nn.Module):
         return self.out(torch.relu(self.hidden(x))).transpose(1, 2)  # (B, P', 3)
 
 
+class HeadContext(nn.Module):
+    """A per-patch term added to the output head's hidden layer: [xyz | feature (C) | global code] -> width -> 64.
+
+    Not in the paper (docs/completion.md, stage 4): CoarseRefine moves a patch as a whole; this lets the wide
+    context change the *shape* of each patch (the head's hidden units of all r copies of a coarse point are shifted
+    alike, before the ReLU). Per coarse point, so its cost is 1024 x width x (C + 67) per sample; the last layer
+    starts at zero, so a network grown by it computes exactly what it computed before.
+    """
+
+    def __init__(self, c: int, latent: int, width: int, hidden: int) -> None:
+        super().__init__()
+        self.local = nn.Conv1d(3 + c, width, 1)
+        self.glob = nn.Linear(latent, width, bias=False)
+        self.out = nn.Conv1d(width, hidden, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, seeds: torch.Tensor, feat: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
+        """seeds (B, P', 3), feat (B, C, P'), code (B, latent) -> (B, hidden, P', 1), broadcast over the r copies."""
+        x = torch.relu(self.local(torch.cat([seeds.transpose(1, 2), feat], dim=1)) + self.glob(code).unsqueeze(2))
+        return self.out(x).unsqueeze(3)
+
+
 class S2UNet(nn.Module):
     """points (B, N, 3) -> (coarse (B, P, 3), dense (B, P*r, 3)), canonical object frame; FPS to 16384 is outside."""
 
@@ -206,6 +230,7 @@ class S2UNet(nn.Module):
         self.expand = UpDownUp(c, cfg.up_ratio, cfg.grid_scale)
         self.head = nn.Sequential(nn.Conv2d(c, 64, 1), nn.ReLU(), nn.Conv2d(64, 3, 1))
         self.refine = CoarseRefine(c, cfg.latent, cfg.refine) if cfg.refine else None
+        self.context = HeadContext(c, cfg.latent, cfg.head_context, 64) if cfg.head_context else None
 
     def forward(self, points: torch.Tensor, coarse_subset: torch.Tensor | None = None):
         """`coarse_subset` (P',) int64 expands only those coarse points (training on a budget); None = all."""
@@ -216,7 +241,12 @@ class S2UNet(nn.Module):
         if self.refine is not None:
             seeds = seeds + self.refine(seeds, feat, feature)  # (B, P', 3)
         h = self.expand(feat)  # (B, C, P', r)
-        offsets = self.cfg.offset_scale * torch.tanh(self.head(h))  # (B, 3, P', r)
+        if self.context is None:
+            raw = self.head(h)  # (B, 3, P', r)
+        else:
+            hidden = self.head[0](h) + self.context(seeds, feat, feature)  # (B, 64, P', r)
+            raw = self.head[2](self.head[1](hidden))  # (B, 3, P', r)
+        offsets = self.cfg.offset_scale * torch.tanh(raw)  # (B, 3, P', r)
         dense = seeds.unsqueeze(2) + offsets.permute(0, 2, 3, 1)  # (B, P', r, 3)
         return coarse, dense.reshape(points.shape[0], -1, 3)  # (B, P'*r, 3)
 

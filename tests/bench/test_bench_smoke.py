@@ -10,7 +10,7 @@ import pytest
 from bench.__main__ import parse_args
 from bench.clouds import partial_cloud
 from bench.load import check_answer, encode_body
-from bench.report import cpu_model, fmt_num, render_markdown
+from bench.report import cpu_flags, cpu_model, fmt_num, render_markdown
 from bench.server import free_port, server_env
 from bench.stats import percentile, summarize, throughput
 from bench.targets import (
@@ -77,7 +77,7 @@ def _run(**over):
         _cell("json", 2048, 1, 140.0, 7.0), _cell("json", 2048, 4, 260.0, 12.0),
         _cell("json", 2048, 16, 600.0, 12.0, {"200": 40, "503": 9}, p99=1000.0),
     ]
-    model_only = {"ort_ms": {"p50": 50.0}, "eager_ms": {"p50": 200.0}}
+    model_only = {"ort_ms": {"p50": 50.0}, "ort_int8_ms": {"p50": 40.0}, "eager_ms": {"p50": 200.0}}
     pipeline = {"2048": {"p50": 100.0, "p95": 101.0, "p99": 102.0}}
     for k, v in over.items():
         if k == "model_only":
@@ -90,7 +90,7 @@ def _run(**over):
 def test_ratios_and_targets_met():
     model_only, pipeline, cells = _run()
     r = compute_ratios(model_only, pipeline, cells)
-    assert r["ort_speedup"] == pytest.approx(4.0)
+    assert r["ort_speedup"] == pytest.approx(4.0) and r["ort_int8_speedup"] == pytest.approx(5.0)
     assert r["binary_e2e_over_pipeline"] == pytest.approx(1.10)
     assert r["json_e2e_over_pipeline"] == pytest.approx(1.40)
     assert r["binary_scaling_4_over_1"] == pytest.approx(1.8)
@@ -99,7 +99,7 @@ def test_ratios_and_targets_met():
     # bound = 2 * ceil(10 / 2) * p50(1 client): binary 1100 ms, json 1400 ms
     assert ov["worst_p99_over_bound"] == pytest.approx(900.0 / 1100.0)
     rows = evaluate_targets(r, ov)
-    assert {t["id"] for t in rows} == {"ort_speedup", "binary_overhead", "json_overhead", "scaling",
+    assert {t["id"] for t in rows} == {"ort_speedup", "ort_int8_speedup", "binary_overhead", "json_overhead", "scaling",
                                        "overload_503", "no_other_5xx", "bounded_latency"}
     assert all(t["met"] is True for t in rows), rows
 
@@ -114,6 +114,7 @@ def test_targets_missed_and_not_measured():
     r = compute_ratios(model_only, pipeline, cells)
     rows = {t["id"]: t for t in evaluate_targets(r, overload_facts(cells, 10, 2))}
     assert rows["ort_speedup"]["met"] is False
+    assert rows["ort_int8_speedup"]["met"] is None  # no int8 model shipped: not measured, not met
     assert rows["scaling"]["met"] is None and rows["scaling"]["value"] is None
     assert rows["overload_503"]["met"] is False
     assert rows["no_other_5xx"]["met"] is False
@@ -137,22 +138,39 @@ def test_small_helpers():
     assert fmt_num(None) == "-" and fmt_num(3) == "3" and fmt_num(1.234, 2) == "1.23"
 
 
+def test_time_interleaved_calls_each_function_in_turn():
+    from bench.model import time_interleaved
+
+    calls = []
+    times = time_interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, runs=3, warmup=1)
+    assert calls == ["a", "b"] * 4
+    assert set(times) == {"a", "b"} and all(len(v) == 3 and min(v) >= 0 for v in times.values())
+    with pytest.raises(ValueError, match="runs: expected >= 1"):
+        time_interleaved({"a": lambda: None}, runs=0)
+
+
 def test_cpu_model():
     text = "processor\t: 0\nvendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) CPU @ 2.20GHz\n"
     assert cpu_model(text) == "Intel(R) Xeon(R) CPU @ 2.20GHz"
     assert cpu_model("processor : 0\n") == "unknown"
+    flags = "flags\t\t: fpu sse avx2 avx512f amx_int8 amx_tile\nflags : avx512_vnni\n"
+    assert cpu_flags(flags) == ["avx2", "amx_int8"]  # the first flags line, in the order asked for
+    assert cpu_flags("processor : 0\n") == []
 
 
 def _results():
     model_only, pipeline, cells = _run()
     model_only = {"version": "1", "input_points": 2048, "threads": 1, "runs": 20, "weights": "checkpoint x",
                   "max_abs_diff": 1e-7, "ort_ms": {"p50": 50.0, "p95": 52.0, "min": 49.0},
-                  "eager_ms": {"p50": 200.0, "p95": 210.0, "min": 190.0}}
+                  "ort_int8_ms": {"p50": 40.0, "p95": 41.0, "min": 39.0},
+                  "eager_ms": {"p50": 200.0, "p95": 210.0, "min": 190.0},
+                  "int8": {"file": "s2unet_int8.onnx", "mean_abs_diff": 1e-3}}
     ratios = compute_ratios(model_only, pipeline, cells)
     ov = overload_facts(cells, 10, 2)
     return {
         "meta": {"date": "2026-01-01 00:00:00 UTC", "command": "python -m bench", "json_out": "docs/results/b.json",
-                 "machine": {"cpu": "Test CPU", "usable_cores": 2, "logical_cores": 2, "os": "Linux",
+                 "machine": {"cpu": "Test CPU", "int8_flags": ["avx2"], "usable_cores": 2, "logical_cores": 2,
+                             "os": "Linux",
                              "load_average": [0.1, 0.2, 0.3], "python": "3.11.7",
                              "packages": {"onnxruntime": "1.23.2", "torch": "2.13.0"}},
                  "server": {"env": {"PCS_THREADS": "1"}, "capacity": 10, "startup_s": 2.0},
@@ -170,7 +188,9 @@ def test_render_markdown_has_every_section_and_is_deterministic():
     for heading in ("## Targets", "## Server settings", "## Model alone", "## POST /complete, binary",
                     "## POST /complete, JSON", "## Method"):
         assert heading in md
-    assert "Test CPU" in md and "onnxruntime 1.23.2" in md and "`python -m bench`" in md
+    assert "Test CPU" in md and "int8 instructions: avx2" in md
+    assert "onnxruntime 1.23.2" in md and "`python -m bench`" in md
+    assert "| ONNX Runtime, int8 | 40.0 |" in md and "s2unet_int8.onnx" in md
     assert "something odd" in md and "| `PCS_THREADS` | `1` |" in md
     assert md.count("| met |") == len(res["targets"])
     # one row per cell in the HTTP tables

@@ -17,14 +17,17 @@ from model_core.nets.s2unet import S2UNet, S2UNetConfig
     [
         S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32)),
         S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64)),
+        S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48)),
         PCN(PCNConfig(num_coarse=128, latent=256, fold_width=64)),
     ],
-    ids=["s2unet", "s2unet-refine", "pcn"],
+    ids=["s2unet", "s2unet-refine", "s2unet-refine-context", "pcn"],
 )
 def test_onnx_matches_pytorch(net, tmp_path):
     torch.manual_seed(0)
     if getattr(net, "refine", None) is not None:  # a trained branch, not its all-zero start
         torch.nn.init.normal_(net.refine.out.weight, std=0.05)
+    if getattr(net, "context", None) is not None:
+        torch.nn.init.normal_(net.context.out.weight, std=0.05)
     path = export_onnx(net.eval(), tmp_path / "m.onnx")
     diffs = parity(net, path, PARITY_SIZES)
     assert set(diffs) == set(PARITY_SIZES)
@@ -42,5 +45,8 @@ def test_shipped_models_match_their_manifest():
         path = models / entry["file"]
         assert path.exists(), name
         assert sha256_file(path) == entry["sha256"], name
-        assert max(entry["parity_max_abs_diff"].values()) <= 1e-4, name
+        if "quantized_from" in entry:  # int8: close to its fp32 source, not equal (export/quantize.py)
+            assert max(d["mean_abs"] for d in entry["parity_vs_fp32"].values()) <= 5e-3, name
+        else:
+            assert max(entry["parity_max_abs_diff"].values()) <= 1e-4, name
     assert json.loads((models / "manifest.json").read_text())["models"]

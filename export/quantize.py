@@ -1,0 +1,147 @@
+"""Static int8 quantisation of an exported completion model (ONNX Runtime QDQ), recorded as its own manifest entry.
+
+    python -m export quantize --model s2unet --data data/cars-v1            # -> models/s2unet_int8.onnx
+
+The fp32 graph in the models folder is quantised after the fact (no retraining): weights to int8 per tensor,
+activations to uint8 with ranges calibrated (min / max) on partials drawn by the *training* sampler of the cars
+dataset (never the validation or test split). Every op ONNX Runtime can run in int8 is quantised, so that the dense
+(1024 x 18 copies x 64 channels) tensors stay in int8 from one layer to the next, except the nodes that compute
+output coordinates (`coordinate_nodes`): a uint8 coordinate would put the points on a ~4 mm lattice, which PU-GAN
+uniformity at 0.4 % sees at once. On CPUs with AMX / VNNI int8 units this runs about 2x faster than the fp32 graph
+(docs/performance.md); its quality on the held-out cars is in docs/completion.md.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from onnxruntime.quantization import CalibrationDataReader
+
+from export.completion import PARITY_SIZES, metrics_for, update_manifest
+from model_core.pipelines.completion import read_manifest, sha256_file
+
+# ops quantised in QDQ form (ONNX Runtime fuses each DQ -> op -> Q into one int8 kernel, or drops Q/DQ pairs
+# around data-movement ops)
+QUANTIZED_OPS = ("Conv", "MatMul", "Gemm", "Add", "Mul", "Relu", "Transpose", "Softmax", "Concat", "Expand",
+                 "Unsqueeze", "Squeeze", "Reshape", "Max", "GatherElements")
+# layers whose output is a learned quantity in its own right: the walk back from an output stops after them
+LAYER_OPS = frozenset({"Conv", "Gemm", "MatMul"})
+
+
+def coordinate_nodes(model: Any) -> list[str]:
+    """Names of the nodes that must stay fp32 so that coordinates do: the nodes that compute the graph's outputs
+    (walking back from every output through element-wise and shape nodes, up to and including the first Conv /
+    Gemm / MatMul on each path, the layer that regresses them), and the non-layer nodes that read those
+    coordinates (the coarse cloud's kNN distances, gathers and transposes): a quantised reader would put a
+    QuantizeLinear / DequantizeLinear pair on the coordinate tensor itself, which every reader then shares."""
+    producer = {out: node for node in model.graph.node for out in node.output}
+    keep: list[str] = []
+    todo = [o.name for o in model.graph.output]
+    seen: set[str] = set()
+    while todo:
+        tensor = todo.pop()
+        node = producer.get(tensor)
+        if node is None or node.name in seen:
+            continue
+        seen.add(node.name)
+        keep.append(node.name)
+        if node.op_type not in LAYER_OPS:
+            todo.extend(node.input)
+    coords = {out for node in model.graph.node if node.name in seen for out in node.output}
+    keep += [n.name for n in model.graph.node
+             if n.name not in seen and n.op_type not in LAYER_OPS and set(n.input) & coords]
+    return keep
+
+
+def calibration_inputs(data_dir: str | Path, count: int = 16, seed: int = 0) -> list[np.ndarray]:
+    """`count` partials (N, 3) from the training sampler of the cars dataset (LiDAR and depth, thinned alike)."""
+    from model_core.data.cars import CarShards
+
+    if count < 1:
+        raise ValueError(f"count: expected >= 1 calibration inputs, got {count}")
+    data = CarShards(data_dir, split="train")
+    rng = np.random.default_rng(seed)
+    return [np.asarray(data.sample(rng)[0], np.float32) for _ in range(count)]
+
+
+class _Reader(CalibrationDataReader):
+    """A calibration data reader over a list of (N, 3) clouds."""
+
+    def __init__(self, clouds: list[np.ndarray]) -> None:
+        self._it = iter([{"points": np.asarray(c, np.float32)[None]} for c in clouds])
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self._it, None)
+
+
+def parity_vs_float(fp32_path: Path, int8_path: Path, sizes: tuple[int, ...] = PARITY_SIZES,
+                    seed: int = 0) -> dict[str, dict[str, float]]:
+    """Per input size: mean and max |int8 - fp32| of the dense output (canonical units)."""
+    import onnxruntime as ort
+
+    ref, quant = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in (fp32_path, int8_path))
+    rng = np.random.default_rng(seed)
+    out = {}
+    for n in sizes:
+        x = (rng.normal(size=(1, n, 3)) * [0.25, 0.1, 0.1]).astype(np.float32)
+        diff = np.abs(ref.run(["dense"], {"points": x})[0] - quant.run(["dense"], {"points": x})[0])
+        out[str(n)] = {"mean_abs": float(diff.mean()), "max_abs": float(diff.max())}
+    return out
+
+
+def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], source: str = "s2unet",
+                        name: str | None = None, version: str | None = None,
+                        metrics: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Quantise manifest entry `source` of `models_dir` into `<name>.onnx` (default `<source>_int8`) and record it."""
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    models_dir = Path(models_dir)
+    entries = read_manifest(models_dir).get("models", {})
+    if entries.get(source, {}).get("task") != "completion":
+        have = sorted(k for k, v in entries.items() if v.get("task") == "completion")
+        raise ValueError(f"source: expected a completion model of {models_dir / 'manifest.json'} ({have}), "
+                         f"got {source!r}")
+    if not calibration:
+        raise ValueError("calibration: expected at least one (N, 3) cloud")
+    src = entries[source]
+    name = name or f"{source}_int8"
+    fp32_path, out = models_dir / src["file"], models_dir / f"{name}.onnx"
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
+        keep_float = coordinate_nodes(onnx.load(str(pre)))
+        quantize_static(str(pre), str(out), _Reader(calibration), quant_format=QuantFormat.QDQ,
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=False,
+                        op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_exclude=keep_float,
+                        calibrate_method=CalibrationMethod.MinMax)
+    entry = {k: v for k, v in src.items() if k not in ("parity_max_abs_diff", "metrics")}
+    entry.update({
+        "version": version or src.get("version", "1"),
+        "file": out.name,
+        "sha256": sha256_file(out),
+        "bytes": out.stat().st_size,
+        "precision": "int8 weights, uint8 activations (static QDQ, min-max calibration); output coordinates fp32",
+        "quantized_from": {"name": source, "file": src["file"], "sha256": src["sha256"],
+                           "version": src.get("version")},
+        "calibration": {"inputs": len(calibration), "points": [int(len(c)) for c in calibration],
+                        "source": "training sampler of the cars dataset (train split)"},
+        "kept_float": keep_float,
+        "parity_vs_fp32": parity_vs_float(fp32_path, out),
+        "metrics": metrics or {},
+    })
+    update_manifest(models_dir, name, entry)
+    return entry
+
+
+def quantize_cli(models_dir: str, model: str, data: str, name: str | None, count: int, version: str | None,
+                 metrics_file: str | None) -> dict[str, Any]:
+    import json
+
+    name = name or f"{model}_int8"
+    metrics = metrics_for(json.loads(Path(metrics_file).read_text()), name) if metrics_file else None
+    return quantize_completion(models_dir, calibration_inputs(data, count), model, name, version, metrics)

@@ -1,0 +1,77 @@
+"""Static int8 quantisation (export/quantize.py): a real int8 graph, fp32 output coordinates, close to its source,
+loadable by the pipeline, and clear errors for a wrong source."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from export.completion import export_onnx, manifest_entry, parity, update_manifest
+from export.quantize import coordinate_nodes, quantize_completion
+from model_core.nets.s2unet import S2UNet, S2UNetConfig
+from model_core.pipelines.completion import CompletionPipeline, read_manifest, sha256_file
+
+CFG = S2UNetConfig(num_coarse=64, up_ratio=18, latent=128, channels=32, refine=64, head_context=32)
+
+
+@pytest.fixture(scope="module")
+def models_dir(tmp_path_factory):
+    torch.manual_seed(0)
+    net = S2UNet(CFG).eval()
+    for branch in (net.refine.out, net.context.out):  # trained branches, not their all-zero start
+        torch.nn.init.normal_(branch.weight, std=0.05)
+    root = tmp_path_factory.mktemp("models")
+    path = export_onnx(net, root / "s2unet.onnx")
+    entry = manifest_entry("s2unet", net, path, {"step": 0}, "7", None, parity(net, path, (37,)))
+    update_manifest(root, "s2unet", entry)
+    rng = np.random.default_rng(0)
+    clouds = [rng.normal(scale=[0.25, 0.1, 0.1], size=(n, 3)) for n in (5, 60, 256, 900)]
+    quantize_completion(root, clouds)
+    return root
+
+
+def test_the_result_is_an_int8_graph_recorded_in_the_manifest(models_dir):
+    entries = read_manifest(models_dir)["models"]
+    entry, src = entries["s2unet_int8"], entries["s2unet"]
+    assert sha256_file(models_dir / entry["file"]) == entry["sha256"]
+    assert entry["quantized_from"]["sha256"] == src["sha256"] and entry["version"] == "7"
+    ops = {n.op_type for n in onnx.load(str(models_dir / entry["file"])).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+
+
+def test_output_coordinates_stay_float(models_dir):
+    """The nodes regressing the outputs are not quantised: no DequantizeLinear produces an output, and the dense
+    cloud is not on a uint8 lattice."""
+    model = onnx.load(str(models_dir / "s2unet_int8.onnx"))
+    producer = {o: n for n in model.graph.node for o in n.output}
+    assert all(producer[o.name].op_type != "DequantizeLinear" for o in model.graph.output)
+    pipe = CompletionPipeline(models_dir, threads=1, names=("s2unet_int8",))
+    x = np.random.default_rng(1).normal(scale=[0.25, 0.1, 0.1], size=(300, 3))
+    dense = pipe.complete(x, num_points=1000).points
+    assert len(np.unique(dense[:, 0])) > 512
+
+
+def test_close_to_the_fp32_source_for_any_input_size(models_dir):
+    both = CompletionPipeline(models_dir, threads=1)
+    rng = np.random.default_rng(2)
+    for n in (1, 37, 2048):
+        x = rng.normal(scale=[0.25, 0.1, 0.1], size=(n, 3))
+        a = both.models["s2unet"].run(x.astype(np.float32))[1]
+        b = both.models["s2unet_int8"].run(x.astype(np.float32))[1]
+        assert a.shape == b.shape
+        assert np.abs(a - b).mean() < 0.05 * a.std(), n
+
+
+def test_coordinate_nodes_walk_back_to_the_regressing_layers(models_dir):
+    names = coordinate_nodes(onnx.load(str(models_dir / "s2unet.onnx")))
+    assert any("head.2" in n for n in names) and any("coarse/fc" in n for n in names)
+    assert not any("expand/" in n for n in names)  # the expansion itself is quantised
+
+
+def test_wrong_source_is_a_value_error(models_dir):
+    with pytest.raises(ValueError, match="source: expected a completion model"):
+        quantize_completion(models_dir, [np.zeros((3, 3))], source="votenet")
+    with pytest.raises(ValueError, match="calibration"):
+        quantize_completion(models_dir, [], source="s2unet")
