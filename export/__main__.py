@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> None:
     quant.add_argument("--model", default="s2unet", help="manifest name of the fp32 model")
     quant.add_argument("--data", required=True, help="cars dataset whose *training* sampler calibrates the ranges")
     quant.add_argument("--name", default=None, help="manifest name of the result (default: <model>_int8)")
-    quant.add_argument("--calibration", type=int, default=16, help="number of calibration partials")
+    quant.add_argument("--calibration", type=int, default=64, help="number of calibration partials")
     quant.add_argument("--models-dir", default="models")
     quant.add_argument("--version", default=None, help="default: the fp32 model's version")
     quant.add_argument("--metrics", default=None, help="evaluation JSON whose numbers go into the manifest")

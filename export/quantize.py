@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from onnxruntime.quantization import CalibrationDataReader
 
-from export.completion import PARITY_SIZES, metrics_for, update_manifest
+from export.completion import metrics_for, update_manifest
 from model_core.pipelines.completion import read_manifest, sha256_file
 
 # ops quantised in QDQ form (ONNX Runtime fuses each DQ -> op -> Q into one int8 kernel, or drops Q/DQ pairs
@@ -34,9 +34,10 @@ LAYER_OPS = frozenset({"Conv", "Gemm", "MatMul"})
 def coordinate_nodes(model: Any) -> list[str]:
     """Names of the nodes that must stay fp32 so that coordinates do: the nodes that compute the graph's outputs
     (walking back from every output through element-wise and shape nodes, up to and including the first Conv /
-    Gemm / MatMul on each path, the layer that regresses them), and the non-layer nodes that read those
-    coordinates (the coarse cloud's kNN distances, gathers and transposes): a quantised reader would put a
-    QuantizeLinear / DequantizeLinear pair on the coordinate tensor itself, which every reader then shares."""
+    Gemm / MatMul on each path, the layer that regresses them); the non-layer nodes that read those coordinates
+    (the coarse cloud's kNN distances, gathers and transposes: a quantised reader would put a QuantizeLinear /
+    DequantizeLinear pair on the coordinate tensor itself, which every reader then shares); and the nodes that
+    read the input points, up to and including the first layer."""
     producer = {out: node for node in model.graph.node for out in node.output}
     keep: list[str] = []
     todo = [o.name for o in model.graph.output]
@@ -53,6 +54,21 @@ def coordinate_nodes(model: Any) -> list[str]:
     coords = {out for node in model.graph.node if node.name in seen for out in node.output}
     keep += [n.name for n in model.graph.node
              if n.name not in seen and n.op_type not in LAYER_OPS and set(n.input) & coords]
+    # the input coordinates, forward to the first layer on each path (a uint8 input would be clipped to the
+    # calibrated range and put on the same ~4 mm lattice)
+    readers: dict[str, list[Any]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    todo = [i.name for i in model.graph.input]
+    while todo:
+        for node in readers.get(todo.pop(), []):
+            if node.name in seen:
+                continue
+            seen.add(node.name)
+            keep.append(node.name)
+            if node.op_type not in LAYER_OPS:
+                todo.extend(node.output)
     return keep
 
 
@@ -90,7 +106,7 @@ def reduce_max_in_int8(model: Any) -> int:
     return moved
 
 
-def calibration_inputs(data_dir: str | Path, count: int = 16, seed: int = 0) -> list[np.ndarray]:
+def calibration_inputs(data_dir: str | Path, count: int = 64, seed: int = 0) -> list[np.ndarray]:
     """`count` partials (N, 3) from the training sampler of the cars dataset (LiDAR and depth, thinned alike)."""
     from model_core.data.cars import CarShards
 
@@ -111,24 +127,42 @@ class _Reader(CalibrationDataReader):
         return next(self._it, None)
 
 
-def parity_vs_float(fp32_path: Path, int8_path: Path, sizes: tuple[int, ...] = PARITY_SIZES,
-                    seed: int = 0) -> dict[str, dict[str, float]]:
-    """Per input size: mean and max |int8 - fp32| of the dense output (canonical units)."""
+def parity_clouds(data_dir: str | Path | None = None, count: int = 8, seed: int = 0) -> dict[str, np.ndarray]:
+    """Inputs on which int8 is compared with fp32: `count` validation partials (the data the model is for; never
+    used for calibration) and, as the export parity check does, Gaussian clouds of 37 and 2048 points, which reach
+    beyond the canonical box and so show what happens outside the calibrated ranges."""
+    rng = np.random.default_rng(seed)
+    clouds = {f"gaussian {n}": (rng.normal(size=(n, 3)) * [0.25, 0.1, 0.1]).astype(np.float32) for n in (37, 2048)}
+    if data_dir is not None:
+        from model_core.data.cars import CarShards
+
+        val = CarShards(data_dir, split="val")
+        for q in np.linspace(0, len(val) - 1, count).astype(int):
+            clouds[f"validation partial {q}"] = np.asarray(val.partials[q], np.float32)
+    return clouds
+
+
+def parity_vs_float(fp32_path: Path, int8_path: Path, clouds: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Per input: the input size, mean and max |int8 - fp32| of the dense output (canonical units, point by point:
+    dense point m is copy j of coarse point p in both) and the Chamfer-L1 distance between the two dense clouds."""
     import onnxruntime as ort
 
+    from model_core.geometry.metrics import chamfer_l1
+
     ref, quant = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in (fp32_path, int8_path))
-    rng = np.random.default_rng(seed)
     out = {}
-    for n in sizes:
-        x = (rng.normal(size=(1, n, 3)) * [0.25, 0.1, 0.1]).astype(np.float32)
-        diff = np.abs(ref.run(["dense"], {"points": x})[0] - quant.run(["dense"], {"points": x})[0])
-        out[str(n)] = {"mean_abs": float(diff.mean()), "max_abs": float(diff.max())}
+    for key, x in clouds.items():
+        a, b = (s.run(["dense"], {"points": x[None].astype(np.float32)})[0][0] for s in (ref, quant))
+        out[key] = {"points": int(len(x)), "mean_abs": float(np.abs(a - b).mean()),
+                    "max_abs": float(np.abs(a - b).max()),
+                    "chamfer_l1": float(chamfer_l1(a.astype(np.float64), b.astype(np.float64)))}
     return out
 
 
 def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], source: str = "s2unet",
                         name: str | None = None, version: str | None = None,
-                        metrics: dict[str, Any] | None = None) -> dict[str, Any]:
+                        metrics: dict[str, Any] | None = None,
+                        checks: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
     """Quantise manifest entry `source` of `models_dir` into `<name>.onnx` (default `<source>_int8`) and record it."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -170,7 +204,7 @@ def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], s
                         "source": "training sampler of the cars dataset (train split)"},
         "kept_float": keep_float,
         "max_pools_in_int8": moved,
-        "parity_vs_fp32": parity_vs_float(fp32_path, out),
+        "parity_vs_fp32": parity_vs_float(fp32_path, out, checks if checks is not None else parity_clouds()),
         "metrics": metrics or {},
     })
     update_manifest(models_dir, name, entry)
@@ -183,4 +217,5 @@ def quantize_cli(models_dir: str, model: str, data: str, name: str | None, count
 
     name = name or f"{model}_int8"
     metrics = metrics_for(json.loads(Path(metrics_file).read_text()), name) if metrics_file else None
-    return quantize_completion(models_dir, calibration_inputs(data, count), model, name, version, metrics)
+    return quantize_completion(models_dir, calibration_inputs(data, count), model, name, version, metrics,
+                               parity_clouds(data))

@@ -4,7 +4,10 @@ Used to choose training settings on the **validation** split (docs/completion.md
 split is only read by the final evaluation (`python -m model_core.evaluate completion`). Per checkpoint and
 input-size bucket: CD-L1 x1000 of the output (FPS to 16384 points, as the pipeline does) and of the coarse cloud,
 its two directions (accuracy: output -> GT, completeness: GT -> output, mean unsquared distances x1000), and PU-GAN
-uniformity at p = 0.4% and 1.2%.
+uniformity at p = 0.4% and 1.2%; and two facts about the shape of the output: `spacing`, the mean distance from
+an output point to its nearest other output point (x1000; a cloud spread over more surface has a larger one), and
+`patch_thickness`, the mean over coarse points of sqrt(smallest / largest eigenvalue) of the covariance of that
+point's copies (0 for a flat patch, 1 for a round blob).
 
     python -m model_core.evaluate checkpoints runs/a/last.pt runs/b/last.pt --data data/cars-v1 --split val --cars 60
 """
@@ -12,12 +15,25 @@ uniformity at p = 0.4% and 1.2%.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from model_core.evaluate.completion import OUTPUT_POINTS, bucket_of, pick_test_partials, summarise
 from model_core.geometry.metrics import chamfer_directions, chamfer_l1, uniformity_pugan, uniformity_seeds
 from model_core.geometry.sampling import farthest_point_sampling_bucket
 
-METRICS = ("cd_l1", "out_to_gt", "gt_to_out", "coarse_cd_l1", "uniformity_0.4%", "uniformity_1.2%")
+METRICS = ("cd_l1", "out_to_gt", "gt_to_out", "coarse_cd_l1", "uniformity_0.4%", "uniformity_1.2%", "spacing",
+           "patch_thickness")
+
+
+def patch_thickness(dense: np.ndarray, num_coarse: int) -> float:
+    """Mean sqrt(smallest / largest covariance eigenvalue) of each coarse point's copies; dense (P * r, 3) with copy
+    j of coarse point p at row p * r + j."""
+    if num_coarse < 1 or len(dense) % num_coarse:
+        raise ValueError(f"dense: expected a multiple of num_coarse = {num_coarse} rows, got {len(dense)}")
+    g = dense.reshape(num_coarse, -1, 3).astype(np.float64)
+    g = g - g.mean(axis=1, keepdims=True)
+    ev = np.linalg.eigvalsh(np.einsum("pri,prj->pij", g, g) / g.shape[1])  # ascending, (P, 3)
+    return float(np.mean(np.sqrt(np.clip(ev[:, 0], 0, None) / np.maximum(ev[:, 2], 1e-20))))
 
 
 def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: int = 60,
@@ -43,6 +59,7 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
             with torch.inference_mode():
                 coarse, dense = net(torch.from_numpy(np.asarray(x, np.float32))[None])
             out = dense[0].numpy()
+            thickness = patch_thickness(out, coarse.shape[1])
             if len(out) > OUTPUT_POINTS:
                 out = out[farthest_point_sampling_bucket(out, OUTPUT_POINTS)]
             to_gt, to_out = chamfer_directions(out, gt)
@@ -51,7 +68,9 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
                             "out_to_gt": float(to_gt.mean()) * 1e3, "gt_to_out": float(to_out.mean()) * 1e3,
                             "coarse_cd_l1": chamfer_l1(coarse[0].numpy(), gt) * 1e3,
                             "uniformity_0.4%": uniformity_pugan(out, seeds, area, 0.004),
-                            "uniformity_1.2%": uniformity_pugan(out, seeds, area, 0.012)})
+                            "uniformity_1.2%": uniformity_pugan(out, seeds, area, 0.012),
+                            "spacing": float(cKDTree(out).query(out, k=2)[0][:, 1].mean()) * 1e3,
+                            "patch_thickness": thickness})
     return summarise(rows)
 
 

@@ -45,8 +45,9 @@ def test_shipped_models_match_their_manifest():
         path = models / entry["file"]
         assert path.exists(), name
         assert sha256_file(path) == entry["sha256"], name
-        if "quantized_from" in entry:  # int8: close to its fp32 source, not equal (export/quantize.py)
-            assert max(d["mean_abs"] for d in entry["parity_vs_fp32"].values()) <= 5e-3, name
+        if "quantized_from" in entry:  # int8: close to its fp32 source on car partials (export/quantize.py)
+            cars = [d for k, d in entry["parity_vs_fp32"].items() if k.startswith("validation partial")]
+            assert cars and max(d["mean_abs"] for d in cars) <= 2e-3, name
         else:
             assert max(entry["parity_max_abs_diff"].values()) <= 1e-4, name
     assert json.loads((models / "manifest.json").read_text())["models"]
