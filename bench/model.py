@@ -19,7 +19,8 @@ import numpy as np
 from bench.stats import summarize
 
 PARITY_TOL = 1e-4
-CHECKPOINTS = ("runs/s2unet_v3/last.pt", "runs/s2unet_v2/last.pt", "runs/s2unet/last.pt")  # stage 3, 2, 1
+CHECKPOINTS = ("runs/s2unet_v4/last.pt", "runs/s2unet_v3/last.pt", "runs/s2unet_v2/last.pt",
+               "runs/s2unet/last.pt")  # stage 4, 3, 2, 1
 
 
 def time_runs(fn: Callable[[], Any], runs: int, warmup: int = 2) -> list[float]:

@@ -72,40 +72,6 @@ def coordinate_nodes(model: Any) -> list[str]:
     return keep
 
 
-def reduce_max_in_int8(model: Any) -> int:
-    """Move every DequantizeLinear -> ReduceMax to ReduceMax -> DequantizeLinear, in place; returns how many.
-
-    Dequantisation is x -> scale * (x - zero_point) with scale > 0, increasing, so the max of the dequantised tensor
-    is the dequantised max of the uint8 one, exactly. The quantiser leaves the max-pools of the PointNet encoder and
-    of the kNN edge features in fp32 behind a dequantisation of their whole (channels x points) input; after the move
-    only the pooled tensor is dequantised.
-    """
-    from onnx import helper
-
-    producer = {out: node for node in model.graph.node for out in node.output}
-    moved = 0
-    for node in list(model.graph.node):
-        dq = producer.get(node.input[0]) if node.input else None
-        if node.op_type != "ReduceMax" or dq is None or dq.op_type != "DequantizeLinear" or len(node.input) > 1:
-            continue
-        pooled = node.output[0] + "_int8"
-        new_max = helper.make_node("ReduceMax", [dq.input[0]], [pooled], name=node.name + "_int8")
-        new_max.attribute.extend(node.attribute)
-        new_dq = helper.make_node("DequantizeLinear", [pooled, *dq.input[1:]], list(node.output),
-                                  name=node.name + "_dequantize")
-        new_dq.attribute.extend(dq.attribute)
-        at = list(model.graph.node).index(node)
-        model.graph.node.remove(node)
-        model.graph.node.insert(at, new_dq)
-        model.graph.node.insert(at, new_max)
-        moved += 1
-    used = {i for n in model.graph.node for i in n.input} | {o.name for o in model.graph.output}
-    for node in list(model.graph.node):  # dequantisations nobody reads any more
-        if node.op_type == "DequantizeLinear" and not set(node.output) & used:
-            model.graph.node.remove(node)
-    return moved
-
-
 def calibration_inputs(data_dir: str | Path, count: int = 64, seed: int = 0) -> list[np.ndarray]:
     """`count` partials (N, 3) from the training sampler of the cars dataset (LiDAR and depth, thinned alike)."""
     from model_core.data.cars import CarShards
@@ -187,10 +153,6 @@ def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], s
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=False,
                         op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_exclude=keep_float,
                         calibrate_method=CalibrationMethod.MinMax)
-        quantized = onnx.load(str(out))
-        moved = reduce_max_in_int8(quantized)
-        onnx.checker.check_model(quantized)
-        onnx.save(quantized, str(out))
     entry = {k: v for k, v in src.items() if k not in ("parity_max_abs_diff", "metrics")}
     entry.update({
         "version": version or src.get("version", "1"),
@@ -203,7 +165,6 @@ def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], s
         "calibration": {"inputs": len(calibration), "points": [int(len(c)) for c in calibration],
                         "source": "training sampler of the cars dataset (train split)"},
         "kept_float": keep_float,
-        "max_pools_in_int8": moved,
         "parity_vs_fp32": parity_vs_float(fp32_path, out, checks if checks is not None else parity_clouds()),
         "metrics": metrics or {},
     })

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from export.completion import export_onnx, manifest_entry, parity, update_manifest
-from export.quantize import coordinate_nodes, quantize_completion, reduce_max_in_int8
+from export.quantize import coordinate_nodes, quantize_completion
 from model_core.nets.s2unet import S2UNet, S2UNetConfig
 from model_core.pipelines.completion import CompletionPipeline, read_manifest, sha256_file
 
@@ -76,24 +76,3 @@ def test_wrong_source_is_a_value_error(models_dir):
     with pytest.raises(ValueError, match="calibration"):
         quantize_completion(models_dir, [], source="s2unet")
 
-
-def test_max_pool_moved_before_the_dequantisation_gives_the_same_numbers():
-    """DequantizeLinear -> ReduceMax becomes ReduceMax (uint8) -> DequantizeLinear: same output, exactly."""
-    import onnxruntime as ort
-    from onnx import TensorProto, helper
-
-    scale = helper.make_tensor("s", TensorProto.FLOAT, [], [0.02])
-    zero = helper.make_tensor("z", TensorProto.UINT8, [], [100])
-    nodes = [helper.make_node("QuantizeLinear", ["x", "s", "z"], ["q"]),
-             helper.make_node("DequantizeLinear", ["q", "s", "z"], ["d"]),
-             helper.make_node("ReduceMax", ["d"], ["y"], axes=[2], keepdims=0)]
-    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, "N"])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4])], [scale, zero])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
-    x = np.random.default_rng(0).normal(size=(1, 4, 50)).astype(np.float32)
-    before = ort.InferenceSession(model.SerializeToString()).run(None, {"x": x})[0]
-    assert reduce_max_in_int8(model) == 1
-    ops = [n.op_type for n in model.graph.node]
-    assert ops == ["QuantizeLinear", "ReduceMax", "DequantizeLinear"]
-    after = ort.InferenceSession(model.SerializeToString()).run(None, {"x": x})[0]
-    np.testing.assert_array_equal(after, before)
