@@ -6,7 +6,9 @@ input-size bucket: CD-L1 x1000 of the output (FPS to 16384 points, as the pipeli
 its two directions (accuracy: output -> GT, completeness: GT -> output, mean unsquared distances x1000), and PU-GAN
 uniformity at p = 0.4% and 1.2%; and two facts about the shape of the output: `spacing`, the mean distance from
 an output point to its nearest other output point (x1000; a cloud spread over more surface has a larger one), and
-`patch_thickness`, the mean over coarse points of sqrt(smallest / largest eigenvalue) of the covariance of that
+`gt_to_out_seen` / `gt_to_out_unseen`, completeness over the ground-truth points within 2 cm of an input point
+(the observed part of the car) and over those more than 10 cm from every input point (the part the network has to
+invent); `patch_thickness`, the mean over coarse points of sqrt(smallest / largest eigenvalue) of the covariance of that
 point's copies (0 for a flat patch, 1 for a round blob).
 
     python -m model_core.evaluate checkpoints runs/a/last.pt runs/b/last.pt --data data/cars-v1 --split val --cars 60
@@ -21,8 +23,9 @@ from model_core.evaluate.completion import OUTPUT_POINTS, bucket_of, pick_test_p
 from model_core.geometry.metrics import chamfer_directions, chamfer_l1, uniformity_pugan, uniformity_seeds
 from model_core.geometry.sampling import farthest_point_sampling_bucket
 
-METRICS = ("cd_l1", "out_to_gt", "gt_to_out", "coarse_cd_l1", "uniformity_0.4%", "uniformity_1.2%", "spacing",
-           "patch_thickness")
+METRICS = ("cd_l1", "out_to_gt", "gt_to_out", "gt_to_out_seen", "gt_to_out_unseen", "coarse_cd_l1",
+           "uniformity_0.4%", "uniformity_1.2%", "spacing", "patch_thickness")
+SEEN, UNSEEN = 0.02, 0.10  # canonical units (the car is 1 long)
 
 
 def patch_thickness(dense: np.ndarray, num_coarse: int) -> float:
@@ -53,6 +56,8 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
     for car, partial in picks:
         gt, area = data.gt[car].astype(np.float64), float(data.area[car])
         seeds = uniformity_seeds(gt, 1000, seed=car)
+        to_input = cKDTree(partial).query(gt)[0]  # (G,)
+        seen, unseen = to_input < SEEN, to_input > UNSEEN
         x = partial if len(partial) <= max_input_points else partial[
             farthest_point_sampling_bucket(partial, max_input_points)]
         for c, net in nets.items():
@@ -71,6 +76,9 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
                             "uniformity_1.2%": uniformity_pugan(out, seeds, area, 0.012),
                             "spacing": float(cKDTree(out).query(out, k=2)[0][:, 1].mean()) * 1e3,
                             "patch_thickness": thickness})
+            for key, part in (("gt_to_out_seen", seen), ("gt_to_out_unseen", unseen)):
+                if part.any():  # else left out of this car's row (summarise averages the rows that have it)
+                    rows[c][-1][key] = float(to_out[part].mean()) * 1e3
     return summarise(rows)
 
 
@@ -78,5 +86,6 @@ def markdown(result: dict[str, dict[str, dict[str, float]]]) -> str:
     lines = ["| checkpoint | bucket | n | " + " | ".join(METRICS) + " |", "|---" * (3 + len(METRICS)) + "|"]
     for c, per in result.items():
         for g, m in per.items():
-            lines.append(f"| {c} | {g} | {m['count']} | " + " | ".join(f"{m[k]:.4g}" for k in METRICS) + " |")
+            cells = " | ".join(f"{m[k]:.4g}" if k in m else "-" for k in METRICS)
+            lines.append(f"| {c} | {g} | {m['count']} | {cells} |")
     return "\n".join(lines)
