@@ -20,7 +20,7 @@ def main(argv: list[str] | None = None) -> int:
     import onnxruntime as ort
     import torch
 
-    from bench.model import time_runs
+    from bench.model import time_interleaved
     from model_core.nets.pcn import PCN
     from model_core.nets.s2unet import S2UNet, S2UNetConfig
 
@@ -43,10 +43,8 @@ def main(argv: list[str] | None = None) -> int:
             torch.onnx.export(net.eval(), (torch.from_numpy(x),), str(path), input_names=["points"],
                               dynamic_axes={"points": {1: "N"}}, opset_version=17, dynamo=False)
             sessions[name] = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-        times: dict[str, list[float]] = {name: [] for name in sessions}
-        for _ in range(a.runs):
-            for name, s in sessions.items():
-                times[name] += time_runs(lambda s=s: s.run(None, {"points": x}), 1, warmup=1 if not times[name] else 0)
+        times = time_interleaved({name: lambda s=s: s.run(None, {"points": x}) for name, s in sessions.items()},
+                                 a.runs, warmup=1)
     print(f"{a.points} input points, {a.threads} ONNX Runtime threads, median of {a.runs} runs\n")
     print("| model | parameters (M) | ms |\n|---|---|---|")
     for name, t in times.items():

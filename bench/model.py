@@ -25,16 +25,7 @@ CHECKPOINTS = ("runs/s2unet_v4/last.pt", "runs/s2unet_v3/last.pt", "runs/s2unet_
 
 def time_runs(fn: Callable[[], Any], runs: int, warmup: int = 2) -> list[float]:
     """Wall times (ms) of `runs` calls of `fn` after `warmup` untimed calls."""
-    if runs < 1:
-        raise ValueError(f"runs: expected >= 1, got {runs}")
-    for _ in range(warmup):
-        fn()
-    out = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        out.append((time.perf_counter() - t0) * 1e3)
-    return out
+    return time_interleaved({"fn": fn}, runs, warmup)["fn"]
 
 
 def state_dict_from_onnx(onnx_path: str | Path, template: dict[str, Any]) -> dict[str, np.ndarray]:

@@ -31,6 +31,21 @@ QUANTIZED_OPS = ("Conv", "MatMul", "Gemm", "Add", "Mul", "Relu", "Transpose", "S
 LAYER_OPS = frozenset({"Conv", "Gemm", "MatMul"})
 
 
+def _walk(tensors: list[str], nodes_of, onward, seen: set[str]) -> list[str]:
+    """Names of the nodes reached from `tensors`: `nodes_of(tensor)` gives a tensor's next nodes, `onward(node)` the
+    tensors to go on from; the walk stops after a Conv / Gemm / MatMul. `seen` is shared between walks."""
+    out: list[str] = []
+    while tensors:
+        for node in nodes_of(tensors.pop()):
+            if node.name in seen:
+                continue
+            seen.add(node.name)
+            out.append(node.name)
+            if node.op_type not in LAYER_OPS:
+                tensors.extend(onward(node))
+    return out
+
+
 def coordinate_nodes(model: Any) -> list[str]:
     """Names of the nodes that must stay fp32 so that coordinates do: the nodes that compute the graph's outputs
     (walking back from every output through element-wise and shape nodes, up to and including the first Conv /
@@ -39,36 +54,20 @@ def coordinate_nodes(model: Any) -> list[str]:
     DequantizeLinear pair on the coordinate tensor itself, which every reader then shares); and the nodes that
     read the input points, up to and including the first layer."""
     producer = {out: node for node in model.graph.node for out in node.output}
-    keep: list[str] = []
-    todo = [o.name for o in model.graph.output]
+    readers: dict[str, list[Any]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
     seen: set[str] = set()
-    while todo:
-        tensor = todo.pop()
-        node = producer.get(tensor)
-        if node is None or node.name in seen:
-            continue
-        seen.add(node.name)
-        keep.append(node.name)
-        if node.op_type not in LAYER_OPS:
-            todo.extend(node.input)
+    # back from the outputs to the layers that regress them
+    keep = _walk([o.name for o in model.graph.output], lambda t: [producer[t]] if t in producer else [],
+                 lambda n: list(n.input), seen)
     coords = {out for node in model.graph.node if node.name in seen for out in node.output}
     keep += [n.name for n in model.graph.node
              if n.name not in seen and n.op_type not in LAYER_OPS and set(n.input) & coords]
     # the input coordinates, forward to the first layer on each path (a uint8 input would be clipped to the
     # calibrated range and put on the same ~4 mm lattice)
-    readers: dict[str, list[Any]] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            readers.setdefault(name, []).append(node)
-    todo = [i.name for i in model.graph.input]
-    while todo:
-        for node in readers.get(todo.pop(), []):
-            if node.name in seen:
-                continue
-            seen.add(node.name)
-            keep.append(node.name)
-            if node.op_type not in LAYER_OPS:
-                todo.extend(node.output)
+    keep += _walk([i.name for i in model.graph.input], lambda t: readers.get(t, []), lambda n: list(n.output), seen)
     return keep
 
 

@@ -4,12 +4,12 @@ Used to choose training settings on the **validation** split (docs/completion.md
 split is only read by the final evaluation (`python -m model_core.evaluate completion`). Per checkpoint and
 input-size bucket: CD-L1 x1000 of the output (FPS to 16384 points, as the pipeline does) and of the coarse cloud,
 its two directions (accuracy: output -> GT, completeness: GT -> output, mean unsquared distances x1000), and PU-GAN
-uniformity at p = 0.4% and 1.2%; and two facts about the shape of the output: `spacing`, the mean distance from
-an output point to its nearest other output point (x1000; a cloud spread over more surface has a larger one), and
-`gt_to_out_seen` / `gt_to_out_unseen`, completeness over the ground-truth points within 2 cm of an input point
-(the observed part of the car) and over those more than 10 cm from every input point (the part the network has to
-invent); `patch_thickness`, the mean over coarse points of sqrt(smallest / largest eigenvalue) of the covariance of that
-point's copies (0 for a flat patch, 1 for a round blob).
+uniformity at p = 0.4% and 1.2%. Where the completeness goes: `gt_to_out_seen` / `gt_to_out_unseen`, over the
+ground-truth points within 2 cm of an input point (the observed part of the car) and over those more than 10 cm
+from every input point (the part the network has to invent). Two facts about the shape of the output: `spacing`,
+the mean distance from an output point to its nearest other output point (x1000; a cloud spread over more surface
+has a larger one), and `patch_thickness`, the mean over coarse points of sqrt(smallest / largest eigenvalue) of the
+covariance of that point's copies (0 for a flat patch, 1 for a round blob).
 
     python -m model_core.evaluate checkpoints runs/a/last.pt runs/b/last.pt --data data/cars-v1 --split val --cars 60
 """
