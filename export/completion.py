@@ -20,7 +20,14 @@ PARITY_SIZES = (1, 37, 2048, 10000)
 
 
 def export_onnx(model: nn.Module, path: str | Path, opset: int = 17) -> Path:
-    """Write `model` (eval mode) to ONNX with a dynamic number of input points."""
+    """Write `model` (eval mode) to ONNX with a dynamic number of input points.
+
+    Constant folding is left to ONNX Runtime (it folds at session start, so the runtime graph and its speed are the
+    same): the file then holds every parameter once, under its `state_dict` name and shape, and the torch module
+    can be rebuilt from the ONNX file alone (bench.model.state_dict_from_onnx), e.g. where the training
+    checkpoint is not at hand. Folded by the exporter, weights that the forward pass slices or reshapes (the split
+    first layers, the (1 x r) down-feature kernel) would be stored only in their derived forms.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     example = torch.randn(1, 64, 3) * 0.2
@@ -33,6 +40,7 @@ def export_onnx(model: nn.Module, path: str | Path, opset: int = 17) -> Path:
         dynamic_axes={"points": {1: "N"}},
         opset_version=opset,
         dynamo=False,
+        do_constant_folding=False,
     )
     return path
 
@@ -89,9 +97,10 @@ def manifest_entry(
     }
 
 
-def metrics_for(result: dict[str, Any], name: str) -> dict[str, Any]:
-    """The headline numbers of one model from an evaluation JSON (`python -m model_core.evaluate completion`)."""
-    out: dict[str, Any] = {"source": "docs/results/completion.json"}
+def metrics_for(result: dict[str, Any], name: str, source: str = "docs/results/completion.json") -> dict[str, Any]:
+    """The headline numbers of one model from an evaluation JSON (`python -m model_core.evaluate completion`),
+    read from the file `source`."""
+    out: dict[str, Any] = {"source": source}
     syn = result.get("synthetic", {}).get("summary", {}).get(name)
     if syn:
         out["synthetic_test"] = syn["all"]
@@ -132,7 +141,7 @@ def export_completion(
     worst = max(diffs.values())
     if worst > 1e-4:
         raise RuntimeError(f"parity: ONNX Runtime and PyTorch differ by {worst:.2e} (> 1e-4): {diffs}")
-    metrics = metrics_for(json.loads(Path(metrics_file).read_text()), name) if metrics_file else None
+    metrics = metrics_for(json.loads(Path(metrics_file).read_text()), name, str(metrics_file)) if metrics_file else None
     entry = manifest_entry(name, model, out, ckpt, version, metrics, diffs)
     update_manifest(out.parent, name, entry)
     return entry

@@ -7,8 +7,9 @@ activations to uint8 with ranges calibrated (min / max) on partials drawn by the
 dataset (never the validation or test split). Every op ONNX Runtime can run in int8 is quantised, so that the dense
 (1024 x 18 copies x 64 channels) tensors stay in int8 from one layer to the next, except the nodes that compute
 output coordinates (`coordinate_nodes`): a uint8 coordinate would put the points on a ~4 mm lattice, which PU-GAN
-uniformity at 0.4 % sees at once. On CPUs with AMX / VNNI int8 units this runs about 2x faster than the fp32 graph
-(docs/performance.md); its quality on the held-out cars is in docs/completion.md.
+uniformity at 0.4 % sees at once; and the nodes whose int8 kernels are slower than fp32 ones (`float_for_speed`:
+broadcasting adds onto the dense tensor, the group attention's small batched products). It runs about 2x faster
+than the fp32 graph (docs/performance.md); its quality on the held-out cars is in docs/completion.md.
 """
 
 from __future__ import annotations
@@ -68,6 +69,50 @@ def coordinate_nodes(model: Any) -> list[str]:
     # the input coordinates, forward to the first layer on each path (a uint8 input would be clipped to the
     # calibrated range and put on the same ~4 mm lattice)
     keep += _walk([i.name for i in model.graph.input], lambda t: readers.get(t, []), lambda n: list(n.output), seen)
+    return keep
+
+
+def _shapes(model: Any) -> dict[str, list]:
+    """Tensor name -> inferred shape (ints, or names for symbolic dimensions) of a shape-inferred model."""
+    out = {i.name: list(i.dims) for i in model.graph.initializer}
+    for v in [*model.graph.value_info, *model.graph.input, *model.graph.output]:
+        out[v.name] = [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]
+    return out
+
+
+def float_for_speed(model: Any) -> list[str]:
+    """Names of the nodes of a shape-inferred graph that stay fp32 because ONNX Runtime's int8 kernels for them are
+    slower than fp32 ones on the dense (B, C, P, r) tensors (docs/performance.md, int8 variants):
+    the group attention's products of two activations (MatMul of rank 4: 1024 (r x r) maps per sample) and its
+    Softmax; element-wise Add / Mul producing a 4-D tensor that broadcast one input onto it (QLinearAdd /
+    QLinearMul with a broadcast run element by element; in fp32 they are vectorised) or that read an fp32 node's
+    output (quantising it would only add a QuantizeLinear / DequantizeLinear pair)."""
+    shapes = _shapes(model)
+    params = {i.name for i in model.graph.initializer}
+    producer = {out: node for node in model.graph.node for out in node.output}
+    keep: list[str] = []
+
+    def rank(name: str) -> int:
+        return len(shapes.get(name, []))
+
+    def reads_float(node: Any) -> bool:
+        for name in node.input:
+            src = producer.get(name)
+            while src is not None and src.op_type in ("Transpose", "Reshape", "Unsqueeze", "Squeeze"):
+                src = producer.get(src.input[0])
+            if src is not None and src.name in keep:
+                return True
+        return False
+
+    for node in model.graph.node:  # graph order: a node's producers come before it
+        out_rank = rank(node.output[0])
+        if node.op_type == "Softmax" or (node.op_type == "MatMul" and out_rank == 4
+                                         and not set(node.input) & params):
+            keep.append(node.name)
+        elif node.op_type in ("Add", "Mul") and out_rank == 4:
+            broadcast = any(shapes.get(i) != shapes.get(node.output[0]) for i in node.input)
+            if broadcast or reads_float(node):
+                keep.append(node.name)
     return keep
 
 
@@ -147,7 +192,9 @@ def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], s
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
-        keep_float = coordinate_nodes(onnx.load(str(pre)))
+        graph = onnx.load(str(pre))
+        keep_float = coordinate_nodes(graph)
+        keep_float += [n for n in float_for_speed(graph) if n not in keep_float]
         quantize_static(str(pre), str(out), _Reader(calibration), quant_format=QuantFormat.QDQ,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=False,
                         op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_exclude=keep_float,
@@ -158,7 +205,8 @@ def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], s
         "file": out.name,
         "sha256": sha256_file(out),
         "bytes": out.stat().st_size,
-        "precision": "int8 weights, uint8 activations (static QDQ, min-max calibration); output coordinates fp32",
+        "precision": ("int8 weights, uint8 activations (static QDQ, min-max calibration); output coordinates and "
+                      "the nodes listed in kept_float fp32"),
         "quantized_from": {"name": source, "file": src["file"], "sha256": src["sha256"],
                            "version": src.get("version")},
         "calibration": {"inputs": len(calibration), "points": [int(len(c)) for c in calibration],
@@ -176,6 +224,6 @@ def quantize_cli(models_dir: str, model: str, data: str, name: str | None, count
     import json
 
     name = name or f"{model}_int8"
-    metrics = metrics_for(json.loads(Path(metrics_file).read_text()), name) if metrics_file else None
+    metrics = metrics_for(json.loads(Path(metrics_file).read_text()), name, metrics_file) if metrics_file else None
     return quantize_completion(models_dir, calibration_inputs(data, count), model, name, version, metrics,
                                parity_clouds(data))

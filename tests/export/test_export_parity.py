@@ -34,6 +34,25 @@ def test_onnx_matches_pytorch(net, tmp_path):
     assert max(diffs.values()) <= 1e-4, diffs
 
 
+@pytest.mark.parametrize("net", [
+    S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48)),
+    PCN(PCNConfig(num_coarse=128, latent=256, fold_width=64)),
+], ids=["s2unet", "pcn"])
+def test_parameters_come_back_from_the_onnx_file(net, tmp_path):
+    """Every parameter is stored under its state_dict name, unchanged: the module rebuilt from the file alone
+    (what `python -m bench` does without the training checkpoint) has the same weights."""
+    from bench.model import state_dict_from_onnx
+
+    torch.manual_seed(1)
+    for p in net.parameters():  # no zero-initialised branch: every weight distinct
+        torch.nn.init.normal_(p, std=0.05)
+    path = export_onnx(net.eval(), tmp_path / "m.onnx")
+    back = state_dict_from_onnx(path, net.state_dict())
+    assert set(back) == set(net.state_dict())
+    for k, t in net.state_dict().items():
+        assert torch.equal(torch.from_numpy(back[k].copy()), t), k
+
+
 def test_shipped_models_match_their_manifest():
     """Every shipped model's file exists and its sha256 matches models/manifest.json."""
     from model_core.pipelines.completion import read_manifest, sha256_file
@@ -50,4 +69,10 @@ def test_shipped_models_match_their_manifest():
             assert cars and max(d["mean_abs"] for d in cars) <= 2e-3, name
         else:
             assert max(entry["parity_max_abs_diff"].values()) <= 1e-4, name
+        if entry.get("task") == "completion" and "quantized_from" not in entry:  # bench rebuilds torch from it
+            from bench.model import state_dict_from_onnx
+            from model_core.train.completion import build_model
+
+            template = build_model(entry["arch"], entry["config"]).state_dict()
+            assert set(state_dict_from_onnx(path, template)) == set(template), name
     assert json.loads((models / "manifest.json").read_text())["models"]

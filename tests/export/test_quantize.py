@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from export.completion import export_onnx, manifest_entry, parity, update_manifest
-from export.quantize import coordinate_nodes, quantize_completion
+from export.quantize import coordinate_nodes, float_for_speed, quantize_completion
 from model_core.nets.s2unet import S2UNet, S2UNetConfig
 from model_core.pipelines.completion import CompletionPipeline, read_manifest, sha256_file
 
@@ -64,10 +64,38 @@ def test_close_to_the_fp32_source_for_any_input_size(models_dir):
         assert np.abs(a - b).mean() < 0.05 * a.std(), n
 
 
-def test_coordinate_nodes_walk_back_to_the_regressing_layers(models_dir):
-    names = coordinate_nodes(onnx.load(str(models_dir / "s2unet.onnx")))
+def _preprocessed(models_dir, tmp_path):
+    """The fp32 graph as quantize_completion walks it: shape-inferred, constants folded by ONNX Runtime."""
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    pre = tmp_path / "pre.onnx"
+    quant_pre_process(str(models_dir / "s2unet.onnx"), str(pre), skip_symbolic_shape=True)
+    return onnx.load(str(pre))
+
+
+def test_coordinate_nodes_walk_back_to_the_regressing_layers(models_dir, tmp_path):
+    names = coordinate_nodes(_preprocessed(models_dir, tmp_path))
     assert any("head.2" in n for n in names) and any("coarse/fc" in n for n in names)
     assert not any("expand/" in n for n in names)  # the expansion itself is quantised
+
+
+def test_float_for_speed_keeps_attention_products_and_broadcast_adds(models_dir, tmp_path):
+    pre = _preprocessed(models_dir, tmp_path)
+    kind = {n.name: n.op_type for n in pre.graph.node}
+    names = float_for_speed(pre)
+    assert [kind[n] for n in names].count("Softmax") == 2  # one per up-feature operator
+    assert [kind[n] for n in names].count("MatMul") == 4  # g^T f and h beta^T, twice
+    assert {kind[n] for n in names} == {"Softmax", "MatMul", "Add", "Mul"}
+    assert "/expand/up0/Add" in names  # per-point + per-copy codes, (B, C, P, 1) + (1, C, 1, r)
+    assert not any("encoder" in n or "down" in n for n in names)  # 3-D and 2-D tensors: int8
+    # recorded, and really fp32 in the int8 graph: no QuantizeLinear reads a Softmax
+    entry = read_manifest(models_dir)["models"]["s2unet_int8"]
+    assert set(names) <= set(entry["kept_float"])
+    model = onnx.load(str(models_dir / "s2unet_int8.onnx"))
+    softmax_out = {o for n in model.graph.node if n.op_type == "Softmax" for o in n.output}
+    assert len(softmax_out) == 2
+    assert not any(n.op_type == "QuantizeLinear" and n.input[0] in softmax_out for n in model.graph.node)
+    assert sum(n.op_type == "Conv" for n in model.graph.node) > 10  # the layers stay quantised (QDQ around them)
 
 
 def test_wrong_source_is_a_value_error(models_dir):
