@@ -284,3 +284,16 @@ def test_completion_width_times_each_width_and_pcn(capsys):
     names = ["| S2U-Net, C = 64", "| S2U-Net, C = 96", "| S2U-Net, C = 128", "| PCN"]
     assert [r.split(" | ")[0] for r in rows] == names
     assert all(float(r.rstrip(" |").split(" | ")[-1]) > 0 for r in rows)
+
+
+def test_gemm_ceiling_times_the_layer_in_three_runtimes():
+    pytest.importorskip("torch")
+    from bench.gemm import layer_times
+
+    r = layer_times(points=64, threads=1, runs=2)
+    assert r["points"] == 64 and abs(r["gmac"] - 512 * 1024 * 64 / 1e9) < 1e-12
+    for k in ("eager_ms", "ort_fp32_ms", "ort_int8_ms"):
+        assert r[k] > 0, k
+    assert r["eager_over_ort_int8"] == pytest.approx(r["eager_ms"] / r["ort_int8_ms"], rel=1e-2)
+    with pytest.raises(ValueError, match="points, threads, runs"):
+        layer_times(points=0)
