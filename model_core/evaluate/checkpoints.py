@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 from model_core.evaluate.completion import OUTPUT_POINTS, bucket_of, pick_test_partials, summarise
 from model_core.geometry.metrics import chamfer_directions, chamfer_l1, uniformity_pugan, uniformity_seeds
 from model_core.geometry.sampling import farthest_point_sampling_bucket
+from model_core.pipelines.completion import OUTPUT_FPS_HEIGHT
 
 METRICS = ("cd_l1", "out_to_gt", "gt_to_out", "gt_to_out_seen", "gt_to_out_unseen", "coarse_cd_l1",
            "uniformity_0.4%", "uniformity_1.2%", "spacing", "patch_thickness")
@@ -66,7 +67,7 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
             out = dense[0].numpy()
             thickness = patch_thickness(out, coarse.shape[1])
             if len(out) > OUTPUT_POINTS:
-                out = out[farthest_point_sampling_bucket(out, OUTPUT_POINTS)]
+                out = out[farthest_point_sampling_bucket(out, OUTPUT_POINTS, height=OUTPUT_FPS_HEIGHT)]
             to_gt, to_out = chamfer_directions(out, gt)
             rows[c].append({"bucket": bucket_of(len(partial)), "n": len(partial),
                             "cd_l1": (to_gt.mean() + to_out.mean()) / 2 * 1e3,

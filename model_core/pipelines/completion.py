@@ -26,6 +26,9 @@ from model_core.geometry.sampling import farthest_point_sampling_bucket
 from model_core.geometry.validation import as_points
 
 MANIFEST = "manifest.json"
+# QuickFPS KD-tree height (bucket size N / 2**h) for the FPS of the dense output (16-18k points, most of them kept):
+# h = 5-6 is ~30% faster than the library default's 7 there (docs/completion.md#speed); the FPS is exact either way
+OUTPUT_FPS_HEIGHT = 6
 
 
 class ModelLoadError(RuntimeError):
@@ -153,7 +156,7 @@ class CompletionPipeline:
         coarse, dense = net.run(model_in)
         t2 = time.perf_counter()
         if num_points < len(dense):
-            dense = dense[farthest_point_sampling_bucket(dense, num_points)]
+            dense = dense[farthest_point_sampling_bucket(dense, num_points, height=OUTPUT_FPS_HEIGHT)]
         fid = fidelity(canonical, dense)
         t3 = time.perf_counter()
         if box is not None:

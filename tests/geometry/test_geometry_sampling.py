@@ -60,6 +60,15 @@ def test_fps_bucket_is_exact_fps_from_its_first_index():
     assert farthest_point_sampling_bucket(pts[:3], 10).shape == (3,)
 
 
+@pytest.mark.parametrize("height", [3, 6, 9])
+def test_fps_bucket_is_exact_for_any_tree_height(height):
+    """The KD-tree height is a speed knob (the completion pipeline sets its own): the samples are an exact FPS."""
+    pts = np.random.default_rng(5).standard_normal((3000, 3))
+    idx = farthest_point_sampling_bucket(pts, 2500, height=height)  # most points kept, as for the dense output
+    assert len(set(idx.tolist())) == 2500
+    np.testing.assert_array_equal(idx, farthest_point_sampling_naive(pts, 2500, int(idx[0])))
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
