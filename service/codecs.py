@@ -174,6 +174,8 @@ def load_json(body: bytes) -> Any:
         return json.loads(body)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise MalformedInput(f"body: not valid JSON ({e})") from e
+    except RecursionError as e:  # arrays nested thousands deep: orjson stops at 1024 levels, json at the stack
+        raise MalformedInput("body: not valid JSON (arrays or objects nested too deeply)") from e
 
 
 def _options(obj: Any, where: str) -> tuple[Any, CompleteOptions]:

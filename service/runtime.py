@@ -192,7 +192,8 @@ class Runtime:
         """The model name to use; InvalidInput for an unknown model or a num_points it cannot give."""
         name = model or self.pipeline.default
         if name not in self.pipeline.models:
-            raise InvalidInput(f"model: expected one of {self.model_names()}, got {name!r}")
+            have = sorted(self.pipeline.models)
+            raise InvalidInput(f"model: expected a completion model, one of {have}, got {name!r}")
         limit = self.pipeline.models[name].num_dense
         if not 1 <= num_points <= limit:
             raise InvalidInput(f"num_points: expected an integer in [1, {limit}] for model {name!r}, got {num_points}")

@@ -21,6 +21,7 @@ __all__ = [
     "check_positive",
     "check_nonnegative",
     "check_count",
+    "check_within",
 ]
 
 
@@ -58,6 +59,21 @@ def as_points(
         raise ValueError(f"{name}: expected {expected}, got shape {arr.shape}")
     _check_finite(arr, name)
     return arr
+
+
+def check_within(points: np.ndarray, name: str, limit: float, expected: str) -> None:
+    """Raise ``ValueError`` naming ``name`` when a coordinate of ``points`` (N, D) exceeds ``limit`` in magnitude.
+
+    ``expected`` says what the coordinates should be, e.g. "room-scale coordinates in metres".
+    """
+    if points.size == 0:
+        return
+    far = (np.abs(points) > limit).any(axis=-1)
+    if far.any():
+        raise ValueError(
+            f"{name}: expected {expected} (|coordinate| <= {limit:g}), got {int(far.sum())} point(s) beyond it "
+            f"(largest |coordinate| {float(np.abs(points).max()):.3g})"
+        )
 
 
 def as_vector(value: Any, name: str, size: int, dtype: type = np.float64) -> np.ndarray:

@@ -23,12 +23,19 @@ from model_core.geometry.boxes import Box3D
 from model_core.geometry.frames import from_canonical, to_canonical
 from model_core.geometry.metrics import fidelity
 from model_core.geometry.sampling import farthest_point_sampling_bucket
-from model_core.geometry.validation import as_points
+from model_core.geometry.validation import as_points, check_within
 
 MANIFEST = "manifest.json"
 # QuickFPS KD-tree height (bucket size N / 2**h) for the FPS of the dense output (16-18k points, most of them kept):
 # h = 5-6 is ~30% faster than the library default's 7 there (docs/completion.md#speed); the FPS is exact either way
 OUTPUT_FPS_HEIGHT = 6
+# Largest |coordinate| accepted in the canonical frame, where the car is about 1 long: 10 car lengths from its centre
+# is far outside any crop, and keeps the network's float32 arithmetic finite (at ~1e30 it overflows to NaN)
+CANONICAL_LIMIT = 10.0
+# A box's centre coordinates (sensor frame) and dimensions, metres: beyond these the answer, float32 in the sensor
+# frame, loses its precision (1e4 m: ~1 mm) or overflows; no vehicle is 100 m long
+SENSOR_LIMIT_M = 1e4
+MAX_BOX_SIZE_M = 100.0
 
 
 class ModelLoadError(RuntimeError):
@@ -87,6 +94,15 @@ def open_session(name: str, entry: dict[str, Any], models_dir: str | Path, threa
         raise ModelLoadError(f"model {name!r}: onnxruntime cannot load {path}: {e}") from e
 
 
+def _check_box(box: Any) -> None:
+    if not isinstance(box, Box3D):
+        raise ValueError(f"box: expected a Box3D, got {type(box).__name__}")
+    if np.abs(box.center).max() > SENSOR_LIMIT_M:
+        raise ValueError(f"box: expected a centre within {SENSOR_LIMIT_M:g} m of the sensor, got {box.center.tolist()}")
+    if box.size.max() > MAX_BOX_SIZE_M:
+        raise ValueError(f"box: expected a vehicle's size, at most {MAX_BOX_SIZE_M:g} m, got {box.size.tolist()}")
+
+
 class CompletionModel:
     """One ONNX completion network: points (1, N, 3) -> coarse (1, P, 3), dense (1, M_dense, 3)."""
 
@@ -101,6 +117,8 @@ class CompletionModel:
     def run(self, canonical: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """canonical (N, 3) -> (coarse (P, 3), dense (M_dense, 3)), float32."""
         coarse, dense = self.session.run(["coarse", "dense"], {"points": canonical[None].astype(np.float32)})
+        if not (np.isfinite(coarse).all() and np.isfinite(dense).all()):  # a fault of the model, not of the input
+            raise RuntimeError(f"{self.name}: the network gave non-finite output for a valid input")
         return coarse[0], dense[0]
 
 
@@ -144,11 +162,17 @@ class CompletionPipeline:
             raise ValueError(f"model: expected one of {sorted(self.models)}, got {name!r}")
         net = self.models[name]
         pts = as_points(points, "points", min_points=1)
-        if box is not None and not isinstance(box, Box3D):
-            raise ValueError(f"box: expected a Box3D, got {type(box).__name__}")
+        if box is not None:
+            _check_box(box)
         if not isinstance(num_points, int | np.integer) or not 1 <= num_points <= net.num_dense:
             raise ValueError(f"num_points: expected an integer in [1, {net.num_dense}], got {num_points!r}")
         canonical = to_canonical(pts, box) if box is not None else pts
+        if box is not None:
+            check_within(canonical, "points", CANONICAL_LIMIT, "the car's points near its box, in box lengths from "
+                         "the box centre")
+        else:
+            check_within(canonical, "points", CANONICAL_LIMIT, "points in the canonical object frame (the car is "
+                         "about 1 long; send sensor-frame points with their box)")
         model_in = canonical
         if len(canonical) > net.max_input_points:
             model_in = canonical[farthest_point_sampling_bucket(canonical, net.max_input_points)]

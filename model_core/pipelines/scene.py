@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from model_core.geometry.validation import check_within
 from model_core.pipelines.completion import MANIFEST, ModelLoadError, open_session, read_manifest
 from model_core.pipelines.scene_decode import (
     VOTENET_NMS_IOU,
@@ -47,6 +48,8 @@ TASKS = ("scene-detector", "scene-encoder", "scene-decoder")
 MAX_MESH_RESOLUTION = 64  # 64^3 = 262,144 decoder queries per object
 MIN_MESH_RESOLUTION = 8
 MAX_OBJECTS = 128
+# Largest |coordinate| (metres) of a scene point: float32, which the detector computes in, still resolves ~1 mm there
+SCENE_LIMIT_M = 1e4
 # Chosen on 20 validation rooms (docs/scene.md, "Served detections"): with objectness alone and NMS at 0.25 the
 # answer held 21.7 boxes for 10.5 objects a room (precision 0.41, recall 0.84); objectness x class probability with
 # class-agnostic NMS at 0.1 holds 11.8 (precision 0.71, recall 0.80), half the objects to mesh.
@@ -94,6 +97,7 @@ def _check_int(value: Any, name: str, lo: int, hi: int) -> int:
 
 
 def _check_scene_points(points: Any, max_points: int) -> np.ndarray:
+    """(N, 3) or (N, 6) float64 scene points, finite, with room-scale coordinates."""
     try:
         pts = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError) as e:
@@ -104,6 +108,8 @@ def _check_scene_points(points: Any, max_points: int) -> np.ndarray:
         raise ValueError(f"points: expected 1 to {max_points} points, got {len(pts)}")
     if not np.isfinite(pts).all():
         raise ValueError("points: expected finite numbers (found NaN or inf)")
+    check_within(pts[:, :3], "points", SCENE_LIMIT_M, "room-scale coordinates in metres (subtract a local "
+                 "origin from georeferenced scans)")
     return pts
 
 

@@ -18,6 +18,7 @@ def pipe(tiny_models_dir):
 
 
 BOX = Box3D(center=[12.0, -3.0, -0.98], size=[4.2, 1.7, 1.5], yaw=0.7)
+TINY_BOX = Box3D(center=[12.0, -3.0, -0.98], size=[1e-6, 1e-6, 1e-6], yaw=0.0)  # far too small for its points
 
 
 def test_sensor_frame_answer_is_the_canonical_answer_mapped_back(pipe):
@@ -50,11 +51,26 @@ def test_any_input_size_gives_the_requested_output(pipe, n, model):
         ({"points": [[0, 0, 0]], "num_points": 10**6}, "num_points"),
         ({"points": [[0, 0, 0]], "model": "x"}, "model"),
         ({"points": [[0, 0, 0]], "box": "box"}, "box"),
+        ({"points": [[1e30, 0, 0], [0, 0, 0]], "num_points": 64}, "canonical object frame"),  # float32 overflow
+        ({"points": [[30.0, 2.0, -1.0]], "num_points": 64}, "canonical object frame"),  # metres, no box
+        ({"points": BOX.center + [[500.0, 0, 0]], "box": BOX, "num_points": 64}, "near its box"),
+        ({"points": [[12.0, -3.0, -0.98], [12.5, -3.0, -1.0]], "box": TINY_BOX, "num_points": 64}, "near its box"),
+        ({"points": [[0, 0, 0]], "box": Box3D([0, 0, 0], [1e300, 1, 1], 0.0)}, "vehicle's size"),  # inf on the way back
+        ({"points": [[1e6, 0, 0]], "box": Box3D([1e6, 0, 0], [4, 2, 1.5], 0.0)}, "centre within"),
     ],
 )
 def test_bad_input_is_a_value_error_before_onnxruntime(pipe, kwargs, match):
     with pytest.raises(ValueError, match=match):
         pipe.complete(**kwargs)
+
+
+def test_the_coordinate_limit_is_ten_car_lengths_in_either_frame(pipe):
+    inside = np.array([[9.9, 0.0, 0.0], [0.0, -9.9, 0.0], [0.1, 0.0, 0.0]])
+    assert np.isfinite(pipe.complete(inside, None, num_points=64).points).all()
+    sensor = BOX.center + np.array([[9.9 * BOX.size[0], 0, 0], [0, 0, 0]])  # 9.9 box lengths along x
+    assert np.isfinite(pipe.complete(sensor, BOX, num_points=64).points).all()
+    with pytest.raises(ValueError, match=r"1 point\(s\) beyond it"):
+        pipe.complete(inside * [1.02, 1.0, 1.0], None, num_points=64)
 
 
 def test_degenerate_box_is_rejected():

@@ -45,6 +45,7 @@ def _post(client, body: bytes, kind: str, **kw):
     (b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nproperty float y\n"
      b"property float z\nend_header\n\x00\x00", PLY),
     (b"--xyz\r\nbroken", "multipart/form-data; boundary=xyz"),
+    (b'{"points": ' + b"[" * 100_000 + b"]" * 100_000 + b"}", "application/json"),  # deeper than any parser's stack
 ])
 def test_malformed_bodies_are_400(client, body, kind):
     _error(_post(client, body, kind), 400, "malformed_input")
@@ -80,6 +81,11 @@ def test_api_key(make_client):
 
 
 # ------------------------------------------------------------------------------------------------------ 404/405/406
+
+
+def test_unknown_model_lists_only_completion_models(client):
+    message = _error(client.post("/complete", json={"points": [[0, 0, 0]], "model": "votenet"}), 422, "invalid_input")
+    assert "'s2unet'" in message and "votenet" not in message.split("got")[0]
 
 
 def test_unknown_model_and_route(client):
@@ -156,6 +162,11 @@ def test_unsupported_upload_extension(client):
     ({"points": [[0, 0, 0]], "box": {"center": [0, 0], "size": [1, 1, 1], "yaw": 0}}, "center"),
     ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1, -2, 1], "yaw": 0}}, "size"),
     ({"points": [[0, 0, 0]], "model": "pointr"}, "model"),
+    ({"points": [[1e30, 2, 3]]}, "canonical object frame"),
+    ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1e300, 1, 1], "yaw": 0}}, "vehicle's size"),
+    ({"points": [[0, 0, 0]], "box": {"center": [1e6, 0, 0], "size": [4, 2, 1.5], "yaw": 0}}, "centre within"),
+    ({"points": [[0, 0, 0], [0.5, 0, 0]], "box": {"center": [0, 0, 0], "size": [1e-9, 1e-9, 1e-9], "yaw": 0}},
+     "near its box"),
     ({"points": [[0, 0, 0]], "num_points": 0}, "num_points"),
     ({"points": [[0, 0, 0]], "num_points": 10**6}, "num_points"),
     ({"points": [[0, 0, 0]], "colour": "red"}, "colour"),

@@ -16,6 +16,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from model_core.data.ply import read_ply, write_ply
+from model_core.geometry.boxes import Box3D
+from model_core.geometry.frames import to_canonical
 from model_core.pipelines.completion import ModelLoadError
 from service.app import create_app
 from service.cli import main as cli_main
@@ -203,7 +205,13 @@ def test_cli_complete_models(tmp_path, car_scan, capsys):
     assert report["frame"] == "sensor" and report["num_points"] == 256
     out = read_ply(tmp_path / "done.ply").points
     assert out.shape == (256, 3) and np.linalg.norm(out.mean(0) - np.array(box[:3])) < box[3]
-    assert cli_main(["complete", str(tmp_path / "scan.ply"), "-o", str(tmp_path / "done.npy"),
+    capsys.readouterr()
+    # the same sensor-frame scan without its box is metres read as canonical units: refused, with the reason
+    assert cli_main(["complete", str(tmp_path / "scan.ply"), "-o", str(tmp_path / "x.npy"),
+                     "--models-dir", str(MODELS)]) == 1
+    assert "canonical object frame" in capsys.readouterr().err
+    write_ply(tmp_path / "canonical.ply", to_canonical(pts, Box3D(box[:3], box[3:6], box[6])))
+    assert cli_main(["complete", str(tmp_path / "canonical.ply"), "-o", str(tmp_path / "done.npy"),
                      "--num-points", "32", "--models-dir", str(MODELS), "--model", "pcn"]) == 0
     assert np.load(tmp_path / "done.npy").shape == (32, 3)
     capsys.readouterr()

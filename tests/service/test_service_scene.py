@@ -132,6 +132,7 @@ def test_binary_bodies_match_json(client, room, kind):
         ({"points": [[0, 0, 0]], "score_threshold": -1}, 422, "score_threshold"),
         ({"points": [[0, 0, 0]], "colour": True}, 422, "colour"),
         ({"points": [["x", 0, 0]]}, 422, "numbers"),
+        ({"points": [[1e30, 0, 0], [0, 0, 0]]}, 422, "room-scale coordinates"),
         ([1, 2, 3], 422, "JSON object"),
     ],
 )
@@ -150,6 +151,9 @@ def test_nan_and_malformed(client):
     assert r.status_code == 400
     r = client.post("/reconstruct-scene", content=b"\0" * 13, headers={"Content-Type": "application/octet-stream"})
     assert r.status_code == 400
+    deep = b'{"points": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"
+    r = client.post("/reconstruct-scene", content=deep, headers={"Content-Type": "application/json"})
+    assert r.status_code == 400 and "nested too deeply" in r.json()["error"]["message"]
 
 
 def test_query_options_with_json_and_bad_query(client):
