@@ -52,6 +52,22 @@ def require_api_key(
 ApiKey = Depends(require_api_key)
 
 
+def known_query_only(request: Request) -> None:
+    """422 for a query parameter the route does not take: a typo (``?num_point=``) would otherwise be ignored."""
+    from fastapi.dependencies.utils import get_flat_dependant
+
+    from service.errors import InvalidInput
+
+    route = request.scope.get("route")
+    known = {p.alias for p in get_flat_dependant(route.dependant).query_params} if route is not None else set()
+    unknown = sorted(set(request.query_params) - known)
+    if unknown:
+        raise InvalidInput(f"query string: unknown parameter(s) {unknown}; this route takes {sorted(known)}")
+
+
+KnownQuery = Depends(known_query_only)
+
+
 def accepting(*offered: str) -> Callable[[str | None], str]:
     """A dependency that negotiates ``Accept`` among ``offered`` (406 otherwise)."""
 

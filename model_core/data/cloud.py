@@ -84,11 +84,8 @@ def check_cloud(cloud: PointCloud, label: str, nonfinite: str = "raise") -> Poin
         return PointCloud(points, cloud.colors, cloud.extra)
     if nonfinite == "raise":
         bad = int(np.flatnonzero(~finite)[0])
-        raise ValueError(
-            f"{label}: {int((~finite).sum())} of {n} points have non-finite coordinates "
-            f"(first at index {bad}); "
-            "pass nonfinite='drop' to remove them"
-        )
+        raise ValueError(f"{label}: {int((~finite).sum())} of {n} points have non-finite coordinates "
+                         f"(first at index {bad}); expected finite x, y, z")
     colors = None if cloud.colors is None else cloud.colors[finite]
     extra = {key: value[finite] for key, value in cloud.extra.items()}
     return PointCloud(points[finite], colors, extra)

@@ -11,11 +11,21 @@ from starlette.responses import JSONResponse, Response
 from model_core.geometry.boxes import Box3D
 from service import codecs
 from service.codecs import JSON, MULTIPART, NPY, OCTET, PLY, Job
-from service.deps import AnswerType, ApiKey, BoxQuery, JsonOnly, ModelQuery, NumPointsQuery, RuntimeDep, SettingsDep
+from service.deps import (
+    AnswerType,
+    ApiKey,
+    BoxQuery,
+    JsonOnly,
+    KnownQuery,
+    ModelQuery,
+    NumPointsQuery,
+    RuntimeDep,
+    SettingsDep,
+)
 from service.errors import InvalidInput, UnsupportedMediaType, responses
 from service.schemas import EXAMPLE_BOX, EXAMPLE_POINTS, BatchResponse, CompleteResponse
 
-router = APIRouter(tags=["completion"], dependencies=[ApiKey])
+router = APIRouter(tags=["completion"], dependencies=[ApiKey, KnownQuery])
 
 _BINARY = codecs.BINARY_SCHEMA
 _COMPLETE_BODY = {

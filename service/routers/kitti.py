@@ -14,11 +14,11 @@ from model_core.data.kitti import kitti_frame_objects, read_kitti_calib, read_ki
 from model_core.pipelines.completion import CompletionResult
 from service import codecs
 from service.codecs import JSON, MULTIPART, PLY, Job
-from service.deps import ApiKey, JsonOrPly, ModelQuery, RuntimeDep, SettingsDep
+from service.deps import ApiKey, JsonOrPly, KnownQuery, ModelQuery, RuntimeDep, SettingsDep
 from service.errors import InvalidInput, MalformedInput, TooManyPoints, UnsupportedMediaType, responses
 from service.schemas import KittiResponse
 
-router = APIRouter(tags=["completion"], dependencies=[ApiKey])
+router = APIRouter(tags=["completion"], dependencies=[ApiKey, KnownQuery])
 
 _BODY = {"requestBody": {"required": True, "content": {MULTIPART: {"schema": {
     "type": "object",

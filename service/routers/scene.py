@@ -12,11 +12,11 @@ from starlette.responses import JSONResponse, Response
 
 from service import codecs, scene_io
 from service.codecs import JSON, MULTIPART, PLY
-from service.deps import ApiKey, RuntimeDep, SettingsDep, accepting
+from service.deps import ApiKey, KnownQuery, RuntimeDep, SettingsDep, accepting
 from service.errors import InvalidInput, UnsupportedMediaType, responses
 from service.scene_io import GLB, SCENE_ANSWER_TYPES, SceneOptions
 
-router = APIRouter(tags=["scene reconstruction"], dependencies=[ApiKey])
+router = APIRouter(tags=["scene reconstruction"], dependencies=[ApiKey, KnownQuery])
 
 SceneAnswer = Annotated[str, Depends(accepting(*SCENE_ANSWER_TYPES))]
 _BINARY = codecs.BINARY_SCHEMA

@@ -203,6 +203,18 @@ def test_bad_query_box_is_422(client, box):
     _error(_post(client, pts.tobytes(), OCTET, params={"box": box}), 422, "invalid_input")
 
 
+@pytest.mark.parametrize("route", ["/complete", "/complete/batch", "/complete/kitti", "/reconstruct-scene"])
+def test_unknown_query_parameter_is_422(client, route):
+    message = _error(client.post(route, json=SMALL, params={"num_point": "2048"}), 422, "invalid_input")
+    assert "num_point" in message and "query string" in message
+
+
+def test_declared_query_parameters_are_not_refused(client):
+    pts = np.array([[0.1, 0.0, 0.0], [0.0, 0.1, 0.0]], np.float32).tobytes()
+    r = _post(client, pts, OCTET, params={"num_points": "64", "model": "pcn", "box": "0,0,0,4,2,1.5,0"})
+    assert r.status_code == 200 and r.json()["num_points"] == 64
+
+
 def test_query_options_conflicts_are_422(client):
     # JSON bodies carry their options in the body.
     _error(client.post("/complete", json=SMALL, params={"box": "0,0,0,4,2,1.5,0"}), 422, "invalid_input")
