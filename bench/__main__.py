@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import functools
 import json
 import shlex
 import sys
@@ -11,7 +12,7 @@ import time
 from pathlib import Path
 
 from bench.clouds import partial_cloud
-from bench.load import FORMATS, check_answer, encode_body, run_cell
+from bench.load import FORMATS, check_answer, encode_body, overhead_in_turn, run_cell
 from bench.model import load_pipeline, ort_vs_eager, time_pipeline
 from bench.report import machine_info, render_markdown
 from bench.server import Server
@@ -87,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         f"({model_only['weights']})")
     pipeline = load_pipeline(a.models, a.threads)
     pipe: dict[str, dict] = {}
+    in_turn: dict = {}
 
     # the server runs in the repository root, so a models folder inside it is given relative to it
     env = {"PCS_MODEL_DIR": _rel(a.models), "PCS_THREADS": str(a.threads),
@@ -100,6 +102,12 @@ def main(argv: list[str] | None = None) -> int:
             # a drift in the machine's load hits both sides of the end-to-end ratio alike
             pipe[str(n)] = time_pipeline(pipeline, clouds[n], a.model_runs, NUM_POINTS)
             log(f"  pipeline alone {n:5d} pts: p50 {pipe[str(n)]['p50']:7.1f} ms")
+            if n == REF_POINTS:  # the overhead targets' measurement: pipeline and requests in turn, with twice
+                # the rounds of the other model-only timings (their ratios' margins are ~10% on a noisy machine)
+                in_turn = overhead_in_turn(srv.url + "/complete", {f: encode_body(clouds[n], f) for f in FORMATS},
+                                           functools.partial(pipeline.complete, clouds[n], num_points=NUM_POINTS),
+                                           2 * a.model_runs)
+                log("  in turn: " + ", ".join(f"{k} p50 {v['p50']:.1f}" for k, v in in_turn.items() if k != "runs"))
             for fmt in FORMATS:
                 body, headers = encode_body(clouds[n], fmt)
                 for c in CLIENTS:
@@ -128,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         server = {"env": env, "capacity": a.concurrency + a.queue_size, "startup_s": srv.startup_s,
                   "command": " ".join(srv.command[1:])}
 
-    ratios = compute_ratios(model_only, pipe, cells, REF_POINTS)
+    ratios = compute_ratios(model_only, in_turn, cells, REF_POINTS)
     overload = overload_facts(cells, a.concurrency + a.queue_size, a.concurrency)
     targets = evaluate_targets(ratios, overload)
     results = {
@@ -139,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
                  "cell_time_s": a.cell_time, "retry_cap_s": a.retry_cap, "num_points": NUM_POINTS,
                  "ref_points": REF_POINTS, "latency_slack": LATENCY_SLACK, "json_out": _rel(a.out),
                  "duration_s": time.perf_counter() - t_all},
-        "model_only": model_only, "pipeline_ms": pipe, "http": cells, "ratios": ratios, "overload": overload,
+        "model_only": model_only, "pipeline_ms": pipe, "overhead_in_turn": in_turn, "http": cells,
+        "ratios": ratios, "overload": overload,
         "targets": targets, "warnings": warnings,
     }
     a.out.parent.mkdir(parents=True, exist_ok=True)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import httpx
 import numpy as np
 
+from bench.model import time_interleaved
 from bench.stats import summarize, throughput
 
 OCTET = "application/octet-stream"
@@ -159,3 +160,24 @@ def run_cell(url: str, body: bytes, headers: dict[str, str], clients: int, reque
         "timed_out": tally.budget_used < requests,
         "_first_ok": tally.first_ok,
     }
+
+
+def overhead_in_turn(url: str, bodies: dict[str, tuple[bytes, dict[str, str]]], pipeline_fn, runs: int) -> dict:
+    """The end-to-end overhead's two sides timed in turn: one in-process pipeline call, then one request per
+    format (`bodies`: format -> (body, headers)), `runs` rounds, one client, so that a drift in the machine's load
+    hits both sides of the ratio alike. Returns {"runs", "pipeline_ms", "<format>_ms", ...} summaries (ms)."""
+    clients = {fmt: httpx.Client(timeout=120.0, limits=httpx.Limits(max_connections=1)) for fmt in bodies}
+
+    def request(fmt: str) -> None:
+        body, headers = bodies[fmt]
+        r = clients[fmt].post(url, content=body, headers=headers)
+        if r.status_code != 200:
+            raise RuntimeError(f"{fmt} request: expected 200, got {r.status_code}: {r.text[:200]}")
+
+    try:
+        fns = {"pipeline_ms": pipeline_fn, **{f"{fmt}_ms": (lambda f=fmt: request(f)) for fmt in bodies}}
+        times = time_interleaved(fns, runs)
+    finally:
+        for c in clients.values():
+            c.close()
+    return {"runs": runs, **{k: summarize(v) for k, v in times.items()}}

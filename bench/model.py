@@ -102,17 +102,19 @@ def torch_module(entry: dict, onnx_path: Path, session, x: np.ndarray, root: Pat
 
 def time_interleaved(fns: dict[str, Callable[[], Any]], runs: int, warmup: int = 2) -> dict[str, list[float]]:
     """Wall times (ms) of each function, called in turn `runs` times (after `warmup` untimed rounds), so that a
-    drift in the machine's load hits every function alike."""
+    drift in the machine's load hits every function alike. Round i starts at the i-th function (a rotation), so
+    each one follows each other equally often (what ran just before, e.g. the cache it left, is shared too)."""
     if runs < 1:
         raise ValueError(f"runs: expected >= 1, got {runs}")
     for _ in range(warmup):
         for fn in fns.values():
             fn()
-    out: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(runs):
-        for k, fn in fns.items():
+    keys = list(fns)
+    out: dict[str, list[float]] = {k: [] for k in keys}
+    for i in range(runs):
+        for k in keys[i % len(keys):] + keys[:i % len(keys)]:
             t0 = time.perf_counter()
-            fn()
+            fns[k]()
             out[k].append((time.perf_counter() - t0) * 1e3)
     return out
 

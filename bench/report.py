@@ -111,12 +111,25 @@ def render_markdown(results: dict) -> str:
         L += ["", f"int8: `{mo['int8']['file']}`, static quantisation of the same weights (export/quantize.py); "
               f"mean |int8 - fp32| of the dense output on this input {mo['int8']['mean_abs_diff']:.1e} (canonical "
               "units; its quality on the held-out cars is in docs/completion.md). The three runtimes are timed in "
-              "turn, one call each per round."]
+              "turn, one call each per round, each round starting one further along."]
     L += ["", "Full pipeline (`CompletionPipeline.complete`: input FPS cap, ONNX Runtime, FPS to "
-          f"{meta['num_points']} points, fidelity), the model-only reference of the end-to-end ratios:", "",
+          f"{meta['num_points']} points, fidelity), timed right before the HTTP cells of each size: the reference of "
+          "their `e2e p50 / pipeline p50` column:", "",
           "| input points | p50 ms | p95 ms | p99 ms |", "|---|---|---|---|"]
     for n, s in results["pipeline_ms"].items():
         L.append(f"| {n} | {fmt_num(s['p50'])} | {fmt_num(s['p95'])} | {fmt_num(s['p99'])} |")
+    it = results.get("overhead_in_turn") or {}
+    if it.get("pipeline_ms"):
+        L += ["", f"End-to-end overhead at {meta['ref_points']} points (the overhead targets): the pipeline alone, one "
+              "binary request and one JSON request to the idle server, timed in turn, one call each per round and each "
+              f"round starting one further along, {it['runs']} rounds after 2 warm-up rounds:", "",
+              "| timed | p50 ms | p95 ms | p50 / pipeline p50 |", "|---|---|---|---|"]
+        for label, key in (("pipeline alone", "pipeline_ms"), ("POST /complete, binary", "binary_ms"),
+                           ("POST /complete, JSON", "json_ms")):
+            if key in it:
+                s = it[key]
+                L.append(f"| {label} | {fmt_num(s['p50'])} | {fmt_num(s['p95'])} | "
+                         f"{fmt_num(s['p50'] / it['pipeline_ms']['p50'], 2)} |")
     for fmt, title in (("binary", "binary (`application/octet-stream` float32 in and out)"),
                        ("json", "JSON in and out")):
         L += ["", f"## POST /complete, {title}", "",
@@ -154,6 +167,8 @@ def render_markdown(results: dict) -> str:
           f"transport errors: {ov['transport_errors']}.",
           "- The model alone (ORT vs eager) runs in the benchmark process before the server starts; the pipeline "
           "alone runs in the benchmark process (same thread count as the server) right before the HTTP cells of the "
-          "same input size, while the server idles, so a drift in the machine's load hits both sides of the ratio.",
+          "same input size, while the server idles; the cells' `e2e p50 / pipeline p50` column divides by it. The "
+          "overhead targets use the in-turn measurement above instead, where each request follows a pipeline call, "
+          "so that a drift in the machine's load between two measurements cannot make the ratio.",
           ""]
     return "\n".join(L)

@@ -40,15 +40,18 @@ def _rps(cell: dict | None) -> float | None:
     return None if cell is None else cell["throughput_rps"]
 
 
-def compute_ratios(model_only: dict, pipeline_ms: dict[str, dict], cells: list[dict],
+def compute_ratios(model_only: dict, in_turn: dict, cells: list[dict],
                    ref_points: int = REF_POINTS) -> dict[str, float | None]:
-    """The targets' ratios at `ref_points` input points (None where a measurement is missing)."""
-    pipe = (pipeline_ms.get(str(ref_points)) or {}).get("p50")
+    """The targets' ratios at `ref_points` input points (None where a measurement is missing).
+
+    in_turn: `bench.load.overhead_in_turn` at `ref_points` ({"pipeline_ms", "binary_ms", "json_ms"} summaries).
+    """
+    pipe = (in_turn.get("pipeline_ms") or {}).get("p50")
     out = {
         "ort_speedup": ratio(model_only["eager_ms"]["p50"], model_only["ort_ms"]["p50"]),
         "ort_int8_speedup": ratio(model_only["eager_ms"]["p50"], (model_only.get("ort_int8_ms") or {}).get("p50")),
-        "binary_e2e_over_pipeline": ratio(_p50(find_cell(cells, "binary", ref_points, 1)), pipe),
-        "json_e2e_over_pipeline": ratio(_p50(find_cell(cells, "json", ref_points, 1)), pipe),
+        "binary_e2e_over_pipeline": ratio((in_turn.get("binary_ms") or {}).get("p50"), pipe),
+        "json_e2e_over_pipeline": ratio((in_turn.get("json_ms") or {}).get("p50"), pipe),
     }
     for fmt in ("binary", "json"):
         out[f"{fmt}_scaling_4_over_1"] = ratio(_rps(find_cell(cells, fmt, ref_points, 4)),
@@ -103,9 +106,9 @@ def evaluate_targets(ratios: dict[str, float | None], overload: dict) -> list[di
                 ratios["ort_speedup"], ">=", ORT_SPEEDUP_MIN),
         _target("ort_int8_speedup", "ONNX Runtime vs PyTorch eager speed-up, the same S2U-Net weights quantised "
                 "to int8 (export/quantize.py)", ratios.get("ort_int8_speedup"), ">=", ORT_SPEEDUP_MIN),
-        _target("binary_overhead", "binary end-to-end median / pipeline-only median (1 client)",
+        _target("binary_overhead", "binary end-to-end median / pipeline-only median (1 client, timed in turn)",
                 ratios["binary_e2e_over_pipeline"], "<=", BINARY_OVERHEAD_MAX),
-        _target("json_overhead", "JSON end-to-end median / pipeline-only median (1 client)",
+        _target("json_overhead", "JSON end-to-end median / pipeline-only median (1 client, timed in turn)",
                 ratios["json_e2e_over_pipeline"], "<=", JSON_OVERHEAD_MAX),
         _target("scaling", "4-client / 1-client throughput (binary)",
                 ratios["binary_scaling_4_over_1"], ">=", SCALING_MIN),

@@ -341,7 +341,13 @@ def result_json(result: CompletionResult, extra_timing: dict[str, float] | None 
     }
 
 
-def result_headers(result: CompletionResult) -> dict[str, str]:
+def server_timing(timing_ms: dict[str, float]) -> str:
+    """A W3C ``Server-Timing`` header value: ``inference;dur=134.1, sampling;dur=44.3, ...`` (milliseconds)."""
+    return ", ".join(f"{name};dur={ms:.1f}" for name, ms in timing_ms.items())
+
+
+def result_headers(result: CompletionResult, extra_timing: dict[str, float] | None = None) -> dict[str, str]:
+    """The answer's facts as headers, for binary answers (the JSON answer has them in its body)."""
     return {
         "X-Num-Points": str(len(result.points)),
         "X-Frame": result.frame,
@@ -349,6 +355,7 @@ def result_headers(result: CompletionResult) -> dict[str, str]:
         "X-Model-Version": result.version,
         "X-Input-Points": str(result.input_points),
         "X-Fidelity": f"{result.fidelity:.9g}",
+        "Server-Timing": server_timing({**result.timing_ms, **(extra_timing or {})}),
     }
 
 
@@ -370,4 +377,4 @@ def encode_result(result: CompletionResult, kind: str, extra_timing: dict[str, f
     """The answer to ``POST /complete`` in the negotiated ``kind``."""
     if kind == JSON:
         return FastJSONResponse(result_json(result, extra_timing))
-    return Response(array_bytes(result.points, kind), media_type=kind, headers=result_headers(result))
+    return Response(array_bytes(result.points, kind), media_type=kind, headers=result_headers(result, extra_timing))

@@ -78,21 +78,22 @@ def _run(**over):
         _cell("json", 2048, 16, 600.0, 12.0, {"200": 40, "503": 9}, p99=1000.0),
     ]
     model_only = {"ort_ms": {"p50": 50.0}, "ort_int8_ms": {"p50": 40.0}, "eager_ms": {"p50": 200.0}}
-    pipeline = {"2048": {"p50": 100.0, "p95": 101.0, "p99": 102.0}}
+    in_turn = {"runs": 20, "pipeline_ms": {"p50": 100.0, "p95": 101.0}, "binary_ms": {"p50": 108.0, "p95": 112.0},
+               "json_ms": {"p50": 130.0, "p95": 150.0}}  # not the cells' 1-client p50s: the ratios come from here
     for k, v in over.items():
         if k == "model_only":
             model_only = v
         elif k == "cells":
             cells = v
-    return model_only, pipeline, cells
+    return model_only, in_turn, cells
 
 
 def test_ratios_and_targets_met():
-    model_only, pipeline, cells = _run()
-    r = compute_ratios(model_only, pipeline, cells)
+    model_only, in_turn, cells = _run()
+    r = compute_ratios(model_only, in_turn, cells)
     assert r["ort_speedup"] == pytest.approx(4.0) and r["ort_int8_speedup"] == pytest.approx(5.0)
-    assert r["binary_e2e_over_pipeline"] == pytest.approx(1.10)
-    assert r["json_e2e_over_pipeline"] == pytest.approx(1.40)
+    assert r["binary_e2e_over_pipeline"] == pytest.approx(1.08)
+    assert r["json_e2e_over_pipeline"] == pytest.approx(1.30)
     assert r["binary_scaling_4_over_1"] == pytest.approx(1.8)
     ov = overload_facts(cells, capacity=10, max_concurrency=2)
     assert ov["count_503"] == 21 and ov["expect_503"]
@@ -106,12 +107,12 @@ def test_ratios_and_targets_met():
 
 def test_targets_missed_and_not_measured():
     slow_ort = {"ort_ms": {"p50": 100.0}, "eager_ms": {"p50": 150.0}}
-    model_only, pipeline, cells = _run(model_only=slow_ort)
+    model_only, in_turn, cells = _run(model_only=slow_ort)
     cells = [c for c in cells if not (c["format"] == "binary" and c["clients"] == 4)]
     cells[0]["unexpected_5xx_count"] = 1
     for c in cells:
         c["status"].pop("503", None)
-    r = compute_ratios(model_only, pipeline, cells)
+    r = compute_ratios(model_only, in_turn, cells)
     rows = {t["id"]: t for t in evaluate_targets(r, overload_facts(cells, 10, 2))}
     assert rows["ort_speedup"]["met"] is False
     assert rows["ort_int8_speedup"]["met"] is None  # no int8 model shipped: not measured, not met
@@ -143,7 +144,7 @@ def test_time_interleaved_calls_each_function_in_turn():
 
     calls = []
     times = time_interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, runs=3, warmup=1)
-    assert calls == ["a", "b"] * 4
+    assert calls == ["a", "b"] + ["a", "b", "b", "a", "a", "b"]  # warm-up, then rotated rounds
     assert set(times) == {"a", "b"} and all(len(v) == 3 and min(v) >= 0 for v in times.values())
     with pytest.raises(ValueError, match="runs: expected >= 1"):
         time_interleaved({"a": lambda: None}, runs=0)
@@ -159,13 +160,13 @@ def test_cpu_model():
 
 
 def _results():
-    model_only, pipeline, cells = _run()
+    model_only, in_turn, cells = _run()
     model_only = {"version": "1", "input_points": 2048, "threads": 1, "runs": 20, "weights": "checkpoint x",
                   "max_abs_diff": 1e-7, "ort_ms": {"p50": 50.0, "p95": 52.0, "min": 49.0},
                   "ort_int8_ms": {"p50": 40.0, "p95": 41.0, "min": 39.0},
                   "eager_ms": {"p50": 200.0, "p95": 210.0, "min": 190.0},
                   "int8": {"file": "s2unet_int8.onnx", "mean_abs_diff": 1e-3}}
-    ratios = compute_ratios(model_only, pipeline, cells)
+    ratios = compute_ratios(model_only, in_turn, cells)
     ov = overload_facts(cells, 10, 2)
     return {
         "meta": {"date": "2026-01-01 00:00:00 UTC", "command": "python -m bench", "json_out": "docs/results/b.json",
@@ -176,7 +177,8 @@ def _results():
                  "server": {"env": {"PCS_THREADS": "1"}, "capacity": 10, "startup_s": 2.0},
                  "ref_points": 2048, "num_points": 16384, "requests": 40, "requests_10k": 20, "cell_time_s": 20.0,
                  "retry_cap_s": 1.0, "latency_slack": 2.0},
-        "model_only": model_only, "pipeline_ms": pipeline, "http": cells, "ratios": ratios, "overload": ov,
+        "model_only": model_only, "pipeline_ms": {"2048": {"p50": 100.0, "p95": 101.0, "p99": 102.0}},
+        "overhead_in_turn": in_turn, "http": cells, "ratios": ratios, "overload": ov,
         "targets": evaluate_targets(ratios, ov), "warnings": ["something odd"],
     }
 
@@ -195,6 +197,7 @@ def test_render_markdown_has_every_section_and_is_deterministic():
     assert md.count("| met |") == len(res["targets"])
     # one row per cell in the HTTP tables
     assert md.count("| 2048 | 16 |") == 2
+    assert "| POST /complete, binary | 108.0 | 112.0 | 1.08 |" in md and "timed in turn" in md
     assert render_markdown(res) == md
 
 
@@ -297,3 +300,42 @@ def test_gemm_ceiling_times_the_layer_in_three_runtimes():
     assert r["eager_over_ort_int8"] == pytest.approx(r["eager_ms"] / r["ort_int8_ms"], rel=1e-2)
     with pytest.raises(ValueError, match="points, threads, runs"):
         layer_times(points=0)
+
+
+def test_overhead_in_turn_alternates_pipeline_and_requests():
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    from bench.load import overhead_in_turn
+
+    calls: list[str] = []
+
+    class Handler(BaseHTTPRequestHandler):
+        def do_POST(self):  # noqa: N802 (http.server's name)
+            body = self.rfile.read(int(self.headers["Content-Length"]))
+            calls.append(body.decode())
+            code = 500 if body == b"fail" else 200
+            self.send_response(code)
+            self.send_header("Content-Length", "2")
+            self.end_headers()
+            self.wfile.write(b"ok")
+
+        def log_message(self, *args):
+            pass
+
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{srv.server_address[1]}/complete"
+    try:
+        bodies = {"binary": (b"binary", {}), "json": (b"json", {})}
+        out = overhead_in_turn(url, bodies, lambda: calls.append("pipeline"), runs=3)
+        # 2 warm-up rounds, then 3 timed ones, each starting one further along
+        p, b, j = "pipeline", "binary", "json"
+        assert calls == [p, b, j] * 3 + [b, j, p, j, p, b]
+        assert out["runs"] == 3 and set(out) == {"runs", "pipeline_ms", "binary_ms", "json_ms"}
+        assert out["binary_ms"]["p50"] > 0
+        with pytest.raises(RuntimeError, match="binary request: expected 200, got 500"):
+            overhead_in_turn(url, {"binary": (b"fail", {})}, lambda: None, runs=1)
+    finally:
+        srv.shutdown()
+        srv.server_close()

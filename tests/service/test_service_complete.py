@@ -75,6 +75,9 @@ def test_binary_answers_match_json(client, car_scan, accept):
     assert r.headers["content-type"].startswith(accept)
     assert r.headers["x-num-points"] == "300" and r.headers["x-frame"] == "sensor"
     assert r.headers["x-model"] == "s2unet" and float(r.headers["x-fidelity"]) >= 0
+    timing = dict(item.split(";dur=") for item in r.headers["server-timing"].split(", "))
+    assert {"decode", "queue", "inference", "sampling", "total"} <= set(timing)
+    assert 0 < float(timing["inference"]) <= float(timing["total"])
     if accept == OCTET:
         out = np.frombuffer(r.content, dtype="<f4").reshape(-1, 3)
     elif accept == NPY:
