@@ -7,9 +7,10 @@ from collections.abc import Callable
 from typing import Annotated
 
 from fastapi import Depends, Header, Query, Request
+from fastapi.dependencies.utils import get_flat_dependant
 
 from service.codecs import ANSWER_TYPES, JSON, PLY, negotiate
-from service.errors import Unauthorized
+from service.errors import InvalidInput, Unauthorized
 from service.runtime import Runtime
 from service.settings import Settings
 
@@ -54,10 +55,6 @@ ApiKey = Depends(require_api_key)
 
 def known_query_only(request: Request) -> None:
     """422 for a query parameter the route does not take: a typo (``?num_point=``) would otherwise be ignored."""
-    from fastapi.dependencies.utils import get_flat_dependant
-
-    from service.errors import InvalidInput
-
     route = request.scope.get("route")
     known = {p.alias for p in get_flat_dependant(route.dependant).query_params} if route is not None else set()
     unknown = sorted(set(request.query_params) - known)
