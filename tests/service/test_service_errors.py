@@ -343,3 +343,12 @@ def test_unexpected_errors_are_500_in_the_same_shape(pipeline, make_settings):
         assert c.app.state.runtime.queue.admitted == 0
         assert c.get("/v2/health/ready").status_code == 200
         assert 'route="/complete",status="500"' in c.get("/metrics").text
+
+
+def test_every_body_of_the_soak_benchmark_gets_its_status(client):
+    from bench.soak import bad_bodies
+
+    for name, body, kind, expected in bad_bodies():
+        r = _post(client, body, kind)
+        assert r.status_code == expected, (name, r.status_code, r.text[:200])
+        assert set(r.json()) == {"error"}

@@ -1,0 +1,127 @@
+"""`python -m bench.soak`: bad input under load against a real server, and what it does to the server's memory.
+
+Starts the same uvicorn subprocess as `python -m bench`, then sends rounds of requests from several clients at
+once: nine in ten are malformed or invalid bodies of every kind the service reads (`BAD_BODIES`), one in ten is a
+real 2048-point completion. After each round it reads the server's resident memory (VmRSS, Linux /proc). A healthy
+server answers every bad body with its 4xx, never a 5xx or a dropped connection, stays ready, and its memory levels
+off after the first round (allocator and ONNX Runtime arenas warm up there) instead of growing round after round.
+
+Prints one markdown row per round; exit status 2 on a 5xx, a transport error, an unexpected status, or more than
+`--max-growth-mb` growth from the end of the first round to the end of the last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from bench.clouds import partial_cloud
+from bench.server import Server
+
+ROOT = Path(__file__).resolve().parents[1]
+OCTET, NPY, PLY, JSON = "application/octet-stream", "application/x-npy", "application/x-ply", "application/json"
+
+
+def bad_bodies(seed: int = 0) -> list[tuple[str, bytes, str, int]]:
+    """(name, body, Content-Type, expected status) for POST /complete: one of each kind of bad input."""
+    rng = np.random.default_rng(seed)
+    nan = np.array([[0.1, 0.2, 0.0], [np.nan, 0.0, 0.0]], np.float32)
+    return [
+        ("truncated JSON", b'{"points": [[0.1, 0.2', JSON, 400),
+        ("JSON nested 5000 deep", b'{"points": ' + b"[" * 5000 + b"]" * 5000 + b"}", JSON, 400),
+        ("JSON without points", b'{"box": {"center": [0, 0, 0], "size": [4, 2, 1.5], "yaw": 0}}', JSON, 422),
+        ("JSON empty cloud", b'{"points": []}', JSON, 422),
+        ("JSON NaN", b'{"points": [[0.1, NaN, 0.3]]}', JSON, 422),
+        ("JSON 1e30 coordinate", b'{"points": [[1e30, 0, 0]]}', JSON, 422),
+        ("JSON zero-size box", b'{"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [4, 0, 1], "yaw": 0}}',
+         JSON, 422),
+        ("float32 body of 13 bytes", b"\x00" * 13, OCTET, 400),
+        ("float32 NaN cloud", nan.tobytes(), OCTET, 422),
+        ("random bytes as .npy", rng.bytes(300), NPY, 400),
+        ("random bytes as PLY", b"ply\n" + rng.bytes(300), PLY, 400),
+        ("PLY claiming 1e9 vertices", b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\n"
+         b"property float x\nproperty float y\nproperty float z\nend_header\n" + rng.bytes(120), PLY, 400),
+        ("2 MiB of text/plain", b"x" * (2 << 20), "text/plain", 415),
+    ]
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"pid {pid}: no VmRSS in /proc")
+
+
+def soak(url: str, pid: int, rounds: int, requests: int, clients: int, seed: int = 0) -> dict:
+    """`rounds` rounds of `requests` requests from `clients` threads; statuses, surprises and RSS per round."""
+    bad = bad_bodies(seed)
+    good = (partial_cloud(2048, seed=2048).astype("<f4").tobytes(), OCTET, 200)
+    plan = [good if i % 10 == 0 else bad[i % len(bad)][1:] for i in range(requests)]
+    surprises: list[str] = []
+
+    def send(item: tuple[bytes, str, int]) -> str:
+        body, kind, expected = item
+        with httpx.Client(timeout=120.0) as c:
+            try:
+                r = c.post(url + "/complete", content=body, headers={"Content-Type": kind, "Accept": OCTET})
+            except httpx.TransportError as e:
+                surprises.append(f"transport error: {type(e).__name__}")
+                return "transport"
+        if r.status_code != expected and r.status_code != 503:  # 503: a full queue is a valid answer under load
+            surprises.append(f"{kind} expected {expected}, got {r.status_code}: {r.text[:120]}")
+        return str(r.status_code)
+
+    rows = []
+    for k in range(rounds):
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(clients) as ex:
+            statuses = Counter(ex.map(send, plan))
+        ready = httpx.get(url + "/v2/health/ready", timeout=10).status_code == 200
+        rows.append({"round": k + 1, "seconds": time.perf_counter() - t0, "rss_mb": _rss_mb(pid),
+                     "statuses": dict(sorted(statuses.items())), "ready": ready})
+    return {"rounds": rows, "surprises": surprises[:20], "surprise_count": len(surprises),
+            "growth_mb": rows[-1]["rss_mb"] - rows[0]["rss_mb"]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.soak", description=__doc__.split("\n\n")[0])
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--requests", type=int, default=600, help="requests per round (default 600)")
+    p.add_argument("--clients", type=int, default=8, help="concurrent clients (default 8)")
+    p.add_argument("--max-growth-mb", type=float, default=32.0,
+                   help="largest RSS growth from the first round's end to the last's (default 32 MB)")
+    p.add_argument("--models", type=Path, default=ROOT / "models")
+    p.add_argument("--out", type=Path, default=None, help="results JSON (default: none)")
+    a = p.parse_args(argv)
+    if min(a.rounds, a.requests, a.clients) < 1:
+        p.error("--rounds, --requests, --clients: expected >= 1")
+    env = {"PCS_MODEL_DIR": str(a.models), "PCS_THREADS": "1", "PCS_LOG_LEVEL": "WARNING", "OMP_NUM_THREADS": "1"}
+    with Server(env, cwd=ROOT) as srv:
+        assert srv.proc is not None
+        start_mb = _rss_mb(srv.proc.pid)
+        res = soak(srv.url, srv.proc.pid, a.rounds, a.requests, a.clients)
+    res.update({"rss_ready_mb": start_mb, "requests": a.requests, "clients": a.clients,
+                "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())})
+    print(f"RSS when ready: {start_mb:.0f} MB; {a.requests} requests a round, {a.clients} clients, 1 in 10 a real "
+          "2048-point completion\n")
+    print("| round | s | RSS MB | statuses | ready |\n|---|---|---|---|---|")
+    for r in res["rounds"]:
+        print(f"| {r['round']} | {r['seconds']:.1f} | {r['rss_mb']:.0f} | {r['statuses']} | {r['ready']} |")
+    bad = res["surprise_count"] or not all(r["ready"] for r in res["rounds"]) or res["growth_mb"] > a.max_growth_mb
+    print(f"\ngrowth from round 1 to {a.rounds}: {res['growth_mb']:+.1f} MB (limit {a.max_growth_mb:g}); "
+          f"surprises: {res['surprise_count']} {res['surprises'][:3]}")
+    if a.out is not None:
+        a.out.write_text(json.dumps(res, indent=2) + "\n")
+    return 2 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
