@@ -168,7 +168,7 @@ def render_markdown(results: dict) -> str:
           "- The model alone (ORT vs eager) runs in the benchmark process before the server starts; the pipeline "
           "alone runs in the benchmark process (same thread count as the server) right before the HTTP cells of the "
           "same input size, while the server idles; the cells' `e2e p50 / pipeline p50` column divides by it. The "
-          "overhead targets use the in-turn measurement above instead, where each request follows a pipeline call, "
+          "overhead targets use the in-turn measurement above instead, where pipeline calls and requests alternate, "
           "so that a drift in the machine's load between two measurements cannot make the ratio.",
           ""]
     return "\n".join(L)
