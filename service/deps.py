@@ -53,8 +53,10 @@ def require_api_key(
 ApiKey = Depends(require_api_key)
 
 
-def known_query_only(request: Request) -> None:
-    """422 for a query parameter the route does not take: a typo (``?num_point=``) would otherwise be ignored."""
+async def known_query_only(request: Request) -> None:
+    """422 for a query parameter the route does not take: a typo (``?num_point=``) would otherwise be ignored.
+
+    ``async`` because it only reads the request: FastAPI runs a plain ``def`` dependency in its thread pool."""
     route = request.scope.get("route")
     known = {p.alias for p in get_flat_dependant(route.dependant).query_params} if route is not None else set()
     unknown = sorted(set(request.query_params) - known)

@@ -167,12 +167,10 @@ class CompletionPipeline:
         if not isinstance(num_points, int | np.integer) or not 1 <= num_points <= net.num_dense:
             raise ValueError(f"num_points: expected an integer in [1, {net.num_dense}], got {num_points!r}")
         canonical = to_canonical(pts, box) if box is not None else pts
-        if box is not None:
-            check_within(canonical, "points", CANONICAL_LIMIT, "the car's points near its box, in box lengths from "
-                         "the box centre")
-        else:
-            check_within(canonical, "points", CANONICAL_LIMIT, "points in the canonical object frame (the car is "
-                         "about 1 long; send sensor-frame points with their box)")
+        check_within(canonical, "points", CANONICAL_LIMIT,
+                     "the car's points near its box, in box lengths from the box centre" if box is not None else
+                     "points in the canonical object frame (the car is about 1 long; send sensor-frame points with "
+                     "their box)")
         model_in = canonical
         if len(canonical) > net.max_input_points:
             model_in = canonical[farthest_point_sampling_bucket(canonical, net.max_input_points)]
