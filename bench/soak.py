@@ -5,6 +5,8 @@ once: nine in ten are malformed or invalid bodies of every kind the service read
 real 2048-point completion. After each round it reads the server's resident memory (VmRSS, Linux /proc). A healthy
 server answers every bad body with its 4xx, never a 5xx or a dropped connection, stays ready, and its memory levels
 off after the first round (allocator and ONNX Runtime arenas warm up there) instead of growing round after round.
+Last, as many clients as the queue has places start an upload and stop sending mid-body (`stalled_uploads`):
+while they stall others get 503; after the server's body timeout each stalled one gets 408 and the places are free.
 
 Prints one markdown row per round; exit status 2 on a 5xx, a transport error, an unexpected status, or more than
 `--max-growth-mb` growth from the end of the first round to the end of the last.
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 import sys
 import time
 from collections import Counter
@@ -28,6 +31,7 @@ from bench.server import Server
 
 ROOT = Path(__file__).resolve().parents[1]
 OCTET, NPY, PLY, JSON = "application/octet-stream", "application/x-npy", "application/x-ply", "application/json"
+STALL_TIMEOUT_S = 3.0  # the soak server's PCS_BODY_TIMEOUT_S, short so the stalled-upload phase is short
 
 
 def bad_bodies(seed: int = 0) -> list[tuple[str, bytes, str, int]]:
@@ -91,6 +95,33 @@ def soak(url: str, pid: int, rounds: int, requests: int, clients: int, seed: int
             "growth_mb": rows[-1]["rss_mb"] - rows[0]["rss_mb"]}
 
 
+def stalled_uploads(url: str, capacity: int, body_timeout_s: float) -> dict:
+    """`capacity` raw connections that send headers and the start of a body, then nothing: they hold every queue
+    place until the server's body timeout answers them 408. Statuses seen meanwhile, by them and after."""
+    host, port = url.removeprefix("http://").split(":")
+    head = (f"POST /complete HTTP/1.1\r\nHost: {host}\r\nContent-Type: {JSON}\r\nContent-Length: 1000\r\n\r\n"
+            '{"points": [[0.1, 0.0, 0.0], ').encode()
+    small = {"points": [[0.1, 0.0, 0.0], [0.0, 0.1, 0.0]], "num_points": 16}
+    socks = [socket.create_connection((host, int(port)), timeout=body_timeout_s + 10) for _ in range(capacity)]
+    try:
+        for s in socks:
+            s.sendall(head)
+        time.sleep(min(1.0, body_timeout_s / 3))  # let the server admit them all
+        during = httpx.post(url + "/complete", json=small, timeout=30).status_code
+        answers = []
+        for s in socks:
+            try:
+                answers.append(s.recv(64).split(b"\r\n")[0].decode(errors="replace"))
+            except OSError as e:
+                answers.append(type(e).__name__)
+    finally:
+        for s in socks:
+            s.close()
+    after = httpx.post(url + "/complete", json=small, timeout=30).status_code
+    return {"uploads": capacity, "status_while_stalled": during, "answers": dict(Counter(answers)),
+            "status_after": after}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.soak", description=__doc__.split("\n\n")[0])
     p.add_argument("--rounds", type=int, default=5)
@@ -103,11 +134,15 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if min(a.rounds, a.requests, a.clients) < 1:
         p.error("--rounds, --requests, --clients: expected >= 1")
-    env = {"PCS_MODEL_DIR": str(a.models), "PCS_THREADS": "1", "PCS_LOG_LEVEL": "WARNING", "OMP_NUM_THREADS": "1"}
+    env = {"PCS_MODEL_DIR": str(a.models), "PCS_THREADS": "1", "PCS_LOG_LEVEL": "WARNING", "OMP_NUM_THREADS": "1",
+           "PCS_MAX_CONCURRENCY": "2", "PCS_QUEUE_SIZE": "8", "PCS_BODY_TIMEOUT_S": str(STALL_TIMEOUT_S)}
     with Server(env, cwd=ROOT) as srv:
         assert srv.proc is not None
         start_mb = _rss_mb(srv.proc.pid)
         res = soak(srv.url, srv.proc.pid, a.rounds, a.requests, a.clients)
+        res["stalled"] = stalled_uploads(srv.url, 2 + 8, STALL_TIMEOUT_S)
+    stall_ok = res["stalled"] == {"uploads": 10, "status_while_stalled": 503,
+                                  "answers": {"HTTP/1.1 408 Request Timeout": 10}, "status_after": 200}
     res.update({"rss_ready_mb": start_mb, "requests": a.requests, "clients": a.clients,
                 "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())})
     print(f"RSS when ready: {start_mb:.0f} MB; {a.requests} requests a round, {a.clients} clients, 1 in 10 a real "
@@ -115,9 +150,12 @@ def main(argv: list[str] | None = None) -> int:
     print("| round | s | RSS MB | statuses | ready |\n|---|---|---|---|---|")
     for r in res["rounds"]:
         print(f"| {r['round']} | {r['seconds']:.1f} | {r['rss_mb']:.0f} | {r['statuses']} | {r['ready']} |")
-    bad = res["surprise_count"] or not all(r["ready"] for r in res["rounds"]) or res["growth_mb"] > a.max_growth_mb
+    bad = (res["surprise_count"] or not all(r["ready"] for r in res["rounds"]) or res["growth_mb"] > a.max_growth_mb
+           or not stall_ok)
     print(f"\ngrowth from round 1 to {a.rounds}: {res['growth_mb']:+.1f} MB (limit {a.max_growth_mb:g}); "
           f"surprises: {res['surprise_count']} {res['surprises'][:3]}")
+    verdict = "as expected" if stall_ok else "NOT as expected"
+    print(f"stalled uploads (body timeout {STALL_TIMEOUT_S:g} s): {res['stalled']} -> {verdict}")
     if a.out is not None:
         a.out.write_text(json.dumps(res, indent=2) + "\n")
     return 2 if bad else 0

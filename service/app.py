@@ -94,7 +94,8 @@ def create_app(settings: Settings | None = None,
     errors.install(app)
     for router in (complete.router, kitti.router, scene.router, models.router, health.router, metrics.router):
         app.include_router(router)
-    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes,
+                       body_timeout_s=settings.body_timeout_s)
     app.add_middleware(RequestContextMiddleware, metrics=app_metrics)
     app.openapi = _openapi(app)  # type: ignore[method-assign]
     return app

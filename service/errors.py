@@ -49,6 +49,10 @@ class BodyTooLarge(ServiceError):
     """The request body is over ``max_body_bytes``."""
 
 
+class BodyTimeout(ServiceError):
+    """The request body did not arrive in full within ``body_timeout_s`` (a stalled or too slow upload)."""
+
+
 class TooManyPoints(ServiceError):
     """A cloud has more than ``max_points`` points."""
 
@@ -79,6 +83,7 @@ STATUS: dict[type[Exception], tuple[int, str]] = {
     Unauthorized: (401, "unauthorized"),
     NotFound: (404, "not_found"),
     NotAcceptable: (406, "not_acceptable"),
+    BodyTimeout: (408, "body_timeout"),
     BodyTooLarge: (413, "body_too_large"),
     TooManyPoints: (413, "too_many_points"),
     UnsupportedMediaType: (415, "unsupported_media_type"),

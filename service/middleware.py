@@ -1,11 +1,14 @@
 """ASGI middlewares: request id + access log + HTTP metrics, and the request-body size limit.
 
 Both are plain ASGI (no ``BaseHTTPMiddleware``) so bodies stream through untouched. The body limit counts the
-bytes actually received, so a chunked upload without Content-Length is cut off as soon as it passes the limit.
+bytes actually received, so a chunked upload without Content-Length is cut off as soon as it passes the limit, and
+bounds the time the rest of a body may take once the route starts reading it: a route reads its body after it has
+taken a place in the inference queue, so a client that stops sending would otherwise hold that place for good.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import re
 import time
@@ -15,7 +18,7 @@ from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import BodyTooLarge, response_for
+from service.errors import BodyTimeout, BodyTooLarge, response_for
 from service.logs import request_id
 from service.metrics import Metrics
 
@@ -24,9 +27,12 @@ _VALID_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
 
 
 class BodyLimitMiddleware:
-    def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
+    """413 past ``max_body_bytes``; 408 when the body is not complete ``body_timeout_s`` after the first read."""
+
+    def __init__(self, app: ASGIApp, max_body_bytes: int, body_timeout_s: float) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.body_timeout_s = body_timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -40,14 +46,27 @@ class BodyLimitMiddleware:
             await response_for(exc)(scope, receive, send)
             return
         received = 0
+        deadline: float | None = None  # set at the route's first read
+        complete = False
 
         async def limited() -> Message:
-            nonlocal received
-            message = await receive()
+            nonlocal received, deadline, complete
+            if complete:  # after the body only http.disconnect comes, whenever the client leaves
+                return await receive()
+            if deadline is None:
+                deadline = asyncio.get_running_loop().time() + self.body_timeout_s
+            try:
+                async with asyncio.timeout_at(deadline):
+                    message = await receive()
+            except TimeoutError:
+                raise BodyTimeout(f"body: {received} bytes arrived, and not the rest within the "
+                                  f"{self.body_timeout_s:g} s limit; send the whole body without pausing",
+                                  headers={"Connection": "close"}) from None
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > limit:
                     raise BodyTooLarge(f"body: more than the {limit}-byte limit was sent")
+                complete = not message.get("more_body", False)
             return message
 
         await self.app(scope, limited, send)

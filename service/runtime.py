@@ -2,7 +2,8 @@
 
 ``InferenceQueue`` admits at most ``max_concurrency + queue_size`` requests at once (more raise ``Overloaded``
 at once, with a Retry-After), runs at most ``max_concurrency`` of them in its own thread pool and gives each a
-deadline (``InferenceTimeout``). A slot stays taken until its thread really finishes, even after a timeout, so a
+deadline from the moment its decoded input is handed over (``InferenceTimeout``; the upload before that has its own
+limit, ``BodyLimitMiddleware``). A slot stays taken until its thread really finishes, even after a timeout, so a
 timed-out request never lets more work onto the CPUs than configured. Nothing here sees an HTTP request.
 """
 
@@ -32,11 +33,9 @@ log = logging.getLogger("service.runtime")
 class Ticket:
     """One admitted request: holds its place in the queue until released (by ``run``'s thread or on exit)."""
 
-    def __init__(self, queue: InferenceQueue, deadline: float) -> None:
+    def __init__(self, queue: InferenceQueue) -> None:
         self._queue = queue
-        self.deadline = deadline
-        self.queued_at = time.perf_counter()
-        self.wait_ms = 0.0
+        self.wait_ms = 0.0  # from ``run`` to a free slot
         self._released = False
         self._handed_over = False
 
@@ -46,7 +45,7 @@ class Ticket:
             self._queue._leave()
 
     async def run(self, fn: Callable[[], T]) -> T:
-        """Run ``fn`` in the queue's thread pool once a slot is free, before the deadline."""
+        """Run ``fn`` in the queue's thread pool once a slot is free, within ``timeout_s`` of this call."""
         return await self._queue._run(self, fn)
 
     async def __aenter__(self) -> Ticket:
@@ -82,24 +81,25 @@ class InferenceQueue:
                              headers={"Retry-After": str(self.retry_after_s)})
         self.admitted += 1
         self._gauges()
-        return Ticket(self, asyncio.get_running_loop().time() + self.timeout_s)
+        return Ticket(self)
 
     def _leave(self) -> None:
         self.admitted -= 1
         self._gauges()
 
-    def _timeout(self, ticket: Ticket) -> InferenceTimeout:
+    def _timeout(self) -> InferenceTimeout:
         self.metrics.rejected.labels("timeout").inc()
         return InferenceTimeout(f"request took longer than the {self.timeout_s:g} s limit")
 
     async def _run(self, ticket: Ticket, fn: Callable[[], T]) -> T:
         loop = asyncio.get_running_loop()
+        deadline, queued_at = loop.time() + self.timeout_s, time.perf_counter()
         try:
-            async with asyncio.timeout_at(ticket.deadline):
+            async with asyncio.timeout_at(deadline):
                 await self._slots.acquire()
         except TimeoutError:
-            raise self._timeout(ticket) from None
-        ticket.wait_ms = (time.perf_counter() - ticket.queued_at) * 1e3
+            raise self._timeout() from None
+        ticket.wait_ms = (time.perf_counter() - queued_at) * 1e3
         ticket._handed_over = True
         self.running += 1
         self._gauges()
@@ -115,10 +115,10 @@ class InferenceQueue:
 
         future.add_done_callback(done)
         try:
-            async with asyncio.timeout_at(ticket.deadline):
+            async with asyncio.timeout_at(deadline):
                 return await asyncio.shield(future)
         except TimeoutError:
-            raise self._timeout(ticket) from None
+            raise self._timeout() from None
 
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)

@@ -32,9 +32,13 @@ class Settings(BaseSettings):
     max_concurrency: int = Field(default_factory=_cpu_count, ge=1, le=256,
                                  description="inferences running at once (default: CPU count)")
     queue_size: int = Field(8, ge=0, le=10_000, description="requests allowed to wait for a slot; more get 503")
-    request_timeout_s: float = Field(30.0, gt=0, le=3600, description="per-request deadline (queue + inference)")
+    request_timeout_s: float = Field(30.0, gt=0, le=3600, description="per-request deadline, queue + inference "
+                                     "(from the decoded input on)")
     retry_after_s: int = Field(1, ge=1, le=3600, description="Retry-After seconds sent with 503")
     max_body_bytes: int = Field(64 * MIB, ge=1024, description="largest request body, counted on the stream")
+    body_timeout_s: float = Field(30.0, gt=0, le=3600,
+                                  description="longest wait for the rest of a request body; an upload holds its "
+                                              "queue place, so a stalled one gets 408 instead of holding it")
     max_points: int = Field(200_000, ge=1, description="most input points in one cloud (or one KITTI scan)")
     max_scene_points: int = Field(500_000, ge=1, description="most points in one /reconstruct-scene scan")
     max_batch_items: int = Field(64, ge=1, le=10_000, description="most clouds in one /complete/batch request")

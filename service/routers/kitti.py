@@ -55,7 +55,7 @@ def _decode_frame(velodyne: bytes, label: bytes, calib: bytes, max_points: int, 
              response_model=KittiResponse, response_class=JSONResponse,
              responses={200: {"content": {PLY: {"schema": {"type": "string", "format": "binary"}}},
                               "description": "JSON, or one PLY with an `object_id` vertex property"},
-                        **responses(400, 401, 406, 413, 415, 422, 503, 504)})
+                        **responses(400, 401, 406, 408, 413, 415, 422, 503, 504)})
 async def complete_kitti(
     request: Request, runtime: RuntimeDep, settings: SettingsDep, answer: JsonOrPly, model: ModelQuery = None,
     include_van: Annotated[bool, Query(description="also complete the Van objects")] = False,

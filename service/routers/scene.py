@@ -38,7 +38,7 @@ _ANSWERS = {
     200: {"description": "The objects. JSON; `model/gltf-binary`: one node `<label>_<i>` per object with extras "
                          "{label, score, box}; `application/x-ply`: one mesh with per-vertex object_id and label.",
           "content": {GLB: _BINARY, PLY: _BINARY}},
-    **responses(400, 401, 404, 406, 413, 415, 422, 503, 504),
+    **responses(400, 401, 404, 406, 408, 413, 415, 422, 503, 504),
 }
 
 

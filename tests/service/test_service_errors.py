@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import io
+import json
 import threading
 import time
 
@@ -98,6 +100,79 @@ def test_unknown_model_and_route(client):
 def test_not_acceptable(client, accept):
     assert "offered" in _error(client.post("/complete", json=SMALL, headers={"Accept": accept}), 406,
                                "not_acceptable")
+
+
+# ------------------------------------------------------------------------------------------------------ 408
+
+
+async def _upload(app, path: str, kind: str, chunks: list[bytes], pause_s: float = 0.0, stall: bool = False):
+    """POST straight through the ASGI app from a client that sends ``chunks`` ``pause_s`` apart and, with
+    ``stall``, then stops sending while staying connected (a dead uploader). -> (status, headers, body)."""
+    sent, answer = 0, {"status": None, "headers": {}, "body": b""}
+
+    async def receive():
+        nonlocal sent
+        if sent < len(chunks):
+            if sent:
+                await asyncio.sleep(pause_s)
+            sent += 1
+            return {"type": "http.request", "body": chunks[sent - 1], "more_body": stall or sent < len(chunks)}
+        await asyncio.Event().wait()  # nothing more comes: a stalled upload, or a client waiting for its answer
+
+    async def send(message):
+        if message["type"] == "http.response.start":
+            answer["status"] = message["status"]
+            answer["headers"] = {k.decode().lower(): v.decode() for k, v in message.get("headers", [])}
+        elif message["type"] == "http.response.body":
+            answer["body"] += message.get("body", b"")
+
+    total = sum(len(c) for c in chunks) + (1000 if stall else 0)  # a stalled client declared more than it sent
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+             "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+             "headers": [(b"host", b"test"), (b"content-type", kind.encode()),
+                         (b"content-length", str(total).encode())],
+             "client": ("127.0.0.1", 50000), "server": ("test", 80), "state": {}}
+    await asyncio.wait_for(app(scope, receive, send), timeout=20)
+    return answer["status"], answer["headers"], answer["body"]
+
+
+def _stalled_bodies() -> list[tuple[str, str, bytes]]:
+    cloud = np.zeros((64, 3), np.float32).tobytes()
+    frame = b"--b\r\nContent-Disposition: form-data; name=\"velodyne\"; filename=\"0.bin\"\r\n\r\n"
+    return [("/complete", "application/json", b'{"points": [[0.1, 0.0, 0.0], '),
+            ("/complete", OCTET, cloud[:500]),
+            ("/complete/batch", "application/json", b'{"items": [{"points": '),
+            ("/complete/kitti", "multipart/form-data; boundary=b", frame + b"\x00" * 64),
+            ("/reconstruct-scene", PLY, b"ply\nformat ascii 1.0\nelement vertex 1000\n")]
+
+
+@pytest.mark.parametrize("path,kind,first", _stalled_bodies(), ids=lambda v: v if isinstance(v, str) else None)
+def test_stalled_upload_gets_408_and_gives_its_queue_place_back(make_client, path, kind, first):
+    # Capacity 1: the stalled upload holds the only place while it lasts, and must give it back.
+    with make_client(body_timeout_s=0.3, max_concurrency=1, queue_size=0) as c:
+        queue = c.app.state.runtime.queue
+        t0 = time.perf_counter()
+        status, headers, body = c.portal.call(_upload, c.app, path, kind, [first], 0.0, True)
+        assert 0.25 < time.perf_counter() - t0 < 5.0
+        assert status == 408, body
+        error = json.loads(body)["error"]
+        assert error["code"] == "body_timeout" and "0.3 s" in error["message"], error
+        assert f"{len(first)} bytes arrived" in error["message"]
+        assert headers.get("connection") == "close"
+        assert queue.admitted == 0 and queue.running == 0
+        assert c.post("/complete", json=SMALL).status_code == 200
+
+
+def test_slow_steady_upload_is_read_and_its_deadline_starts_after_it(make_client):
+    # 5 chunks 0.1 s apart: within the 2 s body limit; the 0.25 s request deadline (queue + inference) starts once
+    # the body is in, so the slow upload does not use it up.
+    body = json.dumps(SMALL).encode()
+    chunks = [body[i:i + 8] for i in range(0, 40, 8)] + [body[40:]]
+    with make_client(body_timeout_s=2.0, request_timeout_s=0.25, max_concurrency=1, queue_size=0) as c:
+        status, _, answer = c.portal.call(_upload, c.app, "/complete", "application/json", chunks, 0.1)
+        assert status == 200, answer
+        assert json.loads(answer)["num_points"] == 16
+        assert c.app.state.runtime.queue.admitted == 0
 
 
 # ------------------------------------------------------------------------------------------------------ 413
