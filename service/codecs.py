@@ -199,23 +199,47 @@ def job_from_object(obj: Any, max_points: int, where: str = "body") -> Job:
     return Job(check_points(points, max_points, f"{where}.points"), box, options.model, options.num_points)
 
 
+# Commas a JSON cloud object may hold besides its points' (box, model, num_points and their separators)
+JSON_OPTION_COMMAS = 64
+
+
+def check_json_values(body: bytes, max_points: int, objects: int = 1, per_point: int = 3) -> None:
+    """Refuse a JSON body with more values than ``max_points`` points can have, before parsing it.
+
+    Parsed JSON costs ~30-100 bytes of Python objects per number (a 57 MiB body of one flat array of floats took
+    860 MB to parse), so the body limit alone does not bound memory. Every value in a JSON array but the last is
+    followed by a comma, and a point has ``per_point`` numbers (x, y, z; a scene's may add r, g, b), so
+    ``per_point * max_points`` commas, plus a few per cloud object for its options, bound every array the body can
+    hold. (Deep nesting without commas is refused by the parser.)
+    """
+    limit = per_point * max_points + JSON_OPTION_COMMAS * objects
+    commas = body.count(b",")
+    if commas > limit:
+        raise TooManyPoints(f"body: {commas} comma-separated JSON values, more than the {limit} that "
+                            f"{max_points} points ({per_point} numbers each) and their options can take; "
+                            f"at most {max_points} points are accepted in one request")
+
+
 def decode_json(body: bytes, max_points: int) -> Job:
     """``POST /complete`` JSON body -> Job."""
-    # Cheap guard before building Python lists: every point opens a bracket.
-    if body.count(b"[") > max_points + 8:
-        raise TooManyPoints(f"points: more than {max_points} points, at most {max_points} are accepted")
+    check_json_values(body, max_points)
     return job_from_object(load_json(body), max_points)
 
 
 def decode_batch(body: bytes, max_points: int, max_items: int) -> list[Job]:
-    """``POST /complete/batch`` JSON body -> Jobs in order."""
+    """``POST /complete/batch`` JSON body -> Jobs in order; ``max_points`` bounds all its clouds together."""
+    check_json_values(body, max_points, objects=max_items)
     obj = load_json(body)
     if not isinstance(obj, dict) or set(obj) != {"items"} or not isinstance(obj["items"], list):
         raise InvalidInput("body: expected a JSON object {\"items\": [{\"points\": ...}, ...]}")
     items = obj["items"]
     if not 1 <= len(items) <= max_items:
         raise InvalidInput(f"items: expected 1 to {max_items} clouds, got {len(items)}")
-    return [job_from_object(item, max_points, f"items.{i}") for i, item in enumerate(items)]
+    jobs = [job_from_object(item, max_points, f"items.{i}") for i, item in enumerate(items)]
+    total = sum(len(job.points) for job in jobs)
+    if total > max_points:
+        raise TooManyPoints(f"items: {total} points in all, at most {max_points} are accepted in one request")
+    return jobs
 
 
 def decode_octet(body: bytes, max_points: int) -> np.ndarray:

@@ -21,8 +21,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.responses import Response
 
 from model_core.pipelines.scene import MAX_MESH_RESOLUTION, MAX_OBJECTS, MIN_MESH_RESOLUTION, SceneResult
-from service.codecs import JSON, PLY, FastJSONResponse, check_points, load_json, rounded
-from service.errors import InvalidInput, TooManyPoints
+from service.codecs import JSON, PLY, FastJSONResponse, check_json_values, check_points, load_json, rounded
+from service.errors import InvalidInput
 
 GLB = "model/gltf-binary"
 SCENE_ANSWER_TYPES = (JSON, GLB, PLY)
@@ -64,8 +64,7 @@ def options_from(values: dict[str, Any], where: str = "body") -> SceneOptions:
 
 
 def decode_scene_json(body: bytes, max_points: int) -> tuple[np.ndarray, SceneOptions]:
-    if body.count(b"[") > max_points + 8:  # every point opens a bracket: refuse before building lists
-        raise TooManyPoints(f"points: more than {max_points} points, at most {max_points} are accepted")
+    check_json_values(body, max_points, per_point=6)  # xyz, or xyz + rgb
     obj = load_json(body)
     if not isinstance(obj, dict):
         raise InvalidInput(f"body: expected a JSON object with 'points', got {type(obj).__name__}")

@@ -39,7 +39,8 @@ class Settings(BaseSettings):
     body_timeout_s: float = Field(30.0, gt=0, le=3600,
                                   description="longest wait for the rest of a request body; an upload holds its "
                                               "queue place, so a stalled one gets 408 instead of holding it")
-    max_points: int = Field(200_000, ge=1, description="most input points in one cloud (or one KITTI scan)")
+    max_points: int = Field(200_000, ge=1, description="most input points in one request: one cloud, one KITTI "
+                                                       "scan, or all clouds of a batch together")
     max_scene_points: int = Field(500_000, ge=1, description="most points in one /reconstruct-scene scan")
     max_batch_items: int = Field(64, ge=1, le=10_000, description="most clouds in one /complete/batch request")
     api_key: SecretStr | None = Field(None, description="when set, /complete* and /v2/models* need it")

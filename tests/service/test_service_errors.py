@@ -209,6 +209,38 @@ def test_too_many_points(make_client):
         assert c.post("/complete", json={"points": pts[:100].tolist(), "num_points": 8}).status_code == 200
 
 
+def test_json_with_more_values_than_points_can_have_is_413_before_parsing(make_client):
+    # One flat array of numbers opens no bracket per point: it used to be parsed whole (a 57 MiB one took 860 MB)
+    # and only then refused for its shape.
+    flat = b'{"points": [[' + b",".join([b"0.5"] * 2000) + b"]]}"
+    with make_client(max_points=100, max_batch_items=10) as c:
+        for route, body in (("/complete", flat), ("/complete/batch", b'{"items": [' + flat + b"]}")):
+            message = _error(c.post(route, content=body, headers={"Content-Type": "application/json"}), 413,
+                             "too_many_points")
+            assert "comma-separated JSON values" in message and "at most 100 points" in message
+        assert c.get("/v2/health/ready").status_code == 200
+
+
+def test_the_value_guard_takes_every_valid_request_at_the_limit(make_client):
+    box = {"center": [10.5, 2.2, -0.98], "size": [4.1, 1.7, 1.5], "yaw": 0.3}
+    pts = np.random.default_rng(0).normal(size=(100, 3)).round(3)
+    with make_client(max_points=100, max_batch_items=4) as c:
+        r = c.post("/complete", json={"points": (pts * 0.1).tolist(), "model": "pcn", "num_points": 8})
+        assert r.status_code == 200, r.text
+        items = [{"points": (pts[i::4] + [10.5, 2.2, -0.98]).tolist(), "box": box, "model": "s2unet",
+                  "num_points": 8} for i in range(4)]  # 100 points in all, each item with every option
+        r = c.post("/complete/batch", json={"items": items})
+        assert r.status_code == 200, r.text
+
+
+def test_batch_clouds_together_count_against_max_points(make_client):
+    pts = np.zeros((40, 3)).tolist()
+    with make_client(max_points=100) as c:
+        r = c.post("/complete/batch", json={"items": [{"points": pts, "num_points": 8}] * 3})
+        assert "120 points in all, at most 100" in _error(r, 413, "too_many_points")
+        assert c.post("/complete/batch", json={"items": [{"points": pts, "num_points": 8}] * 2}).status_code == 200
+
+
 # ------------------------------------------------------------------------------------------------------ 415
 
 

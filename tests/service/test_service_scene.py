@@ -178,6 +178,12 @@ def test_too_many_points_is_413(make_client):
         r = c.post("/reconstruct-scene", content=np.zeros((101, 3), np.float32).tobytes(),
                    headers={"Content-Type": "application/octet-stream"})
         assert r.status_code == 413
+        flat = b'{"points": [[' + b",".join([b"0.5"] * 700) + b"]]}"  # more numbers than 100 xyz+rgb points have
+        r = c.post("/reconstruct-scene", content=flat, headers={"Content-Type": "application/json"})
+        assert r.status_code == 413 and "comma-separated" in r.json()["error"]["message"]
+        rgb = np.random.default_rng(0).uniform(0, 1, size=(100, 6)).round(3)  # the most points, with colours
+        r = c.post("/reconstruct-scene", json={"points": rgb.tolist(), "score_threshold": 0.5, "max_objects": 4})
+        assert r.status_code == 200, r.text
 
 
 def test_scene_models_are_listed(client):
