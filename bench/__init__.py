@@ -8,6 +8,7 @@ that one run and writes `docs/results/bench.json` and `docs/performance.md`.
 Modules: `stats` (percentiles, summaries), `targets` (ratios and met/missed), `report` (machine description and
 markdown), `clouds` (the synthetic input), `server` (the uvicorn subprocess), `load` (HTTP clients), `model`
 (model-only timings), `__main__` (the command line). Further commands: `python -m bench.scene` (POST /reconstruct-scene
-latency and memory), `python -m bench.soak` (bad input under load and the server's memory), and `bench.gemm`,
+latency and memory), `python -m bench.soak` (bad input under load and the server's memory), `python -m
+bench.decode` (request-body decoding alone, by format), and `bench.gemm`,
 `bench.completion_width`, `bench.mesh_band` (single measurements quoted in the docs).
 """

@@ -52,7 +52,7 @@ def bad_bodies(seed: int = 0) -> list[tuple[str, bytes, str, int]]:
         ("random bytes as .npy", rng.bytes(300), NPY, 400),
         ("random bytes as PLY", b"ply\n" + rng.bytes(300), PLY, 400),
         ("PLY claiming 1e9 vertices", b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\n"
-         b"property float x\nproperty float y\nproperty float z\nend_header\n" + rng.bytes(120), PLY, 400),
+         b"property float x\nproperty float y\nproperty float z\nend_header\n" + rng.bytes(120), PLY, 413),
         ("2 MiB of text/plain", b"x" * (2 << 20), "text/plain", 415),
     ]
 

@@ -25,7 +25,8 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 
 from model_core.data.formats import FORMATS, load_points
-from model_core.data.ply import ply_bytes, read_ply
+from model_core.data.pcd import declared_points
+from model_core.data.ply import declared_vertices, ply_bytes, read_ply
 from model_core.geometry.boxes import Box3D
 from model_core.pipelines.completion import CompletionResult
 from service.errors import (
@@ -262,8 +263,31 @@ def decode_npy(body: bytes, max_points: int, name: str = "body") -> np.ndarray:
     return check_points(arr, max_points)
 
 
+# Lines a text table may have besides its points' (a header, comments, blank lines)
+TEXT_EXTRA_LINES = 64
+
+
+def check_declared_size(data: bytes, suffix: str, name: str, max_points: int) -> None:
+    """TooManyPoints from what file ``name`` of format ``suffix`` says about its size before it is parsed: the
+    vertex or point count in a PLY or PCD header, the line count of a text table (a 56 MiB .xyz took 5 s to parse
+    only to be refused)."""
+    if suffix == "ply":
+        declared, what = declared_vertices(data), "vertices in its PLY header"
+    elif suffix == "pcd":
+        declared, what = declared_points(data), "points in its PCD header"
+    elif suffix in ("xyz", "txt", "csv"):
+        lines = data.count(b"\n") + (not data.endswith(b"\n"))
+        declared = lines if lines > max_points + TEXT_EXTRA_LINES else None
+        what = "lines"
+    else:
+        return
+    if declared is not None and declared > max_points:
+        raise TooManyPoints(f"{name}: {declared} {what}, at most {max_points} points are accepted")
+
+
 def decode_ply(body: bytes, max_points: int, name: str = "body") -> np.ndarray:
     """A PLY file (ascii or binary) -> its vertices (N, 3)."""
+    check_declared_size(body, "ply", name, max_points)
     try:
         cloud = read_ply(body, name=name)
     except ValueError as e:
@@ -284,6 +308,7 @@ def decode_file(data: bytes, filename: str, max_points: int) -> np.ndarray:
         return decode_npy(data, max_points, filename)
     if suffix not in FORMATS:
         raise UnsupportedMediaType(f"file: cannot read {filename!r}; expected one of .{', .'.join(FORMATS)}")
+    check_declared_size(data, suffix, filename, max_points)
     try:
         cloud = load_points(data, filename)
     except ValueError as e:

@@ -44,6 +44,18 @@ def _header_lines(data: bytes, label: str) -> list[str]:
     raise ValueError(f"{label}: not a PCD file (no DATA line in the header)")
 
 
+def declared_points(data: bytes) -> int | None:
+    """The point count a PCD header declares (POINTS, else WIDTH x HEIGHT), from the header alone; None without a
+    readable one. Lets a caller refuse a file that is too large before any of it is parsed."""
+    try:
+        header = {line.split()[0].upper(): line.split()[1:] for line in _header_lines(data, "pcd")}
+        if header.get("POINTS"):
+            return int(header["POINTS"][0])
+        return int(header["WIDTH"][0]) * int((header.get("HEIGHT") or ["1"])[0])
+    except (ValueError, KeyError, IndexError):
+        return None
+
+
 def _check_header(lines: list[str], label: str) -> dict[str, list[str]]:
     header = {line.split()[0].upper(): line.split()[1:] for line in lines}
     for key in ("FIELDS", "SIZE", "TYPE", "WIDTH", "DATA"):

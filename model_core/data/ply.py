@@ -4,12 +4,20 @@
 of mesh files such as ScanNet's ``*_vh_clean_2.ply``. Colours are the ``red green blue`` vertex properties
 (uint8, or floats in [0, 1] scaled to 0-255); every other vertex property is returned in ``extra`` under its
 own name.
+
+plyfile reads binary elements value by value from a byte stream and only memory-maps real files, and reads ASCII
+value by value always: 2 s for a 200,000-point upload, 45 s for a 57 MiB one with 60 properties a vertex. So binary
+bytes are read through an in-memory file that it can map (``_mappable``; fixed-length triangle lists map too), and
+an ASCII file whose vertex element comes first without list properties has its vertex rows parsed by numpy
+(``_ascii_vertices``) when only the vertices are wanted. Any other layout takes plyfile's general path.
 """
 
 from __future__ import annotations
 
 import io
 import os
+import re
+import tempfile
 from typing import BinaryIO
 
 import numpy as np
@@ -20,11 +28,78 @@ from model_core.data.cloud import PointCloud, Source, check_cloud, open_sink, re
 _COLOR_NAMES = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue"))
 
 
-def _parse(data: bytes, label: str) -> plyfile.PlyData:
+_TRIANGLE_LISTS = {"face": {"vertex_indices": 3, "vertex_index": 3}}  # plyfile maps lists of known length
+_HEADER_END = re.compile(rb"end_header\r?\n")
+_ELEMENT = re.compile(rb"^(element[ \t]+\S+[ \t]+)(\d+)", re.M)
+
+
+def _header_end(data: bytes) -> int | None:
+    """Where the data starts, after the end_header line; None when there is none in the first 64 KiB."""
+    end = _HEADER_END.search(data, 0, 1 << 16)
+    return end.end() if end else None
+
+
+def declared_vertices(data: bytes) -> int | None:
+    """The vertex count a PLY header declares, read from the header alone (None without a readable one): lets a
+    caller refuse a file that is too large before any of it is parsed."""
+    end = _header_end(data) if data.startswith(b"ply") else None
+    match = re.search(rb"^element[ \t]+vertex[ \t]+(\d+)", data[:end], re.M) if end else None
+    return int(match.group(1)) if match else None
+
+
+def _mappable(data: bytes) -> BinaryIO:
+    """``data`` as a real file that numpy can memory-map: an anonymous in-memory file on Linux, a temporary one
+    elsewhere."""
+    f = os.fdopen(os.memfd_create("ply", os.MFD_CLOEXEC), "w+b") if hasattr(os, "memfd_create") \
+        else tempfile.TemporaryFile()
+    f.write(data)
+    f.seek(0)
+    return f
+
+
+def _read_binary(data: bytes) -> plyfile.PlyData:
+    with _mappable(data) as f:
+        try:
+            ply = plyfile.PlyData.read(f, mmap="c", known_list_len=_TRIANGLE_LISTS)
+        except plyfile.PlyElementParseError:  # e.g. polygons other than triangles: not mappable
+            f.seek(0)
+            ply = plyfile.PlyData.read(f, mmap=False)
+        for element in ply.elements:
+            element.data = np.array(element.data)  # out of the map before the file closes
+    return ply
+
+
+def _ascii_vertices(data: bytes) -> plyfile.PlyData | None:
+    """The vertex element of an ASCII PLY, rows parsed by numpy, when it is the first element and has no list
+    properties; None otherwise (or when numpy cannot parse the rows: plyfile then names the bad row)."""
+    end = _header_end(data)
+    if end is None:
+        return None
+    header, body = data[:end], data[end:]
+    layout = plyfile.PlyData.read(io.BytesIO(_ELEMENT.sub(rb"\g<1>0", header)))  # the header alone: counts 0
+    if not layout.text or not layout.elements or layout.elements[0].name != "vertex":
+        return None
+    vertex = layout.elements[0]
+    if any(isinstance(prop, plyfile.PlyListProperty) for prop in vertex.properties):
+        return None
+    count = int(_ELEMENT.search(header).group(2))
+    try:
+        rows = np.loadtxt(io.BytesIO(body), dtype=vertex.dtype(), max_rows=count, comments=None, ndmin=1)
+    except ValueError:
+        return None
+    if len(rows) != count:
+        return None
+    return plyfile.PlyData([plyfile.PlyElement.describe(rows, "vertex")], text=True)
+
+
+def _parse(data: bytes, label: str, vertices_only: bool = False) -> plyfile.PlyData:
     if not data.startswith(b"ply"):
         raise ValueError(f"{label}: not a PLY file (it does not start with 'ply')")
     try:
-        return plyfile.PlyData.read(io.BytesIO(data))
+        if b"format ascii" not in data[:256]:
+            return _read_binary(data)
+        fast = _ascii_vertices(data) if vertices_only else None
+        return fast if fast is not None else plyfile.PlyData.read(io.BytesIO(data))
     except (plyfile.PlyParseError, ValueError, TypeError, IndexError, EOFError) as err:
         raise ValueError(f"{label}: malformed PLY: {err}") from err
 
@@ -75,7 +150,7 @@ def read_ply(path_or_bytes: Source, *, name: str | None = None, nonfinite: str =
     Raises ValueError naming the file when it is not a valid PLY or has no x y z vertices.
     """
     data, label = read_source(path_or_bytes, name)
-    return check_cloud(_vertex_cloud(_parse(data, label), label), label, nonfinite)
+    return check_cloud(_vertex_cloud(_parse(data, label, vertices_only=True), label), label, nonfinite)
 
 
 def _triangles(ply: plyfile.PlyData, n_vertices: int, label: str) -> np.ndarray:

@@ -339,3 +339,17 @@ def test_overhead_in_turn_alternates_pipeline_and_requests():
     finally:
         srv.shutdown()
         srv.server_close()
+
+
+def test_decode_bench_decodes_every_format_to_the_same_cloud():
+    from bench.decode import bodies, decode_times
+    from service import codecs
+
+    formats = bodies(16)
+    clouds = [codecs.decode_file(b, d[5:], 16) if d.startswith("file:")
+              else (codecs.decode_json(b, 16).points if d == "json" else getattr(codecs, f"decode_{d}")(b, 16))
+              for d, b in formats.values()]
+    for cloud in clouds:  # text formats carry 4 decimals
+        assert cloud.shape == (16, 3) and np.allclose(cloud, clouds[1], atol=6e-5)
+    rows = decode_times(sizes=(16,), runs=1)
+    assert [r["format"] for r in rows] == list(formats) and all(r["median_ms"] > 0 for r in rows)

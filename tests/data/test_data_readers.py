@@ -25,9 +25,9 @@ from model_core.data.kitti import (
     read_nuscenes_bin,
     read_velodyne_bin,
 )
-from model_core.data.pcd import pcd_bytes, read_pcd, write_pcd
+from model_core.data.pcd import declared_points, pcd_bytes, read_pcd, write_pcd
 from model_core.data.pcn import iter_pcn_cars, read_index, read_pcn_car
-from model_core.data.ply import ply_bytes, read_ply, read_ply_mesh, write_ply
+from model_core.data.ply import declared_vertices, ply_bytes, read_ply, read_ply_mesh, write_ply
 from model_core.data.scannet import read_scan2cad_boxes, read_votenet_scene
 from model_core.geometry.boxes import Box3D, KittiCalib, box_to_kitti_label
 
@@ -114,6 +114,64 @@ def test_ply_mesh_quads_are_fan_triangulated():
     assert faces.tolist() == [[0, 1, 2], [0, 2, 3]]
 
 
+def _plyfile_bytes(vertex: np.ndarray, text: bool, byte_order: str = "<", first: list | None = None) -> bytes:
+    elements = (first or []) + [plyfile.PlyElement.describe(vertex, "vertex")]
+    stream = io.BytesIO()
+    plyfile.PlyData(elements, text=text, byte_order=byte_order).write(stream)
+    return stream.getvalue()
+
+
+@pytest.mark.parametrize("text,byte_order", [(False, "<"), (False, ">"), (True, "=")])
+def test_ply_fast_paths_agree_with_plyfiles_general_reader(cloud, text, byte_order):
+    points, colors = cloud
+    vertex = np.empty(len(points), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f8"),
+                                          ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("ring", "i2")])
+    for i, axis in enumerate("xyz"):
+        vertex[axis] = points[:, i]
+    for i, channel in enumerate(("red", "green", "blue")):
+        vertex[channel] = colors[:, i]
+    vertex["intensity"] = np.linspace(0, 1, len(points))
+    vertex["ring"] = np.arange(len(points)) % 64
+    data = _plyfile_bytes(vertex, text, byte_order)
+    reference = plyfile.PlyData.read(io.BytesIO(data))["vertex"].data  # plyfile's value-by-value reader
+    got = read_ply(data)
+    assert np.array_equal(got.points, np.stack([reference[a] for a in "xyz"], axis=1))
+    assert np.array_equal(got.colors, np.stack([reference[c] for c in ("red", "green", "blue")], axis=1))
+    assert np.array_equal(got.extra["intensity"], reference["intensity"])
+    assert np.array_equal(got.extra["ring"], reference["ring"]) and got.extra["ring"].dtype.kind == "i"
+    assert declared_vertices(data) == len(points)
+
+
+def test_ply_layouts_off_the_fast_paths(cloud):
+    points, _ = cloud
+    vertex = np.array([tuple(p) for p in points], dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    camera = plyfile.PlyElement.describe(np.array([(1.5,)], dtype=[("k", "f4")]), "camera")
+    for text in (True, False):  # another element before the vertices
+        assert np.array_equal(read_ply(_plyfile_bytes(vertex, text, first=[camera])).points, points)
+    # A binary mesh with a quad: its lists are not of the mappable length 3, read the general way.
+    face = np.array([([0, 1, 2, 3],), ([0, 1, 2],)], dtype=[("vertex_indices", "O")])
+    stream = io.BytesIO()
+    plyfile.PlyData([plyfile.PlyElement.describe(vertex[:4], "vertex"),
+                     plyfile.PlyElement.describe(face, "face")], text=False).write(stream)
+    _, faces = read_ply_mesh(stream.getvalue())
+    assert faces.tolist() == [[0, 1, 2], [0, 2, 3], [0, 1, 2]]
+    # An ASCII row numpy cannot parse falls to plyfile, whose error names the row.
+    bad = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n" \
+          b"end_header\n0 0 0\n1 oops 0\n"
+    with pytest.raises(ValueError, match=r"malformed PLY.*row 1"):
+        read_ply(bad)
+    short = bad.replace(b"1 oops 0\n", b"")  # one row of two
+    with pytest.raises(ValueError, match="malformed PLY"):
+        read_ply(short)
+
+
+def test_ply_declared_vertices_from_the_header_alone():
+    header = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\nproperty float x\nend_header\n"
+    assert declared_vertices(header + b"\x00" * 12) == 1_000_000_000
+    assert declared_vertices(b"ply\nformat ascii 1.0\nelement face 3\nend_header\n") is None  # no vertices
+    assert declared_vertices(b"not a ply") is None and declared_vertices(b"ply\nno end of header") is None
+
+
 def test_ply_truncated_binary_names_file(tmp_path, cloud):
     path = tmp_path / "cut.ply"
     path.write_bytes(ply_bytes(*cloud)[:-7])
@@ -168,6 +226,13 @@ def test_pcd_round_trip(tmp_path, cloud, encoding):
         assert np.array_equal(result.colors, colors)
         for key, value in extra.items():
             assert result.extra[key].dtype == value.dtype and np.array_equal(result.extra[key], value)
+
+
+def test_pcd_declared_points_from_the_header_alone(cloud):
+    assert declared_points(pcd_bytes(cloud[0])) == len(cloud[0])
+    header = b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 640\nHEIGHT 480\nDATA binary\n"
+    assert declared_points(header) == 640 * 480  # no POINTS line: WIDTH x HEIGHT
+    assert declared_points(b"no header here") is None and declared_points(header.replace(b"640", b"x")) is None
 
 
 @pytest.mark.parametrize("encoding", ["ascii", "binary", "binary_compressed"])

@@ -209,6 +209,23 @@ def test_too_many_points(make_client):
         assert c.post("/complete", json={"points": pts[:100].tolist(), "num_points": 8}).status_code == 200
 
 
+def test_files_declaring_too_many_points_are_413_before_parsing(make_client):
+    ply = (b"ply\nformat binary_little_endian 1.0\nelement vertex 5000000\nproperty float x\nproperty float y\n"
+           b"property float z\nend_header\n" + b"\x00" * 1200)
+    pcd = (b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 5000000\nHEIGHT 1\n"
+           b"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 5000000\nDATA ascii\n0 0 0\n")
+    table = b"0.1 0.2 0.3\n" * 300
+    with make_client(max_points=100) as c:
+        assert "5000000 vertices in its PLY header" in _error(_post(c, ply, PLY), 413, "too_many_points")
+        for name, data, needle in (("s.ply", ply, "PLY header"), ("s.pcd", pcd, "5000000 points in its PCD header"),
+                                   ("s.xyz", table, "300 lines"), ("s.csv", table.replace(b" ", b","), "300 lines")):
+            r = c.post("/complete", files={"file": (name, data)})
+            assert needle in _error(r, 413, "too_many_points"), name
+        # At the limit (and a few comment lines over it) the table is read, not refused for its lines.
+        ok = b"# x y z\n" * 10 + b"0.1 0.2 0.3\n" * 100
+        assert c.post("/complete", files={"file": ("s.xyz", ok)}, params={"num_points": 8}).status_code == 200
+
+
 def test_json_with_more_values_than_points_can_have_is_413_before_parsing(make_client):
     # One flat array of numbers opens no bracket per point: it used to be parsed whole (a 57 MiB one took 860 MB)
     # and only then refused for its shape.
