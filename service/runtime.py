@@ -36,6 +36,7 @@ class Ticket:
     def __init__(self, queue: InferenceQueue) -> None:
         self._queue = queue
         self.wait_ms = 0.0  # from ``run`` to a free slot
+        self._stop_at = float("inf")  # time.monotonic() of the deadline, once ``run`` has set it
         self._released = False
         self._handed_over = False
 
@@ -43,6 +44,10 @@ class Ticket:
         if not self._released:
             self._released = True
             self._queue._leave()
+
+    def expired(self) -> bool:
+        """Whether the deadline has passed (thread-safe): lets work of several steps stop after a 504."""
+        return time.monotonic() > self._stop_at
 
     async def run(self, fn: Callable[[], T]) -> T:
         """Run ``fn`` in the queue's thread pool once a slot is free, within ``timeout_s`` of this call."""
@@ -94,6 +99,7 @@ class InferenceQueue:
     async def _run(self, ticket: Ticket, fn: Callable[[], T]) -> T:
         loop = asyncio.get_running_loop()
         deadline, queued_at = loop.time() + self.timeout_s, time.perf_counter()
+        ticket._stop_at = time.monotonic() + self.timeout_s  # the same instant on the clock threads can read
         try:
             async with asyncio.timeout_at(deadline):
                 await self._slots.acquire()
@@ -211,8 +217,15 @@ class Runtime:
         self.metrics.points_in.observe(len(job.points))
         return result
 
-    def complete_many(self, jobs: list[Job]) -> list[CompletionResult]:
-        return [self.complete_one(job) for job in jobs]
+    def complete_many(self, jobs: list[Job], expired: Callable[[], bool] = lambda: False) -> list[CompletionResult]:
+        """Blocking: the jobs in order; stops before the next one once ``expired()`` (the request has had its 504
+        and nobody waits for the rest: 400 cars of one KITTI frame used to hold their slot for a minute after it)."""
+        results = []
+        for job in jobs:
+            if expired():
+                raise InferenceTimeout(f"deadline passed after {len(results)} of {len(jobs)} clouds")
+            results.append(self.complete_one(job))
+        return results
 
     def require_scene(self) -> ScenePipeline:
         if self.scene is None:

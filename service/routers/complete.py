@@ -133,7 +133,7 @@ async def complete_batch(request: Request, runtime: RuntimeDep, settings: Settin
                                        settings.max_batch_items)
         for job in jobs:
             runtime.validate(job)
-        results = await ticket.run(lambda: runtime.complete_many(jobs))
+        results = await ticket.run(lambda: runtime.complete_many(jobs, ticket.expired))
 
     def encode() -> JSONResponse:
         return codecs.FastJSONResponse({"items": [codecs.result_json(r, {"queue": ticket.wait_ms}) for r in results]})

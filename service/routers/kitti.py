@@ -31,7 +31,15 @@ _BODY = {"requestBody": {"required": True, "content": {MULTIPART: {"schema": {
 }}}}}
 
 
-def _decode_frame(velodyne: bytes, label: bytes, calib: bytes, max_points: int, classes: tuple[str, ...]):
+# A KITTI label_2 file lists a frame's few dozen objects; more lines than this is not a label file
+MAX_LABEL_LINES = 1024
+
+
+def _decode_frame(velodyne: bytes, label: bytes, calib: bytes, max_points: int, classes: tuple[str, ...],
+                  max_objects: int):
+    lines = label.count(b"\n")
+    if lines > MAX_LABEL_LINES:
+        raise InvalidInput(f"label: {lines} lines, a KITTI label file has at most {MAX_LABEL_LINES}")
     if len(velodyne) % 16:
         raise MalformedInput(f"velodyne: {len(velodyne)} bytes is not a whole number of float32 x y z r rows")
     if len(velodyne) // 16 > max_points:
@@ -45,6 +53,10 @@ def _decode_frame(velodyne: bytes, label: bytes, calib: bytes, max_points: int, 
         calibration = read_kitti_calib(calib, name="calib")
     except ValueError as e:
         raise MalformedInput(str(e)) from e
+    wanted = sum(obj.type in classes for obj in labels)
+    if wanted > max_objects:  # each is a completion: bound the work one request can ask for, like a batch
+        raise InvalidInput(f"label: {wanted} {' or '.join(classes)} objects, at most {max_objects} are completed "
+                           "in one request")
     try:
         return labels, kitti_frame_objects(scan, labels, calibration, classes)
     except ValueError as e:  # a label box the geometry refuses (non-positive size)
@@ -73,11 +85,12 @@ async def complete_kitti(
     async with runtime.queue.admit() as ticket:
         form = await codecs.read_form(request, max_files=3)
         velodyne, label, calib = [await codecs.form_file(form, f).read() for f in ("velodyne", "label", "calib")]
-        labels, objects = await run_in_threadpool(_decode_frame, velodyne, label, calib, settings.max_points, classes)
+        labels, objects = await run_in_threadpool(_decode_frame, velodyne, label, calib, settings.max_points, classes,
+                                                   settings.max_batch_items)
         jobs = [Job(np.ascontiguousarray(pts, dtype=np.float32), box, model, num_points)
                 for _, box, pts in objects if len(pts) >= min_points]
         t0 = time.perf_counter()
-        results = iter(await ticket.run(lambda: runtime.complete_many(jobs)))
+        results = iter(await ticket.run(lambda: runtime.complete_many(jobs, ticket.expired)))
         infer_ms = (time.perf_counter() - t0) * 1e3
     out: list[tuple[dict, CompletionResult | None]] = []
     for i, (obj, box, pts) in enumerate(objects):

@@ -432,6 +432,30 @@ def test_timeout_gives_504_and_frees_the_slot(make_client):
         assert c.get("/v2/health/ready").status_code == 200
 
 
+def test_timed_out_batch_stops_at_the_next_cloud_and_frees_its_slot(make_client):
+    calls = []
+
+    def wrap(p):
+        gated = Gated(p, delay=0.25)
+        gated.gate.set()
+        inner = gated.complete
+
+        def complete(*args, **kwargs):
+            calls.append(1)
+            return inner(*args, **kwargs)
+
+        gated.complete = complete
+        return gated
+
+    with make_client(wrap=wrap, request_timeout_s=0.5, max_concurrency=1, queue_size=0) as c:
+        r = c.post("/complete/batch", json={"items": [SMALL] * 40})
+        _error(r, 504, "timeout")
+        queue = c.app.state.runtime.queue
+        _wait_for(lambda: queue.admitted == 0, timeout=4.0)  # 40 x 0.25 s would be 10 s
+        assert len(calls) <= 8, len(calls)
+        assert c.post("/complete", json=SMALL).status_code == 200
+
+
 # ------------------------------------------------------------------------------------------------------ robustness
 
 

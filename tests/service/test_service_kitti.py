@@ -130,6 +130,17 @@ def test_kitti_scan_over_the_point_limit_is_413(make_client, frame):
         assert r.status_code == 413 and r.json()["error"]["code"] == "too_many_points"
 
 
+def test_more_objects_than_a_request_may_complete_are_422(make_client, frame):
+    car = _label_text().splitlines()[1]
+    many = dict(frame, label=("x.txt", ("\n".join([car] * 5) + "\n").encode()))
+    with make_client(max_batch_items=4) as c:
+        r = c.post("/complete/kitti", files=many, params={"num_points": 16})
+        assert r.status_code == 422 and "5 Car objects, at most 4" in r.json()["error"]["message"]
+        r = c.post("/complete/kitti", files=dict(frame, label=("x.txt", b"\n" * 2000)))
+        assert r.status_code == 422 and "2000 lines" in r.json()["error"]["message"]
+        assert c.post("/complete/kitti", files=frame, params={"num_points": 16}).status_code == 200  # 2 cars
+
+
 @pytest.mark.realdata
 @pytest.mark.skipif(not (KITTI / "velodyne").is_dir(), reason="no KITTI object data in ../shared/real-data")
 def test_real_kitti_frame(client):
