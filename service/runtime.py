@@ -233,12 +233,16 @@ class Runtime:
                            f"{self.settings.model_dir} has no {', '.join(SCENE_TASKS)} entries)")
         return self.scene
 
-    def reconstruct(self, points: Any, options: Any) -> SceneResult:
+    def reconstruct(self, points: Any, options: Any, expired: Callable[[], bool] = lambda: False) -> SceneResult:
         """Blocking: one scan, already checked by ``service.scene_io``, through the scene pipeline (call it from the
-        queue's thread pool)."""
+        queue's thread pool); stops between objects once ``expired()``, like ``complete_many``."""
         scene = self.require_scene()
         t0 = time.perf_counter()
-        result = scene.reconstruct(points, options.score_threshold, options.max_objects, options.mesh_resolution)
+        try:
+            result = scene.reconstruct(points, options.score_threshold, options.max_objects, options.mesh_resolution,
+                                       stop=expired)
+        except TimeoutError as e:
+            raise InferenceTimeout(str(e)) from None
         self.metrics.inference.labels("scene").observe(time.perf_counter() - t0)
         self.metrics.points_in.observe(len(points))
         return result

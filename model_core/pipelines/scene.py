@@ -25,6 +25,7 @@ Models: three manifest entries with ``task`` "scene-detector", "scene-encoder" a
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -222,10 +223,13 @@ class ScenePipeline:
         max_objects: int = 64,
         mesh_resolution: int = 32,
         seed: int = 0,
+        stop: Callable[[], bool] | None = None,
     ) -> SceneResult:
         """Detect and mesh every object of one scan: points (N, 3) xyz or (N, 6) xyz rgb (0-255), z up, metres.
 
         score_threshold in [0, 1]; max_objects 1..``MAX_OBJECTS``; mesh_resolution ``MIN``..``MAX_MESH_RESOLUTION``.
+        stop: polled before the shape codes and before each object's mesh; when it returns True the work ends with
+        ``TimeoutError`` (a server's deadline: the largest request, 128 objects at 64^3, takes over a minute).
         """
         t0 = time.perf_counter()
         pts = _check_scene_points(points, self.max_input_points)
@@ -237,11 +241,19 @@ class ScenePipeline:
         mesh_resolution = _check_int(mesh_resolution, "mesh_resolution", MIN_MESH_RESOLUTION, MAX_MESH_RESOLUTION)
         det = self.detect(pts, float(score_threshold), max_objects, seed=seed)
         t1 = time.perf_counter()
+        n = len(det["boxes"])
+
+        def check_stop(done: int) -> None:
+            if stop is not None and stop():
+                raise TimeoutError(f"reconstruct: stopped after {done} of {n} objects")
+
+        check_stop(0)
         xyz = pts[:, :3]
         z = self.embed(xyz, det["boxes"], det["features"], seed=seed)
         t2 = time.perf_counter()
         objects = []
-        for k in range(len(det["boxes"])):
+        for k in range(n):
+            check_stop(k)
             box, label = det["boxes"][k], int(det["labels"][k])
             mesh, source = mesh_from_grid(self.decode(z[k], mesh_resolution), box, self.extent), "encoder"
             if len(mesh.faces) == 0:

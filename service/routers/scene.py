@@ -82,6 +82,6 @@ async def reconstruct_scene(
         t0 = time.perf_counter()
         points, options = await _read(request, kind, settings.max_scene_points, query)
         decode_ms = (time.perf_counter() - t0) * 1e3
-        result = await ticket.run(lambda: runtime.reconstruct(points, options))
+        result = await ticket.run(lambda: runtime.reconstruct(points, options, ticket.expired))
     timing = {"decode": decode_ms, "queue": ticket.wait_ms}
     return await run_in_threadpool(scene_io.encode_scene, result, answer, scene.classes, timing)

@@ -158,6 +158,24 @@ def test_reconstruct_gives_closed_meshes_inside_their_boxes(models):
     np.testing.assert_array_equal([o.box for o in again.objects], [o.box for o in res.objects])  # reproducible
 
 
+def test_reconstruct_stops_between_objects_when_asked(models):
+    from model_core.pipelines.scene import ScenePipeline
+
+    pipe = ScenePipeline(models[0], threads=1)
+    polls = []
+
+    def stop_after_two() -> bool:
+        polls.append(1)
+        return len(polls) > 3  # before the codes, before object 0, before object 1: then stop
+
+    with pytest.raises(TimeoutError, match="after 2 of 5 objects"):
+        pipe.reconstruct(_room(3), score_threshold=0.0, max_objects=5, mesh_resolution=12, stop=stop_after_two)
+    with pytest.raises(TimeoutError, match="after 0 of"):
+        pipe.reconstruct(_room(3), score_threshold=0.0, max_objects=5, mesh_resolution=12, stop=lambda: True)
+    done = pipe.reconstruct(_room(3), score_threshold=0.0, max_objects=5, mesh_resolution=12, stop=lambda: False)
+    assert len(done.objects) == 5
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [({"points": np.zeros((10, 4))}, "shape"), ({"points": np.full((10, 3), np.nan)}, "finite"),

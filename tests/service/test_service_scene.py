@@ -206,3 +206,20 @@ def test_no_object_is_a_valid_empty_answer(client, room, accept):
         assert len(PlyData.read(io.BytesIO(r.content))["vertex"]) == 0
     else:
         assert r.json()["objects"] == []
+
+
+def test_timed_out_scene_stops_between_objects_and_frees_its_slot(make_client, room):
+    # 128 objects at 64^3 take about a minute on 2 cores; the 0.5 s deadline must end the work, not only the wait.
+    import time
+
+    with make_client(request_timeout_s=0.5, max_concurrency=1, queue_size=0) as c:
+        body = {"points": np.round(room[:, :3], 4).tolist(), "mesh_resolution": 64, "score_threshold": 0.0,
+                "max_objects": 128}
+        r = c.post("/reconstruct-scene", json=body)
+        assert r.status_code == 504 and r.json()["error"]["code"] == "timeout", r.text
+        queue = c.app.state.runtime.queue
+        end = time.monotonic() + 10
+        while queue.admitted and time.monotonic() < end:
+            time.sleep(0.05)
+        assert queue.admitted == 0 and queue.running == 0
+        assert c.post("/complete", json={"points": [[0.1, 0.0, 0.0]], "num_points": 8}).status_code == 200
