@@ -177,6 +177,8 @@ def load_json(body: bytes) -> Any:
         raise MalformedInput(f"body: not valid JSON ({e})") from e
     except RecursionError as e:  # arrays nested thousands deep: orjson stops at 1024 levels, json at the stack
         raise MalformedInput("body: not valid JSON (arrays or objects nested too deeply)") from e
+    except ValueError as e:  # an integer of thousands of digits: Python's int() refuses to convert it
+        raise MalformedInput(f"body: a number JSON cannot hold ({e})") from e
 
 
 def _options(obj: Any, where: str) -> tuple[Any, CompleteOptions]:

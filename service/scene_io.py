@@ -23,6 +23,7 @@ from starlette.responses import Response
 from model_core.pipelines.scene import MAX_MESH_RESOLUTION, MAX_OBJECTS, MIN_MESH_RESOLUTION, SceneResult
 from service.codecs import JSON, PLY, FastJSONResponse, check_json_values, check_points, load_json, rounded
 from service.errors import InvalidInput
+from service.schemas import Integer, Number
 
 GLB = "model/gltf-binary"
 SCENE_ANSWER_TYPES = (JSON, GLB, PLY)
@@ -33,10 +34,10 @@ class SceneOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    score_threshold: float = Field(
+    score_threshold: Number = Field(
         0.5, ge=0.0, le=1.0, description="detection score (objectness x class probability) to keep an object")
-    max_objects: int = Field(64, ge=1, le=MAX_OBJECTS, description="most objects in the answer, by score")
-    mesh_resolution: int = Field(32, ge=MIN_MESH_RESOLUTION, le=MAX_MESH_RESOLUTION,
+    max_objects: Integer = Field(64, ge=1, le=MAX_OBJECTS, description="most objects in the answer, by score")
+    mesh_resolution: Integer = Field(32, ge=MIN_MESH_RESOLUTION, le=MAX_MESH_RESOLUTION,
                                  description="marching-cubes grid per object (R^3 decoder queries)")
 
 

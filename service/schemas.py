@@ -6,9 +6,13 @@ Points travel as ``[[x, y, z], ...]``; their shape and finiteness are checked wi
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, Strict
+
+# JSON numbers only: pydantic's default lax mode would read true as 1 and "4.2" as 4.2 (ints stay valid floats)
+Number = Annotated[float, Strict()]
+Integer = Annotated[int, Strict()]
 
 EXAMPLE_POINTS: Any = [[10.2, 3.1, -0.9], [10.4, 2.6, -0.7], [11.1, 3.3, -1.2], [9.9, 2.9, -0.4], [10.8, 2.4, -1.0]]
 EXAMPLE_BOX: Any = {"center": [10.5, 3.0, -0.8], "size": [4.2, 1.8, 1.5], "yaw": 0.3}
@@ -19,9 +23,9 @@ class BoxIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [EXAMPLE_BOX]})
 
-    center: tuple[float, float, float] = Field(description="geometric centre (not KITTI's bottom centre)")
-    size: tuple[float, float, float] = Field(description="(l, w, h) > 0: along the heading, to its left, up")
-    yaw: float = Field(0.0, description="heading about +z, radians; 0 faces +x")
+    center: tuple[Number, Number, Number] = Field(description="geometric centre (not KITTI's bottom centre)")
+    size: tuple[Number, Number, Number] = Field(description="(l, w, h) > 0: along the heading, to its left, up")
+    yaw: Number = Field(0.0, description="heading about +z, radians; 0 faces +x")
 
 
 class CompleteOptions(BaseModel):
@@ -34,7 +38,7 @@ class CompleteOptions(BaseModel):
     model: str | None = Field(
         None, description="'s2unet' (default), 's2unet_int8' (the same network quantised to int8, faster) or 'pcn'"
     )
-    num_points: int = Field(16384, ge=1, description="points in the answer (at most the model's dense output)")
+    num_points: Integer = Field(16384, ge=1, description="points in the answer (at most the model's dense output)")
 
 
 class CompleteRequest(CompleteOptions):

@@ -48,6 +48,7 @@ def _post(client, body: bytes, kind: str, **kw):
      b"property float z\nend_header\n\x00\x00", PLY),
     (b"--xyz\r\nbroken", "multipart/form-data; boundary=xyz"),
     (b'{"points": ' + b"[" * 100_000 + b"]" * 100_000 + b"}", "application/json"),  # deeper than any parser's stack
+    (b'{"points": [[' + b"9" * 5000 + b', 0, 0]]}', "application/json"),  # an int Python will not convert
 ])
 def test_malformed_bodies_are_400(client, body, kind):
     _error(_post(client, body, kind), 400, "malformed_input")
@@ -287,6 +288,10 @@ def test_unsupported_upload_extension(client):
     ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1, -2, 1], "yaw": 0}}, "size"),
     ({"points": [[0, 0, 0]], "model": "pointr"}, "model"),
     ({"points": [[1e30, 2, 3]]}, "canonical object frame"),
+    ({"points": [[0, 0, 0]], "num_points": True}, "num_points"),  # not read as 1
+    ({"points": [[0, 0, 0]], "num_points": "16"}, "num_points"),
+    ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [4, 2, 1.5], "yaw": True}}, "yaw"),
+    ({"points": [[0, 0, 0]], "box": {"center": ["1", 0, 0], "size": [4, 2, 1.5], "yaw": 0}}, "center"),
     ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1e300, 1, 1], "yaw": 0}}, "vehicle's size"),
     ({"points": [[0, 0, 0]], "box": {"center": [1e6, 0, 0], "size": [4, 2, 1.5], "yaw": 0}}, "centre within"),
     ({"points": [[0, 0, 0], [0.5, 0, 0]], "box": {"center": [0, 0, 0], "size": [1e-9, 1e-9, 1e-9], "yaw": 0}},

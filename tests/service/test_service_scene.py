@@ -130,6 +130,8 @@ def test_binary_bodies_match_json(client, room, kind):
         ({"points": [[0, 0, 0]], "mesh_resolution": 4}, 422, "mesh_resolution"),
         ({"points": [[0, 0, 0]], "max_objects": 100000}, 422, "max_objects"),
         ({"points": [[0, 0, 0]], "score_threshold": -1}, 422, "score_threshold"),
+        ({"points": [[0, 0, 0]], "max_objects": True}, 422, "max_objects"),  # not read as 1
+        ({"points": [[0, 0, 0]], "score_threshold": "0.5"}, 422, "score_threshold"),
         ({"points": [[0, 0, 0]], "colour": True}, 422, "colour"),
         ({"points": [["x", 0, 0]]}, 422, "numbers"),
         ({"points": [[1e30, 0, 0], [0, 0, 0]]}, 422, "room-scale coordinates"),
