@@ -8,11 +8,19 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, Strict
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
-# JSON numbers only: pydantic's default lax mode would read true as 1 and "4.2" as 4.2 (ints stay valid floats)
-Number = Annotated[float, Strict()]
-Integer = Annotated[int, Strict()]
+
+def _json_number(value: Any) -> Any:
+    # pydantic's lax mode would read true as 1 and "4.2" as 4.2; a JSON number (16.0 for an integer too) stays valid
+    if isinstance(value, bool | str):
+        raise ValueError(f"expected a JSON number, got the {'boolean' if isinstance(value, bool) else 'string'} "
+                         f"{value!r}")
+    return value
+
+
+Number = Annotated[float, BeforeValidator(_json_number)]
+Integer = Annotated[int, BeforeValidator(_json_number)]
 
 EXAMPLE_POINTS: Any = [[10.2, 3.1, -0.9], [10.4, 2.6, -0.7], [11.1, 3.3, -1.2], [9.9, 2.9, -0.4], [10.8, 2.4, -1.0]]
 EXAMPLE_BOX: Any = {"center": [10.5, 3.0, -0.8], "size": [4.2, 1.8, 1.5], "yaw": 0.3}
