@@ -505,3 +505,8 @@ def test_every_body_of_the_soak_benchmark_gets_its_status(client):
         r = _post(client, body, kind)
         assert r.status_code == expected, (name, r.status_code, r.text[:200])
         assert set(r.json()) == {"error"}
+
+
+def test_a_whole_json_number_is_a_valid_integer_option(client):
+    r = client.post("/complete", json={"points": [[0.1, 0.0, 0.0]], "num_points": 16.0})
+    assert r.status_code == 200 and r.json()["num_points"] == 16
