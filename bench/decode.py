@@ -1,6 +1,6 @@
 """Request-body decoding alone: every body format /complete reads, at 2048 and 200,000 points.
 
-    python -m bench.decode [--runs 9]
+    python -m bench.decode [--runs 9] [--memory]
 
 Times the service's own decoders (`service.codecs`: the functions a request's body goes through before it reaches
 the pipeline) on a synthetic cloud written in each format, median of `--runs` after one warm-up. Decoding runs in
@@ -68,9 +68,74 @@ def decode_times(sizes: tuple[int, ...] = (2048, 200_000), runs: int = 9) -> lis
     return rows
 
 
+# {name: decoder}: JSON bodies whose parsing the value guard bounds (docs/service.md#errors); bodies in _memory_body
+MEMORY_CASES = {
+    "JSON, 200,000 points (the largest valid /complete body)": "json",
+    "JSON batch, 40 clouds x 200,000 points (61 MiB)": "batch",
+    "JSON, one flat array of 15 M numbers (57 MiB)": "json",
+    "JSON scene, 500,000 points xyz + rgb (the largest valid scene body)": "scene",
+}
+
+
+def _memory_body(name: str) -> bytes:
+    rng = np.random.default_rng(0)
+    if name.startswith("JSON, 200,000"):
+        return json.dumps({"points": rng.normal(size=(200_000, 3)).round(4).tolist()}).encode()
+    if name.startswith("JSON batch"):
+        item = b'{"points": [' + b",".join([b"[0,0,0]"] * 200_000) + b"]}"
+        return b'{"items": [' + b",".join([item] * 40) + b"]}"
+    if name.startswith("JSON, one flat"):
+        return b'{"points": [[' + b",".join([b"0.5"] * 15_000_000) + b"]]}"
+    return json.dumps({"points": rng.uniform(0, 5, size=(500_000, 6)).round(3).tolist()}).encode()
+
+
+_MEASURE = """
+import sys, time
+from service import codecs, scene_io
+def peak_mb():  # this process's high-water RSS (ru_maxrss can carry the parent's across exec)
+    line = next(l for l in open("/proc/self/status") if l.startswith("VmHWM:"))
+    return int(line.split()[1]) / 1024
+body = open(sys.argv[1], "rb").read()
+kind = sys.argv[2]
+base = peak_mb()
+t0 = time.perf_counter()
+try:
+    if kind == "batch":
+        codecs.decode_batch(body, 200_000, 64)
+    elif kind == "scene":
+        scene_io.decode_scene_json(body, 500_000)
+    else:
+        codecs.decode_json(body, 200_000)
+    status = "decoded"
+except Exception as e:
+    status = type(e).__name__
+print(status, time.perf_counter() - t0, peak_mb() - base)
+"""
+
+
+def decode_memory() -> list[dict]:
+    """Peak RSS growth (MB, Linux VmHWM) of decoding each MEMORY_CASES body, each in a fresh process that reads the
+    body from a file first (so building the body does not count)."""
+    import subprocess
+    import tempfile
+
+    rows = []
+    for name, kind in MEMORY_CASES.items():
+        with tempfile.NamedTemporaryFile(suffix=".json") as f:
+            body = _memory_body(name)
+            f.write(body)
+            f.flush()
+            out = subprocess.run([sys.executable, "-c", _MEASURE, f.name, kind], capture_output=True, text=True,
+                                 check=True).stdout.split()
+        rows.append({"body": name, "body_mib": len(body) / 2**20, "result": out[0], "seconds": float(out[1]),
+                     "peak_growth_mb": float(out[2])})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.decode", description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", type=int, default=9)
+    p.add_argument("--memory", action="store_true", help="also the peak memory of decoding large JSON bodies")
     a = p.parse_args(argv)
     if a.runs < 1:
         p.error("--runs: expected >= 1")
@@ -79,6 +144,11 @@ def main(argv: list[str] | None = None) -> int:
     print("| format | points | body MiB | decode ms |\n|---|---|---|---|")
     for r in decode_times(runs=a.runs):
         print(f"| {r['format']} | {r['points']} | {r['body_mib']:.2f} | {r['median_ms']:.1f} |")
+    if a.memory:
+        print("\n| JSON body | MiB | result | s | peak RSS growth MB |\n|---|---|---|---|---|")
+        for r in decode_memory():
+            print(f"| {r['body']} | {r['body_mib']:.1f} | {r['result']} | {r['seconds']:.2f} | "
+                  f"{r['peak_growth_mb']:.0f} |")
     return 0
 
 

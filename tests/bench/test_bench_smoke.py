@@ -353,3 +353,4 @@ def test_decode_bench_decodes_every_format_to_the_same_cloud():
         assert cloud.shape == (16, 3) and np.allclose(cloud, clouds[1], atol=6e-5)
     rows = decode_times(sizes=(16,), runs=1)
     assert [r["format"] for r in rows] == list(formats) and all(r["median_ms"] > 0 for r in rows)
+
