@@ -68,13 +68,23 @@ def decode_times(sizes: tuple[int, ...] = (2048, 200_000), runs: int = 9) -> lis
     return rows
 
 
-# {name: decoder}: JSON bodies whose parsing the value guard bounds (docs/service.md#errors); bodies in _memory_body
+# {name: decoder}: bodies whose parsing the size guards bound (docs/service.md#errors), built by _memory_body
 MEMORY_CASES = {
     "JSON, 200,000 points (the largest valid /complete body)": "json",
     "JSON batch, 40 clouds x 200,000 points (61 MiB)": "batch",
     "JSON, one flat array of 15 M numbers (57 MiB)": "json",
     "JSON scene, 500,000 points xyz + rgb (the largest valid scene body)": "scene",
+    ".xyz upload, 3 M lines": "file:s.xyz",
+    "ASCII PLY, 3 M vertices": "ply",
+    "binary PLY, 250,000 vertices x 60 float properties": "ply",
+    "ASCII PCD, 3 M points": "file:s.pcd",
 }
+
+
+def _three_million_rows() -> bytes:
+    text = io.BytesIO()
+    np.savetxt(text, np.random.default_rng(0).normal(size=(3_000_000, 3)), fmt="%.3f")
+    return text.getvalue()
 
 
 def _memory_body(name: str) -> bytes:
@@ -86,7 +96,19 @@ def _memory_body(name: str) -> bytes:
         return b'{"items": [' + b",".join([item] * 40) + b"]}"
     if name.startswith("JSON, one flat"):
         return b'{"points": [[' + b",".join([b"0.5"] * 15_000_000) + b"]]}"
-    return json.dumps({"points": rng.uniform(0, 5, size=(500_000, 6)).round(3).tolist()}).encode()
+    if name.startswith("JSON scene"):
+        return json.dumps({"points": rng.uniform(0, 5, size=(500_000, 6)).round(3).tolist()}).encode()
+    if name.startswith(".xyz"):
+        return _three_million_rows()
+    if name.startswith("ASCII PLY"):
+        return (b"ply\nformat ascii 1.0\nelement vertex 3000000\nproperty float x\nproperty float y\n"
+                b"property float z\nend_header\n" + _three_million_rows())
+    if name.startswith("binary PLY"):
+        props = "".join(f"property float {n}\n" for n in ["x", "y", "z"] + [f"p{i}" for i in range(57)])
+        header = f"ply\nformat binary_little_endian 1.0\nelement vertex 250000\n{props}end_header\n".encode()
+        return header + rng.normal(size=(250_000, 60)).astype("<f4").tobytes()
+    return (b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 3000000\nHEIGHT 1\n"
+            b"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3000000\nDATA ascii\n" + _three_million_rows())
 
 
 _MEASURE = """
@@ -104,6 +126,10 @@ try:
         codecs.decode_batch(body, 200_000, 64)
     elif kind == "scene":
         scene_io.decode_scene_json(body, 500_000)
+    elif kind == "ply":
+        codecs.decode_ply(body, 200_000)
+    elif kind.startswith("file:"):
+        codecs.decode_file(body, kind[5:], 200_000)
     else:
         codecs.decode_json(body, 200_000)
     status = "decoded"
@@ -135,7 +161,7 @@ def decode_memory() -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.decode", description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", type=int, default=9)
-    p.add_argument("--memory", action="store_true", help="also the peak memory of decoding large JSON bodies")
+    p.add_argument("--memory", action="store_true", help="also time and peak memory of decoding large bodies")
     a = p.parse_args(argv)
     if a.runs < 1:
         p.error("--runs: expected >= 1")
@@ -145,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in decode_times(runs=a.runs):
         print(f"| {r['format']} | {r['points']} | {r['body_mib']:.2f} | {r['median_ms']:.1f} |")
     if a.memory:
-        print("\n| JSON body | MiB | result | s | peak RSS growth MB |\n|---|---|---|---|---|")
+        print("\n| body | MiB | result | s | peak RSS growth MB |\n|---|---|---|---|---|")
         for r in decode_memory():
             print(f"| {r['body']} | {r['body_mib']:.1f} | {r['result']} | {r['seconds']:.2f} | "
                   f"{r['peak_growth_mb']:.0f} |")
