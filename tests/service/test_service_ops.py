@@ -267,6 +267,7 @@ def test_dockerfile_structure():
 def test_every_setting_is_documented():
     from service.settings import Settings
 
-    text = (ROOT / "docs" / "service.md").read_text()
-    missing = [f"PCS_{name.upper()}" for name in Settings.model_fields if f"`PCS_{name.upper()}`" not in text]
-    assert not missing, missing
+    for doc in (ROOT / "docs" / "service.md", ROOT / "README.md"):
+        text = doc.read_text()
+        missing = [f"PCS_{name.upper()}" for name in Settings.model_fields if f"`PCS_{name.upper()}" not in text]
+        assert not missing, (doc.name, missing)
