@@ -1,9 +1,10 @@
-"""Dependencies of the routers, as ``Annotated`` aliases."""
+"""Dependencies of the routers, as ``Annotated`` aliases; all ``async``: they only read the request, and FastAPI
+runs a plain ``def`` dependency in its thread pool, a hop per dependency per request."""
 
 from __future__ import annotations
 
 import hmac
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Annotated
 
 from fastapi import Depends, Header, Query, Request
@@ -15,11 +16,11 @@ from service.runtime import Runtime
 from service.settings import Settings
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_runtime(request: Request) -> Runtime:
+async def get_runtime(request: Request) -> Runtime:
     runtime: Runtime | None = getattr(request.app.state, "runtime", None)
     if runtime is None:
         from service.errors import NotReady
@@ -33,7 +34,7 @@ SettingsDep = Annotated[Settings, Depends(get_settings)]
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 
 
-def require_api_key(
+async def require_api_key(
     settings: SettingsDep,
     x_api_key: Annotated[str | None, Header(description="the API key, when the server has one")] = None,
     authorization: Annotated[str | None, Header(description="or `Bearer <key>`")] = None,
@@ -67,10 +68,10 @@ async def known_query_only(request: Request) -> None:
 KnownQuery = Depends(known_query_only)
 
 
-def accepting(*offered: str) -> Callable[[str | None], str]:
+def accepting(*offered: str) -> Callable[[str | None], Awaitable[str]]:
     """A dependency that negotiates ``Accept`` among ``offered`` (406 otherwise)."""
 
-    def negotiated(accept: Annotated[str | None, Header()] = None) -> str:
+    async def negotiated(accept: Annotated[str | None, Header()] = None) -> str:
         return negotiate(accept, offered)
 
     return negotiated

@@ -271,3 +271,21 @@ def test_every_setting_is_documented():
         text = doc.read_text()
         missing = [f"PCS_{name.upper()}" for name in Settings.model_fields if f"`PCS_{name.upper()}" not in text]
         assert not missing, (doc.name, missing)
+
+
+def test_every_route_dependency_is_async(client):
+    # A plain def dependency runs in FastAPI's thread pool: one hop per dependency per request.
+    import inspect
+
+    from fastapi.routing import APIRoute
+
+    def calls(dependant):
+        for dep in dependant.dependencies:
+            yield dep.call
+            yield from calls(dep)
+
+    routes = [r for r in client.app.routes if isinstance(r, APIRoute)]
+    assert len(routes) >= 8
+    for route in routes:
+        for call in calls(route.dependant):
+            assert inspect.iscoroutinefunction(call), (route.path, call)
