@@ -55,9 +55,7 @@ ApiKey = Depends(require_api_key)
 
 
 async def known_query_only(request: Request) -> None:
-    """422 for a query parameter the route does not take: a typo (``?num_point=``) would otherwise be ignored.
-
-    ``async`` because it only reads the request: FastAPI runs a plain ``def`` dependency in its thread pool."""
+    """422 for a query parameter the route does not take: a typo (``?num_point=``) would otherwise be ignored."""
     route = request.scope.get("route")
     known = {p.alias for p in get_flat_dependant(route.dependant).query_params} if route is not None else set()
     unknown = sorted(set(request.query_params) - known)

@@ -167,6 +167,10 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(Exception, _on_unexpected)
 
 
+# The errors every route that reads a point-cloud body can answer with (the body limits apply to all of them)
+BODY_ROUTE_ERRORS = (400, 401, 406, 408, 413, 415, 422, 503, 504)
+
+
 # For the OpenAPI ``responses=`` of the routes.
 def responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     descriptions = {s: c for s, c in STATUS.values()}

@@ -22,7 +22,7 @@ from service.deps import (
     RuntimeDep,
     SettingsDep,
 )
-from service.errors import InvalidInput, UnsupportedMediaType, responses
+from service.errors import BODY_ROUTE_ERRORS, InvalidInput, UnsupportedMediaType, responses
 from service.schemas import EXAMPLE_BOX, EXAMPLE_POINTS, BatchResponse, CompleteResponse
 
 router = APIRouter(tags=["completion"], dependencies=[ApiKey, KnownQuery])
@@ -66,7 +66,7 @@ _ANSWERS = {
         "description": "The completion; binary answers carry num_points, frame, model and fidelity in X-* headers.",
         "content": {OCTET: _BINARY, NPY: _BINARY, PLY: _BINARY},
     },
-    **responses(400, 401, 406, 408, 413, 415, 422, 503, 504),
+    **responses(*BODY_ROUTE_ERRORS),
 }
 
 
@@ -118,7 +118,7 @@ async def complete(request: Request, runtime: RuntimeDep, settings: SettingsDep,
 
 
 @router.post("/complete/batch", summary="Complete several clouds in one request", response_model=BatchResponse,
-             response_class=JSONResponse, responses=responses(400, 401, 406, 408, 413, 415, 422, 503, 504),
+             response_class=JSONResponse, responses=responses(*BODY_ROUTE_ERRORS),
              openapi_extra={"requestBody": {"required": True, "content": {JSON: {
                  "schema": {"$ref": "#/components/schemas/BatchRequest"}}}}})
 async def complete_batch(request: Request, runtime: RuntimeDep, settings: SettingsDep, answer: JsonOnly) -> Response:

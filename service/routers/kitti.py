@@ -15,7 +15,14 @@ from model_core.pipelines.completion import CompletionResult
 from service import codecs
 from service.codecs import JSON, MULTIPART, PLY, Job
 from service.deps import ApiKey, JsonOrPly, KnownQuery, ModelQuery, RuntimeDep, SettingsDep
-from service.errors import InvalidInput, MalformedInput, TooManyPoints, UnsupportedMediaType, responses
+from service.errors import (
+    BODY_ROUTE_ERRORS,
+    InvalidInput,
+    MalformedInput,
+    TooManyPoints,
+    UnsupportedMediaType,
+    responses,
+)
 from service.schemas import KittiResponse
 
 router = APIRouter(tags=["completion"], dependencies=[ApiKey, KnownQuery])
@@ -67,7 +74,7 @@ def _decode_frame(velodyne: bytes, label: bytes, calib: bytes, max_points: int, 
              response_model=KittiResponse, response_class=JSONResponse,
              responses={200: {"content": {PLY: {"schema": {"type": "string", "format": "binary"}}},
                               "description": "JSON, or one PLY with an `object_id` vertex property"},
-                        **responses(400, 401, 406, 408, 413, 415, 422, 503, 504)})
+                        **responses(*BODY_ROUTE_ERRORS)})
 async def complete_kitti(
     request: Request, runtime: RuntimeDep, settings: SettingsDep, answer: JsonOrPly, model: ModelQuery = None,
     include_van: Annotated[bool, Query(description="also complete the Van objects")] = False,

@@ -13,7 +13,7 @@ from starlette.responses import JSONResponse, Response
 from service import codecs, scene_io
 from service.codecs import JSON, MULTIPART, PLY
 from service.deps import ApiKey, KnownQuery, RuntimeDep, SettingsDep, accepting
-from service.errors import InvalidInput, UnsupportedMediaType, responses
+from service.errors import BODY_ROUTE_ERRORS, InvalidInput, UnsupportedMediaType, responses
 from service.scene_io import GLB, SCENE_ANSWER_TYPES, SceneOptions
 
 router = APIRouter(tags=["scene reconstruction"], dependencies=[ApiKey, KnownQuery])
@@ -38,7 +38,7 @@ _ANSWERS = {
     200: {"description": "The objects. JSON; `model/gltf-binary`: one node `<label>_<i>` per object with extras "
                          "{label, score, box}; `application/x-ply`: one mesh with per-vertex object_id and label.",
           "content": {GLB: _BINARY, PLY: _BINARY}},
-    **responses(400, 401, 404, 406, 408, 413, 415, 422, 503, 504),
+    **responses(404, *BODY_ROUTE_ERRORS),
 }
 
 
