@@ -41,44 +41,36 @@ def bodies(points: int, seed: int = 0) -> dict[str, tuple[str, bytes]]:
     }
 
 
-def decode_times(sizes: tuple[int, ...] = (2048, 200_000), runs: int = 9) -> list[dict]:
-    from service import codecs
+def decode(kind: str, body: bytes, max_points: int = 200_000) -> None:
+    """``body`` through the service's decoder for ``kind``: "json", "octet", "npy", "ply", "batch" (/complete/batch,
+    64 clouds at most), "scene" (/reconstruct-scene JSON, 500,000 points) or "file:<name>" (a multipart upload)."""
+    from service import codecs, scene_io
 
+    if kind.startswith("file:"):
+        codecs.decode_file(body, kind[5:], max_points)
+    elif kind == "batch":
+        codecs.decode_batch(body, max_points, 64)
+    elif kind == "scene":
+        scene_io.decode_scene_json(body, 500_000)
+    else:
+        getattr(codecs, f"decode_{kind}")(body, max_points)
+
+
+def decode_times(sizes: tuple[int, ...] = (2048, 200_000), runs: int = 9) -> list[dict]:
     if runs < 1:
         raise ValueError(f"runs: expected >= 1, got {runs}")
     rows = []
     for n in sizes:
-        for name, (decoder, body) in bodies(n).items():
-            if decoder.startswith("file:"):
-                def call(b=body, f=decoder[5:], n=n):
-                    return codecs.decode_file(b, f, n)
-            else:
-                fn = getattr(codecs, f"decode_{decoder}")
-
-                def call(b=body, fn=fn, n=n):
-                    return fn(b, n)
-            call()  # warm-up, and a check that it decodes
+        for name, (kind, body) in bodies(n).items():
+            decode(kind, body, n)  # warm-up, and a check that it decodes
             times = []
             for _ in range(runs):
                 t0 = time.perf_counter()
-                call()
+                decode(kind, body, n)
                 times.append(time.perf_counter() - t0)
             rows.append({"format": name, "points": n, "body_mib": len(body) / 2**20,
                          "median_ms": float(np.median(times)) * 1e3})
     return rows
-
-
-# {name: decoder}: bodies whose parsing the size guards bound (docs/service.md#errors), built by _memory_body
-MEMORY_CASES = {
-    "JSON, 200,000 points (the largest valid /complete body)": "json",
-    "JSON batch, 40 clouds x 200,000 points (61 MiB)": "batch",
-    "JSON, one flat array of 15 M numbers (57 MiB)": "json",
-    "JSON scene, 500,000 points xyz + rgb (the largest valid scene body)": "scene",
-    ".xyz upload, 3 M lines": "file:s.xyz",
-    "ASCII PLY, 3 M vertices": "ply",
-    "binary PLY, 250,000 vertices x 60 float properties": "ply",
-    "ASCII PCD, 3 M points": "file:s.pcd",
-}
 
 
 def _three_million_rows() -> bytes:
@@ -87,51 +79,52 @@ def _three_million_rows() -> bytes:
     return text.getvalue()
 
 
-def _memory_body(name: str) -> bytes:
-    rng = np.random.default_rng(0)
-    if name.startswith("JSON, 200,000"):
-        return json.dumps({"points": rng.normal(size=(200_000, 3)).round(4).tolist()}).encode()
-    if name.startswith("JSON batch"):
-        item = b'{"points": [' + b",".join([b"[0,0,0]"] * 200_000) + b"]}"
-        return b'{"items": [' + b",".join([item] * 40) + b"]}"
-    if name.startswith("JSON, one flat"):
-        return b'{"points": [[' + b",".join([b"0.5"] * 15_000_000) + b"]]}"
-    if name.startswith("JSON scene"):
-        return json.dumps({"points": rng.uniform(0, 5, size=(500_000, 6)).round(3).tolist()}).encode()
-    if name.startswith(".xyz"):
-        return _three_million_rows()
-    if name.startswith("ASCII PLY"):
-        return (b"ply\nformat ascii 1.0\nelement vertex 3000000\nproperty float x\nproperty float y\n"
-                b"property float z\nend_header\n" + _three_million_rows())
-    if name.startswith("binary PLY"):
-        props = "".join(f"property float {n}\n" for n in ["x", "y", "z"] + [f"p{i}" for i in range(57)])
-        header = f"ply\nformat binary_little_endian 1.0\nelement vertex 250000\n{props}end_header\n".encode()
-        return header + rng.normal(size=(250_000, 60)).astype("<f4").tobytes()
-    return (b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 3000000\nHEIGHT 1\n"
-            b"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3000000\nDATA ascii\n" + _three_million_rows())
+def _wide_binary_ply() -> bytes:
+    props = "".join(f"property float {n}\n" for n in ["x", "y", "z"] + [f"p{i}" for i in range(57)])
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex 250000\n{props}end_header\n".encode()
+    return header + np.random.default_rng(0).normal(size=(250_000, 60)).astype("<f4").tobytes()
 
+
+def _json_points(values: np.ndarray) -> bytes:
+    return json.dumps({"points": values.tolist()}).encode()
+
+
+def _json_batch() -> bytes:
+    item = b'{"points": [' + b",".join([b"[0,0,0]"] * 200_000) + b"]}"
+    return b'{"items": [' + b",".join([item] * 40) + b"]}"
+
+
+# (name, decoder kind, body builder): bodies whose parsing the size guards bound (docs/service.md#errors)
+MEMORY_CASES = [
+    ("JSON, 200,000 points (the largest valid /complete body)", "json",
+     lambda: _json_points(np.random.default_rng(0).normal(size=(200_000, 3)).round(4))),
+    ("JSON batch, 40 clouds x 200,000 points (61 MiB)", "batch", _json_batch),
+    ("JSON, one flat array of 15 M numbers (57 MiB)", "json",
+     lambda: b'{"points": [[' + b",".join([b"0.5"] * 15_000_000) + b"]]}"),
+    ("JSON scene, 500,000 points xyz + rgb (the largest valid scene body)", "scene",
+     lambda: _json_points(np.random.default_rng(0).uniform(0, 5, size=(500_000, 6)).round(3))),
+    (".xyz upload, 3 M lines", "file:s.xyz", _three_million_rows),
+    ("ASCII PLY, 3 M vertices", "ply",
+     lambda: b"ply\nformat ascii 1.0\nelement vertex 3000000\nproperty float x\nproperty float y\n"
+             b"property float z\nend_header\n" + _three_million_rows()),
+    ("binary PLY, 250,000 vertices x 60 float properties", "ply", _wide_binary_ply),
+    ("ASCII PCD, 3 M points", "file:s.pcd",
+     lambda: b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 3000000\nHEIGHT 1\n"
+             b"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3000000\nDATA ascii\n" + _three_million_rows()),
+]
 
 _MEASURE = """
 import sys, time
-from service import codecs, scene_io
+from bench.decode import decode
+from service import codecs, scene_io  # noqa: F401 -- decode() imports them: before the baseline, not in it
 def peak_mb():  # this process's high-water RSS (ru_maxrss can carry the parent's across exec)
     line = next(l for l in open("/proc/self/status") if l.startswith("VmHWM:"))
     return int(line.split()[1]) / 1024
 body = open(sys.argv[1], "rb").read()
-kind = sys.argv[2]
 base = peak_mb()
 t0 = time.perf_counter()
 try:
-    if kind == "batch":
-        codecs.decode_batch(body, 200_000, 64)
-    elif kind == "scene":
-        scene_io.decode_scene_json(body, 500_000)
-    elif kind == "ply":
-        codecs.decode_ply(body, 200_000)
-    elif kind.startswith("file:"):
-        codecs.decode_file(body, kind[5:], 200_000)
-    else:
-        codecs.decode_json(body, 200_000)
+    decode(sys.argv[2], body)
     status = "decoded"
 except Exception as e:
     status = type(e).__name__
@@ -146,9 +139,9 @@ def decode_memory() -> list[dict]:
     import tempfile
 
     rows = []
-    for name, kind in MEMORY_CASES.items():
+    for name, kind, build in MEMORY_CASES:
         with tempfile.NamedTemporaryFile(suffix=".json") as f:
-            body = _memory_body(name)
+            body = build()
             f.write(body)
             f.flush()
             out = subprocess.run([sys.executable, "-c", _MEASURE, f.name, kind], capture_output=True, text=True,
