@@ -271,8 +271,8 @@ TEXT_EXTRA_LINES = 64
 
 def check_declared_size(data: bytes, suffix: str, name: str, max_points: int) -> None:
     """TooManyPoints from what file ``name`` of format ``suffix`` says about its size before it is parsed: the
-    vertex or point count in a PLY or PCD header, the line count of a text table (a 56 MiB .xyz took 5 s to parse
-    only to be refused)."""
+    vertex or point count in a PLY or PCD header, the line count of a text table (a 56 MiB .xyz of 3 M lines took
+    9 s and 1.3 GB to parse only to be refused)."""
     if suffix == "ply":
         declared, what = declared_vertices(data), "vertices in its PLY header"
     elif suffix == "pcd":
