@@ -25,7 +25,8 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 
 from model_core.data.formats import FORMATS, load_points
-from model_core.data.pcd import declared_points
+from model_core.data.npy import declared_shape, read_npy
+from model_core.data.pcd import declared_data_bytes, declared_points
 from model_core.data.ply import declared_vertices, ply_bytes, read_ply
 from model_core.geometry.boxes import Box3D
 from model_core.pipelines.completion import CompletionResult
@@ -110,8 +111,9 @@ def check_points(values: Any, max_points: int, name: str = "points", columns: tu
     """(N, C) float32 from anything array-like, C one of ``columns`` (``shape`` names them in messages);
     InvalidInput (422) or TooManyPoints (413) otherwise."""
     try:
-        arr = np.asarray(values, dtype=np.float64)
-    except (ValueError, TypeError) as e:
+        with np.errstate(all="ignore"):  # what does not convert to a finite value is reported below
+            arr = np.asarray(values, dtype=np.float64)
+    except (ValueError, TypeError, OverflowError) as e:
         raise InvalidInput(f"{name}: expected {shape} of numbers ({e})") from e
     if arr.size == 0:
         raise InvalidInput(f"{name}: expected {shape} with at least one point (N >= 1), got an empty cloud")
@@ -119,11 +121,13 @@ def check_points(values: Any, max_points: int, name: str = "points", columns: tu
         raise InvalidInput(f"{name}: expected {shape}, got shape {arr.shape}")
     if arr.shape[0] > max_points:
         raise TooManyPoints(f"{name}: {arr.shape[0]} points, at most {max_points} are accepted")
+    with np.errstate(over="ignore"):  # beyond float32's range (3.4e38) becomes Inf, reported next
+        arr = arr.astype(np.float32)
     finite = np.isfinite(arr).all(axis=1)
     if not finite.all():
-        raise InvalidInput(f"{name}: {int((~finite).sum())} point(s) with NaN or Inf "
+        raise InvalidInput(f"{name}: {int((~finite).sum())} point(s) with NaN or Inf or beyond float32's range "
                            f"(first at index {int(np.flatnonzero(~finite)[0])})")
-    return arr.astype(np.float32)
+    return arr
 
 
 def box_from_model(box: BoxIn, name: str = "box") -> Box3D:
@@ -256,10 +260,11 @@ def decode_octet(body: bytes, max_points: int) -> np.ndarray:
 
 def decode_npy(body: bytes, max_points: int, name: str = "body") -> np.ndarray:
     """A ``.npy`` file holding an (N, 3) numeric array (no pickles) -> (N, 3)."""
+    check_declared_size(body, "npy", name, max_points)
     try:
-        arr = np.load(io.BytesIO(body), allow_pickle=False)
-    except (ValueError, OSError, EOFError) as e:
-        raise MalformedInput(f"{name}: not a readable .npy array ({e})") from e
+        arr = read_npy(body, name)
+    except ValueError as e:
+        raise MalformedInput(str(e)) from e
     if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
         raise InvalidInput(f"{name}: expected a numeric (N, 3) array, got dtype {getattr(arr, 'dtype', None)}")
     return check_points(arr, max_points)
@@ -267,16 +272,22 @@ def decode_npy(body: bytes, max_points: int, name: str = "body") -> np.ndarray:
 
 # Lines a text table may have besides its points' (a header, comments, blank lines)
 TEXT_EXTRA_LINES = 64
+# Bytes a PCD point may take in the decoded table (64 float32 fields): a binary_compressed file can decompress to
+# ~88x its size, so the table's declared size is bounded, not only its point count
+PCD_BYTES_PER_POINT = 256
 
 
 def check_declared_size(data: bytes, suffix: str, name: str, max_points: int) -> None:
     """TooManyPoints from what file ``name`` of format ``suffix`` says about its size before it is parsed: the
-    vertex or point count in a PLY or PCD header, the line count of a text table (a 56 MiB .xyz of 3 M lines took
-    9 s and 1.3 GB to parse only to be refused)."""
+    vertex or point count in a PLY or PCD header (and the size of a PCD's point table), the rows in a .npy header,
+    the line count of a text table (a 56 MiB .xyz of 3 M lines took 9 s and 1.3 GB to parse only to be refused)."""
     if suffix == "ply":
         declared, what = declared_vertices(data), "vertices in its PLY header"
     elif suffix == "pcd":
         declared, what = declared_points(data), "points in its PCD header"
+    elif suffix == "npy":
+        shape = declared_shape(data)
+        declared, what = (shape[0] if shape else None), f"rows in its .npy header (shape {shape})"
     elif suffix in ("xyz", "txt", "csv"):
         lines = data.count(b"\n") + (not data.endswith(b"\n"))
         declared = lines if lines > max_points + TEXT_EXTRA_LINES else None
@@ -285,6 +296,11 @@ def check_declared_size(data: bytes, suffix: str, name: str, max_points: int) ->
         return
     if declared is not None and declared > max_points:
         raise TooManyPoints(f"{name}: {declared} {what}, at most {max_points} points are accepted")
+    table = declared_data_bytes(data) if suffix == "pcd" else None
+    if table is not None and table > max_points * PCD_BYTES_PER_POINT:
+        raise TooManyPoints(f"{name}: its PCD header declares a point table of {table} bytes, at most "
+                            f"{max_points * PCD_BYTES_PER_POINT} ({max_points} points x {PCD_BYTES_PER_POINT} "
+                            "bytes) are read")
 
 
 def decode_ply(body: bytes, max_points: int, name: str = "body") -> np.ndarray:

@@ -18,6 +18,7 @@ import numpy as np
 
 from model_core.data.cloud import PointCloud, Source, check_cloud, read_source, source_label
 from model_core.data.kitti import read_float32_bin
+from model_core.data.npy import read_npy
 from model_core.data.pcd import read_pcd
 from model_core.data.ply import read_ply
 
@@ -132,11 +133,5 @@ def load_points(
             values = read_float32_bin(data, columns, name=label)
         return check_cloud(cloud_from_columns(values, label), label, nonfinite or "raise")
     data, label = read_source(path_or_bytes, label)
-    if fmt == "npy":
-        try:
-            values = np.load(io.BytesIO(data), allow_pickle=False)
-        except (ValueError, OSError, EOFError) as err:
-            raise ValueError(f"{label}: not a readable .npy array: {err}") from err
-    else:
-        values = _read_table(data, label)
+    values = read_npy(data, label) if fmt == "npy" else _read_table(data, label)
     return check_cloud(cloud_from_columns(values, label), label, nonfinite or "raise")

@@ -26,10 +26,12 @@ from model_core.data.cloud import PointCloud, Source, check_cloud, open_sink, re
 _ENCODINGS = ("ascii", "binary", "binary_compressed")
 _PCD_TYPES = {"f": "F", "u": "U", "i": "I"}
 _PAD_PREFIX = "#$%&~~"  # pypcd4's name for padding fields declared as "_"
+MAX_VALUES_PER_POINT = 1024  # the widest PCL point type, the ESF descriptor, has 640
 
 
-def _header_lines(data: bytes, label: str) -> list[str]:
-    """The PCD header lines up to and including DATA (comments dropped); raises when there is no DATA line."""
+def _header(data: bytes, label: str) -> tuple[list[str], int]:
+    """The PCD header lines up to and including DATA (comments dropped) and the offset of the data after them;
+    raises when there is no DATA line."""
     end = 0
     lines: list[str] = []
     while end < len(data) and len(lines) < 64:
@@ -40,20 +42,39 @@ def _header_lines(data: bytes, label: str) -> list[str]:
         if line and not line.startswith("#"):
             lines.append(line)
             if line.upper().startswith("DATA"):
-                return lines
+                return lines, end
     raise ValueError(f"{label}: not a PCD file (no DATA line in the header)")
+
+
+def _points(header: dict[str, list[str]]) -> int:
+    if header.get("POINTS"):
+        return int(header["POINTS"][0])
+    return int(header["WIDTH"][0]) * int((header.get("HEIGHT") or ["1"])[0])
 
 
 def declared_points(data: bytes) -> int | None:
     """The point count a PCD header declares (POINTS, else WIDTH x HEIGHT), from the header alone; None without a
     readable one. Lets a caller refuse a file that is too large before any of it is parsed."""
     try:
-        header = {line.split()[0].upper(): line.split()[1:] for line in _header_lines(data, "pcd")}
-        if header.get("POINTS"):
-            return int(header["POINTS"][0])
-        return int(header["WIDTH"][0]) * int((header.get("HEIGHT") or ["1"])[0])
+        return _points({line.split()[0].upper(): line.split()[1:] for line in _header(data, "pcd")[0]})
     except (ValueError, KeyError, IndexError):
         return None
+
+
+def declared_data_bytes(data: bytes) -> int | None:
+    """The size of the point table a PCD header declares (points x the bytes of one point), from the header alone;
+    None without a valid header. A binary_compressed file can hold ~88x more than its own size (LZF), so a caller
+    that bounds memory checks this, not the file's size."""
+    try:
+        header = _check_header(_header(data, "pcd")[0], "pcd")
+        return _points(header) * _row_bytes(header)
+    except (ValueError, KeyError, IndexError):
+        return None
+
+
+def _row_bytes(header: dict[str, list[str]]) -> int:
+    counts = header.get("COUNT") or ["1"] * len(header["FIELDS"])
+    return sum(int(size) * int(count) for size, count in zip(header["SIZE"], counts, strict=True))
 
 
 def _check_header(lines: list[str], label: str) -> dict[str, list[str]]:
@@ -71,6 +92,18 @@ def _check_header(lines: list[str], label: str) -> dict[str, list[str]]:
         raise ValueError(f"{label}: PCD DATA {header['DATA'][0]!r} is not one of {_ENCODINGS}")
     if len(lines) > 10:  # pypcd4 reads at most 10 header lines
         raise ValueError(f"{label}: PCD header has {len(lines)} lines, expected at most 10")
+    for key in ("WIDTH", "HEIGHT", "POINTS"):
+        if key in header and len(header[key]) != 1:
+            raise ValueError(f"{label}: PCD header {key} has {len(header[key])} values, expected one")
+    for key in ("SIZE", "COUNT", "WIDTH", "HEIGHT", "POINTS"):
+        if not all(v.isascii() and v.isdigit() for v in header.get(key, [])):
+            raise ValueError(f"{label}: PCD header {key} {' '.join(header[key])!r}: expected non-negative integers")
+    if any(v not in ("1", "2", "4", "8") for v in header["SIZE"]):
+        raise ValueError(f"{label}: PCD header SIZE {' '.join(header['SIZE'])!r}: expected sizes of 1, 2, 4 or 8 bytes")
+    values = sum(int(v) for v in header.get("COUNT") or ["1"] * n_fields)
+    if values > MAX_VALUES_PER_POINT:  # pypcd4 builds one named column per value, before reading any data
+        raise ValueError(f"{label}: PCD header COUNT gives {values} values per point, at most "
+                         f"{MAX_VALUES_PER_POINT} are read")
     return header
 
 
@@ -83,8 +116,33 @@ def _unpack_rgb(values: np.ndarray) -> np.ndarray:
     return np.stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255], axis=1).astype(np.uint8)
 
 
+def _check_data_size(data: bytes, offset: int, header: dict[str, list[str]], label: str) -> None:
+    """pypcd4 reads binary data by the header's size and passes a binary_compressed block's own two uint32 sizes
+    (compressed, uncompressed) to LZF as they are: check both against the header and the file first, so that a
+    damaged header cannot make it allocate more than the file can hold."""
+    encoding = header["DATA"][0].lower() if header["DATA"] else ""
+    expected = _points(header) * _row_bytes(header)
+    if encoding == "binary" and expected > len(data) - offset:
+        row = _row_bytes(header)
+        raise ValueError(f"{label}: PCD header says POINTS {_points(header)}, the data holds "
+                         f"{(len(data) - offset) // row} ({len(data) - offset} bytes of {row}-byte points; truncated?)")
+    if encoding != "binary_compressed" or not expected:
+        return
+    if len(data) < offset + 8:
+        raise ValueError(f"{label}: PCD binary_compressed data has no size fields (truncated?)")
+    compressed, uncompressed = struct.unpack_from("<II", data, offset)
+    if uncompressed != expected:
+        raise ValueError(f"{label}: PCD binary_compressed data says it decompresses to {uncompressed} bytes, the "
+                         f"header's points x fields make {expected}")
+    if compressed > len(data) - offset - 8:
+        raise ValueError(f"{label}: PCD binary_compressed data says {compressed} compressed bytes, the file holds "
+                         f"{len(data) - offset - 8} (truncated?)")
+
+
 def _decode(data: bytes, label: str) -> PointCloud:
-    _check_header(_header_lines(data, label), label)
+    lines, offset = _header(data, label)
+    header = _check_header(lines, label)
+    _check_data_size(data, offset, header, label)
     try:
         cloud = pypcd4.PointCloud.from_fileobj(io.BufferedReader(io.BytesIO(data)))
     except (ValueError, RuntimeError, TypeError, KeyError, IndexError, struct.error) as err:

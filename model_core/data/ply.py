@@ -18,6 +18,7 @@ import io
 import os
 import re
 import tempfile
+import warnings
 from typing import BinaryIO
 
 import numpy as np
@@ -82,25 +83,57 @@ def _ascii_vertices(data: bytes) -> plyfile.PlyData | None:
     vertex = layout.elements[0]
     if any(isinstance(prop, plyfile.PlyListProperty) for prop in vertex.properties):
         return None
-    count = int(_ELEMENT.search(header).group(2))
+    first = _ELEMENT.search(header)
+    if first is None:  # a count plyfile reads but the pattern does not ("-0")
+        return None
+    count = int(first.group(2))
     try:
-        rows = np.loadtxt(io.BytesIO(body), dtype=vertex.dtype(), max_rows=count, comments=None, ndmin=1)
-    except ValueError:
+        with warnings.catch_warnings():  # numpy warns about blank lines, which PLY allows
+            warnings.simplefilter("ignore", UserWarning)
+            rows = np.loadtxt(io.BytesIO(body), dtype=vertex.dtype(), max_rows=count, comments=None, ndmin=1)
+    except (ValueError, OverflowError):  # OverflowError: a value out of its type's range (300 for a uchar)
         return None
     if len(rows) != count:
         return None
     return plyfile.PlyData([plyfile.PlyElement.describe(rows, "vertex")], text=True)
 
 
+def _check_counts(data: bytes, label: str) -> None:
+    """plyfile allocates every element's declared rows before it reads them (an 'element face 10000000000' line
+    asks for ~100 GB): refuse a header whose counts need more bytes than the file has after it. A binary row takes
+    at least its scalars' sizes and its lists' length fields; an ASCII row two characters per value."""
+    end = _header_end(data)
+    if end is None:
+        return  # plyfile names what is wrong with the header
+    header = data[:end]
+    layout = plyfile.PlyData.read(io.BytesIO(_ELEMENT.sub(rb"\g<1>0", header)))  # the header alone: counts 0
+    counts = [int(m.group(2)) for m in _ELEMENT.finditer(header)]
+    if len(counts) != len(layout.elements):
+        return
+    need = 0
+    for element, count in zip(layout.elements, counts, strict=True):
+        if layout.text:
+            row = 2 * len(element.properties)
+        else:
+            row = sum(np.dtype(p.len_dtype if isinstance(p, plyfile.PlyListProperty) else p.val_dtype).itemsize
+                      for p in element.properties)
+        need += count * row
+    if need > len(data) - end + 1:  # + 1: the last ASCII row may lack its newline
+        declared = ", ".join(f"{n} {e.name}" for e, n in zip(layout.elements, counts, strict=True))
+        raise ValueError(f"{label}: the PLY header declares {declared} rows, at least {need} bytes, and the file "
+                         f"holds {len(data) - end} after the header (truncated?)")
+
+
 def _parse(data: bytes, label: str, vertices_only: bool = False) -> plyfile.PlyData:
     if not data.startswith(b"ply"):
         raise ValueError(f"{label}: not a PLY file (it does not start with 'ply')")
     try:
+        _check_counts(data, label)
         if b"format ascii" not in data[:256]:
             return _read_binary(data)
         fast = _ascii_vertices(data) if vertices_only else None
         return fast if fast is not None else plyfile.PlyData.read(io.BytesIO(data))
-    except (plyfile.PlyParseError, ValueError, TypeError, IndexError, EOFError) as err:
+    except (plyfile.PlyParseError, ValueError, TypeError, IndexError, EOFError, OverflowError) as err:
         raise ValueError(f"{label}: malformed PLY: {err}") from err
 
 
