@@ -10,6 +10,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from model_core.data.ply import ply_bytes
 
@@ -477,6 +479,83 @@ def test_garbage_never_kills_the_server(client):
     assert client.get("/v2/health/ready").status_code == 200
     assert client.post("/complete", json=SMALL).status_code == 200
     assert client.app.state.runtime.queue.admitted == 0
+
+
+def _npy(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, a)
+    return buf.getvalue()
+
+
+def test_damaged_file_headers_are_4xx_not_500(make_client):
+    # Each was a 500 (MemoryError, OverflowError, TokenError) or a minute of work before the readers checked
+    # their headers against the bytes (tests/data/test_data_damaged_files.py); found by fuzzing the live app.
+    cloud = np.random.default_rng(0).normal(size=(40, 3)).astype(np.float32) * 0.3
+    npy = _npy(cloud)
+    ply = ply_bytes(cloud, np.full((40, 3), 7, np.uint8), binary=False)
+    from model_core.data.pcd import pcd_bytes
+
+    pcd = pcd_bytes(cloud, encoding="ascii")
+    with make_client(max_points=100) as c:
+        for body, kind, status, needle in (
+            (npy.replace(b"(40, 3), }", b"(40, 3), \x8e"), NPY, 400, "not a readable .npy array"),
+            (npy.replace(b"(40, 3)", b"(99999999999999999999999999999999, 3)"), NPY, 413, "rows in its .npy header"),
+            (npy.replace(b"(40, 3)", b"(90, 3)"), NPY, 400, "(1080 bytes of data), the file holds 480"),
+            (ply.replace(b" 7 7 7", b" 935 7 7", 1), PLY, 400, "malformed PLY"),
+            (json.dumps({"points": [[1e300, 0, 0]]}).encode(), "application/json", 422, "beyond float32's range"),
+        ):
+            assert needle in _error(_post(c, body, kind), status), (body[:80], needle)
+        for name, data, status, needle in (
+            ("a.npy", npy.replace(b"(40, 3)", b"(1000000000000, 3)"), 413, "1000000000000 rows in its .npy header"),
+            ("a.pcd", pcd.replace(b"COUNT 1 1 1", b"COUNT 1 199999999999 1"), 400, "values per point, at most 1024"),
+            ("a.pcd", pcd.replace(b"COUNT 1 1 1", b"COUNT 1 1 1000"), 413, "point table of 160320 bytes, at most 25600"),
+        ):
+            assert needle in _error(c.post("/complete", files={"file": (name, data)}), status), (name, needle)
+        assert c.post("/complete", files={"file": ("a.npy", npy)}, params={"num_points": 8}).status_code == 200
+
+
+@st.composite
+def _mutated_request(draw):
+    """One of the valid bodies the service reads, with a few bytes changed, inserted, deleted or cut off."""
+    name, body, kind = draw(st.sampled_from(FUZZ_BODIES))
+    b = bytearray(body)
+    for _ in range(draw(st.integers(1, 4))):
+        head = draw(st.booleans())  # half the changes in the first 128 bytes, where the headers are
+        i = draw(st.integers(0, max(min(len(b), 128 if head else len(b)) - 1, 0)))
+        op = draw(st.sampled_from(["byte", "insert", "delete", "truncate"]))
+        if op == "byte" and b:
+            b[i] = draw(st.integers(0, 255))
+        elif op == "insert":
+            b[i:i] = draw(st.sampled_from([b"\x00", b"9" * 30, b"-", b"nan", b"]", b"}", b",", b"\n", b" ", b"e"]))
+        elif op == "delete":
+            del b[i:i + draw(st.integers(1, 16))]
+        else:
+            del b[i:]
+    return name, bytes(b), kind
+
+
+_CLOUD = np.random.default_rng(1).normal(size=(30, 3)).astype(np.float32) * 0.3
+FUZZ_BODIES = [
+    ("json", json.dumps({"points": _CLOUD.tolist(), "num_points": 16}).encode(), "application/json"),
+    ("json box", json.dumps({"points": (_CLOUD + [10, 3, 0]).tolist(), "num_points": 16,
+                             "box": {"center": [10, 3, 0], "size": [4, 1.8, 1.5], "yaw": 0.3}}).encode(),
+     "application/json"),
+    ("float32", _CLOUD.tobytes(), OCTET),
+    ("npy", _npy(_CLOUD), NPY),
+    ("ply ascii", ply_bytes(_CLOUD, binary=False), PLY),
+    ("ply binary", ply_bytes(_CLOUD), PLY),
+]
+
+
+@settings(max_examples=600, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(request=_mutated_request())
+def test_mutated_bodies_get_an_answer_or_a_4xx_never_a_5xx(client, request):
+    name, body, kind = request
+    r = client.post("/complete", content=body, headers={"Content-Type": kind},
+                    params=None if kind == "application/json" else {"num_points": 16})
+    assert r.status_code in (200, 400, 413, 422), (name, r.status_code, r.text[:300], body[:200])
+    if r.status_code != 200:
+        _error(r, r.status_code)
 
 
 class Broken(Gated):

@@ -1,0 +1,216 @@
+"""Damaged and hostile files: every reader answers a ValueError naming the file, or a cloud, and nothing else;
+and a header's claims (a shape, an element count, a COUNT, a decompressed size) are checked against the bytes that
+are there before anything is allocated for them.
+
+The cases each come from fuzzing the readers (mutated copies of valid files, /tmp scripts of 2026-12-17): before
+the fixes they raised MemoryError (a .npy shape of 10**12 rows, a PLY 'element face 10**11'), OverflowError (a
+.npy shape beyond a C long, an ASCII PLY colour of 935 for a uchar), tokenize.TokenError (a damaged .npy header)
+or spent a minute and GBs building a PCD dtype with COUNT 10**11. The property tests at the end run the same kind
+of mutation on every format.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import resource
+import struct
+import time
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from model_core.data.formats import load_points
+from model_core.data.kitti import read_kitti_calib, read_kitti_labels
+from model_core.data.npy import declared_shape, read_npy
+from model_core.data.pcd import declared_data_bytes, pcd_bytes, read_pcd
+from model_core.data.ply import ply_bytes, read_ply, read_ply_mesh
+
+POINTS = np.random.default_rng(0).normal(size=(40, 3)).astype(np.float32)
+COLORS = np.random.default_rng(1).integers(0, 256, size=(40, 3)).astype(np.uint8)
+
+
+def _npy(a: np.ndarray, version: tuple[int, int] | None = None) -> bytes:
+    buf = io.BytesIO()
+    if version is None:
+        np.save(buf, a)
+    else:
+        np.lib.format.write_array(buf, a, version=version)
+    return buf.getvalue()
+
+
+NPY = _npy(POINTS)
+
+
+def _refused(read, data: bytes, match: str) -> None:
+    """read(data) raises ValueError matching `match`, within a second and without growing the process by 100 MB."""
+    before, start = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter()
+    with pytest.raises(ValueError, match=match):
+        read(data)
+    assert time.perf_counter() - start < 1.0
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000  # KiB
+
+
+# --- .npy ---
+
+
+@pytest.mark.parametrize("version", [(1, 0), (2, 0), (3, 0)])
+@pytest.mark.parametrize("order", ["C", "F"])
+def test_npy_reads_every_format_version_and_order(version, order):
+    a = np.asarray(np.arange(30, dtype=np.float64).reshape(10, 3), order=order)
+    out = read_npy(_npy(a, version), "a.npy")
+    assert np.array_equal(out, a) and out.dtype == a.dtype
+    assert declared_shape(_npy(a, version)) == (10, 3)
+    assert np.array_equal(read_npy(_npy(a, version) + b"trailing"), a)  # as np.load: bytes after the array ignored
+
+
+@pytest.mark.parametrize("damage, match", [
+    (lambda b: b.replace(b"(40, 3)", b"(1000000000000, 3)"),
+     r"a\.npy: the \.npy header declares shape \(1000000000000, 3\)"),
+    (lambda b: b.replace(b"(40, 3)", b"(99999999999999999999999999999999, 3)"), r"a\.npy: the \.npy header declares"),
+    (lambda b: b.replace(b"(40, 3), }", b"(40, 3), \x8e"), r"a\.npy: not a readable \.npy array \(TokenError"),
+    (lambda b: b.replace(b"(40, 3)", b"(-40, 3)"), r"a\.npy: not a readable \.npy array \(negative dimension"),
+    (lambda b: b.replace(b"'shape'", b"'shzpe'"), r"a\.npy: not a readable \.npy array"),
+    (lambda b: b.replace(b"False", b"Falsen"), r"a\.npy: not a readable \.npy array"),
+    (lambda b: b[:-5], r"a\.npy: the \.npy header declares shape \(40, 3\) of float32 \(480 bytes of data\), the "
+                       r"file holds 475"),
+    (lambda b: b[:6], r"a\.npy: not a readable \.npy array"),
+    (lambda b: b"", r"a\.npy: not a readable \.npy array"),
+])
+def test_npy_damaged_headers_are_value_errors(damage, match):
+    _refused(lambda d: read_npy(d, "a.npy"), damage(NPY), match)
+
+
+def test_npy_object_arrays_are_refused_without_unpickling():
+    buf = io.BytesIO()
+    np.save(buf, np.array([[1, "a", None]], dtype=object), allow_pickle=True)
+    with pytest.raises(ValueError, match=r"o\.npy: a \.npy array of Python objects"):
+        read_npy(buf.getvalue(), "o.npy")
+
+
+def test_npy_declared_shape_from_the_header_alone():
+    assert declared_shape(NPY.replace(b"(40, 3)", b"(1000000000000, 3)")) == (10**12, 3)
+    assert declared_shape(b"not an npy") is None and declared_shape(NPY.replace(b"False", b"Falsen")) is None
+
+
+# --- PLY ---
+
+
+def test_ply_colour_out_of_its_type_range_is_a_value_error():
+    text = ply_bytes(POINTS[:3], COLORS[:3], binary=False)
+    first = text.split(b"end_header\n")[1].split(b"\n")[0]
+    for value in (b"935", b"-3", b"99999999999999999999999"):
+        bad = text.replace(first, first.rsplit(b" ", 3)[0] + b" " + value + b" 7 7", 1)
+        _refused(lambda d: read_ply(d, name="c.ply"), bad, r"c\.ply: malformed PLY")
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_ply_element_counts_the_file_cannot_hold_are_refused_before_allocation(binary):
+    # plyfile allocates the declared rows first: 10**12 vertices of 15 bytes would be 15 TB
+    data = ply_bytes(POINTS, COLORS, binary=binary)
+    _refused(lambda d: read_ply(d, name="c.ply"), data.replace(b"element vertex 40", b"element vertex 1000000000000"),
+             r"c\.ply: the PLY header declares 1000000000000 vertex rows, at least \d+ bytes, .* \(truncated\?\)")
+    mesh = (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+            b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    assert read_ply_mesh(mesh)[1].tolist() == [[0, 1, 2]]
+    _refused(lambda d: read_ply_mesh(d, name="m.ply"), mesh.replace(b"face 1", b"face 300000000000"),
+             r"m\.ply: the PLY header declares 3 vertex, 300000000000 face rows")
+
+
+def test_ply_count_the_header_pattern_does_not_match_is_not_a_crash():
+    # plyfile reads "-0" as 0 rows (and ignores the data after them); the fast ASCII path used to crash on it
+    data = ply_bytes(POINTS, binary=False).replace(b"element vertex 40", b"element vertex -0")
+    assert read_ply(data, name="c.ply").points.shape == (0, 3)
+
+
+# --- PCD ---
+
+
+def test_pcd_counts_are_bounded_before_pypcd4_builds_its_dtype():
+    data = pcd_bytes(POINTS, encoding="ascii")
+    _refused(lambda d: read_pcd(d, name="c.pcd"), data.replace(b"COUNT 1 1 1", b"COUNT 1 199999999999 1"),
+             r"c\.pcd: PCD header COUNT gives 200000000001 values per point, at most 1024 are read")
+    for line, match in ((b"SIZE 4 4 4", b"SIZE 4 x 4"), (b"SIZE 4 4 4", b"SIZE 4 3 4"), (b"WIDTH 40", b"WIDTH")):
+        _refused(lambda d: read_pcd(d, name="c.pcd"), data.replace(line, match), r"c\.pcd: PCD header")
+
+
+def test_pcd_binary_sizes_are_checked_against_the_file():
+    binary = pcd_bytes(POINTS, encoding="binary")
+    _refused(lambda d: read_pcd(d, name="c.pcd"), binary.replace(b"POINTS 40", b"POINTS 40000000000000")
+             .replace(b"WIDTH 40", b"WIDTH 40000000000000"), r"c\.pcd: PCD header says POINTS 40000000000000")
+    packed = pcd_bytes(POINTS, encoding="binary_compressed")
+    offset = packed.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n")
+    compressed, uncompressed = struct.unpack_from("<II", packed, offset)
+    assert uncompressed == 40 * 12
+    bomb = packed[:offset] + struct.pack("<II", compressed, 2**32 - 1) + packed[offset + 8:]
+    _refused(lambda d: read_pcd(d, name="c.pcd"), bomb, r"c\.pcd: PCD binary_compressed data says it decompresses "
+             r"to 4294967295 bytes, the header's points x fields make 480")
+    short = packed[:offset] + struct.pack("<II", 10**6, uncompressed) + packed[offset + 8:]
+    _refused(lambda d: read_pcd(d, name="c.pcd"), short, r"c\.pcd: PCD binary_compressed data says 1000000 compressed")
+    assert declared_data_bytes(packed) == 480 and declared_data_bytes(b"junk") is None
+
+
+# --- every format: mutated valid files ---
+
+_LABEL = (b"Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59\n"
+          b"DontCare -1 -1 -10 503.89 169.71 590.61 190.13 -1 -1 -1 -1000 -1000 -1000 -10\n")
+_CALIB = b"".join(f"{k}: {' '.join(['0.5'] * n)}\n".encode() for k, n in
+                  (("P0", 12), ("P1", 12), ("P2", 12), ("P3", 12), ("R0_rect", 9), ("Tr_velo_to_cam", 12)))
+VALID = {
+    "npy": (NPY, lambda d: load_points(d, "npy")),
+    "npy6": (_npy(np.hstack([POINTS, COLORS.astype(np.float32)])), lambda d: load_points(d, "npy")),
+    "ply ascii": (ply_bytes(POINTS, COLORS, binary=False), lambda d: load_points(d, "ply")),
+    "ply binary": (ply_bytes(POINTS, COLORS), lambda d: load_points(d, "ply")),
+    "ply mesh": (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+                 b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n",
+                 read_ply_mesh),
+    "pcd ascii": (pcd_bytes(POINTS, COLORS, encoding="ascii"), lambda d: load_points(d, "pcd")),
+    "pcd binary": (pcd_bytes(POINTS, COLORS), lambda d: load_points(d, "pcd")),
+    "pcd compressed": (pcd_bytes(POINTS, COLORS, encoding="binary_compressed"), lambda d: load_points(d, "pcd")),
+    "xyz": (b"\n".join(b" ".join(b"%.6g" % v for v in p) for p in POINTS), lambda d: load_points(d, "xyz")),
+    "bin": (np.hstack([POINTS, np.ones((40, 1), np.float32)]).tobytes(), lambda d: load_points(d, "bin")),
+    "kitti label": (_LABEL, read_kitti_labels),
+    "kitti calib": (_CALIB, read_kitti_calib),
+}
+# Fragments that mean something to one of the formats, spliced in by the mutations below
+_TOKENS = [b"\x00", b"\xff", b"nan", b"-", b"1e999", b"\n", b" ", b"end_header\n", b"element vertex 5\n",
+           b"element face 3\n", b"property list uchar int vertex_indices\n", b"DATA binary\n", b"POINTS 3\n",
+           b"WIDTH 99\n", b"COUNT 1 1 99999\n", b"\x93NUMPY", b"9" * 40, b"-0", b"935", b"-1", b"(", b"}", b":"]
+
+
+@st.composite
+def _mutated(draw, data: bytes) -> bytes:
+    b = bytearray(data)
+    for _ in range(draw(st.integers(1, 6))):
+        i = draw(st.integers(0, max(len(b) - 1, 0)))
+        op = draw(st.sampled_from(["byte", "insert", "delete", "truncate", "copy"]))
+        if op == "byte" and b:
+            b[i] = draw(st.integers(0, 255))
+        elif op == "insert":
+            b[i:i] = draw(st.sampled_from(_TOKENS))
+        elif op == "delete":
+            del b[i:i + draw(st.integers(1, 20))]
+        elif op == "truncate":
+            del b[i:]
+        elif op == "copy":
+            j = draw(st.integers(0, max(len(b) - 1, 0)))
+            b[j:j] = b[i:i + draw(st.integers(1, 60))]
+    return bytes(b)
+
+
+@pytest.mark.parametrize("fmt", list(VALID))
+def test_mutated_files_give_a_cloud_or_a_value_error(fmt):
+    data, read = VALID[fmt]
+    read(data)  # the unmutated file is valid
+
+    @settings(max_examples=250, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+    @given(_mutated(data))
+    def check(mutated: bytes) -> None:
+        start = time.perf_counter()
+        with contextlib.suppress(ValueError):
+            read(mutated)
+        assert time.perf_counter() - start < 2.0, "a damaged file took seconds to refuse"
+
+    check()
