@@ -1,6 +1,6 @@
 """.npy arrays from untrusted bytes: the header is read and checked before numpy allocates anything.
 
-``np.load`` trusts the header: a 128-byte file declaring shape (10**12, 3) makes it allocate 11 TiB up front
+``np.load`` (which this replaces for bytes in memory) trusts the header: a 128-byte file declaring shape (10**12, 3) makes it allocate 11 TiB up front
 (MemoryError), and a damaged header surfaces as OverflowError, SyntaxError or tokenize's TokenError, not only
 ValueError. ``read_npy`` turns every unreadable file into a ValueError naming it, and reads only once the
 data the header declares is there; ``declared_shape`` gives the shape from the header alone, so a caller can
@@ -12,8 +12,14 @@ from __future__ import annotations
 import io
 import math
 import tokenize
+import warnings
 
 import numpy as np
+
+# numpy's header parser warns when it has to repair a header (as for files written by Python 2); the header is
+# checked below whatever it was
+warnings.filterwarnings("ignore", message=r"Reading `\.npy` or `\.npz` file required additional header parsing",
+                        category=UserWarning)
 
 # What numpy's header parser raises for a damaged header besides ValueError (a bad literal, an unterminated
 # dict, an integer too large for a C long, a descr that is no dtype)
@@ -46,7 +52,7 @@ def read_npy(data: bytes, label: str = "npy") -> np.ndarray:
     .npy array, whose dtype holds Python objects, or whose data is shorter than its header says (bytes after the
     array are ignored, as np.load ignores them)."""
     try:
-        shape, _, dtype, offset = _header(data)
+        shape, fortran, dtype, offset = _header(data)
     except _HEADER_ERRORS as err:
         raise ValueError(f"{label}: not a readable .npy array ({type(err).__name__}: {err})") from err
     if dtype.hasobject:
@@ -58,6 +64,7 @@ def read_npy(data: bytes, label: str = "npy") -> np.ndarray:
         raise ValueError(f"{label}: the .npy header declares shape {shape} of {dtype} ({expected} bytes of data), "
                          f"the file holds {len(data) - offset}")
     try:
-        return np.load(io.BytesIO(data), allow_pickle=False)
-    except (*_HEADER_ERRORS, OSError) as err:
+        flat = np.frombuffer(data, dtype=dtype, count=math.prod(shape), offset=offset).copy()  # writable, owned
+    except ValueError as err:  # e.g. a dtype of zero bytes
         raise ValueError(f"{label}: not a readable .npy array ({err})") from err
+    return flat.reshape(shape, order="F" if fortran else "C")

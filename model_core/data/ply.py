@@ -29,6 +29,9 @@ from model_core.data.cloud import PointCloud, Source, check_cloud, open_sink, re
 _COLOR_NAMES = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue"))
 
 
+# numpy's loadtxt warns about blank lines within max_rows, which a PLY may have; the rows are counted after it
+warnings.filterwarnings("ignore", message=r"Input line \d+ contained no data", category=UserWarning)
+
 _TRIANGLE_LISTS = {"face": {"vertex_indices": 3, "vertex_index": 3}}  # plyfile maps lists of known length
 _HEADER_END = re.compile(rb"end_header\r?\n")
 _ELEMENT = re.compile(rb"^(element[ \t]+\S+[ \t]+)(\d+)", re.M)
@@ -88,9 +91,7 @@ def _ascii_vertices(data: bytes) -> plyfile.PlyData | None:
         return None
     count = int(first.group(2))
     try:
-        with warnings.catch_warnings():  # numpy warns about blank lines, which PLY allows
-            warnings.simplefilter("ignore", UserWarning)
-            rows = np.loadtxt(io.BytesIO(body), dtype=vertex.dtype(), max_rows=count, comments=None, ndmin=1)
+        rows = np.loadtxt(io.BytesIO(body), dtype=vertex.dtype(), max_rows=count, comments=None, ndmin=1)
     except (ValueError, OverflowError):  # OverflowError: a value out of its type's range (300 for a uchar)
         return None
     if len(rows) != count:

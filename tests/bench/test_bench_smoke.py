@@ -354,3 +354,27 @@ def test_decode_bench_decodes_every_format_to_the_same_cloud():
     rows = decode_times(sizes=(16,), runs=1)
     assert [r["format"] for r in rows] == list(formats) and all(r["median_ms"] > 0 for r in rows)
 
+
+
+def test_fuzz_mutations_are_seeded_and_change_the_input():
+    import random
+
+    from bench.fuzz import mutate, valid_files
+
+    data = valid_files()["ply ascii"][0]
+    a = [mutate(random.Random(3), data) for _ in range(2)]
+    assert a[0] == a[1]  # the same seed, the same damage
+    assert all(mutate(random.Random(s), data) != data for s in range(20))
+
+
+def test_fuzz_readers_counts_every_outcome_and_finds_nothing_in_the_fixed_readers():
+    import random
+
+    from bench.fuzz import fuzz_readers, main, valid_files
+
+    counts, findings = fuzz_readers(1.0, random.Random(0))
+    assert findings == []
+    assert {name for name, _ in counts} <= set(valid_files()) and sum(counts.values()) > 100
+    assert {outcome for _, outcome in counts} <= {"read", "ValueError"}
+    with pytest.raises(SystemExit):
+        main(["--seconds", "0"])

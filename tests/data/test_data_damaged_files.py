@@ -6,7 +6,7 @@ The cases each come from fuzzing the readers (mutated copies of valid files, /tm
 the fixes they raised MemoryError (a .npy shape of 10**12 rows, a PLY 'element face 10**11'), OverflowError (a
 .npy shape beyond a C long, an ASCII PLY colour of 935 for a uchar), tokenize.TokenError (a damaged .npy header)
 or spent a minute and GBs building a PCD dtype with COUNT 10**11. The property tests at the end run the same kind
-of mutation on every format.
+of mutation on every format (`python -m bench.fuzz` runs it for as long as one likes).
 """
 
 from __future__ import annotations
@@ -20,13 +20,12 @@ import time
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
-from model_core.data.formats import load_points
-from model_core.data.kitti import read_kitti_calib, read_kitti_labels
+from bench.fuzz import valid_files
 from model_core.data.npy import declared_shape, read_npy
 from model_core.data.pcd import declared_data_bytes, pcd_bytes, read_pcd
 from model_core.data.ply import ply_bytes, read_ply, read_ply_mesh
+from tests.mutations import mutated
 
 POINTS = np.random.default_rng(0).normal(size=(40, 3)).astype(np.float32)
 COLORS = np.random.default_rng(1).integers(0, 256, size=(40, 3)).astype(np.uint8)
@@ -154,63 +153,18 @@ def test_pcd_binary_sizes_are_checked_against_the_file():
 
 # --- every format: mutated valid files ---
 
-_LABEL = (b"Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59\n"
-          b"DontCare -1 -1 -10 503.89 169.71 590.61 190.13 -1 -1 -1 -1000 -1000 -1000 -10\n")
-_CALIB = b"".join(f"{k}: {' '.join(['0.5'] * n)}\n".encode() for k, n in
-                  (("P0", 12), ("P1", 12), ("P2", 12), ("P3", 12), ("R0_rect", 9), ("Tr_velo_to_cam", 12)))
-VALID = {
-    "npy": (NPY, lambda d: load_points(d, "npy")),
-    "npy6": (_npy(np.hstack([POINTS, COLORS.astype(np.float32)])), lambda d: load_points(d, "npy")),
-    "ply ascii": (ply_bytes(POINTS, COLORS, binary=False), lambda d: load_points(d, "ply")),
-    "ply binary": (ply_bytes(POINTS, COLORS), lambda d: load_points(d, "ply")),
-    "ply mesh": (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
-                 b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n",
-                 read_ply_mesh),
-    "pcd ascii": (pcd_bytes(POINTS, COLORS, encoding="ascii"), lambda d: load_points(d, "pcd")),
-    "pcd binary": (pcd_bytes(POINTS, COLORS), lambda d: load_points(d, "pcd")),
-    "pcd compressed": (pcd_bytes(POINTS, COLORS, encoding="binary_compressed"), lambda d: load_points(d, "pcd")),
-    "xyz": (b"\n".join(b" ".join(b"%.6g" % v for v in p) for p in POINTS), lambda d: load_points(d, "xyz")),
-    "bin": (np.hstack([POINTS, np.ones((40, 1), np.float32)]).tobytes(), lambda d: load_points(d, "bin")),
-    "kitti label": (_LABEL, read_kitti_labels),
-    "kitti calib": (_CALIB, read_kitti_calib),
-}
-# Fragments that mean something to one of the formats, spliced in by the mutations below
-_TOKENS = [b"\x00", b"\xff", b"nan", b"-", b"1e999", b"\n", b" ", b"end_header\n", b"element vertex 5\n",
-           b"element face 3\n", b"property list uchar int vertex_indices\n", b"DATA binary\n", b"POINTS 3\n",
-           b"WIDTH 99\n", b"COUNT 1 1 99999\n", b"\x93NUMPY", b"9" * 40, b"-0", b"935", b"-1", b"(", b"}", b":"]
 
-
-@st.composite
-def _mutated(draw, data: bytes) -> bytes:
-    b = bytearray(data)
-    for _ in range(draw(st.integers(1, 6))):
-        i = draw(st.integers(0, max(len(b) - 1, 0)))
-        op = draw(st.sampled_from(["byte", "insert", "delete", "truncate", "copy"]))
-        if op == "byte" and b:
-            b[i] = draw(st.integers(0, 255))
-        elif op == "insert":
-            b[i:i] = draw(st.sampled_from(_TOKENS))
-        elif op == "delete":
-            del b[i:i + draw(st.integers(1, 20))]
-        elif op == "truncate":
-            del b[i:]
-        elif op == "copy":
-            j = draw(st.integers(0, max(len(b) - 1, 0)))
-            b[j:j] = b[i:i + draw(st.integers(1, 60))]
-    return bytes(b)
-
-
-@pytest.mark.parametrize("fmt", list(VALID))
+@pytest.mark.parametrize("fmt", list(valid_files()))
 def test_mutated_files_give_a_cloud_or_a_value_error(fmt):
-    data, read = VALID[fmt]
+    data, read = valid_files()[fmt]
     read(data)  # the unmutated file is valid
 
     @settings(max_examples=250, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
-    @given(_mutated(data))
-    def check(mutated: bytes) -> None:
+    @given(mutated(data))
+    def check(damaged: bytes) -> None:
         start = time.perf_counter()
         with contextlib.suppress(ValueError):
-            read(mutated)
+            read(damaged)
         assert time.perf_counter() - start < 2.0, "a damaged file took seconds to refuse"
 
     check()

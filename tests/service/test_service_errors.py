@@ -14,6 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from model_core.data.ply import ply_bytes
+from tests.mutations import mutated
 
 OCTET = "application/octet-stream"
 NPY = "application/x-npy"
@@ -508,30 +509,10 @@ def test_damaged_file_headers_are_4xx_not_500(make_client):
         for name, data, status, needle in (
             ("a.npy", npy.replace(b"(40, 3)", b"(1000000000000, 3)"), 413, "1000000000000 rows in its .npy header"),
             ("a.pcd", pcd.replace(b"COUNT 1 1 1", b"COUNT 1 199999999999 1"), 400, "values per point, at most 1024"),
-            ("a.pcd", pcd.replace(b"COUNT 1 1 1", b"COUNT 1 1 1000"), 413, "point table of 160320 bytes, at most 25600"),
+            ("a.pcd", pcd.replace(b"COUNT 1 1 1", b"COUNT 1 1 1000"), 413, "table of 160320 bytes, at most 25600"),
         ):
             assert needle in _error(c.post("/complete", files={"file": (name, data)}), status), (name, needle)
         assert c.post("/complete", files={"file": ("a.npy", npy)}, params={"num_points": 8}).status_code == 200
-
-
-@st.composite
-def _mutated_request(draw):
-    """One of the valid bodies the service reads, with a few bytes changed, inserted, deleted or cut off."""
-    name, body, kind = draw(st.sampled_from(FUZZ_BODIES))
-    b = bytearray(body)
-    for _ in range(draw(st.integers(1, 4))):
-        head = draw(st.booleans())  # half the changes in the first 128 bytes, where the headers are
-        i = draw(st.integers(0, max(min(len(b), 128 if head else len(b)) - 1, 0)))
-        op = draw(st.sampled_from(["byte", "insert", "delete", "truncate"]))
-        if op == "byte" and b:
-            b[i] = draw(st.integers(0, 255))
-        elif op == "insert":
-            b[i:i] = draw(st.sampled_from([b"\x00", b"9" * 30, b"-", b"nan", b"]", b"}", b",", b"\n", b" ", b"e"]))
-        elif op == "delete":
-            del b[i:i + draw(st.integers(1, 16))]
-        else:
-            del b[i:]
-    return name, bytes(b), kind
 
 
 _CLOUD = np.random.default_rng(1).normal(size=(30, 3)).astype(np.float32) * 0.3
@@ -548,7 +529,8 @@ FUZZ_BODIES = [
 
 
 @settings(max_examples=600, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
-@given(request=_mutated_request())
+@given(request=st.sampled_from(FUZZ_BODIES).flatmap(
+    lambda item: mutated(item[1]).map(lambda damaged: (item[0], damaged, item[2]))))
 def test_mutated_bodies_get_an_answer_or_a_4xx_never_a_5xx(client, request):
     name, body, kind = request
     r = client.post("/complete", content=body, headers={"Content-Type": kind},
