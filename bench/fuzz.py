@@ -1,6 +1,6 @@
 """`python -m bench.fuzz`: mutated copies of valid files through the readers, and of valid requests through the app.
 
-    python -m bench.fuzz [--target readers|app] [--seconds 120] [--seed 0]
+    python -m bench.fuzz [--target readers|app|query] [--seconds 120] [--seed 0]
 
 Each round takes one valid input, changes one to eight random places in it (a byte, a spliced-in token that means
 something to one of the formats, a deletion, a cut, a copied chunk) and feeds it in:
@@ -11,6 +11,8 @@ something to one of the formats, a deletion, a cut, a copied chunk) and feeds it
 - `app`: the real app in-process (FastAPI's TestClient over the models in `models/`): `/complete` with every body
   type and multipart upload, `/complete/batch`, `/complete/kitti` (one of its three files damaged) and
   `/reconstruct-scene`. A finding is a 5xx, or an error answer not in the service's one error shape.
+- `query`: the same valid requests with one or two query options set to a damaged value (or an unknown option
+  added) and, half the time, an odd Accept header; findings as for `app`.
 
 Run it under a memory limit (`ulimit -v 8000000; python -m bench.fuzz ...`): a header that makes a reader allocate
 terabytes then raises MemoryError, a finding, instead of getting the process killed. Prints the counts of outcomes
@@ -199,7 +201,9 @@ def _mutated_request(rng: random.Random, kwargs: dict) -> dict:
     return out
 
 
-def fuzz_app(seconds: float, rng: random.Random) -> tuple[Counter, list[str]]:
+def fuzz_app(seconds: float, rng: random.Random, damage: str = "body") -> tuple[Counter, list[str]]:
+    """Mutated requests through the app: their bodies (``damage="body"``) or their query options and Accept
+    header (``"query"``)."""
     from fastapi.testclient import TestClient
 
     from service.app import create_app
@@ -218,14 +222,38 @@ def fuzz_app(seconds: float, rng: random.Random) -> tuple[Counter, list[str]]:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             name, route, kwargs = rng.choice(requests)
-            sent = _mutated_request(rng, kwargs)
+            sent = _mutated_request(rng, kwargs) if damage == "body" else _request_with_damaged_options(rng, kwargs)
             r = client.post(route, **sent)
             counts[(name, r.status_code)] += 1
             shaped = r.status_code < 400 or _error_shaped(r)
             if r.status_code >= 500 or not shaped:
                 data = sent.get("content") or next(iter(sent["files"].values()))[1]
-                findings.append(f"{name}: {r.status_code} {r.text[:160]} <- {data[:160]!r}")
+                findings.append(f"{name}: {r.status_code} {r.text[:160]} <- {data[:160]!r}, query "
+                                f"{sent.get('params')}, Accept {(sent.get('headers') or {}).get('Accept')!r}")
     return counts, findings
+
+
+# Query values and Accept headers for the `query` target: numbers out of every range, wrong types, separators
+QUERY_VALUES = ["", "0", "-1", "1e999", "nan", "inf", "-0", "99999999999999999999", "1,2,3", "abc", "\x00", "%00",
+                " 16", "16 ", "1.5", "true", "[1]", "18432", "18433", "16384", "1e2", "0x10", "1,2,3,4,5,6,nan"]
+QUERY_KEYS = ["num_points", "model", "box", "score_threshold", "max_objects", "mesh_resolution", "include_van",
+              "min_points", "num_points[]", ""]
+ACCEPTS = ["", "*/*", "application/*", "text/*", "application/x-ply;q=0.5, application/json;q=0.4",
+           "application/json;q=abc", "application/json;q=-1", ";;;", ",", "model/gltf-binary",
+           "application/octet-stream;q=1e999", "x" * 5000]
+
+
+def _request_with_damaged_options(rng: random.Random, kwargs: dict) -> dict:
+    out = dict(kwargs)
+    params = dict(out.get("params") or {})
+    for _ in range(rng.randrange(1, 3)):
+        key = rng.choice(QUERY_KEYS + list(params))
+        params[key] = rng.choice(QUERY_VALUES) if rng.random() < 0.8 else \
+            mutate(rng, str(params.get(key, "16")).encode()).decode("latin-1")
+    out["params"] = params
+    if rng.random() < 0.5:
+        out["headers"] = {**(out.get("headers") or {}), "Accept": rng.choice(ACCEPTS)}
+    return out
 
 
 def _error_shaped(r) -> bool:
@@ -238,7 +266,8 @@ def _error_shaped(r) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.fuzz", description=__doc__.split("\n\n")[0])
-    p.add_argument("--target", choices=["readers", "app"], default="readers")
+    p.add_argument("--target", choices=["readers", "app", "query"], default="readers",
+                   help="readers; app: damaged bodies; query: damaged query options and Accept headers")
     p.add_argument("--seconds", type=float, default=120.0)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
@@ -247,7 +276,10 @@ def main(argv: list[str] | None = None) -> int:
     warnings.simplefilter("ignore")  # numpy's parsers warn about the damage they then refuse
     rng = random.Random(a.seed)
     started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    counts, findings = (fuzz_readers if a.target == "readers" else fuzz_app)(a.seconds, rng)
+    if a.target == "readers":
+        counts, findings = fuzz_readers(a.seconds, rng)
+    else:
+        counts, findings = fuzz_app(a.seconds, rng, damage="body" if a.target == "app" else "query")
     print(f"{started}, {machine_info()['cpu']}; target {a.target}, seed {a.seed}, {a.seconds:.0f} s: "
           f"{sum(counts.values())} mutated inputs, {len(findings)} findings\n")
     print("| input | outcome | count |\n|---|---|---|")

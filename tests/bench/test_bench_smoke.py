@@ -378,3 +378,15 @@ def test_fuzz_readers_counts_every_outcome_and_finds_nothing_in_the_fixed_reader
     assert {outcome for _, outcome in counts} <= {"read", "ValueError"}
     with pytest.raises(SystemExit):
         main(["--seconds", "0"])
+
+
+def test_fuzz_query_damage_changes_options_and_keeps_the_body():
+    import random
+
+    from bench.fuzz import _request_with_damaged_options, valid_requests
+
+    rng = random.Random(0)
+    for _, _, kwargs in valid_requests():
+        damaged = _request_with_damaged_options(rng, kwargs)
+        assert damaged["params"] != kwargs.get("params")
+        assert damaged.get("content") == kwargs.get("content") and damaged.get("files") == kwargs.get("files")
