@@ -2,11 +2,11 @@
 and a header's claims (a shape, an element count, a COUNT, a decompressed size) are checked against the bytes that
 are there before anything is allocated for them.
 
-The cases each come from fuzzing the readers (mutated copies of valid files, /tmp scripts of 2026-12-17): before
-the fixes they raised MemoryError (a .npy shape of 10**12 rows, a PLY 'element face 10**11'), OverflowError (a
+The cases each come from fuzzing the readers (mutated copies of valid files, `python -m bench.fuzz`; docs/data.md):
+before the fixes they raised MemoryError (a .npy shape of 10**12 rows, a PLY 'element face 10**11'), OverflowError (a
 .npy shape beyond a C long, an ASCII PLY colour of 935 for a uchar), tokenize.TokenError (a damaged .npy header)
 or spent a minute and GBs building a PCD dtype with COUNT 10**11. The property tests at the end run the same kind
-of mutation on every format (`python -m bench.fuzz` runs it for as long as one likes).
+of mutation on every format (the command runs it for as long as one likes).
 """
 
 from __future__ import annotations
