@@ -85,7 +85,7 @@ def check_cloud(cloud: PointCloud, label: str, nonfinite: str = "raise") -> Poin
     if nonfinite == "raise":
         bad = int(np.flatnonzero(~finite)[0])
         raise ValueError(f"{label}: {int((~finite).sum())} of {n} points have non-finite coordinates "
-                         f"(first at index {bad}); expected finite x, y, z")
+                         f"(first at index {bad}); expected finite x, y, z within float32's range")
     colors = None if cloud.colors is None else cloud.colors[finite]
     extra = {key: value[finite] for key, value in cloud.extra.items()}
     return PointCloud(points[finite], colors, extra)

@@ -48,7 +48,8 @@ def cloud_from_columns(values: np.ndarray, label: str) -> PointCloud:
         raise ValueError(f"{label}: expected an (N, C >= 3) table of points, got shape {values.shape}")
     if values.dtype.kind not in "fiu":
         raise ValueError(f"{label}: expected numeric values, got dtype {values.dtype}")
-    points = values[:, :3].astype(np.float32)  # (N, 3)
+    with np.errstate(over="ignore"):  # beyond float32's range becomes Inf: non-finite to check_cloud
+        points = values[:, :3].astype(np.float32)  # (N, 3)
     rest = values[:, 3:]  # (N, C - 3)
     colors = None
     extra: dict[str, np.ndarray] = {}
