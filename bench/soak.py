@@ -28,6 +28,7 @@ import httpx
 import numpy as np
 
 from bench.clouds import partial_cloud
+from bench.report import machine_info
 from bench.server import Server
 from model_core.data.ply import ply_bytes
 
@@ -148,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--rounds, --requests, --clients: expected >= 1")
     env = {"PCS_MODEL_DIR": str(a.models), "PCS_THREADS": "1", "PCS_LOG_LEVEL": "WARNING", "OMP_NUM_THREADS": "1",
            "PCS_MAX_CONCURRENCY": "2", "PCS_QUEUE_SIZE": "8", "PCS_BODY_TIMEOUT_S": str(STALL_TIMEOUT_S)}
+    started = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     with Server(env, cwd=ROOT) as srv:
         assert srv.proc is not None
         start_mb = _rss_mb(srv.proc.pid)
@@ -155,8 +157,9 @@ def main(argv: list[str] | None = None) -> int:
         res["stalled"] = stalled_uploads(srv.url, 2 + 8, STALL_TIMEOUT_S)
     stall_ok = res["stalled"] == {"uploads": 10, "status_while_stalled": 503,
                                   "answers": {"HTTP/1.1 408 Request Timeout": 10}, "status_after": 200}
-    res.update({"rss_ready_mb": start_mb, "requests": a.requests, "clients": a.clients,
+    res.update({"rss_ready_mb": start_mb, "requests": a.requests, "clients": a.clients, "started": started,
                 "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())})
+    print(f"{started} - {res['date']}, {machine_info()['cpu']}\n")
     print(f"RSS when ready: {start_mb:.0f} MB; {a.requests} requests a round, {a.clients} clients, 1 in 10 a real "
           "2048-point completion\n")
     print("| round | s | RSS MB | statuses | ready |\n|---|---|---|---|---|")
