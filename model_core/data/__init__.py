@@ -1,0 +1,8 @@
+"""Data: the synthetic data builders and the readers of real point-cloud formats (docs/data.md)."""
+
+import warnings
+
+# numpy's text parser warns about input without rows ("loadtxt: input contained no data") and about blank lines
+# within max_rows ("Input line 7 contained no data"); the readers count the rows they get themselves, and a
+# filter set once here is safe in the service's decoding threads (warnings.catch_warnings is not)
+warnings.filterwarnings("ignore", message=r"(loadtxt: input|Input line \d+) contained no data", category=UserWarning)

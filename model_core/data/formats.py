@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import io
 import os
-import warnings
 from pathlib import PurePath
 
 import numpy as np
@@ -73,13 +72,11 @@ def _read_table(data: bytes, label: str) -> np.ndarray:
 
     numpy's C parser reads well-formed tables (the Python split below took 13 s and 1.3 GB for a 56 MiB file);
     anything it refuses is read again the slow way, which names what is wrong."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
-        try:
-            table = np.loadtxt(io.BytesIO(data.replace(b",", b" ")), comments=("#", "//"), ndmin=2)
-            return table if table.size else np.zeros((0, 3), dtype=np.float64)
-        except ValueError:
-            pass
+    try:
+        table = np.loadtxt(io.BytesIO(data.replace(b",", b" ")), comments=("#", "//"), ndmin=2)
+        return table if table.size else np.zeros((0, 3), dtype=np.float64)
+    except ValueError:
+        pass
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as err:

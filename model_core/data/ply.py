@@ -18,7 +18,6 @@ import io
 import os
 import re
 import tempfile
-import warnings
 from typing import BinaryIO
 
 import numpy as np
@@ -28,9 +27,6 @@ from model_core.data.cloud import PointCloud, Source, check_cloud, open_sink, re
 
 _COLOR_NAMES = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue"))
 
-
-# numpy's loadtxt warns about blank lines within max_rows, which a PLY may have; the rows are counted after it
-warnings.filterwarnings("ignore", message=r"Input line \d+ contained no data", category=UserWarning)
 
 _TRIANGLE_LISTS = {"face": {"vertex_indices": 3, "vertex_index": 3}}  # plyfile maps lists of known length
 _HEADER_END = re.compile(rb"end_header\r?\n")
@@ -73,44 +69,38 @@ def _read_binary(data: bytes) -> plyfile.PlyData:
     return ply
 
 
-def _ascii_vertices(data: bytes) -> plyfile.PlyData | None:
-    """The vertex element of an ASCII PLY, rows parsed by numpy, when it is the first element and has no list
-    properties; None otherwise (or when numpy cannot parse the rows: plyfile then names the bad row)."""
+def _layout(data: bytes) -> tuple[plyfile.PlyData, list[int], int] | None:
+    """(the header's elements and properties, each element's declared count, where the data starts), read from the
+    header alone (its counts set to 0 for plyfile); None when there is no end_header line."""
     end = _header_end(data)
     if end is None:
         return None
-    header, body = data[:end], data[end:]
-    layout = plyfile.PlyData.read(io.BytesIO(_ELEMENT.sub(rb"\g<1>0", header)))  # the header alone: counts 0
+    header = data[:end]
+    layout = plyfile.PlyData.read(io.BytesIO(_ELEMENT.sub(rb"\g<1>0", header)))
+    return layout, [int(m.group(2)) for m in _ELEMENT.finditer(header)], end
+
+
+def _ascii_vertices(data: bytes, layout: plyfile.PlyData, counts: list[int], end: int) -> plyfile.PlyData | None:
+    """The vertex element of an ASCII PLY, rows parsed by numpy, when it is the first element and has no list
+    properties; None otherwise (or when numpy cannot parse the rows: plyfile then names the bad row)."""
     if not layout.text or not layout.elements or layout.elements[0].name != "vertex":
         return None
     vertex = layout.elements[0]
     if any(isinstance(prop, plyfile.PlyListProperty) for prop in vertex.properties):
         return None
-    first = _ELEMENT.search(header)
-    if first is None:  # a count plyfile reads but the pattern does not ("-0")
-        return None
-    count = int(first.group(2))
     try:
-        rows = np.loadtxt(io.BytesIO(body), dtype=vertex.dtype(), max_rows=count, comments=None, ndmin=1)
+        rows = np.loadtxt(io.BytesIO(data[end:]), dtype=vertex.dtype(), max_rows=counts[0], comments=None, ndmin=1)
     except (ValueError, OverflowError):  # OverflowError: a value out of its type's range (300 for a uchar)
         return None
-    if len(rows) != count:
+    if len(rows) != counts[0]:
         return None
     return plyfile.PlyData([plyfile.PlyElement.describe(rows, "vertex")], text=True)
 
 
-def _check_counts(data: bytes, label: str) -> None:
+def _check_counts(data: bytes, layout: plyfile.PlyData, counts: list[int], end: int, label: str) -> None:
     """plyfile allocates every element's declared rows before it reads them (an 'element face 10000000000' line
     asks for ~100 GB): refuse a header whose counts need more bytes than the file has after it. A binary row takes
     at least its scalars' sizes and its lists' length fields; an ASCII row two characters per value."""
-    end = _header_end(data)
-    if end is None:
-        return  # plyfile names what is wrong with the header
-    header = data[:end]
-    layout = plyfile.PlyData.read(io.BytesIO(_ELEMENT.sub(rb"\g<1>0", header)))  # the header alone: counts 0
-    counts = [int(m.group(2)) for m in _ELEMENT.finditer(header)]
-    if len(counts) != len(layout.elements):
-        return
     need = 0
     for element, count in zip(layout.elements, counts, strict=True):
         if layout.text:
@@ -129,10 +119,14 @@ def _parse(data: bytes, label: str, vertices_only: bool = False) -> plyfile.PlyD
     if not data.startswith(b"ply"):
         raise ValueError(f"{label}: not a PLY file (it does not start with 'ply')")
     try:
-        _check_counts(data, label)
+        header = _layout(data)
+        # a count plyfile reads but the pattern does not ("-0") leaves the counts short: plyfile's own path
+        known = header is not None and len(header[1]) == len(header[0].elements)
+        if known:
+            _check_counts(data, *header, label)
         if b"format ascii" not in data[:256]:
             return _read_binary(data)
-        fast = _ascii_vertices(data) if vertices_only else None
+        fast = _ascii_vertices(data, *header) if vertices_only and known else None
         return fast if fast is not None else plyfile.PlyData.read(io.BytesIO(data))
     except (plyfile.PlyParseError, ValueError, TypeError, IndexError, EOFError, OverflowError) as err:
         raise ValueError(f"{label}: malformed PLY: {err}") from err
