@@ -72,9 +72,12 @@ def declared_data_bytes(data: bytes) -> int | None:
         return None
 
 
+def _counts(header: dict[str, list[str]]) -> list[str]:
+    return header.get("COUNT") or ["1"] * len(header["FIELDS"])  # COUNT is optional: one value a field
+
+
 def _row_bytes(header: dict[str, list[str]]) -> int:
-    counts = header.get("COUNT") or ["1"] * len(header["FIELDS"])
-    return sum(int(size) * int(count) for size, count in zip(header["SIZE"], counts, strict=True))
+    return sum(int(size) * int(count) for size, count in zip(header["SIZE"], _counts(header), strict=True))
 
 
 def _check_header(lines: list[str], label: str) -> dict[str, list[str]]:
@@ -100,7 +103,7 @@ def _check_header(lines: list[str], label: str) -> dict[str, list[str]]:
             raise ValueError(f"{label}: PCD header {key} {' '.join(header[key])!r}: expected non-negative integers")
     if any(v not in ("1", "2", "4", "8") for v in header["SIZE"]):
         raise ValueError(f"{label}: PCD header SIZE {' '.join(header['SIZE'])!r}: expected sizes of 1, 2, 4 or 8 bytes")
-    values = sum(int(v) for v in header.get("COUNT") or ["1"] * n_fields)
+    values = sum(int(v) for v in _counts(header))
     if values > MAX_VALUES_PER_POINT:  # pypcd4 builds one named column per value, before reading any data
         raise ValueError(f"{label}: PCD header COUNT gives {values} values per point, at most "
                          f"{MAX_VALUES_PER_POINT} are read")
@@ -121,10 +124,10 @@ def _check_data_size(data: bytes, offset: int, header: dict[str, list[str]], lab
     (compressed, uncompressed) to LZF as they are: check both against the header and the file first, so that a
     damaged header cannot make it allocate more than the file can hold."""
     encoding = header["DATA"][0].lower() if header["DATA"] else ""
-    expected = _points(header) * _row_bytes(header)
+    points, row = _points(header), _row_bytes(header)
+    expected = points * row
     if encoding == "binary" and expected > len(data) - offset:
-        row = _row_bytes(header)
-        raise ValueError(f"{label}: PCD header says POINTS {_points(header)}, the data holds "
+        raise ValueError(f"{label}: PCD header says POINTS {points}, the data holds "
                          f"{(len(data) - offset) // row} ({len(data) - offset} bytes of {row}-byte points; truncated?)")
     if encoding != "binary_compressed" or not expected:
         return
