@@ -87,6 +87,8 @@ def _cloud(n: int = 40, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _npy(a: np.ndarray) -> bytes:
+    """.npy bytes, written here rather than by model_core.data.npy.npy_bytes: this command is also run from
+    checkouts older than that module, to measure the readers before a change (docs/data.md)."""
     buf = io.BytesIO()
     np.save(buf, a)
     return buf.getvalue()

@@ -15,7 +15,6 @@ Prints one markdown row per round; exit status 2 on a 5xx, a transport error, an
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import socket
 import sys
@@ -30,6 +29,7 @@ import numpy as np
 from bench.clouds import partial_cloud
 from bench.report import machine_info
 from bench.server import Server
+from model_core.data.npy import npy_bytes
 from model_core.data.ply import ply_bytes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,8 +53,8 @@ def bad_bodies(seed: int = 0) -> list[tuple[str, bytes, str, int]]:
         ("float32 body of 13 bytes", b"\x00" * 13, OCTET, 400),
         ("float32 NaN cloud", nan.tobytes(), OCTET, 422),
         ("random bytes as .npy", rng.bytes(300), NPY, 400),
-        (".npy with a damaged header", _npy(nan).replace(b"(2, 3), }", b"(2, 3), \x8e"), NPY, 400),
-        (".npy declaring 1e12 rows", _npy(nan).replace(b"(2, 3)", b"(1000000000000, 3)"), NPY, 413),
+        (".npy with a damaged header", npy_bytes(nan).replace(b"(2, 3), }", b"(2, 3), \x8e"), NPY, 400),
+        (".npy declaring 1e12 rows", npy_bytes(nan).replace(b"(2, 3)", b"(1000000000000, 3)"), NPY, 413),
         ("ASCII PLY colour 935 for a uchar", ply_bytes(nan[:1], np.full((1, 3), 7, np.uint8), binary=False)
          .replace(b" 7 7 7", b" 935 7 7"), PLY, 400),
         ("random bytes as PLY", b"ply\n" + rng.bytes(300), PLY, 400),
@@ -62,12 +62,6 @@ def bad_bodies(seed: int = 0) -> list[tuple[str, bytes, str, int]]:
          b"property float x\nproperty float y\nproperty float z\nend_header\n" + rng.bytes(120), PLY, 413),
         ("2 MiB of text/plain", b"x" * (2 << 20), "text/plain", 415),
     ]
-
-
-def _npy(a: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, a)
-    return buf.getvalue()
 
 
 def _rss_mb(pid: int) -> float:

@@ -11,7 +11,6 @@ A body that cannot be decoded at all raises ``MalformedInput`` (400); one that d
 
 from __future__ import annotations
 
-import io
 import json
 import math
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 
 from model_core.data.formats import FORMATS, load_points
-from model_core.data.npy import declared_shape, read_npy
+from model_core.data.npy import declared_shape, npy_bytes, read_npy
 from model_core.data.pcd import declared_data_bytes, declared_points
 from model_core.data.ply import declared_vertices, ply_bytes, read_ply
 from model_core.geometry.boxes import Box3D
@@ -265,8 +264,8 @@ def decode_npy(body: bytes, max_points: int, name: str = "body") -> np.ndarray:
         arr = read_npy(body, name)
     except ValueError as e:
         raise MalformedInput(str(e)) from e
-    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
-        raise InvalidInput(f"{name}: expected a numeric (N, 3) array, got dtype {getattr(arr, 'dtype', None)}")
+    if arr.dtype.kind not in "fiu":
+        raise InvalidInput(f"{name}: expected a numeric (N, 3) array, got dtype {arr.dtype}")
     return check_points(arr, max_points)
 
 
@@ -432,9 +431,7 @@ def array_bytes(points: np.ndarray, kind: str, extra: dict[str, np.ndarray] | No
     if kind == OCTET:
         return pts.tobytes()
     if kind == NPY:
-        buf = io.BytesIO()
-        np.save(buf, pts, allow_pickle=False)
-        return buf.getvalue()
+        return npy_bytes(pts)
     if kind == PLY:
         return ply_bytes(pts, extra=extra)
     raise ValueError(f"kind: expected one of {ANSWER_TYPES[1:]}, got {kind!r}")

@@ -4,7 +4,7 @@
 (MemoryError), and a damaged header surfaces as OverflowError, SyntaxError or tokenize's TokenError, not only
 ValueError. ``read_npy`` turns every unreadable file into a ValueError naming it, and reads only once the
 data the header declares is there; ``declared_shape`` gives the shape from the header alone, so a caller can
-refuse a file that is too large before reading it (as ``ply.declared_vertices`` does).
+refuse a file that is too large before reading it (as ``ply.declared_vertices`` does); ``npy_bytes`` writes one.
 """
 
 from __future__ import annotations
@@ -45,6 +45,14 @@ def declared_shape(data: bytes) -> tuple[int, ...] | None:
         return _header(data)[0]
     except _HEADER_ERRORS:
         return None
+
+
+def npy_bytes(array: np.ndarray, version: tuple[int, int] | None = None) -> bytes:
+    """The bytes of a .npy file holding ``array`` (no pickles); ``version`` picks the format (1, 0), (2, 0) or
+    (3, 0), default the oldest that can hold it."""
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, np.asanyarray(array), version=version, allow_pickle=False)
+    return buf.getvalue()
 
 
 def read_npy(data: bytes, label: str = "npy") -> np.ndarray:

@@ -22,7 +22,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 
 from bench.fuzz import valid_files
-from model_core.data.npy import declared_shape, read_npy
+from model_core.data.npy import declared_shape, npy_bytes, read_npy
 from model_core.data.pcd import declared_data_bytes, pcd_bytes, read_pcd
 from model_core.data.ply import ply_bytes, read_ply, read_ply_mesh
 from tests.mutations import mutated
@@ -31,16 +31,7 @@ POINTS = np.random.default_rng(0).normal(size=(40, 3)).astype(np.float32)
 COLORS = np.random.default_rng(1).integers(0, 256, size=(40, 3)).astype(np.uint8)
 
 
-def _npy(a: np.ndarray, version: tuple[int, int] | None = None) -> bytes:
-    buf = io.BytesIO()
-    if version is None:
-        np.save(buf, a)
-    else:
-        np.lib.format.write_array(buf, a, version=version)
-    return buf.getvalue()
-
-
-NPY = _npy(POINTS)
+NPY = npy_bytes(POINTS)
 
 
 def _refused(read, data: bytes, match: str) -> None:
@@ -59,10 +50,10 @@ def _refused(read, data: bytes, match: str) -> None:
 @pytest.mark.parametrize("order", ["C", "F"])
 def test_npy_reads_every_format_version_and_order(version, order):
     a = np.asarray(np.arange(30, dtype=np.float64).reshape(10, 3), order=order)
-    out = read_npy(_npy(a, version), "a.npy")
+    out = read_npy(npy_bytes(a, version), "a.npy")
     assert np.array_equal(out, a) and out.dtype == a.dtype
-    assert declared_shape(_npy(a, version)) == (10, 3)
-    assert np.array_equal(read_npy(_npy(a, version) + b"trailing"), a)  # as np.load: bytes after the array ignored
+    assert declared_shape(npy_bytes(a, version)) == (10, 3)
+    assert np.array_equal(read_npy(npy_bytes(a, version) + b"trailing"), a)  # as np.load: bytes after the array ignored
 
 
 @pytest.mark.parametrize("damage, match", [

@@ -13,6 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from model_core.data.npy import npy_bytes
 from model_core.data.ply import ply_bytes
 from tests.mutations import mutated
 
@@ -482,17 +483,11 @@ def test_garbage_never_kills_the_server(client):
     assert client.app.state.runtime.queue.admitted == 0
 
 
-def _npy(a: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, a)
-    return buf.getvalue()
-
-
 def test_damaged_file_headers_are_4xx_not_500(make_client):
     # Each was a 500 (MemoryError, OverflowError, TokenError) or a minute of work before the readers checked
     # their headers against the bytes (tests/data/test_data_damaged_files.py); found by fuzzing the live app.
     cloud = np.random.default_rng(0).normal(size=(40, 3)).astype(np.float32) * 0.3
-    npy = _npy(cloud)
+    npy = npy_bytes(cloud)
     ply = ply_bytes(cloud, np.full((40, 3), 7, np.uint8), binary=False)
     from model_core.data.pcd import pcd_bytes
 
@@ -522,7 +517,7 @@ FUZZ_BODIES = [
                              "box": {"center": [10, 3, 0], "size": [4, 1.8, 1.5], "yaw": 0.3}}).encode(),
      "application/json"),
     ("float32", _CLOUD.tobytes(), OCTET),
-    ("npy", _npy(_CLOUD), NPY),
+    ("npy", npy_bytes(_CLOUD), NPY),
     ("ply ascii", ply_bytes(_CLOUD, binary=False), PLY),
     ("ply binary", ply_bytes(_CLOUD), PLY),
 ]
