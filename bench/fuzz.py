@@ -8,8 +8,8 @@ something to one of the formats, a deletion, a cut, a copied chunk) and feeds it
 - `readers`: every format `model_core.data` reads (.npy, PLY points and meshes, PCD in all three encodings, text
   tables, KITTI .bin, labels and calibration). A finding is any exception but ValueError, or a refusal that takes
   over 2 s.
-- `app`: the real app in-process (FastAPI's TestClient over the models in `models/`): `/complete` with every body
-  type and multipart upload, `/complete/batch`, `/complete/kitti` (one of its three files damaged) and
+- `app`: the real app in-process (FastAPI's TestClient over the repository's `models/`): `/complete` with every
+  body type and multipart upload, `/complete/batch`, `/complete/kitti` (one of its three files damaged) and
   `/reconstruct-scene`. A finding is a 5xx, or an error answer not in the service's one error shape.
 - `query`: the same valid requests with one or two query options set to a damaged value (or an unknown option
   added) and, half the time, an odd Accept header; findings as for `app`.
@@ -30,6 +30,7 @@ import time
 import warnings
 from collections import Counter
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -44,6 +45,7 @@ TOKENS = [b"\x00", b"\xff", b"nan", b"-", b"1e999", b"\n", b" ", b"[", b"]", b"{
           b"COUNT 1 1 99999\n", b"\x93NUMPY", b"9" * 40, b"-0", b"inf", b"\r\n", "\u00e9".encode(), b"99999999999",
           b"-1", b"0", b"935", b"#", b"\t", b"e", b":", b"("]
 SLOW_S = 2.0
+ROOT = Path(__file__).resolve().parents[1]
 
 KITTI_LABEL = (b"Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59\n"
                b"Van 0.00 0 0.21 423.17 173.67 433.17 224.03 1.87 1.50 4.90 -5.87 1.63 23.11 -0.03\n"
@@ -212,7 +214,7 @@ def fuzz_app(seconds: float, rng: random.Random, damage: str = "body") -> tuple[
     from service.settings import Settings
 
     requests = valid_requests()
-    settings = Settings(model_dir="models", threads=1, max_concurrency=2, queue_size=4, log_level="CRITICAL",
+    settings = Settings(model_dir=ROOT / "models", threads=1, max_concurrency=2, queue_size=4, log_level="CRITICAL",
                         request_timeout_s=60)
     counts: Counter = Counter()
     findings: list[str] = []
