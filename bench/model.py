@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from bench.stats import summarize
+from model_core.nets.onnx_weights import state_dict_from_onnx
 
 PARITY_TOL = 1e-4
 CHECKPOINTS = ("runs/s2unet_v4/last.pt", "runs/s2unet_v3/last.pt", "runs/s2unet_v2/last.pt",
@@ -26,30 +27,6 @@ CHECKPOINTS = ("runs/s2unet_v4/last.pt", "runs/s2unet_v3/last.pt", "runs/s2unet_
 def time_runs(fn: Callable[[], Any], runs: int, warmup: int = 2) -> list[float]:
     """Wall times (ms) of `runs` calls of `fn` after `warmup` untimed calls."""
     return time_interleaved({"fn": fn}, runs, warmup)["fn"]
-
-
-def state_dict_from_onnx(onnx_path: str | Path, template: dict[str, Any]) -> dict[str, np.ndarray]:
-    """The ONNX initializers as arrays keyed like the torch `template` state dict (name -> tensor).
-
-    The exporter keeps parameter names but stores identical initializers once: a duplicate (e.g. a second
-    zero-initialised attention `gamma`) becomes an `Identity` node from the kept initializer to the duplicate's
-    name, and some values become `Constant` nodes; both are followed here.
-    """
-    import onnx
-    from onnx import numpy_helper
-
-    graph = onnx.load(str(onnx_path)).graph
-    values = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
-    for node in graph.node:  # graph order: an Identity's input is defined before it
-        if node.op_type == "Identity" and node.input[0] in values:
-            values[node.output[0]] = values[node.input[0]]
-        elif node.op_type == "Constant" and node.attribute and node.attribute[0].name == "value":
-            values[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
-    out = {k: values[k] for k, t in template.items() if k in values and values[k].shape == tuple(t.shape)}
-    missing = sorted(set(template) - set(out))
-    if missing:
-        raise ValueError(f"onnx_path: no initializer of the right shape in {onnx_path} for {missing}")
-    return out
 
 
 def _ort_session(path: Path, threads: int):

@@ -24,7 +24,7 @@ def export_onnx(model: nn.Module, path: str | Path, opset: int = 17) -> Path:
 
     Constant folding is left to ONNX Runtime (it folds at session start, so the runtime graph and its speed are the
     same): the file then holds every parameter once, under its `state_dict` name and shape, and the torch module
-    can be rebuilt from the ONNX file alone (bench.model.state_dict_from_onnx), e.g. where the training
+    can be rebuilt from the ONNX file alone (model_core.nets.onnx_weights.state_dict_from_onnx), e.g. where the training
     checkpoint is not at hand. Folded by the exporter, weights that the forward pass slices or reshapes (the split
     first layers, the (1 x r) down-feature kernel) would be stored only in their derived forms.
     """

@@ -35,6 +35,7 @@ class S2UNetConfig:
     offset_scale: float = 0.1  # offsets are tanh-bounded to this radius around the coarse point
     refine: int = 0  # width of the coarse-point refinement branch (0 = off, the paper's network; see CoarseRefine)
     head_context: int = 0  # width of the per-patch context of the output head (0 = off, the paper's; HeadContext)
+    fold_head: int = 0  # width of the per-point folding MLP added to the output head (0 = off, the paper's; FoldHead)
 
     @property
     def num_dense(self) -> int:
@@ -217,6 +218,35 @@ class HeadContext(nn.Module):
         return self.out(x).unsqueeze(3)
 
 
+class FoldHead(nn.Module):
+    """A second, deeper output head for every dense point: [expanded feature (C) | patch context] -> width -> width
+    -> 3, added to the head's raw offsets before the tanh bound.
+
+    Not in the paper (docs/completion.md, stage 5): PU-GAN's head (C -> 64 -> 3) regresses each copy's offset from
+    its C-wide expanded feature alone, where PCN's folding MLP regresses it at 512 channels from the whole shape
+    code. This gives S2U-Net's copies a folding-sized MLP on top of the up-down-up features; the patch context
+    ([xyz | feature | global code] -> width, per coarse point) is added to its first layer, broadcast over the r
+    copies. Per dense point, so it costs P * r * width * (C + width) per sample; the last layer starts at zero,
+    so a network grown by it computes exactly what it computed before.
+    """
+
+    def __init__(self, c: int, latent: int, width: int) -> None:
+        super().__init__()
+        self.point = nn.Conv1d(c, width, 1)
+        self.local = nn.Conv1d(3 + c, width, 1, bias=False)
+        self.glob = nn.Linear(latent, width, bias=False)
+        self.hidden = nn.Conv1d(width, width, 1)
+        self.out = nn.Conv1d(width, 3, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, h: torch.Tensor, seeds: torch.Tensor, feat: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
+        """h (B, C, P', r), seeds (B, P', 3), feat (B, C, P'), code (B, latent) -> raw offsets (B, 3, P', r)."""
+        patch = self.local(torch.cat([seeds.transpose(1, 2), feat], dim=1)) + self.glob(code).unsqueeze(2)
+        x = torch.relu(pointwise(self.point, h) + patch.unsqueeze(3))  # (B, width, P', r)
+        return pointwise(self.out, torch.relu(pointwise(self.hidden, x)))  # (B, 3, P', r)
+
+
 class S2UNet(nn.Module):
     """points (B, N, 3) -> (coarse (B, P, 3), dense (B, P*r, 3)), canonical object frame; FPS to 16384 is outside."""
 
@@ -231,6 +261,7 @@ class S2UNet(nn.Module):
         self.head = nn.Sequential(nn.Conv2d(c, 64, 1), nn.ReLU(), nn.Conv2d(64, 3, 1))
         self.refine = CoarseRefine(c, cfg.latent, cfg.refine) if cfg.refine else None
         self.context = HeadContext(c, cfg.latent, cfg.head_context, 64) if cfg.head_context else None
+        self.fold = FoldHead(c, cfg.latent, cfg.fold_head) if cfg.fold_head else None
 
     def forward(self, points: torch.Tensor, coarse_subset: torch.Tensor | None = None):
         """`coarse_subset` (P',) int64 expands only those coarse points (training on a budget); None = all."""
@@ -246,6 +277,8 @@ class S2UNet(nn.Module):
         else:
             hidden = self.head[0](h) + self.context(seeds, feat, feature)  # (B, 64, P', r)
             raw = self.head[2](self.head[1](hidden))  # (B, 3, P', r)
+        if self.fold is not None:
+            raw = raw + self.fold(h, seeds, feat, feature)  # (B, 3, P', r)
         offsets = self.cfg.offset_scale * torch.tanh(raw)  # (B, 3, P', r)
         dense = seeds.unsqueeze(2) + offsets.permute(0, 2, 3, 1)  # (B, P', r, 3)
         return coarse, dense.reshape(points.shape[0], -1, 3)  # (B, P'*r, 3)

@@ -187,16 +187,34 @@ def resume(ckpt_path: Path, model: nn.Module, opt: torch.optim.Optimizer, device
 def warm_start(path: str | Path, model: nn.Module) -> list[str]:
     """Copy every weight of checkpoint `path` into `model` (a grown copy of the same network); the new names.
 
+    `path` is a training checkpoint, or an exported `.onnx` file of the same network (a shipped model: its weights
+    come back by name, model_core.nets.onnx_weights), whose tensors are those of the model it was exported from.
     Every tensor of the checkpoint must exist in `model` with the same shape: a warm start may add layers (which keep
     their own initialisation), never drop or resize one. The optimiser and the step start afresh.
     """
-    state = torch.load(path, map_location="cpu", weights_only=True)["model"]
+    state = _onnx_state(path) if str(path).endswith(".onnx") else torch.load(
+        path, map_location="cpu", weights_only=True)["model"]
     own = model.state_dict()
     bad = [k for k, v in state.items() if k not in own or own[k].shape != v.shape]
     if bad:
         raise ValueError(f"init_from: {path} does not fit the model: {bad[:5]} missing or of another shape")
     model.load_state_dict(state, strict=False)
     return sorted(set(own) - set(state))
+
+
+def _onnx_state(path: str | Path) -> dict[str, torch.Tensor]:
+    """The state dict of a shipped model: its network is rebuilt from the entry of the `manifest.json` beside it
+    (arch and config) and filled from the file's initializers."""
+    from model_core.nets.onnx_weights import state_dict_from_onnx
+
+    path = Path(path)
+    manifest = path.parent / "manifest.json"
+    entries = json.loads(manifest.read_text())["models"] if manifest.exists() else {}
+    entry = next((e for e in entries.values() if e.get("file") == path.name and "arch" in e), None)
+    if entry is None:
+        raise ValueError(f"init_from: {path} has no entry with an arch in {manifest}; expected a shipped model")
+    template = build_model(entry["arch"], entry["config"]).state_dict()
+    return {k: torch.from_numpy(np.array(v)) for k, v in state_dict_from_onnx(path, template).items()}
 
 
 def _dist_setup() -> tuple[int, int, torch.device]:

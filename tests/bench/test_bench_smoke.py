@@ -249,7 +249,7 @@ def test_state_dict_from_onnx_follows_identity_aliases(tmp_path):
     onnx = pytest.importorskip("onnx")
     from onnx import TensorProto, helper, numpy_helper
 
-    from bench.model import state_dict_from_onnx
+    from model_core.nets.onnx_weights import state_dict_from_onnx
 
     w = numpy_helper.from_array(np.array([0.5], dtype=np.float32), name="up0.gamma")
     graph = helper.make_graph(

@@ -18,9 +18,11 @@ from model_core.nets.s2unet import S2UNet, S2UNetConfig
         S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32)),
         S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64)),
         S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48)),
+        S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48,
+                            fold_head=40)),
         PCN(PCNConfig(num_coarse=128, latent=256, fold_width=64)),
     ],
-    ids=["s2unet", "s2unet-refine", "s2unet-refine-context", "pcn"],
+    ids=["s2unet", "s2unet-refine", "s2unet-refine-context", "s2unet-fold", "pcn"],
 )
 def test_onnx_matches_pytorch(net, tmp_path):
     torch.manual_seed(0)
@@ -28,6 +30,8 @@ def test_onnx_matches_pytorch(net, tmp_path):
         torch.nn.init.normal_(net.refine.out.weight, std=0.05)
     if getattr(net, "context", None) is not None:
         torch.nn.init.normal_(net.context.out.weight, std=0.05)
+    if getattr(net, "fold", None) is not None:
+        torch.nn.init.normal_(net.fold.out.weight, std=0.05)
     path = export_onnx(net.eval(), tmp_path / "m.onnx")
     diffs = parity(net, path, PARITY_SIZES)
     assert set(diffs) == set(PARITY_SIZES)
@@ -35,13 +39,14 @@ def test_onnx_matches_pytorch(net, tmp_path):
 
 
 @pytest.mark.parametrize("net", [
-    S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48)),
+    S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48,
+                        fold_head=40)),
     PCN(PCNConfig(num_coarse=128, latent=256, fold_width=64)),
 ], ids=["s2unet", "pcn"])
 def test_parameters_come_back_from_the_onnx_file(net, tmp_path):
     """Every parameter is stored under its state_dict name, unchanged: the module rebuilt from the file alone
     (what `python -m bench` does without the training checkpoint) has the same weights."""
-    from bench.model import state_dict_from_onnx
+    from model_core.nets.onnx_weights import state_dict_from_onnx
 
     torch.manual_seed(1)
     for p in net.parameters():  # no zero-initialised branch: every weight distinct
@@ -70,7 +75,7 @@ def test_shipped_models_match_their_manifest():
         else:
             assert max(entry["parity_max_abs_diff"].values()) <= 1e-4, name
         if entry.get("task") == "completion" and "quantized_from" not in entry:  # bench rebuilds torch from it
-            from bench.model import state_dict_from_onnx
+            from model_core.nets.onnx_weights import state_dict_from_onnx
             from model_core.train.completion import build_model
 
             template = build_model(entry["arch"], entry["config"]).state_dict()

@@ -13,14 +13,14 @@ from export.quantize import coordinate_nodes, float_for_speed, quantize_completi
 from model_core.nets.s2unet import S2UNet, S2UNetConfig
 from model_core.pipelines.completion import CompletionPipeline, read_manifest, sha256_file
 
-CFG = S2UNetConfig(num_coarse=64, up_ratio=18, latent=128, channels=32, refine=64, head_context=32)
+CFG = S2UNetConfig(num_coarse=64, up_ratio=18, latent=128, channels=32, refine=64, head_context=32, fold_head=24)
 
 
 @pytest.fixture(scope="module")
 def models_dir(tmp_path_factory):
     torch.manual_seed(0)
     net = S2UNet(CFG).eval()
-    for branch in (net.refine.out, net.context.out):  # trained branches, not their all-zero start
+    for branch in (net.refine.out, net.context.out, net.fold.out):  # trained branches, not their all-zero start
         torch.nn.init.normal_(branch.weight, std=0.05)
     root = tmp_path_factory.mktemp("models")
     path = export_onnx(net, root / "s2unet.onnx")

@@ -80,6 +80,29 @@ def test_warm_start_grows_a_trained_network(cars, tmp_path):
     assert ckpt["step"] == 1 and model.cfg.refine == 16
 
 
+def test_warm_start_from_an_exported_model(cars, tmp_path):
+    """init_from may name a shipped .onnx file: the network is rebuilt from the manifest beside it and its weights
+    come back by name, exactly; a file without a manifest entry is a clear error."""
+    from export.completion import export_onnx, manifest_entry, update_manifest
+    from model_core.train.completion import build_model, warm_start
+
+    base_cfg = tmp_path / "base.toml"
+    base_cfg.write_text(TOML.format(steps=1))
+    old, ckpt = load_checkpoint(train("s2unet", cars, tmp_path / "base", base_cfg))
+    models = tmp_path / "models"
+    models.mkdir()
+    path = export_onnx(old.eval(), models / "s2unet.onnx")
+    update_manifest(models, "s2unet", manifest_entry("s2unet", old, path, ckpt, "1", None, {}))
+    grown = build_model("s2unet", {**ckpt["model_config"], "fold_head": 12})
+    added = warm_start(path, grown)
+    assert added and all(k.startswith("fold.") for k in added)
+    for k, v in old.state_dict().items():
+        assert torch.equal(grown.state_dict()[k], v), k
+    (models / "other.onnx").write_bytes(path.read_bytes())
+    with pytest.raises(ValueError, match="no entry"):
+        warm_start(models / "other.onnx", grown)
+
+
 def test_config_rejects_unknown_repulsion_key(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[train]\nrepulsion_weight = 1.0\n")
