@@ -287,6 +287,11 @@ def test_completion_width_times_each_width_and_pcn(capsys):
     names = ["| S2U-Net, C = 64", "| S2U-Net, C = 96", "| S2U-Net, C = 128", "| PCN"]
     assert [r.split(" | ")[0] for r in rows] == names
     assert all(float(r.rstrip(" |").split(" | ")[-1]) > 0 for r in rows)
+    assert main(["--runs", "1", "--points", "64", "--threads", "1", "--fold-head", "0", "16"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("| S2U", "| PCN"))]
+    names = ["| S2U-Net, stage 4 + fold head 0", "| S2U-Net, stage 4 + fold head 16", "| PCN"]
+    assert [r.split(" | ")[0] for r in rows] == names
+    assert float(rows[1].split(" | ")[1]) > float(rows[0].split(" | ")[1])  # the head adds parameters
 
 
 def test_gemm_ceiling_times_the_layer_in_three_runtimes():
