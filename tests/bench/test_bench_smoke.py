@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -395,3 +396,15 @@ def test_fuzz_query_damage_changes_options_and_keeps_the_body():
         damaged = _request_with_damaged_options(rng, kwargs)
         assert damaged["params"] != kwargs.get("params")
         assert damaged.get("content") == kwargs.get("content") and damaged.get("files") == kwargs.get("files")
+
+
+@pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="needs Linux's peak-RSS reset")
+def test_one_completion_request_stays_under_the_memory_target():
+    """The shipped S2U-Net, cold, at its largest model input (4096 points after the input cap): the whole process's
+    peak during the request stays far under issue 3's 1.5 GB, and the request itself allocates something."""
+    from bench.memory import TARGET_MB, measure
+    from tests.conftest import ROOT
+
+    r = measure(ROOT / "models", "s2unet", 4096, 1)
+    assert 0 < r["request_mb"] < r["peak_mb"] < TARGET_MB
+    assert r["later_peak_mb"] < TARGET_MB
