@@ -103,6 +103,33 @@ def test_warm_start_from_an_exported_model(cars, tmp_path):
         warm_start(models / "other.onnx", grown)
 
 
+@pytest.mark.slow
+def test_torchrun_trains_with_two_processes_and_no_code_change(cars, tmp_path):
+    """DDP on CPU (gloo): `torchrun --nproc_per_node=2 -m model_core.train ...` trains, rank 0 alone logs and
+    checkpoints, and the checkpoint is a normal one (it resumes in a single process)."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(TOML.format(steps=2))
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           "-m", "model_core.train", "completion", "--model", "s2unet", "--data", str(cars), "--out", str(out),
+           "--config", str(cfg)]
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert [int(r["step"]) for r in csv.DictReader((out / "train_log.csv").open())] == [1, 2]
+    model, ckpt = load_checkpoint(out / "last.pt")
+    assert ckpt["step"] == 2 and not any(k.startswith("module.") for k in ckpt["model"])
+    cfg.write_text(TOML.format(steps=3))
+    train("s2unet", cars, out, cfg)  # a single process resumes the two-process run
+    assert load_checkpoint(out / "last.pt")[1]["step"] == 3
+
+
 def test_config_rejects_unknown_repulsion_key(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[train]\nrepulsion_weight = 1.0\n")
