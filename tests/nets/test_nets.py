@@ -75,44 +75,30 @@ def test_refine_branch_starts_as_the_network_without_it():
     torch.testing.assert_close(patch, patch[:, :1].expand_as(patch))  # one shift shared by a point's copies
 
 
-def test_head_context_starts_as_the_network_without_it_and_then_reshapes_patches():
-    """The head-context branch (zero last layer) changes nothing at the start; trained, it changes each patch's
-    shape (copies of one coarse point move differently), not only its position, and the subset rule still holds."""
+@pytest.mark.parametrize(
+    ("before", "branch", "name", "subset"),
+    [({"refine": 32}, {"head_context": 24}, "context", [1, 9]),
+     ({"refine": 32, "head_context": 24}, {"fold_head": 40}, "fold", [3, 30])],
+    ids=["head-context", "fold-head"],
+)
+def test_a_patch_shaping_branch_starts_as_the_network_without_it_and_then_reshapes_patches(before, branch, name,
+                                                                                          subset):
+    """The head-context branch and the folding head (zero last layer) change nothing at the start; trained, they
+    change each patch's shape (copies of one coarse point move differently), not only its position, and expanding
+    a subset still gives those points' full outputs."""
     from dataclasses import replace
 
     torch.manual_seed(0)
-    base = S2UNet(replace(SMALL_S2U, refine=32)).eval()
-    grown = S2UNet(replace(SMALL_S2U, refine=32, head_context=24)).eval()
+    base = S2UNet(replace(SMALL_S2U, **before)).eval()
+    grown = S2UNet(replace(SMALL_S2U, **before, **branch)).eval()
     missing, unexpected = grown.load_state_dict(base.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith("context.") for k in missing)
+    assert not unexpected and missing and all(k.startswith(f"{name}.") for k in missing)
     x = torch.randn(1, 40, 3)
     with torch.no_grad():
         torch.testing.assert_close(grown(x)[1], base(x)[1], atol=0, rtol=0)
-        torch.nn.init.normal_(grown.context.out.weight, std=0.5)
+        torch.nn.init.normal_(getattr(grown, name).out.weight, std=0.5)
         moved = (grown(x)[1] - base(x)[1]).view(32, 16, 3)
-        subset = torch.tensor([1, 9])
-        part = grown(x, subset)[1]
-        full = grown(x)[1]
-    assert (moved - moved.mean(1, keepdim=True)).abs().max() > 1e-4  # not one shift per patch
-    torch.testing.assert_close(part, full.view(1, 32, 16, 3)[:, subset].reshape(1, -1, 3), atol=1e-5, rtol=0)
-
-
-def test_fold_head_starts_as_the_network_without_it_and_then_reshapes_patches():
-    """The folding head (zero last layer) changes nothing at the start; trained, it moves each copy on its own
-    (a patch changes shape, not only position), and expanding a subset still gives those points' full outputs."""
-    from dataclasses import replace
-
-    torch.manual_seed(0)
-    base = S2UNet(replace(SMALL_S2U, refine=32, head_context=24)).eval()
-    grown = S2UNet(replace(SMALL_S2U, refine=32, head_context=24, fold_head=40)).eval()
-    missing, unexpected = grown.load_state_dict(base.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith("fold.") for k in missing)
-    x = torch.randn(1, 40, 3)
-    with torch.no_grad():
-        torch.testing.assert_close(grown(x)[1], base(x)[1], atol=0, rtol=0)
-        torch.nn.init.normal_(grown.fold.out.weight, std=0.5)
-        moved = (grown(x)[1] - base(x)[1]).view(32, 16, 3)
-        subset = torch.tensor([3, 30])
+        subset = torch.tensor(subset)
         part = grown(x, subset)[1]
         full = grown(x)[1]
     assert (moved - moved.mean(1, keepdim=True)).abs().max() > 1e-4  # not one shift per patch
