@@ -20,6 +20,7 @@ from pathlib import Path
 SIZES = (1, 50, 2048, 4096, 200_000)
 MODELS = ("s2unet", "s2unet_int8", "pcn")
 TARGET_MB = 1536.0
+ROOT = Path(__file__).resolve().parents[1]
 
 _MEASURE = """
 import json, sys
@@ -33,7 +34,7 @@ def status(key):
 models_dir, name, n, threads = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 pipe = CompletionPipeline(models_dir, threads=threads, names=(name,))
 x = partial_cloud(n, seed=n).astype(np.float64)
-row = {"rss_before_mb": status("VmRSS:")}
+before = status("VmRSS:")
 peaks = []
 for _ in range(4):
     with open("/proc/self/clear_refs", "w") as f:
@@ -41,15 +42,14 @@ for _ in range(4):
     result = pipe.complete(x, model=name, num_points=16384)
     peaks.append(status("VmHWM:"))
     assert len(result.points) == 16384
-print(json.dumps({**row, "peak_mb": peaks[0], "later_peak_mb": max(peaks[1:])}))
+print(json.dumps({"rss_before_mb": before, "peak_mb": peaks[0], "later_peak_mb": max(peaks[1:])}))
 """
 
 
 def measure(models_dir: Path, name: str, n: int, threads: int) -> dict:
     """One cell, in a fresh process (see the module docstring)."""
-    root = Path(__file__).resolve().parent.parent
     out = subprocess.run([sys.executable, "-c", _MEASURE, str(models_dir), name, str(n), str(threads)],
-                         capture_output=True, text=True, cwd=root, timeout=600)
+                         capture_output=True, text=True, cwd=ROOT, timeout=600)
     if out.returncode:
         raise RuntimeError(f"{name} at {n} points failed: {out.stderr.strip()[-500:]}")
     row = json.loads(out.stdout.strip().splitlines()[-1])
@@ -58,7 +58,7 @@ def measure(models_dir: Path, name: str, n: int, threads: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.memory", description=__doc__.split("\n\n")[0])
-    p.add_argument("--models-dir", default=str(Path(__file__).resolve().parent.parent / "models"))
+    p.add_argument("--models-dir", default=str(ROOT / "models"))
     p.add_argument("--models", nargs="+", default=list(MODELS))
     p.add_argument("--sizes", type=int, nargs="+", default=list(SIZES))
     p.add_argument("--threads", type=int, default=2)
