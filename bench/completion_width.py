@@ -6,7 +6,8 @@ exported to ONNX in a temporary folder and timed in ONNX Runtime on one 2048-poi
 by run so that a drift in the machine's load hits them alike. Prints the median per model (ms).
 
 `--fold-head W [W ...]` times the shipped stage-4 layout (C = 64, refinement and head context of 512) grown by a
-folding head of each width W instead (0 = the shipped network; docs/completion.md, stage 5).
+folding head of each width W instead (0 = the shipped network; docs/completion.md, stage 5), and
+`--local-input W [W ...]` the same layout grown by the observed-points branch of each width W (stage 6).
 """
 
 from __future__ import annotations
@@ -31,15 +32,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--runs", type=int, default=7)
     p.add_argument("--points", type=int, default=2048)
-    p.add_argument("--fold-head", type=int, nargs="+", default=None, metavar="W")
+    grow = p.add_mutually_exclusive_group()
+    grow.add_argument("--fold-head", type=int, nargs="+", default=None, metavar="W")
+    grow.add_argument("--local-input", type=int, nargs="+", default=None, metavar="W")
     a = p.parse_args(argv)
     torch.manual_seed(0)
     x = np.random.default_rng(0).normal(scale=[0.25, 0.1, 0.1], size=(1, a.points, 3)).astype(np.float32)
-    if a.fold_head is None:
-        models = {f"S2U-Net, C = {c}": S2UNet(S2UNetConfig(channels=c, refine=512)) for c in (64, 96, 128)}
-    else:
+    if a.fold_head is not None:
         models = {f"S2U-Net, stage 4 + fold head {w}": S2UNet(S2UNetConfig(refine=512, head_context=512, fold_head=w))
                   for w in a.fold_head}
+    elif a.local_input is not None:
+        models = {f"S2U-Net, stage 4 + observed points {w}": S2UNet(S2UNetConfig(refine=512, head_context=512,
+                                                                                local_input=w))
+                  for w in a.local_input}
+    else:
+        models = {f"S2U-Net, C = {c}": S2UNet(S2UNetConfig(channels=c, refine=512)) for c in (64, 96, 128)}
     models["PCN"] = PCN()
     so = ort.SessionOptions()
     so.intra_op_num_threads = a.threads

@@ -54,7 +54,7 @@ def coordinate_nodes(model: Any) -> list[str]:
     Gemm / MatMul on each path, the layer that regresses them); the non-layer nodes that read those coordinates
     (the coarse cloud's kNN distances, gathers and transposes: a quantised reader would put a QuantizeLinear /
     DequantizeLinear pair on the coordinate tensor itself, which every reader then shares); and the nodes that
-    read the input points, up to and including the first layer."""
+    read the input points, up to and including the first layer; and the distances a TopK ranks to find neighbours."""
     producer = {out: node for node in model.graph.node for out in node.output}
     readers: dict[str, list[Any]] = {}
     for node in model.graph.node:
@@ -70,6 +70,18 @@ def coordinate_nodes(model: Any) -> list[str]:
     # the input coordinates, forward to the first layer on each path (a uint8 input would be clipped to the
     # calibrated range and put on the same ~4 mm lattice)
     keep += _walk([i.name for i in model.graph.input], lambda t: readers.get(t, []), lambda n: list(n.output), seen)
+    # the neighbour searches: the distances each TopK ranks, back to the coordinates they are computed from (a
+    # uint8 distance ties neighbours on its lattice, and a search padded with a large penalty would share one
+    # range between the penalty and the real distances); the walk stops at weight layers and at kept nodes
+    params = {i.name for i in model.graph.initializer}
+    todo = [n.input[0] for n in model.graph.node if n.op_type == "TopK"]
+    while todo:
+        node = producer.get(todo.pop())
+        if node is None or node.name in seen or (node.op_type in LAYER_OPS and set(node.input) & params):
+            continue
+        seen.add(node.name)
+        keep.append(node.name)
+        todo.extend(node.input)
     return keep
 
 

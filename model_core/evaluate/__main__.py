@@ -41,12 +41,16 @@ def main(argv: list[str] | None = None) -> None:
     ckpt.add_argument("--data", required=True, help="car dataset folder")
     ckpt.add_argument("--split", default="val")
     ckpt.add_argument("--cars", type=int, default=60)
+    ckpt.add_argument("--split-patches", type=float, nargs="*", default=[], metavar="HALF",
+                      help="also score each output with its patches split into two layers +-HALF apart "
+                           "(canonical units) along their normals")
     _scene_parser(sub)
     args = parser.parse_args(argv)
     if args.task == "checkpoints":
         from model_core.evaluate.checkpoints import compare, markdown
 
-        print(markdown(compare(args.checkpoints, args.data, args.split, args.cars)))
+        print(markdown(compare(args.checkpoints, args.data, args.split, args.cars,
+                              split_halves=tuple(args.split_patches))))
         return
     if args.task == "scene":
         _scene(args)

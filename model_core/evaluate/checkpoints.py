@@ -12,6 +12,9 @@ has a larger one), and `patch_thickness`, the mean over coarse points of sqrt(sm
 covariance of that point's copies (0 for a flat patch, 1 for a round blob).
 
     python -m model_core.evaluate checkpoints runs/a/last.pt runs/b/last.pt --data data/cars-v1 --split val --cars 60
+
+`--split-patches 0.002 0.003` adds, per checkpoint and half-thickness, a row for the output with every patch split
+at test time into two layers that far either side of its plane (`split_patches`; docs/completion.md, stage 6).
 """
 
 from __future__ import annotations
@@ -40,9 +43,28 @@ def patch_thickness(dense: np.ndarray, num_coarse: int) -> float:
     return float(np.mean(np.sqrt(np.clip(ev[:, 0], 0, None) / np.maximum(ev[:, 2], 1e-20))))
 
 
+def split_patches(dense: np.ndarray, num_coarse: int, half: float) -> np.ndarray:
+    """Copy j of each coarse point moved by +-half (a checkerboard over the grid of copies) along the normal of its
+    patch, the cross product of the patch's two grid directions: what `S2UNetConfig.thickness` learns, applied
+    at test time. dense (P * r, 3) with copy j of coarse point p at row p * r + j, laid out like the grid codes."""
+    from model_core.nets.s2unet import grid_shape
+
+    if num_coarse < 1 or len(dense) % num_coarse:
+        raise ValueError(f"dense: expected a multiple of num_coarse = {num_coarse} rows, got {len(dense)}")
+    r = len(dense) // num_coarse
+    a, b = grid_shape(r)
+    g = dense.reshape(num_coarse, a, b, 3).astype(np.float64)
+    n = np.cross((g[:, -1] - g[:, 0]).mean(1), (g[:, :, -1] - g[:, :, 0]).mean(1))  # (P, 3)
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+    sign = ((np.arange(a)[:, None] + np.arange(b)[None]) % 2 * 2 - 1).reshape(1, r, 1)
+    return (g.reshape(num_coarse, r, 3) + half * sign * n[:, None]).reshape(-1, 3)
+
+
 def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: int = 60,
-            max_input_points: int = 4096) -> dict[str, dict[str, dict[str, float]]]:
-    """{checkpoint: {bucket or 'all': {metric: mean}}} over one partial per car (the evaluation's picks)."""
+            max_input_points: int = 4096,
+            split_halves: tuple[float, ...] = ()) -> dict[str, dict[str, dict[str, float]]]:
+    """{checkpoint: {bucket or 'all': {metric: mean}}} over one partial per car (the evaluation's picks); with
+    `split_halves`, also {f"{checkpoint} split {mm} mm": ...} per half-thickness (`split_patches`)."""
     import torch
 
     from model_core.data.cars import CarShards
@@ -53,7 +75,8 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
     data = CarShards(data_dir, split=split)
     picks = pick_test_partials(data, n_cars, 0)
     nets = {c: load_checkpoint(c)[0] for c in checkpoints}
-    rows: dict[str, list[dict]] = {c: [] for c in checkpoints}
+    keys = [(c, None) for c in checkpoints] + [(c, h) for c in checkpoints for h in split_halves]
+    rows: dict[str, list[dict]] = {_key(c, h): [] for c, h in keys}
     for car, partial in picks:
         gt, area = data.gt[car].astype(np.float64), float(data.area[car])
         seeds = uniformity_seeds(gt, 1000, seed=car)
@@ -61,26 +84,36 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
         seen, unseen = to_input < SEEN, to_input > UNSEEN
         x = partial if len(partial) <= max_input_points else partial[
             farthest_point_sampling_bucket(partial, max_input_points)]
+        outputs = {}
         for c, net in nets.items():
             with torch.inference_mode():
-                coarse, dense = net(torch.from_numpy(np.asarray(x, np.float32))[None])
+                outputs[c] = net(torch.from_numpy(np.asarray(x, np.float32))[None])
+        for c, half in keys:
+            coarse, dense = outputs[c]
             out = dense[0].numpy()
+            if half is not None:
+                out = split_patches(out, coarse.shape[1], half)
             thickness = patch_thickness(out, coarse.shape[1])
+            row = rows[_key(c, half)]
             if len(out) > OUTPUT_POINTS:
                 out = out[farthest_point_sampling_bucket(out, OUTPUT_POINTS, height=OUTPUT_FPS_HEIGHT)]
             to_gt, to_out = chamfer_directions(out, gt)
-            rows[c].append({"bucket": bucket_of(len(partial)), "n": len(partial),
-                            "cd_l1": (to_gt.mean() + to_out.mean()) / 2 * 1e3,
-                            "out_to_gt": float(to_gt.mean()) * 1e3, "gt_to_out": float(to_out.mean()) * 1e3,
-                            "coarse_cd_l1": chamfer_l1(coarse[0].numpy(), gt) * 1e3,
-                            "uniformity_0.4%": uniformity_pugan(out, seeds, area, 0.004),
-                            "uniformity_1.2%": uniformity_pugan(out, seeds, area, 0.012),
-                            "spacing": float(cKDTree(out).query(out, k=2)[0][:, 1].mean()) * 1e3,
-                            "patch_thickness": thickness})
+            row.append({"bucket": bucket_of(len(partial)), "n": len(partial),
+                        "cd_l1": (to_gt.mean() + to_out.mean()) / 2 * 1e3,
+                        "out_to_gt": float(to_gt.mean()) * 1e3, "gt_to_out": float(to_out.mean()) * 1e3,
+                        "coarse_cd_l1": chamfer_l1(coarse[0].numpy(), gt) * 1e3,
+                        "uniformity_0.4%": uniformity_pugan(out, seeds, area, 0.004),
+                        "uniformity_1.2%": uniformity_pugan(out, seeds, area, 0.012),
+                        "spacing": float(cKDTree(out).query(out, k=2)[0][:, 1].mean()) * 1e3,
+                        "patch_thickness": thickness})
             for key, part in (("gt_to_out_seen", seen), ("gt_to_out_unseen", unseen)):
                 if part.any():  # else left out of this car's row (summarise averages the rows that have it)
-                    rows[c][-1][key] = float(to_out[part].mean()) * 1e3
+                    row[-1][key] = float(to_out[part].mean()) * 1e3
     return summarise(rows)
+
+
+def _key(checkpoint: str, half: float | None) -> str:
+    return checkpoint if half is None else f"{checkpoint} split {half * 1e3:g} mm"
 
 
 def markdown(result: dict[str, dict[str, dict[str, float]]]) -> str:

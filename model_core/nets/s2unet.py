@@ -36,18 +36,26 @@ class S2UNetConfig:
     refine: int = 0  # width of the coarse-point refinement branch (0 = off, the paper's network; see CoarseRefine)
     head_context: int = 0  # width of the per-patch context of the output head (0 = off, the paper's; HeadContext)
     fold_head: int = 0  # width of the per-point folding MLP added to the output head (0 = off, the paper's; FoldHead)
+    local_input: int = 0  # width of the observed-points feature of each coarse point (0 = off, the paper's; LocalInput)
+    local_input_k: int = 8  # input points it looks at per coarse point
+    thickness: float = 0.0  # bound on each patch's learned half-thickness (0 = off, the paper's; PatchThickness)
 
     @property
     def num_dense(self) -> int:
         return self.num_coarse * self.up_ratio
 
 
-def grid_codes(r: int, scale: float) -> torch.Tensor:
-    """(2, r) 2-D codes on the most square a x b grid with a*b = r (PU-GAN's gen_grid)."""
+def grid_shape(r: int) -> tuple[int, int]:
+    """The most square a x b grid with a * b = r, a <= b."""
     a = int(math.sqrt(r))
     while r % a:
         a -= 1
-    b = r // a
+    return a, r // a
+
+
+def grid_codes(r: int, scale: float) -> torch.Tensor:
+    """(2, r) 2-D codes on the most square a x b grid with a*b = r (PU-GAN's gen_grid); code j is row j // b."""
+    a, b = grid_shape(r)
     gx, gy = torch.meshgrid(torch.linspace(-scale, scale, a), torch.linspace(-scale, scale, b), indexing="ij")
     return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=0)
 
@@ -247,6 +255,75 @@ class FoldHead(nn.Module):
         return pointwise(self.out, torch.relu(pointwise(self.hidden, x)))  # (B, 3, P', r)
 
 
+class LocalInput(nn.Module):
+    """What the input shows near each coarse point: its k nearest input points, relative to it, through a shared
+    MLP 3 -> 64 -> width and a max-pool; added to the expansion's per-point feature (width -> C) and to the output
+    head's hidden layer (width -> 64, broadcast over the r copies).
+
+    Not in the paper (docs/completion.md, stage 6): everywhere else S2U-Net (like PCN) sees the observed points only
+    through the 1024-d global code, so a patch on the observed part of the car cannot place itself on the points it
+    lies on. Inputs with fewer than k points are padded with copies of their first point, ranked after every real
+    point (a max-pool ignores duplicates), so any number of points from 1 up works. Both output layers start at
+    zero, so a network grown by this branch computes exactly what it computed before.
+    """
+
+    def __init__(self, c: int, width: int, k: int, hidden: int) -> None:
+        super().__init__()
+        self.k = k
+        self.mlp = nn.Sequential(nn.Conv2d(3, 64, 1), nn.ReLU(), nn.Conv2d(64, width, 1))
+        self.to_feat = nn.Conv1d(width, c, 1)
+        self.to_head = nn.Conv1d(width, hidden, 1)
+        for layer in (self.to_feat, self.to_head):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def forward(self, seeds: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """seeds (B, P', 3), points (B, N, 3) -> (feature term (B, C, P'), head term (B, hidden, P', 1))."""
+        b, p, k = seeds.shape[0], seeds.shape[1], self.k
+        padded = torch.cat([points, points[:, :1].expand(-1, k, -1)], dim=1)  # (B, N + k, 3)
+        d = torch.cat([torch.cdist(seeds, points), torch.cdist(seeds, points[:, :1]).expand(-1, -1, k) + 1e4], dim=2)
+        idx = d.topk(k, dim=2, largest=False).indices  # (B, P', k): real points first, pads only when N < k
+        nbrs = torch.gather(padded, 1, idx.reshape(b, -1, 1).expand(-1, -1, 3)).view(b, p, k, 3)
+        rel = (nbrs - seeds.unsqueeze(2)).permute(0, 3, 1, 2)  # (B, 3, P', k)
+        local = self.mlp(rel).max(dim=3).values  # (B, width, P')
+        return self.to_feat(local), self.to_head(local).unsqueeze(3)
+
+
+class PatchThickness(nn.Module):
+    """Splits each patch into two interleaved layers: copy j moves by +s or -s (a checkerboard over the grid codes)
+    along the patch's normal, with s = bound * tanh(a 1x1 conv of the patch's feature), learned per patch.
+
+    Not in the paper (docs/completion.md, stage 6): PU-GAN's copies of a coarse point form a flat sheet laid out
+    like their grid codes, and a network that does not know exactly where the surface is gains Chamfer distance by
+    spreading points across its uncertainty, which a sheet can only do in its own plane (splitting the sheets
+    into two layers at test time, `model_core.evaluate.checkpoints.split_patches`, lowers CD-L1). The normal is the
+    cross product of the sheet's two grid directions (mean last-minus-first row and column of copies), so it needs
+    no eigen-decomposition in the graph. The conv starts at zero, so a network grown by it computes exactly what it
+    computed before.
+    """
+
+    def __init__(self, c: int, r: int, bound: float) -> None:
+        super().__init__()
+        self.grid = grid_shape(r)
+        self.bound = bound
+        self.scale = nn.Conv1d(c, 1, 1)
+        nn.init.zeros_(self.scale.weight)
+        nn.init.zeros_(self.scale.bias)
+        rows, cols = torch.meshgrid(torch.arange(self.grid[0]), torch.arange(self.grid[1]), indexing="ij")
+        self.register_buffer("sign", ((rows + cols) % 2 * 2 - 1).reshape(1, 1, r, 1).float(), persistent=False)
+
+    def forward(self, dense: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+        """dense (B, P', r, 3), feat (B, C, P') -> the shift of every copy, (B, P', r, 3)."""
+        b, p = dense.shape[:2]
+        g = dense.view(b, p, self.grid[0], self.grid[1], 3)
+        u = (g[:, :, -1] - g[:, :, 0]).mean(dim=2)  # (B, P', 3), along the grid's columns
+        v = (g[:, :, :, -1] - g[:, :, :, 0]).mean(dim=2)  # (B, P', 3), along its rows
+        n = u[..., [1, 2, 0]] * v[..., [2, 0, 1]] - u[..., [2, 0, 1]] * v[..., [1, 2, 0]]
+        n = n / (n.norm(dim=2, keepdim=True) + 1e-12)
+        s = self.bound * torch.tanh(self.scale(feat)).transpose(1, 2)  # (B, P', 1)
+        return (s * n).unsqueeze(2) * self.sign
+
+
 class S2UNet(nn.Module):
     """points (B, N, 3) -> (coarse (B, P, 3), dense (B, P*r, 3)), canonical object frame; FPS to 16384 is outside."""
 
@@ -262,6 +339,8 @@ class S2UNet(nn.Module):
         self.refine = CoarseRefine(c, cfg.latent, cfg.refine) if cfg.refine else None
         self.context = HeadContext(c, cfg.latent, cfg.head_context, 64) if cfg.head_context else None
         self.fold = FoldHead(c, cfg.latent, cfg.fold_head) if cfg.fold_head else None
+        self.local = LocalInput(c, cfg.local_input, cfg.local_input_k, 64) if cfg.local_input else None
+        self.thick = PatchThickness(c, cfg.up_ratio, cfg.thickness) if cfg.thickness else None
 
     def forward(self, points: torch.Tensor, coarse_subset: torch.Tensor | None = None):
         """`coarse_subset` (P',) int64 expands only those coarse points (training on a budget); None = all."""
@@ -269,18 +348,26 @@ class S2UNet(nn.Module):
         coarse = self.coarse(feature)  # (B, P, 3)
         seeds = coarse if coarse_subset is None else coarse[:, coarse_subset]  # (B, P', 3)
         feat = self.features(coarse, feature, coarse_subset)  # (B, C, P')
+        head_local = 0.0
+        if self.local is not None:
+            feat_local, head_local = self.local(seeds, points)
+            feat = feat + feat_local  # (B, C, P')
         if self.refine is not None:
             seeds = seeds + self.refine(seeds, feat, feature)  # (B, P', 3)
         h = self.expand(feat)  # (B, C, P', r)
-        if self.context is None:
+        if self.context is None and self.local is None:
             raw = self.head(h)  # (B, 3, P', r)
         else:
-            hidden = self.head[0](h) + self.context(seeds, feat, feature)  # (B, 64, P', r)
+            hidden = self.head[0](h) + head_local  # (B, 64, P', r)
+            if self.context is not None:
+                hidden = hidden + self.context(seeds, feat, feature)
             raw = self.head[2](self.head[1](hidden))  # (B, 3, P', r)
         if self.fold is not None:
             raw = raw + self.fold(h, seeds, feat, feature)  # (B, 3, P', r)
         offsets = self.cfg.offset_scale * torch.tanh(raw)  # (B, 3, P', r)
         dense = seeds.unsqueeze(2) + offsets.permute(0, 2, 3, 1)  # (B, P', r, 3)
+        if self.thick is not None:
+            dense = dense + self.thick(dense, feat)  # (B, P', r, 3)
         return coarse, dense.reshape(points.shape[0], -1, 3)  # (B, P'*r, 3)
 
     def config_dict(self) -> dict:

@@ -293,6 +293,9 @@ def test_completion_width_times_each_width_and_pcn(capsys):
     names = ["| S2U-Net, stage 4 + fold head 0", "| S2U-Net, stage 4 + fold head 16", "| PCN"]
     assert [r.split(" | ")[0] for r in rows] == names
     assert float(rows[1].split(" | ")[1]) > float(rows[0].split(" | ")[1])  # the head adds parameters
+    assert main(["--runs", "1", "--points", "64", "--threads", "1", "--local-input", "16"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("| S2U", "| PCN"))]
+    assert [r.split(" | ")[0] for r in rows] == ["| S2U-Net, stage 4 + observed points 16", "| PCN"]
 
 
 def test_gemm_ceiling_times_the_layer_in_three_runtimes():

@@ -1,11 +1,12 @@
-"""patch_thickness (model_core/evaluate/checkpoints.py): 0 for flat patches, 1 for round blobs, any orientation."""
+"""patch_thickness (model_core/evaluate/checkpoints.py): 0 for flat patches, 1 for round blobs, any orientation;
+split_patches: two layers either side of each flat patch."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from model_core.evaluate.checkpoints import patch_thickness
+from model_core.evaluate.checkpoints import patch_thickness, split_patches
 from model_core.geometry.transforms import rotation_z
 
 
@@ -23,3 +24,23 @@ def test_flat_patches_are_thin_and_round_blobs_are_thick():
 def test_rows_must_split_into_the_coarse_points():
     with pytest.raises(ValueError, match="multiple of num_coarse"):
         patch_thickness(np.zeros((10, 3)), 3)
+
+
+def test_split_patches_moves_half_the_copies_each_way_along_the_patch_normal():
+    """Flat 3 x 6 grids of copies (the layout of the grid codes), turned and moved: every copy moves by `half`
+    along the normal of its patch, a checkerboard of them each way, and the patch becomes thick."""
+    rng = np.random.default_rng(1)
+    rows, cols = np.meshgrid(np.arange(3) * 0.01, np.arange(6) * 0.01, indexing="ij")
+    grid = np.stack([rows.ravel(), cols.ravel(), np.zeros(18)], 1)  # (18, 3) in the plane z = 0
+    turn = rotation_z(0.4) @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])  # the plane stands upright
+    normal = turn @ [0.0, 0.0, 1.0]
+    dense = np.concatenate([grid @ turn.T + rng.normal(size=3) for _ in range(4)])  # (72, 3)
+    out = split_patches(dense, 4, 0.003)
+    shift = (out - dense).reshape(4, 18, 3)
+    along = shift @ normal  # (4, 18)
+    np.testing.assert_allclose(np.abs(along), 0.003, atol=1e-12)
+    np.testing.assert_allclose(shift - along[..., None] * normal, 0.0, atol=1e-12)  # along the normal only
+    assert (along > 0).sum(axis=1).tolist() == [9] * 4
+    assert patch_thickness(out, 4) > patch_thickness(dense, 4) + 0.1
+    with pytest.raises(ValueError, match="multiple of num_coarse"):
+        split_patches(dense, 5, 0.003)

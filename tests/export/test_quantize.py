@@ -13,14 +13,16 @@ from export.quantize import coordinate_nodes, float_for_speed, quantize_completi
 from model_core.nets.s2unet import S2UNet, S2UNetConfig
 from model_core.pipelines.completion import CompletionPipeline, read_manifest, sha256_file
 
-CFG = S2UNetConfig(num_coarse=64, up_ratio=18, latent=128, channels=32, refine=64, head_context=32, fold_head=24)
+CFG = S2UNetConfig(num_coarse=64, up_ratio=18, latent=128, channels=32, refine=64, head_context=32, fold_head=24,
+                    local_input=16, thickness=0.02)
 
 
 @pytest.fixture(scope="module")
 def models_dir(tmp_path_factory):
     torch.manual_seed(0)
     net = S2UNet(CFG).eval()
-    for branch in (net.refine.out, net.context.out, net.fold.out):  # trained branches, not their all-zero start
+    for branch in (net.refine.out, net.context.out, net.fold.out, net.local.to_feat, net.local.to_head,
+                   net.thick.scale):  # trained branches, not their all-zero start
         torch.nn.init.normal_(branch.weight, std=0.05)
     root = tmp_path_factory.mktemp("models")
     path = export_onnx(net, root / "s2unet.onnx")
@@ -77,6 +79,10 @@ def test_coordinate_nodes_walk_back_to_the_regressing_layers(models_dir, tmp_pat
     names = coordinate_nodes(_preprocessed(models_dir, tmp_path))
     assert any("head.2" in n for n in names) and any("coarse/fc" in n for n in names)
     assert not any("expand/" in n for n in names)  # the expansion itself is quantised
+    graph = _preprocessed(models_dir, tmp_path)
+    producer = {out: n.name for n in graph.graph.node for out in n.output}
+    topk = [n for n in graph.graph.node if n.op_type == "TopK"]
+    assert len(topk) == 2 and all(producer[n.input[0]] in names for n in topk)  # both neighbour searches in fp32
 
 
 def test_float_for_speed_keeps_attention_products_and_broadcast_adds(models_dir, tmp_path):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -103,6 +105,62 @@ def test_a_patch_shaping_branch_starts_as_the_network_without_it_and_then_reshap
         full = grown(x)[1]
     assert (moved - moved.mean(1, keepdim=True)).abs().max() > 1e-4  # not one shift per patch
     torch.testing.assert_close(part, full.view(1, 32, 16, 3)[:, subset].reshape(1, -1, 3), atol=1e-5, rtol=0)
+
+
+def test_the_observed_points_branch_starts_at_zero_and_takes_any_number_of_points():
+    """The observed-points branch (zero output layers) changes nothing at the start. Trained, it works for inputs
+    with fewer points than its k (padding with copies ranked last gives what the points repeated give, since both
+    max-pools ignore duplicates: 3 points twice are exactly k = 6), moves patches differently (not one shift per
+    patch), and expanding a subset still gives those points' full outputs."""
+    from dataclasses import replace
+
+    torch.manual_seed(0)
+    base = S2UNet(replace(SMALL_S2U, refine=32, head_context=24)).eval()
+    grown = S2UNet(replace(SMALL_S2U, refine=32, head_context=24, local_input=24, local_input_k=6)).eval()
+    missing, unexpected = grown.load_state_dict(base.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("local.") for k in missing)
+    x = torch.randn(1, 40, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(grown(x)[1], base(x)[1], atol=0, rtol=0)
+        for layer in (grown.local.to_feat, grown.local.to_head):
+            torch.nn.init.normal_(layer.weight, std=0.5)
+        moved = (grown(x)[1] - base(x)[1]).view(32, 16, 3)
+        few = torch.randn(1, 3, 3)
+        torch.testing.assert_close(grown(few)[1], grown(few.repeat(1, 2, 1))[1], atol=1e-6, rtol=0)
+        assert grown(x[:, :1])[1].isfinite().all()
+        subset = torch.tensor([2, 17])
+        part, full = grown(x, subset)[1], grown(x)[1]
+    assert (moved - moved.mean(1, keepdim=True)).abs().max() > 1e-4
+    torch.testing.assert_close(part, full.view(1, 32, 16, 3)[:, subset].reshape(1, -1, 3), atol=1e-5, rtol=0)
+
+
+def test_the_thickness_branch_starts_at_zero_and_then_splits_each_patch_along_its_normal():
+    """The thickness branch (zero conv) changes nothing at the start. Given a thickness, every copy moves by the
+    same distance, half of them (a checkerboard over the grid) one way and half the other, along the normal of its
+    patch: at right angles to the patch's two grid directions."""
+    from dataclasses import replace
+
+    from model_core.nets.s2unet import grid_shape
+
+    torch.manual_seed(0)
+    cfg = replace(SMALL_S2U, up_ratio=18, refine=32)
+    base = S2UNet(cfg).eval()
+    grown = S2UNet(replace(cfg, thickness=0.02)).eval()
+    missing, unexpected = grown.load_state_dict(base.state_dict(), strict=False)
+    assert not unexpected and sorted(missing) == ["thick.scale.bias", "thick.scale.weight"]
+    x = torch.randn(1, 40, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(grown(x)[1], base(x)[1], atol=0, rtol=0)
+        torch.nn.init.constant_(grown.thick.scale.bias, 1.0)
+        before, after = base(x)[1].view(32, 18, 3), grown(x)[1].view(32, 18, 3)
+    shift = after - before
+    torch.testing.assert_close(shift.norm(dim=2), torch.full((32, 18), 0.02 * math.tanh(1.0)), atol=1e-5, rtol=0)
+    assert torch.equal(grown.thick.sign.flatten().sum(), torch.tensor(0.0))  # 9 copies each way
+    a, b = grid_shape(18)
+    g = before.view(32, a, b, 3)
+    for direction in ((g[:, -1] - g[:, 0]).mean(1), (g[:, :, -1] - g[:, :, 0]).mean(1)):  # (32, 3)
+        unit = direction / direction.norm(dim=1, keepdim=True)
+        assert (shift * unit[:, None]).sum(2).abs().max() < 1e-5
 
 
 def test_grid_codes_are_distinct_and_in_range():

@@ -148,5 +148,8 @@ def test_checkpoint_comparison_scores_a_trained_checkpoint(cars, tmp_path):
     assert sum(m["count"] for g, m in result[ckpt].items() if g != "all") == 3  # each car in one bucket
     assert all(result[ckpt]["all"][k] >= 0 for k in METRICS)
     assert ckpt in markdown(result)
+    split = compare([ckpt], str(cars), split="train", n_cars=3, split_halves=(0.0, 0.003))
+    assert set(split) == {ckpt, f"{ckpt} split 0 mm", f"{ckpt} split 3 mm"}
+    assert split[f"{ckpt} split 0 mm"]["all"] == pytest.approx(split[ckpt]["all"])  # a zero split changes nothing
     with pytest.raises(ValueError, match="checkpoints"):
         compare([], str(cars))
