@@ -348,20 +348,19 @@ class S2UNet(nn.Module):
         coarse = self.coarse(feature)  # (B, P, 3)
         seeds = coarse if coarse_subset is None else coarse[:, coarse_subset]  # (B, P', 3)
         feat = self.features(coarse, feature, coarse_subset)  # (B, C, P')
-        head_local = 0.0
+        head_local = None
         if self.local is not None:
             feat_local, head_local = self.local(seeds, points)
             feat = feat + feat_local  # (B, C, P')
         if self.refine is not None:
             seeds = seeds + self.refine(seeds, feat, feature)  # (B, P', 3)
         h = self.expand(feat)  # (B, C, P', r)
-        if self.context is None and self.local is None:
-            raw = self.head(h)  # (B, 3, P', r)
-        else:
-            hidden = self.head[0](h) + head_local  # (B, 64, P', r)
-            if self.context is not None:
-                hidden = hidden + self.context(seeds, feat, feature)
-            raw = self.head[2](self.head[1](hidden))  # (B, 3, P', r)
+        hidden = self.head[0](h)  # (B, 64, P', r)
+        if head_local is not None:
+            hidden = hidden + head_local
+        if self.context is not None:
+            hidden = hidden + self.context(seeds, feat, feature)
+        raw = self.head[2](self.head[1](hidden))  # (B, 3, P', r)
         if self.fold is not None:
             raw = raw + self.fold(h, seeds, feat, feature)  # (B, 3, P', r)
         offsets = self.cfg.offset_scale * torch.tanh(raw)  # (B, 3, P', r)
