@@ -42,8 +42,8 @@ def main(argv: list[str] | None = None) -> None:
     ckpt.add_argument("--split", default="val")
     ckpt.add_argument("--cars", type=int, default=60)
     ckpt.add_argument("--split-patches", type=float, nargs="*", default=[], metavar="HALF",
-                      help="also score each output with its patches split into two layers +-HALF apart "
-                           "(canonical units) along their normals")
+                      help="also score each output with its patches split into two layers, +-HALF (canonical "
+                           "units) either side of each patch along its normal")
     _scene_parser(sub)
     args = parser.parse_args(argv)
     if args.task == "checkpoints":

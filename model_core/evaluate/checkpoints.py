@@ -44,20 +44,18 @@ def patch_thickness(dense: np.ndarray, num_coarse: int) -> float:
 
 
 def split_patches(dense: np.ndarray, num_coarse: int, half: float) -> np.ndarray:
-    """Copy j of each coarse point moved by +-half (a checkerboard over the grid of copies) along the normal of its
-    patch, the cross product of the patch's two grid directions: what `S2UNetConfig.thickness` learns, applied
-    at test time. dense (P * r, 3) with copy j of coarse point p at row p * r + j, laid out like the grid codes."""
-    from model_core.nets.s2unet import grid_shape
+    """Copy j of each coarse point moved by +-half (`checkerboard` over the grid of copies) along its patch's normal
+    (`patch_normals`): what `S2UNetConfig.thickness` learns, applied at test time. dense (P * r, 3) with copy j of
+    coarse point p at row p * r + j, laid out like the grid codes."""
+    import torch
+
+    from model_core.nets.s2unet import checkerboard, patch_normals
 
     if num_coarse < 1 or len(dense) % num_coarse:
         raise ValueError(f"dense: expected a multiple of num_coarse = {num_coarse} rows, got {len(dense)}")
-    r = len(dense) // num_coarse
-    a, b = grid_shape(r)
-    g = dense.reshape(num_coarse, a, b, 3).astype(np.float64)
-    n = np.cross((g[:, -1] - g[:, 0]).mean(1), (g[:, :, -1] - g[:, :, 0]).mean(1))  # (P, 3)
-    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
-    sign = ((np.arange(a)[:, None] + np.arange(b)[None]) % 2 * 2 - 1).reshape(1, r, 1)
-    return (g.reshape(num_coarse, r, 3) + half * sign * n[:, None]).reshape(-1, 3)
+    g = torch.from_numpy(np.asarray(dense, np.float64).reshape(num_coarse, -1, 3))  # (P, r, 3)
+    shift = half * checkerboard(g.shape[1]).double()[None, :, None] * patch_normals(g)[:, None]
+    return (g + shift).reshape(-1, 3).numpy()
 
 
 def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: int = 60,

@@ -60,6 +60,25 @@ def grid_codes(r: int, scale: float) -> torch.Tensor:
     return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=0)
 
 
+def checkerboard(r: int) -> torch.Tensor:
+    """(r,) +1 / -1 in a checkerboard over the grid of the r grid codes (neighbouring copies get opposite signs)."""
+    a, b = grid_shape(r)
+    rows, cols = torch.meshgrid(torch.arange(a), torch.arange(b), indexing="ij")
+    return ((rows + cols) % 2 * 2 - 1).reshape(r).float()
+
+
+def patch_normals(patches: torch.Tensor) -> torch.Tensor:
+    """Unit normals (..., 3) of patches (..., r, 3) whose copies are laid out like the grid codes: the cross product
+    of the patch's two grid directions (mean last-minus-first column and row of copies); no eigen-decomposition,
+    so it exports to ONNX."""
+    a, b = grid_shape(patches.shape[-2])
+    g = patches.reshape(*patches.shape[:-2], a, b, 3)
+    u = (g[..., -1, :, :] - g[..., 0, :, :]).mean(dim=-2)  # (..., 3), along the grid's columns
+    v = (g[..., :, -1, :] - g[..., :, 0, :]).mean(dim=-2)  # (..., 3), along its rows
+    n = u[..., [1, 2, 0]] * v[..., [2, 0, 1]] - u[..., [2, 0, 1]] * v[..., [1, 2, 0]]
+    return n / (n.norm(dim=-1, keepdim=True) + 1e-12)
+
+
 def pointwise(conv: nn.Conv1d, x: torch.Tensor) -> torch.Tensor:
     """Apply a 1x1 Conv1d's weights to every point of a (B, C, P, r) tensor: one GEMM over all P*r points."""
     return F.conv2d(x, conv.weight.unsqueeze(-1), conv.bias)  # (B, C_out, P, r)
@@ -296,32 +315,22 @@ class PatchThickness(nn.Module):
     Not in the paper (docs/completion.md, stage 6): PU-GAN's copies of a coarse point form a flat sheet laid out
     like their grid codes, and a network that does not know exactly where the surface is gains Chamfer distance by
     spreading points across its uncertainty, which a sheet can only do in its own plane (splitting the sheets
-    into two layers at test time, `model_core.evaluate.checkpoints.split_patches`, lowers CD-L1). The normal is the
-    cross product of the sheet's two grid directions (mean last-minus-first row and column of copies), so it needs
-    no eigen-decomposition in the graph. The conv starts at zero, so a network grown by it computes exactly what it
-    computed before.
+    into two layers at test time, `model_core.evaluate.checkpoints.split_patches`, lowers CD-L1). The normal is
+    `patch_normals`. The conv starts at zero, so a network grown by it computes exactly what it computed before.
     """
 
     def __init__(self, c: int, r: int, bound: float) -> None:
         super().__init__()
-        self.grid = grid_shape(r)
         self.bound = bound
         self.scale = nn.Conv1d(c, 1, 1)
         nn.init.zeros_(self.scale.weight)
         nn.init.zeros_(self.scale.bias)
-        rows, cols = torch.meshgrid(torch.arange(self.grid[0]), torch.arange(self.grid[1]), indexing="ij")
-        self.register_buffer("sign", ((rows + cols) % 2 * 2 - 1).reshape(1, 1, r, 1).float(), persistent=False)
+        self.register_buffer("sign", checkerboard(r).reshape(1, 1, r, 1), persistent=False)
 
     def forward(self, dense: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
         """dense (B, P', r, 3), feat (B, C, P') -> the shift of every copy, (B, P', r, 3)."""
-        b, p = dense.shape[:2]
-        g = dense.view(b, p, self.grid[0], self.grid[1], 3)
-        u = (g[:, :, -1] - g[:, :, 0]).mean(dim=2)  # (B, P', 3), along the grid's columns
-        v = (g[:, :, :, -1] - g[:, :, :, 0]).mean(dim=2)  # (B, P', 3), along its rows
-        n = u[..., [1, 2, 0]] * v[..., [2, 0, 1]] - u[..., [2, 0, 1]] * v[..., [1, 2, 0]]
-        n = n / (n.norm(dim=2, keepdim=True) + 1e-12)
         s = self.bound * torch.tanh(self.scale(feat)).transpose(1, 2)  # (B, P', 1)
-        return (s * n).unsqueeze(2) * self.sign
+        return (s * patch_normals(dense)).unsqueeze(2) * self.sign
 
 
 class S2UNet(nn.Module):
