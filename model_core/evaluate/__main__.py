@@ -44,13 +44,15 @@ def main(argv: list[str] | None = None) -> None:
     ckpt.add_argument("--split-patches", type=float, nargs="*", default=[], metavar="HALF",
                       help="also score each output with its patches split into two layers, +-HALF (canonical "
                            "units) either side of each patch along its normal")
+    ckpt.add_argument("--merge-input", action="store_true",
+                      help="also score each output with the input points added to it before the final FPS")
     _scene_parser(sub)
     args = parser.parse_args(argv)
     if args.task == "checkpoints":
         from model_core.evaluate.checkpoints import compare, markdown
 
         print(markdown(compare(args.checkpoints, args.data, args.split, args.cars,
-                              split_halves=tuple(args.split_patches))))
+                              split_halves=tuple(args.split_patches), merge=args.merge_input)))
         return
     if args.task == "scene":
         _scene(args)

@@ -15,6 +15,9 @@ covariance of that point's copies (0 for a flat patch, 1 for a round blob).
 
 `--split-patches 0.002 0.003` adds, per checkpoint and half-thickness, a row for the output with every patch split
 at test time into two layers that far either side of its plane (`split_patches`; docs/completion.md, stage 6).
+`--merge-input` adds a row per checkpoint for the output with the observed points added to it before the final FPS
+(`merge_input`; docs/completion.md, stage 7). `fidelity` is the mean distance from an input point to the nearest
+output point (x1000; REFERENCES.md §1, the number the real-car evaluation reports).
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ from model_core.geometry.sampling import farthest_point_sampling_bucket
 from model_core.pipelines.completion import OUTPUT_FPS_HEIGHT
 
 METRICS = ("cd_l1", "out_to_gt", "gt_to_out", "gt_to_out_seen", "gt_to_out_unseen", "coarse_cd_l1",
-           "uniformity_0.4%", "uniformity_1.2%", "spacing", "patch_thickness")
+           "uniformity_0.4%", "uniformity_1.2%", "spacing", "patch_thickness", "fidelity")
+MERGE = "merge"  # the variant key of `merge_input`
 SEEN, UNSEEN = 0.02, 0.10  # canonical units (the car is 1 long)
 
 
@@ -58,11 +62,20 @@ def split_patches(dense: np.ndarray, num_coarse: int, half: float) -> np.ndarray
     return (g + shift).reshape(-1, 3).numpy()
 
 
+def merge_input(dense: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The network's dense output with the observed points appended: (M + N, 3), for the final FPS to choose from
+    (what MSN-style completion networks do; not S2U-Net's or PCN's own output)."""
+    if dense.ndim != 2 or dense.shape[1] != 3 or points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"dense, points: expected (M, 3) and (N, 3) arrays, got {dense.shape} and {points.shape}")
+    return np.concatenate([dense, points.astype(dense.dtype)])
+
+
 def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: int = 60,
-            max_input_points: int = 4096,
-            split_halves: tuple[float, ...] = ()) -> dict[str, dict[str, dict[str, float]]]:
+            max_input_points: int = 4096, split_halves: tuple[float, ...] = (),
+            merge: bool = False) -> dict[str, dict[str, dict[str, float]]]:
     """{checkpoint: {bucket or 'all': {metric: mean}}} over one partial per car (the evaluation's picks); with
-    `split_halves`, also {f"{checkpoint} split {mm} mm": ...} per half-thickness (`split_patches`)."""
+    `split_halves`, also {f"{checkpoint} split {mm} mm": ...} per half-thickness (`split_patches`); with `merge`,
+    also {f"{checkpoint} merge input": ...} (`merge_input`)."""
     import torch
 
     from model_core.data.cars import CarShards
@@ -73,7 +86,8 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
     data = CarShards(data_dir, split=split)
     picks = pick_test_partials(data, n_cars, 0)
     nets = {c: load_checkpoint(c)[0] for c in checkpoints}
-    keys = [(c, None) for c in checkpoints] + [(c, h) for c in checkpoints for h in split_halves]
+    keys = ([(c, None) for c in checkpoints] + [(c, h) for c in checkpoints for h in split_halves]
+            + [(c, MERGE) for c in checkpoints if merge])
     rows: dict[str, list[dict]] = {_key(c, h): [] for c, h in keys}
     for car, partial in picks:
         gt, area = data.gt[car].astype(np.float64), float(data.area[car])
@@ -86,13 +100,15 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
         for c, net in nets.items():
             with torch.inference_mode():
                 outputs[c] = net(torch.from_numpy(np.asarray(x, np.float32))[None])
-        for c, half in keys:
+        for c, variant in keys:
             coarse, dense = outputs[c]
             out = dense[0].numpy()
-            if half is not None:
-                out = split_patches(out, coarse.shape[1], half)
-            thickness = patch_thickness(out, coarse.shape[1])
-            row = rows[_key(c, half)]
+            if variant == MERGE:
+                out = merge_input(out, x)
+            elif variant is not None:
+                out = split_patches(out, coarse.shape[1], variant)
+            shape = {} if variant == MERGE else {"patch_thickness": patch_thickness(out, coarse.shape[1])}
+            row = rows[_key(c, variant)]
             if len(out) > OUTPUT_POINTS:
                 out = out[farthest_point_sampling_bucket(out, OUTPUT_POINTS, height=OUTPUT_FPS_HEIGHT)]
             to_gt, to_out = chamfer_directions(out, gt)
@@ -103,15 +119,18 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
                         "uniformity_0.4%": uniformity_pugan(out, seeds, area, 0.004),
                         "uniformity_1.2%": uniformity_pugan(out, seeds, area, 0.012),
                         "spacing": float(cKDTree(out).query(out, k=2)[0][:, 1].mean()) * 1e3,
-                        "patch_thickness": thickness})
+                        "fidelity": float(cKDTree(out).query(x)[0].mean()) * 1e3, **shape})
             for key, part in (("gt_to_out_seen", seen), ("gt_to_out_unseen", unseen)):
                 if part.any():  # else left out of this car's row (summarise averages the rows that have it)
                     row[-1][key] = float(to_out[part].mean()) * 1e3
     return summarise(rows)
 
 
-def _key(checkpoint: str, half: float | None) -> str:
-    return checkpoint if half is None else f"{checkpoint} split {half * 1e3:g} mm"
+def _key(checkpoint: str, variant: float | str | None) -> str:
+    """The row name of a checkpoint's output as it is (None), split by +-variant (a float) or merged (MERGE)."""
+    if variant == MERGE:
+        return f"{checkpoint} merge input"
+    return checkpoint if variant is None else f"{checkpoint} split {variant * 1e3:g} mm"
 
 
 def markdown(result: dict[str, dict[str, dict[str, float]]]) -> str:

@@ -1,12 +1,13 @@
 """patch_thickness (model_core/evaluate/checkpoints.py): 0 for flat patches, 1 for round blobs, any orientation;
-split_patches: two layers either side of each flat patch."""
+split_patches: two layers either side of each flat patch; merge_input: the observed points join the FPS pool."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from model_core.evaluate.checkpoints import patch_thickness, split_patches
+from model_core.evaluate.checkpoints import merge_input, patch_thickness, split_patches
+from model_core.geometry.sampling import farthest_point_sampling_bucket
 from model_core.geometry.transforms import rotation_z
 
 
@@ -44,3 +45,20 @@ def test_split_patches_moves_half_the_copies_each_way_along_the_patch_normal():
     assert patch_thickness(out, 4) > patch_thickness(dense, 4) + 0.1
     with pytest.raises(ValueError, match="multiple of num_coarse"):
         split_patches(dense, 5, 0.003)
+
+
+def test_merge_input_puts_the_observed_points_in_the_pool_the_final_fps_draws_from():
+    """Observed points away from a dense output are all kept by the FPS of the merged cloud (each is farther from
+    every other point than the sampled cloud's spacing), so their distance to the output becomes 0."""
+    rng = np.random.default_rng(2)
+    dense = rng.uniform(-0.5, 0.5, size=(4000, 3)).astype(np.float32)
+    observed = np.array([[2.0, 0, 0], [0, 2.0, 0], [0, 0, 2.0]])
+    merged = merge_input(dense, observed)
+    assert merged.shape == (4003, 3) and merged.dtype == np.float32
+    np.testing.assert_array_equal(merged[:4000], dense)
+    np.testing.assert_allclose(merged[4000:], observed)
+    kept = merged[farthest_point_sampling_bucket(merged, 2000)]
+    for p in observed.astype(np.float32):
+        assert np.abs(kept - p).sum(axis=1).min() == 0.0
+    with pytest.raises(ValueError, match="dense, points"):
+        merge_input(dense, observed[:, :2])

@@ -151,5 +151,9 @@ def test_checkpoint_comparison_scores_a_trained_checkpoint(cars, tmp_path):
     split = compare([ckpt], str(cars), split="train", n_cars=3, split_halves=(0.0, 0.003))
     assert set(split) == {ckpt, f"{ckpt} split 0 mm", f"{ckpt} split 3 mm"}
     assert split[f"{ckpt} split 0 mm"]["all"] == pytest.approx(split[ckpt]["all"])  # a zero split changes nothing
+    merged = compare([ckpt], str(cars), split="train", n_cars=3, merge=True)
+    assert set(merged) == {ckpt, f"{ckpt} merge input"}
+    assert "patch_thickness" not in merged[f"{ckpt} merge input"]["all"]  # the merged cloud has no patches
+    assert merged[f"{ckpt} merge input"]["all"]["fidelity"] >= 0
     with pytest.raises(ValueError, match="checkpoints"):
         compare([], str(cars))
