@@ -62,7 +62,7 @@ class TrainConfig:
     init_from: str = ""  # warm start: a checkpoint whose matching weights start a new run (see warm_start)
     checkpoint_every: int = 200
     log_every: int = 10
-    seed: int = 0
+    seed: int = 0  # data order and init; a warm start (init_from) with its source's seed replays its source's batches
     threads: int = 0  # torch intra-op threads on CPU (0 = torch default)
 
 
