@@ -16,8 +16,8 @@ covariance of that point's copies (0 for a flat patch, 1 for a round blob).
 `--split-patches 0.002 0.003` adds, per checkpoint and half-thickness, a row for the output with every patch split
 at test time into two layers that far either side of its plane (`split_patches`; docs/completion.md, stage 6).
 `--merge-input` adds a row per checkpoint for the output with the observed points added to it before the final FPS
-(`merge_input`; docs/completion.md, stage 7). `fidelity` is the mean distance from an input point to the nearest
-output point (x1000; REFERENCES.md §1, the number the real-car evaluation reports).
+(`merge_input`; docs/completion.md, stage 7). `input_to_out` is the mean distance from an input point to the nearest
+output point (x1000, unsquared like the other directions; the real-car `fidelity` is its squared form).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from model_core.geometry.sampling import farthest_point_sampling_bucket
 from model_core.pipelines.completion import OUTPUT_FPS_HEIGHT
 
 METRICS = ("cd_l1", "out_to_gt", "gt_to_out", "gt_to_out_seen", "gt_to_out_unseen", "coarse_cd_l1",
-           "uniformity_0.4%", "uniformity_1.2%", "spacing", "patch_thickness", "fidelity")
+           "uniformity_0.4%", "uniformity_1.2%", "spacing", "patch_thickness", "input_to_out")
 MERGE = "merge"  # the variant key of `merge_input`
 SEEN, UNSEEN = 0.02, 0.10  # canonical units (the car is 1 long)
 
@@ -112,14 +112,15 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
             if len(out) > OUTPUT_POINTS:
                 out = out[farthest_point_sampling_bucket(out, OUTPUT_POINTS, height=OUTPUT_FPS_HEIGHT)]
             to_gt, to_out = chamfer_directions(out, gt)
+            tree = cKDTree(out)
             row.append({"bucket": bucket_of(len(partial)), "n": len(partial),
                         "cd_l1": (to_gt.mean() + to_out.mean()) / 2 * 1e3,
                         "out_to_gt": float(to_gt.mean()) * 1e3, "gt_to_out": float(to_out.mean()) * 1e3,
                         "coarse_cd_l1": chamfer_l1(coarse[0].numpy(), gt) * 1e3,
                         "uniformity_0.4%": uniformity_pugan(out, seeds, area, 0.004),
                         "uniformity_1.2%": uniformity_pugan(out, seeds, area, 0.012),
-                        "spacing": float(cKDTree(out).query(out, k=2)[0][:, 1].mean()) * 1e3,
-                        "fidelity": float(cKDTree(out).query(x)[0].mean()) * 1e3, **shape})
+                        "spacing": float(tree.query(out, k=2)[0][:, 1].mean()) * 1e3,
+                        "input_to_out": float(tree.query(x)[0].mean()) * 1e3, **shape})
             for key, part in (("gt_to_out_seen", seen), ("gt_to_out_unseen", unseen)):
                 if part.any():  # else left out of this car's row (summarise averages the rows that have it)
                     row[-1][key] = float(to_out[part].mean()) * 1e3

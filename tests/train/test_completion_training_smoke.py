@@ -154,6 +154,6 @@ def test_checkpoint_comparison_scores_a_trained_checkpoint(cars, tmp_path):
     merged = compare([ckpt], str(cars), split="train", n_cars=3, merge=True)
     assert set(merged) == {ckpt, f"{ckpt} merge input"}
     assert "patch_thickness" not in merged[f"{ckpt} merge input"]["all"]  # the merged cloud has no patches
-    assert merged[f"{ckpt} merge input"]["all"]["fidelity"] >= 0
+    assert merged[f"{ckpt} merge input"]["all"]["input_to_out"] >= 0
     with pytest.raises(ValueError, match="checkpoints"):
         compare([], str(cars))
