@@ -380,3 +380,60 @@ class S2UNet(nn.Module):
 
     def config_dict(self) -> dict:
         return {"arch": "s2unet", **asdict(self.cfg)}
+
+
+def _channel_segments(name: str, dim: int, c: int, r: int) -> list[int] | None:
+    """How input `dim` of tensor `name` of an S2U-Net with expansion width `c` is laid out: the sizes of its parts
+    in order (a part of size c or its multiples scales with c), or None when the dimension is one plain block."""
+    if dim != 1:
+        return None
+    if name == "features.fuse.0.weight":
+        return [3, 2 * c, c]  # [xyz | projected global feature | kNN edge feature]
+    if name.endswith("mix.0.weight"):
+        return [c, 2]  # [feature | grid code]
+    if name in ("refine.local.weight", "context.local.weight", "fold.local.weight"):
+        return [3, c]  # [xyz | feature]
+    if name == "expand.down.reduce.0.weight":
+        return [c] * r  # channel j*c + k is channel k of copy j
+    return None
+
+
+def widen_state(old: dict[str, torch.Tensor], fresh: dict[str, torch.Tensor], c_old: int, c_new: int,
+                r: int) -> dict[str, torch.Tensor]:
+    """A state dict for an S2U-Net whose expansion is `c_new` wide that computes what `old` (width `c_old`)
+    computes (function-preserving widening, Net2Net's idea): every old weight keeps its place, the new channels
+    start from `fresh` (a new network's own initialisation), and every weight from a new channel to an old unit is
+    zero, as are the new rows of the attention's g (so the new f x g terms add nothing to the attention logits).
+    The new channels then learn from there. Returns the entries of `old`, widened; tensors only the wide network
+    has (a branch grown at the same time) are left to the caller, as in a warm start."""
+    if not 0 < c_old <= c_new:
+        raise ValueError(f"c_new: expected >= c_old = {c_old} > 0, got {c_new}")
+    out: dict[str, torch.Tensor] = {}
+    for name, src in old.items():
+        if name not in fresh:
+            raise ValueError(f"widen_state: {name} of the old network is not in the wide one")
+        new = fresh[name]
+        if src.dim() != new.dim():
+            raise ValueError(f"widen_state: {name} has {src.dim()} dims in the old network, {new.dim()} in the new")
+        index = []  # per dimension: where the old entries go in the new tensor
+        for d, (a, b) in enumerate(zip(src.shape, new.shape, strict=True)):
+            parts_old, parts_new = _channel_segments(name, d, c_old, r), _channel_segments(name, d, c_new, r)
+            if parts_old is None:
+                parts_old, parts_new = [a], [b]
+            if sum(parts_old) != a or sum(parts_new) != b:
+                raise ValueError(f"widen_state: {name} dim {d}: {a} -> {b} does not fit widths {c_old} -> {c_new}")
+            idx, start = [], 0
+            for po, pn in zip(parts_old, parts_new, strict=True):
+                idx.append(torch.arange(start, start + po))
+                start += pn
+            index.append(torch.cat(idx))
+        w = new.detach().clone()
+        if name.endswith("attention.g.weight") or name.endswith("attention.g.bias"):
+            w.zero_()
+        if w.dim() >= 2 and w.shape[1] != src.shape[1]:  # old units read nothing from the new channels
+            rows = w[index[0]]
+            rows.zero_()
+            w[index[0]] = rows
+        w[torch.meshgrid(*index, indexing="ij")] = src
+        out[name] = w
+    return out

@@ -30,7 +30,7 @@ from model_core.losses.chamfer import chamfer
 from model_core.losses.emd import emd_subset
 from model_core.losses.repulsion import repulsion
 from model_core.nets.pcn import PCN, PCNConfig
-from model_core.nets.s2unet import S2UNet, S2UNetConfig
+from model_core.nets.s2unet import S2UNet, S2UNetConfig, widen_state
 
 
 @dataclass(frozen=True)
@@ -190,11 +190,16 @@ def warm_start(path: str | Path, model: nn.Module) -> list[str]:
     `path` is a training checkpoint, or an exported `.onnx` file of the same network (a shipped model: its weights
     come back by name, model_core.nets.onnx_weights), whose tensors are those of the model it was exported from.
     Every tensor of the checkpoint must exist in `model` with the same shape: a warm start may add layers (which keep
-    their own initialisation), never drop or resize one. The optimiser and the step start afresh.
+    their own initialisation), never drop or resize one, except that an S2U-Net checkpoint may be widened to the
+    model's larger expansion width (`S2UNetConfig.channels`; `widen_state`, which keeps what the network computes).
+    The optimiser and the step start afresh.
     """
-    state = _onnx_state(path) if str(path).endswith(".onnx") else torch.load(
-        path, map_location="cpu", weights_only=True)["model"]
+    ckpt = {} if str(path).endswith(".onnx") else torch.load(path, map_location="cpu", weights_only=True)
+    state = ckpt["model"] if ckpt else _onnx_state(path)
     own = model.state_dict()
+    width = ckpt.get("model_config", {}).get("channels")
+    if isinstance(model, S2UNet) and width and width < model.cfg.channels:  # a wider expansion (widen_state)
+        state = widen_state(state, own, width, model.cfg.channels, model.cfg.up_ratio)
     bad = [k for k, v in state.items() if k not in own or own[k].shape != v.shape]
     if bad:
         raise ValueError(f"init_from: {path} does not fit the model: {bad[:5]} missing or of another shape")

@@ -163,6 +163,43 @@ def test_the_thickness_branch_starts_at_zero_and_then_splits_each_patch_along_it
         assert (shift * unit[:, None]).sum(2).abs().max() < 1e-5
 
 
+def test_widening_the_expansion_keeps_what_the_network_computes_and_lets_the_new_channels_learn():
+    """widen_state puts a C = 16 network into a C = 24 one (every branch that reads the expansion's features on):
+    the wide network's outputs equal the narrow one's, and one backward pass reaches the new channels (the zero
+    weights that read them get a gradient), so training can use them."""
+    from dataclasses import replace
+
+    from model_core.nets.s2unet import widen_state
+
+    torch.manual_seed(0)
+    cfg = replace(SMALL_S2U, up_ratio=18, refine=32, head_context=16, fold_head=12, local_input=8, thickness=0.02)
+    narrow = S2UNet(cfg).eval()
+    for p in narrow.parameters():  # the zero-initialised branches too, so every path carries a signal
+        torch.nn.init.normal_(p, std=0.1)
+    wide = S2UNet(replace(cfg, channels=24)).eval()
+    wide.load_state_dict(widen_state(narrow.state_dict(), wide.state_dict(), 16, 24, 18))
+    x = torch.randn(1, 40, 3)
+    with torch.no_grad():
+        for a, b in zip(narrow(x), wide(x), strict=True):
+            torch.testing.assert_close(b, a, atol=1e-5, rtol=0)
+    wide(x)[1].square().sum().backward()
+    new = torch.arange(24) >= 16  # the new channels of a C-wide block
+    layouts = {  # name: (its input's layout, its old output units)
+        "head.0.weight": (new, 64),  # [feature]
+        "expand.down.reduce.0.weight": (new.repeat(18), 32),  # [copy 0 | copy 1 | ...], 2C outputs
+        "features.fuse.0.weight": (torch.cat([torch.zeros(3, dtype=torch.bool), torch.arange(48) >= 32, new]), 32),
+        # [xyz | 2C | C]
+    }
+    params = dict(wide.named_parameters())
+    for name, (new_cols, old_rows) in layouts.items():
+        weight, grad = params[name].detach(), params[name].grad
+        assert weight.shape[1] == len(new_cols)
+        assert not weight[:old_rows][:, new_cols].any(), name  # the old units read nothing new yet...
+        assert grad[:old_rows][:, new_cols].abs().sum() > 0, name  # ...but will after a step
+    with pytest.raises(ValueError, match="c_new"):
+        widen_state(narrow.state_dict(), wide.state_dict(), 24, 16, 18)
+
+
 def test_grid_codes_are_distinct_and_in_range():
     codes = grid_codes(18, 0.2)
     assert codes.shape == (2, 18)

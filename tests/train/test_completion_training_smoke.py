@@ -80,6 +80,25 @@ def test_warm_start_grows_a_trained_network(cars, tmp_path):
     assert ckpt["step"] == 1 and model.cfg.refine == 16
 
 
+def test_warm_start_widens_the_expansion(cars, tmp_path):
+    """init_from a checkpoint with a narrower expansion (channels) widens it: the new network's outputs are the old
+    one's at step 0; a narrower target than the checkpoint is refused."""
+    from model_core.train.completion import build_model, warm_start
+
+    base_cfg = tmp_path / "base.toml"
+    base_cfg.write_text(TOML.format(steps=1))
+    base = train("s2unet", cars, tmp_path / "base", base_cfg)
+    old, ckpt = load_checkpoint(base)
+    wide = build_model("s2unet", {**ckpt["model_config"], "channels": 12}).eval()
+    assert warm_start(base, wide) == []
+    x = torch.randn(1, 20, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(wide(x)[1], old(x)[1], atol=1e-5, rtol=0)
+    torch.save({"model": wide.state_dict(), "model_config": wide.config_dict()}, tmp_path / "wide.pt")
+    with pytest.raises(ValueError, match="does not fit"):
+        warm_start(tmp_path / "wide.pt", build_model("s2unet", ckpt["model_config"]))
+
+
 def test_warm_start_from_an_exported_model(cars, tmp_path):
     """init_from may name a shipped .onnx file: the network is rebuilt from the manifest beside it and its weights
     come back by name, exactly; a file without a manifest entry is a clear error."""
