@@ -401,7 +401,8 @@ def _channel_segments(name: str, dim: int, c: int, r: int) -> list[int] | None:
 def widen_state(old: dict[str, torch.Tensor], fresh: dict[str, torch.Tensor], c_old: int, c_new: int,
                 r: int) -> dict[str, torch.Tensor]:
     """A state dict for an S2U-Net whose expansion is `c_new` wide that computes what `old` (width `c_old`)
-    computes (function-preserving widening, Net2Net's idea): every old weight keeps its place, the new channels
+    computes (a function-preserving widening, as in Net2Net, with new units read through zero weights instead of
+    copies of old ones): every old weight keeps its place, the new channels
     start from `fresh` (a new network's own initialisation), and every weight from a new channel to an old unit is
     zero, as are the new rows of the attention's g (so the new f x g terms add nothing to the attention logits).
     The new channels then learn from there. Returns the entries of `old`, widened; tensors only the wide network
@@ -431,9 +432,7 @@ def widen_state(old: dict[str, torch.Tensor], fresh: dict[str, torch.Tensor], c_
         if name.endswith("attention.g.weight") or name.endswith("attention.g.bias"):
             w.zero_()
         if w.dim() >= 2 and w.shape[1] != src.shape[1]:  # old units read nothing from the new channels
-            rows = w[index[0]]
-            rows.zero_()
-            w[index[0]] = rows
+            w[index[0]] = 0.0
         w[torch.meshgrid(*index, indexing="ij")] = src
         out[name] = w
     return out
