@@ -115,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--points", type=int, default=2048)
+    p.add_argument("--keep", default=None, metavar="DIR", help="write the channels-last graphs there (else a temp dir)")
     a = p.parse_args(argv)
     models = Path(a.models_dir)
     manifest = json.loads((models / "manifest.json").read_text())
@@ -124,9 +125,17 @@ def main(argv: list[str] | None = None) -> int:
     net, source, _ = torch_module(entry, models / entry["file"], _ort_session(models / entry["file"], 1), x,
                                   Path("."))
     last = ChannelsLast(net).eval()
-    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+
+    def eager(m: nn.Module):
+        def run() -> None:
+            with torch.inference_mode():
+                m(tx)
+        return run
+
+    with tempfile.TemporaryDirectory() as scratch, warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        tmp = Path(tmp)
+        tmp = Path(a.keep or scratch)
+        tmp.mkdir(parents=True, exist_ok=True)
         files = {"fp32": models / entry["file"], "channels-last fp32": export_onnx(last, tmp / "s2unet.onnx")}
         if "s2unet_int8" in manifest["models"]:
             files["int8"] = models / manifest["models"]["s2unet_int8"]["file"]
@@ -137,19 +146,13 @@ def main(argv: list[str] | None = None) -> int:
                 **entry, "file": "s2unet.onnx", "sha256": sha256_file(tmp / "s2unet.onnx")}}}))
             quantize_completion(tmp, calibration_inputs(a.data, 64), "s2unet")
             files["channels-last int8"] = tmp / "s2unet_int8.onnx"
-        ref = net(tx)[1].detach().numpy()
+        with torch.inference_mode():
+            ref = net(tx)[1].numpy()
         print(f"weights: {source}; ORT {ort.__version__}, torch {torch.__version__}, {a.points} points")
         for threads in a.threads:
             torch.set_num_threads(threads)
             sessions = {k: _ort_session(f, threads) for k, f in files.items()}
             diff = float(np.abs(sessions["channels-last fp32"].run(["dense"], {"points": x})[0] - ref).max())
-
-            def eager(m: nn.Module):
-                def run() -> None:
-                    with torch.inference_mode():
-                        m(tx)
-                return run
-
             fns = {f"ORT {k}": (lambda s=s: s.run(None, {"points": x})) for k, s in sessions.items()}
             fns.update({"eager": eager(net), "eager channels-last": eager(last)})
             t = {k: float(np.median(v)) for k, v in time_interleaved(fns, a.runs).items()}

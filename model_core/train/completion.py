@@ -194,10 +194,12 @@ def warm_start(path: str | Path, model: nn.Module) -> list[str]:
     model's larger expansion width (`S2UNetConfig.channels`; `widen_state`, which keeps what the network computes).
     The optimiser and the step start afresh.
     """
-    ckpt = {} if str(path).endswith(".onnx") else torch.load(path, map_location="cpu", weights_only=True)
-    state = ckpt["model"] if ckpt else _onnx_state(path)
+    if str(path).endswith(".onnx"):
+        state, width = _onnx_state(path), None
+    else:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        state, width = ckpt["model"], ckpt.get("model_config", {}).get("channels")
     own = model.state_dict()
-    width = ckpt.get("model_config", {}).get("channels")
     if isinstance(model, S2UNet) and width and width < model.cfg.channels:  # a wider expansion (widen_state)
         state = widen_state(state, own, width, model.cfg.channels, model.cfg.up_ratio)
     bad = [k for k, v in state.items() if k not in own or own[k].shape != v.shape]
