@@ -26,11 +26,10 @@ from model_core.geometry.metrics import chamfer_l1, chamfer_l2, emd_exact, fidel
 from model_core.geometry.metrics import uniformity_seeds as make_seeds
 from model_core.geometry.sampling import resample
 from model_core.geometry.transforms import invert_rigid, rigid, rotation_error_deg, rotation_z
-from model_core.pipelines.completion import CompletionPipeline
+from model_core.pipelines.completion import OUTPUT_POINTS, CompletionPipeline
 
 BUCKETS = ((1, 49, "<50"), (50, 299, "50-300"), (300, 999, "300-1000"), (1000, 10**9, ">1000"))
 UNIFORMITY_P = (0.004, 0.008, 0.012)
-OUTPUT_POINTS = 16384
 
 
 def bucket_of(n: int) -> str:

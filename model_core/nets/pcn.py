@@ -71,6 +71,18 @@ class CoarseDecoder(nn.Module):
         return self.fc(feature).view(-1, self.num_coarse, 3)  # (B, P, 3)
 
 
+def select_points(points: torch.Tensor, subset: torch.Tensor | None) -> torch.Tensor:
+    """The rows `subset` of each cloud: points (B, P, D); subset None (all), (P',) shared by the batch, or (B, P')
+    one index set per sample (training on a budget, `TrainConfig.coarse_region`) -> (B, P', D)."""
+    if subset is None:
+        return points
+    if subset.dim() == 1:
+        return points[:, subset]
+    if subset.dim() != 2 or subset.shape[0] != points.shape[0]:
+        raise ValueError(f"subset: expected (P',) or (B = {points.shape[0]}, P') indices, got {tuple(subset.shape)}")
+    return torch.gather(points, 1, subset.unsqueeze(2).expand(-1, -1, points.shape[2]))
+
+
 def folding_grid(grid_size: int, scale: float) -> torch.Tensor:
     """(G, 2) regular grid in [-scale, scale]^2, G = grid_size**2."""
     lin = torch.linspace(-scale, scale, grid_size)
@@ -115,10 +127,11 @@ class PCN(nn.Module):
         self.fine = FoldingDecoder(cfg)
 
     def forward(self, points: torch.Tensor, coarse_subset: torch.Tensor | None = None):
-        """`coarse_subset` (P',) int64 optionally restricts the fine stage to some coarse points (training only)."""
+        """`coarse_subset` (P',) or (B, P') int64 optionally restricts the fine stage to some coarse points
+        (training only; `select_points`)."""
         feature = self.encoder(points)  # (B, latent)
         coarse = self.coarse(feature)  # (B, P, 3)
-        seeds = coarse if coarse_subset is None else coarse[:, coarse_subset]
+        seeds = select_points(coarse, coarse_subset)
         return coarse, self.fine(seeds, feature)
 
     def config_dict(self) -> dict:

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from model_core.nets.pcn import CoarseDecoder, PointNetEncoder
+from model_core.nets.pcn import CoarseDecoder, PointNetEncoder, select_points
 
 
 @dataclass(frozen=True)
@@ -183,7 +183,7 @@ class CoarseFeatures(nn.Module):
         self, coarse: torch.Tensor, feature: torch.Tensor, subset: torch.Tensor | None
     ) -> torch.Tensor:
         b = coarse.shape[0]
-        seeds = coarse if subset is None else coarse[:, subset]  # (B, P', 3)
+        seeds = select_points(coarse, subset)  # (B, P', 3)
         k = self.k
         d = torch.cdist(seeds, coarse)  # (B, P', P)
         idx = d.topk(k, dim=2, largest=False).indices  # (B, P', K)
@@ -352,10 +352,11 @@ class S2UNet(nn.Module):
         self.thick = PatchThickness(c, cfg.up_ratio, cfg.thickness) if cfg.thickness else None
 
     def forward(self, points: torch.Tensor, coarse_subset: torch.Tensor | None = None):
-        """`coarse_subset` (P',) int64 expands only those coarse points (training on a budget); None = all."""
+        """`coarse_subset` (P',) or (B, P') int64 expands only those coarse points (training on a budget,
+        `select_points`); None = all."""
         feature = self.encoder(points)  # (B, latent)
         coarse = self.coarse(feature)  # (B, P, 3)
-        seeds = coarse if coarse_subset is None else coarse[:, coarse_subset]  # (B, P', 3)
+        seeds = select_points(coarse, coarse_subset)  # (B, P', 3)
         feat = self.features(coarse, feature, coarse_subset)  # (B, C, P')
         head_local = None
         if self.local is not None:

@@ -29,6 +29,7 @@ MANIFEST = "manifest.json"
 # QuickFPS KD-tree height (bucket size N / 2**h) for the FPS of the dense output (16-18k points, most of them kept):
 # h = 5-6 is ~30% faster than the library default's 7 there (docs/completion.md#speed); the FPS is exact either way
 OUTPUT_FPS_HEIGHT = 6
+OUTPUT_POINTS = 16384  # the completion's default size (the paper's)
 # Largest |coordinate| accepted in the canonical frame, where the car is about 1 long: 10 car lengths from its centre
 # is far outside any crop, and keeps the network's float32 arithmetic finite (at ~1e30 it overflows to NaN)
 CANONICAL_LIMIT = 10.0
@@ -149,7 +150,7 @@ class CompletionPipeline:
             )
 
     def complete(
-        self, points: Any, box: Box3D | None = None, model: str | None = None, num_points: int = 16384
+        self, points: Any, box: Box3D | None = None, model: str | None = None, num_points: int = OUTPUT_POINTS
     ) -> CompletionResult:
         """Complete one scan.
 

@@ -5,6 +5,9 @@ Optionally (`repulsion` > 0, S2U-Net's stage 2 in docs/completion.md) + PU-Net's
 To fit a CPU budget the fine stage is run on a random subset of coarse points each step (both networks expand
 every coarse point independently of the others) and compared with the region of the ground truth those coarse
 points stand for (`expanded_region`); the coarse EMD uses a random subset of the 16384 GT points (`TrainConfig`).
+The subset is either one random set for the batch or, per sample, a ball of neighbouring coarse points
+(`ball_subset`); with `fine_fps` the Chamfer term scores only the expanded points the pipeline's final farthest
+point sampling would keep (`fps_kept`; docs/completion.md, stage 11).
 Checkpoints hold the model config, the weights, the optimiser and the step, and are resumed automatically.
 
 Shapes: B batch, N input points, P coarse points, M fine points, G ground-truth points.
@@ -31,6 +34,7 @@ from model_core.losses.emd import emd_subset
 from model_core.losses.repulsion import repulsion
 from model_core.nets.pcn import PCN, PCNConfig
 from model_core.nets.s2unet import S2UNet, S2UNetConfig, widen_state
+from model_core.pipelines.completion import OUTPUT_POINTS
 
 
 @dataclass(frozen=True)
@@ -44,6 +48,8 @@ class TrainConfig:
     input_points: int = 256  # inputs resampled to this many points while training (any N at inference)
     gt_points: int = 2048  # GT points in each loss term: a random subset (EMD), the expanded region's points (CD)
     coarse_subset: int = 128  # coarse points expanded per step
+    coarse_region: str = "random"  # which: "random" (one random set for the batch) or "ball" (`ball_subset`)
+    fine_fps: bool = False  # Chamfer on the expanded points the pipeline's final FPS keeps (S2U-Net; stage 11)
     emd_subset: int = 512  # points per cloud in the training EMD
     gamma_ramp: tuple[tuple[int, float], ...] = (
         (0, 0.1),
@@ -151,6 +157,29 @@ def make_batch(data: CarShards, cfg: TrainConfig, rng: np.random.Generator):
     return torch.from_numpy(np.stack(inputs)), torch.from_numpy(np.stack(gts))
 
 
+def ball_subset(coarse: torch.Tensor, k: int, rng: np.random.Generator) -> torch.Tensor:
+    """(B, k) indices: per sample, the k coarse points nearest one randomly chosen coarse point (`coarse_region =
+    "ball"`), so that neighbouring patches and their overlaps are trained together, as the final FPS sees them."""
+    b, p = coarse.shape[:2]
+    if not 1 <= k <= p:
+        raise ValueError(f"k: expected 1..{p} coarse points, got {k}")
+    with torch.no_grad():
+        centre = coarse[torch.arange(b), torch.from_numpy(rng.integers(0, p, b)).to(coarse.device)]  # (B, 3)
+        return torch.cdist(centre[:, None], coarse)[:, 0].topk(k, dim=1, largest=False).indices  # (B, k)
+
+
+def fps_kept(fine: torch.Tensor, keep: float) -> torch.Tensor:
+    """The share `keep` of each sample's expanded points that farthest point sampling keeps: (B, round(keep * M), 3),
+    the gradient flowing to the kept points (the indices are chosen without it, as in the pipeline)."""
+    from model_core.geometry.sampling import farthest_point_sampling_bucket
+
+    m = round(keep * fine.shape[1])
+    if m >= fine.shape[1]:
+        return fine
+    idx = np.stack([farthest_point_sampling_bucket(f, m) for f in fine.detach().cpu().numpy().astype(np.float64)])
+    return torch.gather(fine, 1, torch.from_numpy(idx.astype(np.int64)).to(fine.device)[..., None].expand(-1, -1, 3))
+
+
 def expanded_region(gt: torch.Tensor, coarse: torch.Tensor, subset: torch.Tensor, m: int,
                     rng: np.random.Generator) -> torch.Tensor:
     """The ground-truth points that the expanded coarse points stand for: (B, m, 3).
@@ -158,16 +187,18 @@ def expanded_region(gt: torch.Tensor, coarse: torch.Tensor, subset: torch.Tensor
     When only a subset of coarse points is expanded, the fine Chamfer term must compare them with the part of the
     surface they cover, not with the whole car (which would pull every point's copies towards far-away gaps).
     A GT point belongs to the region when its nearest coarse point is in `subset`; the region is resampled to m
-    points (with replacement when smaller).
+    points (with replacement when smaller). `subset` (P',) is shared by the batch, (B, P') is one set per sample.
     """
     from scipy.spatial import cKDTree
 
-    keep = np.zeros(coarse.shape[1], dtype=bool)
-    keep[subset.cpu().numpy()] = True
+    b, p = coarse.shape[:2]
+    rows = subset.cpu().numpy().reshape(-1 if subset.dim() == 2 else 1, subset.shape[-1])
+    keep = np.zeros((b, p), dtype=bool)
+    keep[np.arange(b)[:, None] if len(rows) == b else slice(None), rows] = True
     out = []
-    for g, c in zip(gt.cpu().numpy(), coarse.detach().cpu().numpy(), strict=True):
+    for g, c, kept in zip(gt.cpu().numpy(), coarse.detach().cpu().numpy(), keep, strict=True):
         owner = cKDTree(c).query(g)[1]  # (G,)
-        region = g[keep[owner]]
+        region = g[kept[owner]]
         if len(region) == 0:  # degenerate coarse cloud early in training: fall back to the whole car
             region = g
         out.append(region[rng.choice(len(region), m, replace=len(region) < m)])
@@ -284,6 +315,11 @@ def train(
     if new_log and rank == 0:
         log.writerow(header)
     num_coarse = model.cfg.num_coarse
+    if cfg.coarse_region not in ("random", "ball"):
+        raise ValueError(f"coarse_region: expected 'random' or 'ball', got {cfg.coarse_region!r}")
+    # the share of the dense cloud the pipeline's final FPS keeps (1 for PCN: exactly OUTPUT_POINTS already)
+    copies = model.cfg.up_ratio if arch == "s2unet" else model.cfg.grid_size ** 2
+    fps_keep = min(1.0, OUTPUT_POINTS / (num_coarse * copies))
     t_start, t_last = time.time(), time.time()
     bar = tqdm(total=cfg.steps, initial=step, disable=rank != 0, desc=f"train {arch}")
     while step < cfg.steps:
@@ -291,11 +327,16 @@ def train(
         for group in opt.param_groups:
             group["lr"] = lr
         inputs, gt = (t.to(device) for t in make_batch(data, cfg, rng))
-        subset = torch.randperm(num_coarse, device=device)[: cfg.coarse_subset]
+        if cfg.coarse_region == "ball":  # placed on this step's coarse cloud (one more encoder pass, no gradient)
+            with torch.no_grad():
+                subset = ball_subset(model.coarse(model.encoder(inputs)), cfg.coarse_subset, rng)
+        else:  # one random set for the whole batch
+            subset = torch.randperm(num_coarse, device=device)[: cfg.coarse_subset]
         coarse, fine = net(inputs, subset)
         gt_sub = gt[:, torch.from_numpy(rng.choice(gt.shape[1], cfg.gt_points, replace=False)).to(device)]
         emd = emd_subset(coarse, gt_sub, cfg.emd_subset).mean()
-        cd = chamfer(fine, expanded_region(gt, coarse, subset, cfg.gt_points, rng)).mean()
+        scored = fps_kept(fine, fps_keep) if cfg.fine_fps else fine
+        cd = chamfer(scored, expanded_region(gt, coarse, subset, cfg.gt_points, rng)).mean()
         loss = emd + gamma * cd
         rep = torch.zeros((), device=device)
         if cfg.repulsion:

@@ -176,3 +176,23 @@ def test_checkpoint_comparison_scores_a_trained_checkpoint(cars, tmp_path):
     assert merged[f"{ckpt} merge input"]["all"]["input_to_out"] >= 0
     with pytest.raises(ValueError, match="checkpoints"):
         compare([], str(cars))
+
+
+def test_ball_regions_with_fps_scored_chamfer_train_both_networks(cars, tmp_path):
+    """Stage 11's options: per-sample ball subsets and the Chamfer term on the FPS-kept points train and log."""
+    for arch, model in (("s2unet", ""), ("pcn", "grid_size = 2\n")):
+        text = TOML.format(steps=2).replace("repulsion = 0.3", 'coarse_region = "ball"\nfine_fps = true')
+        if arch == "pcn":  # PCN's config has no expansion keys
+            text = text.split("[model]")[0] + "[model]\nnum_coarse = 32\nlatent = 64\n" + model
+        cfg = tmp_path / f"{arch}.toml"
+        cfg.write_text(text)
+        train(arch, cars, tmp_path / arch, cfg)
+        rows = list(csv.DictReader((tmp_path / arch / "train_log.csv").open()))
+        assert [int(r["step"]) for r in rows] == [1, 2] and all(float(r["cd_fine"]) > 0 for r in rows)
+
+
+def test_config_rejects_an_unknown_coarse_region(cars, tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(TOML.format(steps=1).replace("repulsion = 0.3", 'coarse_region = "everywhere"'))
+    with pytest.raises(ValueError, match="coarse_region"):
+        train("s2unet", cars, tmp_path / "run", cfg)

@@ -1,0 +1,60 @@
+"""Facts about the training budget's regions (model_core.train.completion): per-sample ball subsets, the points the
+final FPS keeps, and the ground-truth region of a per-sample subset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model_core.nets.pcn import select_points
+from model_core.train.completion import ball_subset, expanded_region, fps_kept
+
+
+def test_select_points_takes_each_samples_own_rows():
+    pts = torch.randn(3, 10, 4)
+    idx = torch.tensor([[0, 5], [9, 1], [2, 2]])
+    got = select_points(pts, idx)
+    assert torch.equal(got, torch.stack([pts[b, idx[b]] for b in range(3)]))
+    assert torch.equal(select_points(pts, torch.tensor([4, 7])), pts[:, [4, 7]])
+    assert select_points(pts, None) is pts
+    with pytest.raises(ValueError, match="subset"):
+        select_points(pts, torch.zeros(2, 2, dtype=torch.long))  # 2 index rows for a batch of 3
+
+
+def test_ball_subset_is_the_k_nearest_coarse_points_of_one_of_them():
+    coarse = torch.rand(4, 50, 3)
+    idx = ball_subset(coarse, 12, np.random.default_rng(0))
+    assert idx.shape == (4, 12)
+    for b in range(4):
+        chosen = coarse[b, idx[b]]
+        rest = np.setdiff1d(np.arange(50), idx[b].numpy())
+        # the ball holds its centre (distance 0), and nothing outside it is nearer the centre than its farthest point
+        centre = int(idx[b][0])  # topk is sorted: the nearest point of the ball, the centre itself
+        radius = torch.linalg.norm(chosen - coarse[b, centre], dim=1).max()
+        assert (torch.linalg.norm(coarse[b, rest] - coarse[b, centre], dim=1) >= radius - 1e-6).all()
+    with pytest.raises(ValueError, match="k"):
+        ball_subset(coarse, 51, np.random.default_rng(0))
+
+
+def test_fps_kept_keeps_the_pipelines_share_with_gradient_on_the_kept_points_only():
+    fine = torch.rand(2, 90, 3, requires_grad=True)
+    kept = fps_kept(fine, 0.8)
+    assert kept.shape == (2, 72, 3)
+    for b in range(2):  # every kept point is one of the sample's own, none twice
+        rows = {tuple(p) for p in kept[b].detach().numpy().round(6)}
+        assert len(rows) == 72 and rows <= {tuple(p) for p in fine[b].detach().numpy().round(6)}
+    kept.sum().backward()
+    assert int((fine.grad.abs().sum(dim=2) > 0).sum()) == 2 * 72
+    assert fps_kept(fine, 1.0) is fine
+
+
+def test_expanded_region_of_per_sample_subsets_is_owned_by_them():
+    rng = np.random.default_rng(1)
+    coarse, gt = torch.rand(2, 30, 3), torch.rand(2, 500, 3)
+    subset = torch.stack([torch.arange(0, 10), torch.arange(20, 30)])  # (B, P')
+    region = expanded_region(gt, coarse, subset, 64, rng)
+    assert region.shape == (2, 64, 3)
+    for b in range(2):
+        owner = torch.cdist(region[b], coarse[b]).argmin(dim=1)
+        assert set(owner.tolist()) <= set(subset[b].tolist())
