@@ -192,9 +192,12 @@ def expanded_region(gt: torch.Tensor, coarse: torch.Tensor, subset: torch.Tensor
     from scipy.spatial import cKDTree
 
     b, p = coarse.shape[:2]
-    rows = subset.cpu().numpy().reshape(-1 if subset.dim() == 2 else 1, subset.shape[-1])
-    keep = np.zeros((b, p), dtype=bool)
-    keep[np.arange(b)[:, None] if len(rows) == b else slice(None), rows] = True
+    rows = subset.cpu().numpy()
+    keep = np.zeros((b, p), dtype=bool)  # keep[i, j]: coarse point j of sample i is expanded
+    if rows.ndim == 1:
+        keep[:, rows] = True
+    else:
+        keep[np.arange(b)[:, None], rows] = True
     out = []
     for g, c, kept in zip(gt.cpu().numpy(), coarse.detach().cpu().numpy(), keep, strict=True):
         owner = cKDTree(c).query(g)[1]  # (G,)

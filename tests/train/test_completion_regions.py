@@ -58,3 +58,11 @@ def test_expanded_region_of_per_sample_subsets_is_owned_by_them():
     for b in range(2):
         owner = torch.cdist(region[b], coarse[b]).argmin(dim=1)
         assert set(owner.tolist()) <= set(subset[b].tolist())
+
+
+def test_expanded_region_of_a_shared_subset_is_owned_by_it_in_every_sample():
+    coarse, gt = torch.rand(3, 30, 3), torch.rand(3, 500, 3)
+    subset = torch.tensor([1, 4, 9, 16, 25])
+    region = expanded_region(gt, coarse, subset, 40, np.random.default_rng(2))
+    for b in range(3):
+        assert set(torch.cdist(region[b], coarse[b]).argmin(dim=1).tolist()) <= set(subset.tolist())
