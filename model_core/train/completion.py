@@ -71,6 +71,10 @@ class TrainConfig:
     seed: int = 0  # data order and init; a warm start (init_from) with its source's seed replays its source's batches
     threads: int = 0  # torch intra-op threads on CPU (0 = torch default)
 
+    def __post_init__(self) -> None:
+        if self.coarse_region not in ("random", "ball"):
+            raise ValueError(f"coarse_region: expected 'random' or 'ball', got {self.coarse_region!r}")
+
 
 def load_config(path: str | Path | None, model: str) -> tuple[TrainConfig, S2UNetConfig | PCNConfig]:
     """Read a TOML file with optional [train] and [model] tables; unknown keys are an error."""
@@ -318,11 +322,8 @@ def train(
     if new_log and rank == 0:
         log.writerow(header)
     num_coarse = model.cfg.num_coarse
-    if cfg.coarse_region not in ("random", "ball"):
-        raise ValueError(f"coarse_region: expected 'random' or 'ball', got {cfg.coarse_region!r}")
     # the share of the dense cloud the pipeline's final FPS keeps (1 for PCN: exactly OUTPUT_POINTS already)
-    copies = model.cfg.up_ratio if arch == "s2unet" else model.cfg.grid_size ** 2
-    fps_keep = min(1.0, OUTPUT_POINTS / (num_coarse * copies))
+    fps_keep = min(1.0, OUTPUT_POINTS / (model.cfg.num_dense if arch == "s2unet" else model.cfg.num_fine))
     t_start, t_last = time.time(), time.time()
     bar = tqdm(total=cfg.steps, initial=step, disable=rank != 0, desc=f"train {arch}")
     while step < cfg.steps:
