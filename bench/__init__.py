@@ -9,6 +9,7 @@ Modules: `stats` (percentiles, summaries), `targets` (ratios and met/missed), `r
 markdown), `clouds` (the synthetic input), `server` (the uvicorn subprocess), `load` (HTTP clients), `model`
 (model-only timings), `__main__` (the command line). Further commands: `python -m bench.scene` (POST /reconstruct-scene
 latency and memory), `python -m bench.soak` (bad input under load and the server's memory), `python -m
-bench.decode` (request-body decoding alone, by format), and `bench.gemm`,
-`bench.completion_width`, `bench.mesh_band` (single measurements quoted in the docs).
+bench.decode` (request-body decoding alone, by format), `python -m bench.isolated` (ONNX Runtime vs eager, each in a
+process of its own), and `bench.gemm`, `bench.completion_width`, `bench.mesh_band` (single measurements quoted in the
+docs).
 """

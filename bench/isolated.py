@@ -16,6 +16,7 @@ eager module's weights are checked against the ONNX graph (bench.model.torch_mod
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import sys
@@ -115,10 +116,8 @@ def time_isolated(models_dir: Path, points: np.ndarray, threads: tuple[int, ...]
                     **info[k]} for k in keys}
     finally:
         for conn, proc in workers.values():
-            try:
+            with contextlib.suppress(OSError):  # a worker that died already
                 conn.send(None)
-            except OSError:
-                pass
             proc.join(timeout=10)
             if proc.is_alive():
                 proc.kill()
@@ -162,8 +161,9 @@ def main(argv: list[str] | None = None) -> int:
 
         for t in threads:
             r = ort_vs_eager(a.models, ROOT, pts, t, a.blocks * a.per_block)
-            print(f"in one process, {t} thread(s): ORT {r['ort_ms']['p50']:.1f}, int8 {r['ort_int8_ms']['p50']:.1f}, "
-                  f"eager {r['eager_ms']['p50']:.1f} ms -> eager/int8 {r['eager_ms']['p50'] / r['ort_int8_ms']['p50']:.2f}x")
+            ort, int8, eager = (r[k]["p50"] for k in ("ort_ms", "ort_int8_ms", "eager_ms"))
+            print(f"in one process, {t} thread(s): ORT {ort:.1f}, int8 {int8:.1f}, eager {eager:.1f} ms "
+                  f"-> eager/int8 {eager / int8:.2f}x")
     return 0
 
 
