@@ -6,7 +6,7 @@ exported to ONNX in a temporary folder and timed in ONNX Runtime on one 2048-poi
 by run so that a drift in the machine's load hits them alike. Prints the median per model (ms).
 
 `--fold-head W [W ...]` times the shipped stage-4 layout (C = 64, refinement and head context of 512) grown by a
-folding head of each width W instead (0 = the shipped network; docs/completion.md, stage 5), and
+folding head of each width W instead (0 = the shipped network; docs/completion_experiments.md, stage 5), and
 `--local-input W [W ...]` the same layout grown by the observed-points branch of each width W (stage 6).
 """
 

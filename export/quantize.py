@@ -95,7 +95,7 @@ def _shapes(model: Any) -> dict[str, list]:
 
 def float_for_speed(model: Any) -> list[str]:
     """Names of the nodes of a shape-inferred graph that stay fp32 because ONNX Runtime's int8 kernels for them are
-    slower than fp32 ones on the dense (B, C, P, r) tensors (docs/completion.md#speed, measured variants):
+    slower than fp32 ones on the dense (B, C, P, r) tensors (docs/ort_vs_eager.md, measured variants):
     the group attention's products of two activations (MatMul of rank 4: 1024 (r x r) maps per sample) and its
     Softmax; element-wise Add / Mul producing a 4-D tensor that broadcast one input onto it (QLinearAdd /
     QLinearMul with a broadcast run element by element; in fp32 they are vectorised) or that read an fp32 node's

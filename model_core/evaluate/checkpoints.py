@@ -14,10 +14,11 @@ covariance of that point's copies (0 for a flat patch, 1 for a round blob).
     python -m model_core.evaluate checkpoints runs/a/last.pt runs/b/last.pt --data data/cars-v1 --split val --cars 60
 
 `--split-patches 0.002 0.003` adds, per checkpoint and half-thickness, a row for the output with every patch split
-at test time into two layers that far either side of its plane (`split_patches`; docs/completion.md, stage 6).
-`--merge-input` adds a row per checkpoint for the output with the observed points added to it before the final FPS
-(`merge_input`; docs/completion.md, stage 7). `input_to_out` is the mean distance from an input point to the nearest
-output point (x1000, unsquared like the other directions; the real-car `fidelity` is its squared form).
+at test time into two layers that far either side of its plane (`split_patches`; stage 6 in
+docs/completion_experiments.md). `--merge-input` adds a row per checkpoint for the output with the observed points
+added to it before the final FPS (`merge_input`; stage 7 there). `input_to_out` is the mean distance from an input
+point to the nearest output point (x1000, unsquared like the other directions; the real-car `fidelity` is its
+squared form).
 """
 
 from __future__ import annotations

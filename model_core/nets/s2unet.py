@@ -249,12 +249,12 @@ class FoldHead(nn.Module):
     """A second, deeper output head for every dense point: [expanded feature (C) | patch context] -> width -> width
     -> 3, added to the head's raw offsets before the tanh bound.
 
-    Not in the paper (docs/completion.md, stage 5): PU-GAN's head (C -> 64 -> 3) regresses each copy's offset from
-    its C-wide expanded feature alone, where PCN's folding MLP regresses it at 512 channels from the whole shape
-    code. This gives S2U-Net's copies a folding-sized MLP on top of the up-down-up features; the patch context
-    ([xyz | feature | global code] -> width, per coarse point) is added to its first layer, broadcast over the r
-    copies. Per dense point, so it costs P * r * width * (C + width) per sample; the last layer starts at zero,
-    so a network grown by it computes exactly what it computed before.
+    Not in the paper (docs/completion_experiments.md, stage 5): PU-GAN's head (C -> 64 -> 3) regresses each copy's
+    offset from its C-wide expanded feature alone, where PCN's folding MLP regresses it at 512 channels from the whole
+    shape code. This gives S2U-Net's copies a folding-sized MLP on top of the up-down-up features; the patch context
+    ([xyz | feature | global code] -> width, per coarse point) is added to its first layer, broadcast over the r copies.
+    Per dense point, so it costs P * r * width * (C + width) per sample; the last layer starts at zero, so a network
+    grown by it computes exactly what it computed before.
     """
 
     def __init__(self, c: int, latent: int, width: int) -> None:
@@ -279,10 +279,10 @@ class LocalInput(nn.Module):
     MLP 3 -> 64 -> width and a max-pool; added to the expansion's per-point feature (width -> C) and to the output
     head's hidden layer (width -> 64, broadcast over the r copies).
 
-    Not in the paper (docs/completion.md, stage 6): everywhere else S2U-Net (like PCN) sees the observed points only
-    through the 1024-d global code, so a patch on the observed part of the car cannot place itself on the points it
-    lies on. Inputs with fewer than k points are padded with copies of their first point, ranked after every real
-    point (a max-pool ignores duplicates), so any number of points from 1 up works. Both output layers start at
+    Not in the paper (docs/completion_experiments.md, stage 6): everywhere else S2U-Net (like PCN) sees the observed
+    points only through the 1024-d global code, so a patch on the observed part of the car cannot place itself on the
+    points it lies on. Inputs with fewer than k points are padded with copies of their first point, ranked after every
+    real point (a max-pool ignores duplicates), so any number of points from 1 up works. Both output layers start at
     zero, so a network grown by this branch computes exactly what it computed before.
     """
 
@@ -312,11 +312,11 @@ class PatchThickness(nn.Module):
     """Splits each patch into two interleaved layers: copy j moves by +s or -s (a checkerboard over the grid codes)
     along the patch's normal, with s = bound * tanh(a 1x1 conv of the patch's feature), learned per patch.
 
-    Not in the paper (docs/completion.md, stage 6): PU-GAN's copies of a coarse point form a flat sheet laid out
-    like their grid codes, and a network that does not know exactly where the surface is gains Chamfer distance by
-    spreading points across its uncertainty, which a sheet can only do in its own plane (splitting the sheets
-    into two layers at test time, `model_core.evaluate.checkpoints.split_patches`, lowers CD-L1). The normal is
-    `patch_normals`. The conv starts at zero, so a network grown by it computes exactly what it computed before.
+    Not in the paper (docs/completion_experiments.md, stage 6): PU-GAN's copies of a coarse point form a flat sheet laid
+    out like their grid codes, and a network that does not know exactly where the surface is gains Chamfer distance by
+    spreading points across its uncertainty, which a sheet can only do in its own plane (splitting the sheets into two
+    layers at test time, `model_core.evaluate.checkpoints.split_patches`, lowers CD-L1). The normal is `patch_normals`.
+    The conv starts at zero, so a network grown by it computes exactly what it computed before.
     """
 
     def __init__(self, c: int, r: int, bound: float) -> None:

@@ -7,7 +7,7 @@ every coarse point independently of the others) and compared with the region of 
 points stand for (`expanded_region`); the coarse EMD uses a random subset of the 16384 GT points (`TrainConfig`).
 The subset is either one random set for the batch or, per sample, a ball of neighbouring coarse points
 (`ball_subset`); with `fine_fps` the Chamfer term scores only the expanded points the pipeline's final farthest
-point sampling would keep (`fps_kept`; docs/completion.md, stage 11).
+point sampling would keep (`fps_kept`; docs/completion_experiments.md, stage 11).
 Checkpoints hold the model config, the weights, the optimiser and the step, and are resumed automatically.
 
 Shapes: B batch, N input points, P coarse points, M fine points, G ground-truth points.
