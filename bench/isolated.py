@@ -161,9 +161,12 @@ def main(argv: list[str] | None = None) -> int:
 
         for t in threads:
             r = ort_vs_eager(a.models, ROOT, pts, t, a.blocks * a.per_block)
-            ort, int8, eager = (r[k]["p50"] for k in ("ort_ms", "ort_int8_ms", "eager_ms"))
-            print(f"in one process, {t} thread(s): ORT {ort:.1f}, int8 {int8:.1f}, eager {eager:.1f} ms "
-                  f"-> eager/int8 {eager / int8:.2f}x")
+            ort, eager = r["ort_ms"]["p50"], r["eager_ms"]["p50"]
+            line = f"in one process, {t} thread(s): ORT {ort:.1f}, eager {eager:.1f} ms -> eager/ORT {eager / ort:.2f}x"
+            if "ort_int8_ms" in r:  # the int8 model is shipped
+                int8 = r["ort_int8_ms"]["p50"]
+                line += f"; int8 {int8:.1f} ms -> eager/int8 {eager / int8:.2f}x"
+            print(line)
     return 0
 
 
