@@ -149,7 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     threads = tuple(a.threads)
     pts = partial_cloud(a.points, seed=a.points)
     t0 = time.strftime("%Y-%m-%d %H:%M:%S")
-    res = time_isolated(a.models, pts, threads, a.blocks, a.per_block, a.pause)
+    shipped = json.loads((a.models / "manifest.json").read_text())["models"]
+    runtimes = RUNTIMES if "s2unet_int8" in shipped else ("eager", "ort")
+    res = time_isolated(a.models, pts, threads, a.blocks, a.per_block, a.pause, runtimes=runtimes)
     print(f"# {t0}, {a.points} points, {a.blocks} blocks x {a.per_block} calls per worker, pause {a.pause} s")
     for k, v in res.items():
         extra = {x: v[x] for x in ("torch_imported", "max_abs_diff") if x in v}
