@@ -1,7 +1,10 @@
-"""bench.ort_profile reads ONNX Runtime's profile of a completion graph: every node is counted, per op type."""
+"""bench.ort_profile reads ONNX Runtime's profile of a completion graph: every node of the graph ONNX Runtime runs
+is counted once, under its own op type."""
 
 from __future__ import annotations
 
+import onnx
+import onnxruntime as ort
 import torch
 
 from bench.ort_profile import profile
@@ -14,5 +17,13 @@ def test_profile_counts_the_graphs_ops(tmp_path):
     path = export_onnx(S2UNet(S2UNetConfig(num_coarse=32, up_ratio=18, latent=64, channels=16, knn=4)).eval(),
                        tmp_path / "s.onnx")
     by_op, by_node = profile(str(path), threads=1, runs=2, points=100)
-    assert "Conv" in by_op and all(ms >= 0 for ms in by_op.values())
-    assert abs(sum(by_op.values()) - sum(by_node.values())) < 1e-6
+    # the graph ONNX Runtime runs after its optimisations, written out by the same session options
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+    ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    nodes = onnx.load(str(tmp_path / "optimized.onnx")).graph.node
+    assert set(by_node) <= {n.name for n in nodes}, "a profiled node that is not in the graph"
+    assert len(by_node) >= 0.9 * len(nodes)  # nearly every node runs a kernel (a few are folded into others)
+    assert set(by_op) <= {n.op_type for n in nodes} and {"Conv", "MatMul"} <= set(by_op)
+    assert all(ms >= 0 for ms in by_op.values())

@@ -179,9 +179,10 @@ def test_widening_the_expansion_keeps_what_the_network_computes_and_lets_the_new
     wide = S2UNet(replace(cfg, channels=24)).eval()
     wide.load_state_dict(widen_state(narrow.state_dict(), wide.state_dict(), 16, 24, 18))
     x = torch.randn(1, 40, 3)
-    with torch.no_grad():
-        for a, b in zip(narrow(x), wide(x), strict=True):
-            torch.testing.assert_close(b, a, atol=1e-5, rtol=0)
+    with torch.no_grad():  # in float64, so that the comparison is exact whatever the threads' summation order
+        for a, b in zip(narrow.double()(x.double()), wide.double()(x.double()), strict=True):
+            torch.testing.assert_close(b, a, atol=1e-12, rtol=0)
+    narrow.float(), wide.float()
     wide(x)[1].square().sum().backward()
     new = torch.arange(24) >= 16  # the new channels of a C-wide block
     layouts = {  # name: (its input's layout, its old output units)

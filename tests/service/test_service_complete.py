@@ -10,6 +10,9 @@ import numpy as np
 import pytest
 
 from model_core.data.ply import ply_bytes, read_ply
+from model_core.geometry.boxes import Box3D
+from model_core.geometry.frames import to_canonical
+from model_core.geometry.metrics import fidelity
 
 OCTET = "application/octet-stream"
 NPY = "application/x-npy"
@@ -38,7 +41,9 @@ def test_json_canonical_answer_shape(client):
 
     shipped = read_manifest(MODELS)["models"]["s2unet"]["version"]
     assert body["model"] == {"name": "s2unet", "version": shipped}
-    assert body["quality"]["input_points"] == 40 and body["quality"]["fidelity"] >= 0
+    assert body["quality"]["input_points"] == 40
+    # fidelity: mean squared distance from each input point to the answer (canonical frame, no box here)
+    assert body["quality"]["fidelity"] == pytest.approx(fidelity(pts, np.asarray(body["points"])), rel=1e-4)
     assert {"inference", "total", "queue", "decode"} <= set(body["timing_ms"])
     assert r.headers["content-type"].startswith("application/json")
 
@@ -74,7 +79,7 @@ def test_binary_answers_match_json(client, car_scan, accept):
     assert r.status_code == 200, r.text
     assert r.headers["content-type"].startswith(accept)
     assert r.headers["x-num-points"] == "300" and r.headers["x-frame"] == "sensor"
-    assert r.headers["x-model"] == "s2unet" and float(r.headers["x-fidelity"]) >= 0
+    assert r.headers["x-model"] == "s2unet"
     timing = dict(item.split(";dur=") for item in r.headers["server-timing"].split(", "))
     assert {"decode", "queue", "inference", "sampling", "total"} <= set(timing)
     assert 0 < float(timing["inference"]) <= float(timing["total"])
@@ -86,6 +91,10 @@ def test_binary_answers_match_json(client, car_scan, accept):
         out = read_ply(r.content).points
     assert out.shape == (300, 3)
     np.testing.assert_allclose(out, ref, atol=2e-6)
+    # the fidelity is measured in the car's canonical frame, where the network works
+    b = Box3D(box[:3], box[3:6], box[6])
+    expected = fidelity(to_canonical(pts, b), to_canonical(out, b))
+    assert float(r.headers["x-fidelity"]) == pytest.approx(expected, rel=1e-4)
 
 
 @pytest.mark.parametrize("accept", ["*/*", "application/*", "text/html;q=0.9, application/json", ""])
