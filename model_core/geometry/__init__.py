@@ -30,6 +30,7 @@ from model_core.geometry.metrics import (
     uniformity_seeds,
 )
 from model_core.geometry.sampling import (
+    MAX_SAMPLES,
     ball_query,
     farthest_point_sampling,
     farthest_point_sampling_bucket,
@@ -85,6 +86,7 @@ __all__ = [
     "nuc",
     "uniformity_pugan",
     "uniformity_seeds",
+    "MAX_SAMPLES",
     "ball_query",
     "farthest_point_sampling",
     "farthest_point_sampling_bucket",

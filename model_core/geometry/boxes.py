@@ -9,6 +9,7 @@ rotated by yaw; corners 0-3 are the bottom face (counter-clockwise seen from abo
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -16,7 +17,15 @@ from typing import NamedTuple
 import numpy as np
 
 from model_core.geometry.transforms import rotation_z
-from model_core.geometry.validation import as_matrix, as_points, as_vector, check_finite, check_positive
+from model_core.geometry.validation import (
+    as_matrix,
+    as_points,
+    as_vector,
+    check_finite,
+    check_instance,
+    check_invertible,
+    check_positive,
+)
 
 __all__ = [
     "Box3D",
@@ -40,6 +49,8 @@ _UNIT_Z = np.array([0.0] * 4 + [1.0] * 4)
 class Box3D:
     """Oriented box: ``center (3,)`` geometric centre, ``size (3,) = (l, w, h) > 0``, ``yaw`` about +z (rad).
 
+    The volume ``l * w * h`` must be a finite positive float64 (so sizes around 1e-120 or 1e120 are rejected).
+
     Arrays are stored as read-only float64. ``eq=False``: compare boxes with
     ``np.allclose(a.to_array(), b.to_array())``.
     """
@@ -53,6 +64,10 @@ class Box3D:
         size = as_vector(self.size, "size", 3).copy()
         if (size <= 0).any():
             raise ValueError(f"size: expected (l, w, h) > 0, got {size.tolist()}")
+        with np.errstate(over="ignore"):
+            volume = np.prod(size)
+        if not 0 < volume < np.inf:
+            raise ValueError(f"size: expected (l, w, h) with a finite positive volume l * w * h, got {size.tolist()}")
         yaw = check_finite(self.yaw, "yaw")
         center.flags.writeable = False
         size.flags.writeable = False
@@ -87,24 +102,32 @@ class Box3D:
         return cls(center=a[:3], size=a[3:6], yaw=float(a[6]))
 
 
-def box_from_corners(corners: np.ndarray, rtol: float = 1e-4) -> Box3D:
+_CORNERS_RTOL = 1e-4
+
+
+def box_from_corners(corners: np.ndarray, rtol: float = _CORNERS_RTOL) -> Box3D:
     """Inverse of :meth:`Box3D.corners` for ``(8, 3)`` corners in PCN order.
 
     ``centre = mean``, ``yaw = atan2(c3.y - c0.y, c3.x - c0.x)``, ``l = |c3 - c0|``, ``w = |c1 - c0|``,
     ``h = |c4 - c0|``. Raises ``ValueError`` when the corners are not such a box (wrong order, skew, tilt)
-    within ``rtol`` times the box diagonal.
+    within ``rtol`` (a finite number > 0) times the box diagonal.
     """
     c = as_points(corners, "corners", min_points=8)
     if len(c) != 8:
         raise ValueError(f"corners: expected an (8, 3) array, got shape {c.shape}")
+    return _box_from_corners(c, "corners", check_positive(rtol, "rtol"))
+
+
+def _box_from_corners(c: np.ndarray, name: str, rtol: float = _CORNERS_RTOL) -> Box3D:
+    """:func:`box_from_corners` on already validated ``(8, 3)`` corners; errors name ``name``."""
     size = np.array([np.linalg.norm(c[3] - c[0]), np.linalg.norm(c[1] - c[0]), np.linalg.norm(c[4] - c[0])])
     if (size <= 0).any():
-        raise ValueError(f"corners: expected a box with positive extent, got edge lengths {size.tolist()}")
+        raise ValueError(f"{name}: expected a box with positive extent, got edge lengths {size.tolist()}")
     yaw = math.atan2(c[3, 1] - c[0, 1], c[3, 0] - c[0, 0])
     box = Box3D(center=c.mean(axis=0), size=size, yaw=yaw)
     err = np.abs(box.corners() - c).max()
     if err > rtol * np.linalg.norm(size):
-        raise ValueError(f"corners: expected 8 box corners in PCN order, max deviation {err:.3g} from a box")
+        raise ValueError(f"{name}: expected 8 box corners in PCN order, max deviation {err:.3g} from a box")
     return box
 
 
@@ -116,8 +139,11 @@ class KittiCalib:
     Tr_velo_to_cam: np.ndarray
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "R0_rect", as_matrix(self.R0_rect, "R0_rect", (3, 3)).copy())
+        r0 = as_matrix(self.R0_rect, "R0_rect", (3, 3)).copy()
         tr = as_matrix(self.Tr_velo_to_cam, "Tr_velo_to_cam", (3, 4)).copy()
+        check_invertible(r0, "R0_rect")
+        check_invertible(tr[:, :3], "Tr_velo_to_cam")  # cam_to_velo inverts both
+        object.__setattr__(self, "R0_rect", r0)
         object.__setattr__(self, "Tr_velo_to_cam", tr)
 
     @property
@@ -130,17 +156,35 @@ class KittiCalib:
 
     @classmethod
     def from_file(cls, path: str | Path) -> KittiCalib:
-        """Read ``calib/<frame>.txt`` (``key: v1 v2 ...`` lines; ``R0_rect`` / ``Tr_velo_to_cam``)."""
-        values: dict[str, np.ndarray] = {}
-        for line in Path(path).read_text().splitlines():
+        """Read ``calib/<frame>.txt`` (``key: v1 v2 ...`` lines; ``R0_rect`` / ``Tr_velo_to_cam``).
+
+        A missing file raises ``FileNotFoundError`` (its message names the path); a malformed one ``ValueError``
+        naming the file and the entry.
+        """
+        if not isinstance(path, str | os.PathLike):
+            raise ValueError(f"path: expected a str or Path, got {type(path).__name__}")
+        try:
+            text = Path(path).read_text()
+        except UnicodeDecodeError as e:
+            raise ValueError(f"path: expected a text calib file, {path} is not ({e})") from e
+        entries: dict[str, list[str]] = {}
+        for line in text.splitlines():
             key, sep, rest = line.partition(":")
             if sep and rest.strip():
-                values[key.strip()] = np.array(rest.split(), dtype=np.float64)
-        r0 = values.get("R0_rect", values.get("R_rect"))
-        tr = values.get("Tr_velo_to_cam", values.get("Tr_velo_cam"))
-        if r0 is None or tr is None:
-            raise ValueError(f"path: expected R0_rect and Tr_velo_to_cam entries in {path}")
-        return cls(R0_rect=r0.reshape(3, 3), Tr_velo_to_cam=tr.reshape(3, 4))
+                entries[key.strip()] = rest.split()
+        matrices = []
+        for keys, shape in ((("R0_rect", "R_rect"), (3, 3)), (("Tr_velo_to_cam", "Tr_velo_cam"), (3, 4))):
+            key = next((k for k in keys if k in entries), None)
+            if key is None:
+                raise ValueError(f"path: expected R0_rect and Tr_velo_to_cam entries in {path}")
+            try:
+                matrices.append(np.array(entries[key], dtype=np.float64).reshape(shape))
+            except ValueError as e:
+                raise ValueError(f"path: expected {key} to be {shape[0] * shape[1]} numbers in {path} ({e})") from e
+        try:
+            return cls(R0_rect=matrices[0], Tr_velo_to_cam=matrices[1])
+        except ValueError as e:
+            raise ValueError(f"path: bad calibration in {path}: {e}") from e
 
 
 class KittiLabel(NamedTuple):
@@ -154,6 +198,7 @@ class KittiLabel(NamedTuple):
 def velo_to_cam(points: np.ndarray, calib: KittiCalib) -> np.ndarray:
     """Velodyne ``(N, 3)`` -> rectified camera ``(N, 3)``."""
     pts = as_points(points, "points", min_points=0)
+    check_instance(calib, "calib", KittiCalib)
     T = calib.velo_to_rect
     return pts @ T[:3, :3].T + T[:3, 3]
 
@@ -161,7 +206,8 @@ def velo_to_cam(points: np.ndarray, calib: KittiCalib) -> np.ndarray:
 def cam_to_velo(points: np.ndarray, calib: KittiCalib) -> np.ndarray:
     """Rectified camera ``(N, 3)`` -> velodyne ``(N, 3)`` (exact inverse of :func:`velo_to_cam`)."""
     pts = as_points(points, "points", min_points=0)
-    T = np.linalg.inv(calib.velo_to_rect)
+    check_instance(calib, "calib", KittiCalib)
+    T = np.linalg.inv(calib.velo_to_rect)  # invertible: KittiCalib checks both factors
     return pts @ T[:3, :3].T + T[:3, 3]
 
 
@@ -178,6 +224,7 @@ def box_from_kitti_label(
     hwl = as_vector(dims_hwl, "dims_hwl", 3)
     h, w, l = (check_positive(x, "dims_hwl") for x in hwl)
     ry = check_finite(rotation_y, "rotation_y")
+    check_instance(calib, "calib", KittiCalib)
     bottom = cam_to_velo(loc[None], calib)[0]
     center = bottom + np.array([0.0, 0.0, h / 2.0])
     return Box3D(center=center, size=np.array([l, w, h]), yaw=-ry - math.pi / 2)
@@ -185,6 +232,8 @@ def box_from_kitti_label(
 
 def box_to_kitti_label(box: Box3D, calib: KittiCalib) -> KittiLabel:
     """Inverse of :func:`box_from_kitti_label` (``rotation_y = -yaw - pi/2``, not wrapped)."""
+    check_instance(box, "box", Box3D)
+    check_instance(calib, "calib", KittiCalib)
     location = velo_to_cam(box.bottom_center[None], calib)[0]
     l, w, h = box.size
     return KittiLabel(location=location, dims_hwl=np.array([h, w, l]), rotation_y=-box.yaw - math.pi / 2)
@@ -195,9 +244,16 @@ def points_in_box(points: np.ndarray, box: Box3D, scale: float = 1.0) -> np.ndar
 
     Points on the boundary count as inside."""
     pts = as_points(points, "points", min_points=0)
+    check_instance(box, "box", Box3D)
     scale = check_positive(scale, "scale")
     local = (pts - box.center) @ box.rotation  # (N, 3) in the box frame: R^T (p - c)
     return (np.abs(local) <= box.size * scale / 2.0).all(axis=1)
+
+
+def _footprint(box: Box3D, origin: np.ndarray) -> np.ndarray:
+    """``(4, 2)`` bottom corners of ``box`` seen from above (counter-clockwise), relative to ``origin[:2]``."""
+    local = np.stack([_UNIT_X[:4] * box.size[0], _UNIT_Y[:4] * box.size[1]], axis=1)
+    return local @ box.rotation[:2, :2].T + (box.center[:2] - origin[:2])
 
 
 def _clip_polygon(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
@@ -230,10 +286,12 @@ def _polygon_area(poly: np.ndarray) -> float:
 
 def box_iou_3d(a: Box3D, b: Box3D) -> float:
     """3D IoU of two yawed boxes: BEV polygon intersection (Sutherland-Hodgman) times the z overlap."""
-    for name, box in (("a", a), ("b", b)):
-        if not isinstance(box, Box3D):
-            raise ValueError(f"{name}: expected a Box3D, got {type(box).__name__}")
-    inter_bev = _polygon_area(_clip_polygon(a.corners()[:4, :2], b.corners()[:4, :2]))
+    check_instance(a, "a", Box3D)
+    check_instance(b, "b", Box3D)
+    if np.hypot(*(b.center[:2] - a.center[:2])) > (np.hypot(*a.size[:2]) + np.hypot(*b.size[:2])) / 2:
+        return 0.0  # footprints' circumcircles apart (also spares the clipping coordinates far beyond the boxes)
+    # footprints relative to a's centre: the clipping and the area keep their precision far from the origin
+    inter_bev = _polygon_area(_clip_polygon(_footprint(a, a.center), _footprint(b, a.center)))
     za, zb = a.center[2], b.center[2]
     ha, hb = a.size[2] / 2.0, b.size[2] / 2.0
     dz = max(0.0, min(za + ha, zb + hb) - max(za - ha, zb - hb))

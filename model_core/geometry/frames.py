@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from model_core.geometry.boxes import Box3D
+from model_core.geometry.boxes import Box3D, _box_from_corners
 from model_core.geometry.transforms import rotation_z
 from model_core.geometry.validation import as_points
 
@@ -30,7 +30,8 @@ _SWAP_YZ = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
 def canonical_params(box: Box3D | np.ndarray) -> tuple[np.ndarray, float, float]:
     """``(centre (3,), yaw, length)`` of the normalisation, computed from the corners as PCN does.
 
-    ``box`` is a :class:`Box3D` or its ``(8, 3)`` corners in PCN order (e.g. a ``bboxes/*.txt`` file as read).
+    ``box`` is a :class:`Box3D` or its ``(8, 3)`` corners in PCN order (e.g. a ``bboxes/*.txt`` file as read);
+    corners that are not a box in that order raise ``ValueError`` (the check of :func:`box_from_corners`).
     """
     if isinstance(box, Box3D):
         c = box.corners()
@@ -42,6 +43,8 @@ def canonical_params(box: Box3D | np.ndarray) -> tuple[np.ndarray, float, float]
     length = float(np.linalg.norm(d))
     if not length > 0:
         raise ValueError("box: expected corners with |c3 - c0| > 0, got 0")
+    if not isinstance(box, Box3D):
+        _box_from_corners(c, "box")  # else a wrong corner order silently gives a wrong yaw and length
     return c.mean(axis=0), math.atan2(d[1], d[0]), length
 
 

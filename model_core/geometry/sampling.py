@@ -12,6 +12,7 @@ from scipy.spatial import cKDTree
 from model_core.geometry.validation import as_points, as_rng, check_count, check_positive
 
 __all__ = [
+    "MAX_SAMPLES",
     "farthest_point_sampling",
     "farthest_point_sampling_bucket",
     "farthest_point_sampling_naive",
@@ -22,6 +23,10 @@ __all__ = [
     "resample_indices",
 ]
 
+# Most points (``ball_query``: Q * k slots) one call of sample_surface, resample(_indices) or ball_query may
+# return; larger requests raise ValueError instead of trying to allocate them.
+MAX_SAMPLES = 10_000_000
+
 
 def _check_fps_args(points, m, start_index) -> tuple[np.ndarray, int, int]:
     pts = as_points(points, "points")
@@ -31,6 +36,18 @@ def _check_fps_args(points, m, start_index) -> tuple[np.ndarray, int, int]:
     if not is_int or not 0 <= start_index < n:
         raise ValueError(f"start_index: expected an integer in [0, {n}), got {start_index!r}")
     return pts, min(m, n), int(start_index)
+
+
+def _normalise_for_fps(pts: np.ndarray) -> np.ndarray:
+    """Centre on the bounding box and scale to unit half-extent before fpsample's float32 cast.
+
+    FPS depends only on the order of distances, so the indices are unchanged; without this, squared distances
+    of tiny (~1e-20) or huge (~1e20) clouds under- or overflow float32, and far-from-origin clouds lose precision.
+    """
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    centred = pts - (lo / 2 + hi / 2)  # halves first: no overflow near the float64 limit
+    extent = np.abs(centred).max()
+    return centred / extent if extent > 0 else centred
 
 
 def farthest_point_sampling_naive(points: np.ndarray, m: int, start_index: int = 0) -> np.ndarray:
@@ -61,7 +78,7 @@ def farthest_point_sampling(points: np.ndarray, m: int, start_index: int = 0) ->
     """Exact farthest point sampling (fpsample's vanilla C++ loop, O(N M)).
 
     Identical to :func:`farthest_point_sampling_naive` for the same ``start_index`` (tested). fpsample works
-    in float32, so the cloud is centred on its mean first to keep precision for clouds far from the origin.
+    in float32, so the cloud is centred and scaled to unit size first (any scale, any offset works).
     Cost: about 0.5 s for 80k -> 2048 points, 1.4 s for 100k -> 4096 on one core; see
     :func:`farthest_point_sampling_bucket` for a ~40x faster exact variant without a choice of start point.
 
@@ -76,8 +93,7 @@ def farthest_point_sampling(points: np.ndarray, m: int, start_index: int = 0) ->
     import fpsample
 
     pts, m, start = _check_fps_args(points, m, start_index)
-    centred = pts - pts.mean(axis=0)
-    return np.asarray(fpsample.fps_sampling(centred, m, start_idx=start), dtype=np.int64)
+    return np.asarray(fpsample.fps_sampling(_normalise_for_fps(pts), m, start_idx=start), dtype=np.int64)
 
 
 def farthest_point_sampling_bucket(points: np.ndarray, m: int, height: int | None = None) -> np.ndarray:
@@ -103,8 +119,8 @@ def farthest_point_sampling_bucket(points: np.ndarray, m: int, height: int | Non
         return np.zeros(m, dtype=np.int64)
     h = int(np.clip(np.log2(n) - 7, 1, 9)) if height is None else check_count(height, "height", 1)
     h = min(h, int(np.log2(n)))
-    centred = pts - pts.mean(axis=0)
-    return np.asarray(fpsample.bucket_fps_kdline_sampling(centred, m, h=h, start_idx=0), dtype=np.int64)
+    normalised = _normalise_for_fps(pts)
+    return np.asarray(fpsample.bucket_fps_kdline_sampling(normalised, m, h=h, start_idx=0), dtype=np.int64)
 
 
 def knn(query: np.ndarray, ref: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -134,7 +150,7 @@ def ball_query(query: np.ndarray, ref: np.ndarray, radius: float, k: int) -> np.
     gather). A point at exactly ``radius`` counts as inside.
 
     Args:
-        query: ``(Q, 3)``; ref: ``(N, 3)``; radius: > 0; k: >= 1.
+        query: ``(Q, 3)``; ref: ``(N, 3)``; radius: > 0; k: >= 1 (may exceed ``N``), ``Q * k <= MAX_SAMPLES``.
     Returns:
         ``idx (Q, K)`` int64 indices into ``ref``.
     """
@@ -142,6 +158,8 @@ def ball_query(query: np.ndarray, ref: np.ndarray, radius: float, k: int) -> np.
     r = as_points(ref, "ref")
     radius = check_positive(radius, "radius")
     k = check_count(k, "k", 1)
+    if len(q) * k > MAX_SAMPLES:
+        raise ValueError(f"k: expected Q * k <= MAX_SAMPLES = {MAX_SAMPLES} (Q = {len(q)} queries), got k = {k}")
     tree = cKDTree(r)
     kk = min(k, len(r))
     # distance_upper_bound is strict; nudge it so that points at exactly `radius` count.
@@ -167,7 +185,8 @@ def sample_surface(
     face (the square-root-free reflection trick). Degenerate faces are never drawn.
 
     Args:
-        vertices: ``(V, 3)``; faces: ``(F, 3)`` integer vertex indices; m: >= 1; seed: int or Generator.
+        vertices: ``(V, 3)``; faces: ``(F, 3)`` integer vertex indices; m: in ``[1, MAX_SAMPLES]``; seed: int or
+            Generator.
     Returns:
         ``points (M, 3)`` float64 and ``face_index (M,)`` int64 (the face each point lies on).
     """
@@ -177,7 +196,7 @@ def sample_surface(
         raise ValueError(f"faces: expected an (F, 3) integer array with F >= 1, got {f.shape} {f.dtype}")
     if f.min() < 0 or f.max() >= len(v):
         raise ValueError(f"faces: expected vertex indices in [0, {len(v)}), got [{f.min()}, {f.max()}]")
-    m = check_count(m, "m", 1)
+    m = check_count(m, "m", 1, maximum=MAX_SAMPLES)
     rng = as_rng(seed)
     tri = v[f]  # (F, 3, 3)
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
@@ -198,11 +217,11 @@ def resample_indices(n: int, m: int, seed: int | np.random.Generator | None) -> 
     """Indices that resample ``n`` points to exactly ``m``.
 
     ``m <= n``: a random subset without replacement. ``m > n``: every point once plus ``m - n`` random
-    duplicates (with replacement), shuffled, so no point is lost.
+    duplicates (with replacement), shuffled, so no point is lost. ``m <= MAX_SAMPLES``.
     Returns ``(M,)`` int64.
     """
     n = check_count(n, "n", 1)
-    m = check_count(m, "m", 1)
+    m = check_count(m, "m", 1, maximum=MAX_SAMPLES)
     rng = as_rng(seed)
     if m <= n:
         return rng.choice(n, size=m, replace=False).astype(np.int64)

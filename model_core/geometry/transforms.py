@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from model_core.geometry.validation import as_matrix, as_points, as_rng, as_vector, check_finite
+from model_core.geometry.validation import as_matrix, as_points, as_rng, as_vector, check_finite, check_invertible
 
 __all__ = [
     "rotation_z",
@@ -58,10 +58,17 @@ def apply_rigid(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def invert_rigid(T: np.ndarray) -> np.ndarray:
-    """Inverse of ``T (4, 4)``: ``[R^-1, -R^-1 t]``. Uses the transpose when ``R`` is orthonormal."""
+    """Inverse of ``T (4, 4)``: ``[R^-1, -R^-1 t]``. Uses the transpose when ``R`` is orthonormal.
+
+    A singular (or numerically singular) ``R`` raises ``ValueError``.
+    """
     T = _as_transform(T)
     R, t = T[:3, :3], T[:3, 3]
-    R_inv = R.T if np.allclose(R @ R.T, np.eye(3), atol=1e-12) else np.linalg.inv(R)
+    if np.allclose(R @ R.T, np.eye(3), atol=1e-12):
+        R_inv = R.T
+    else:
+        check_invertible(R, "T")
+        R_inv = np.linalg.inv(R)
     out = np.eye(4)
     out[:3, :3] = R_inv
     out[:3, 3] = -R_inv @ t
@@ -82,15 +89,31 @@ def random_rotation(rng: int | np.random.Generator | None) -> np.ndarray:
     )
 
 
+_ROTATION_ATOL = 1e-6  # max |R R^T - I| of a matrix accepted as a rotation (float32 round-off is ~1e-7)
+
+
+def _as_rotation(value, name: str) -> np.ndarray:
+    """A ``(3, 3)`` rotation, or the rotation block of a ``(4, 4)`` rigid transform: orthonormal, det +1."""
+    arr = np.asarray(value)
+    R = _as_transform(arr, name)[:3, :3] if arr.shape == (4, 4) else as_matrix(arr, name, (3, 3))
+    deviation = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if not (deviation <= _ROTATION_ATOL and det > 0):
+        raise ValueError(
+            f"{name}: expected a rotation (orthonormal within {_ROTATION_ATOL:g}, det +1), "
+            f"got max |R R^T - I| = {deviation:.3g}, det = {det:.3g}"
+        )
+    return R
+
+
 def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     """Geodesic rotation error in degrees: ``degrees(arccos(clip((tr(R_est R_gt^T) - 1) / 2, -1, 1)))``.
 
-    Accepts ``(3, 3)`` rotations or ``(4, 4)`` rigid transforms (their rotation block is used).
+    Accepts ``(3, 3)`` rotations or ``(4, 4)`` rigid transforms (their rotation block is used); a matrix that is
+    not a rotation (``max |R R^T - I| > 1e-6`` or a reflection) raises ``ValueError``.
     """
-    a = np.asarray(R_est)
-    b = np.asarray(R_gt)
-    a = _as_transform(a, "R_est")[:3, :3] if a.shape == (4, 4) else as_matrix(a, "R_est", (3, 3))
-    b = _as_transform(b, "R_gt")[:3, :3] if b.shape == (4, 4) else as_matrix(b, "R_gt", (3, 3))
+    a = _as_rotation(R_est, "R_est")
+    b = _as_rotation(R_gt, "R_gt")
     cos = np.clip((np.trace(a @ b.T) - 1.0) / 2.0, -1.0, 1.0)
     return float(np.degrees(np.arccos(cos)))
 

@@ -22,6 +22,8 @@ __all__ = [
     "check_nonnegative",
     "check_count",
     "check_within",
+    "check_instance",
+    "check_invertible",
 ]
 
 
@@ -127,13 +129,35 @@ def check_nonnegative(value: Any, name: str) -> float:
     return out
 
 
-def check_count(value: Any, name: str, minimum: int = 1) -> int:
-    """Return ``value`` as an int, raising ``ValueError`` unless it is an integer >= ``minimum``."""
+def check_count(value: Any, name: str, minimum: int = 1, maximum: int | None = None) -> int:
+    """Return ``value`` as an int, raising ``ValueError`` unless it is an integer >= ``minimum`` and, unless
+    ``maximum`` is None, <= ``maximum``."""
+    expected = f"an integer >= {minimum}" + ("" if maximum is None else f" and <= {maximum}")
     if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value}")
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+    if value < minimum or (maximum is not None and value > maximum):
+        raise ValueError(f"{name}: expected {expected}, got {value}")
     return int(value)
+
+
+def check_instance(value: Any, name: str, cls: type) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is an instance of ``cls``."""
+    if not isinstance(value, cls):
+        raise ValueError(f"{name}: expected a {cls.__name__}, got {type(value).__name__}")
+
+
+def check_invertible(matrix: np.ndarray, name: str, max_cond: float = 1e12) -> None:
+    """Raise ``ValueError`` naming ``name`` unless the finite square ``matrix`` is safely invertible.
+
+    The test is the condition number (``<= max_cond``), not ``np.linalg.inv`` failing: a matrix that is singular
+    only up to rounding (e.g. ``[[1, 2, 3], [4, 5, 6], [7, 8, 9]]``) is "inverted" into garbage without an error.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):  # the zero matrix: 0 / 0
+        cond = float(np.linalg.cond(matrix))
+    if not cond <= max_cond:
+        raise ValueError(
+            f"{name}: expected an invertible matrix (condition number <= {max_cond:g}), got condition number {cond:.3g}"
+        )
 
 
 def as_rng(seed: int | np.random.Generator | None, name: str = "seed") -> np.random.Generator:

@@ -1,6 +1,28 @@
 import numpy as np
 import pytest
 
+from model_core.geometry.boxes import (
+    Box3D,
+    KittiCalib,
+    box_from_corners,
+    box_from_kitti_label,
+    box_iou_3d,
+    box_to_kitti_label,
+    cam_to_velo,
+    points_in_box,
+    velo_to_cam,
+)
+from model_core.geometry.frames import canonical_params, canonical_transform, from_canonical, to_canonical
+from model_core.geometry.sampling import (
+    MAX_SAMPLES,
+    ball_query,
+    farthest_point_sampling,
+    farthest_point_sampling_bucket,
+    resample,
+    resample_indices,
+    sample_surface,
+)
+from model_core.geometry.transforms import invert_rigid, random_rotation, rigid, rotation_error_deg
 from model_core.geometry.validation import (
     as_matrix,
     as_points,
@@ -94,3 +116,158 @@ def test_as_rng():
         as_rng(-1)
     with pytest.raises(ValueError, match="seed: expected a non-negative int"):
         as_rng("abc")
+
+
+# Bad input to the public geometry functions: a ValueError naming the argument, never a crash or a wrong result.
+
+
+def _box() -> Box3D:
+    return Box3D([1.0, 2.0, 0.0], [4.0, 2.0, 1.5], 0.3)
+
+
+def _calib() -> KittiCalib:
+    return KittiCalib(np.eye(3), np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0]]))
+
+
+# a cyclic shift (c[[1, 2, 3, 0, 5, 6, 7, 4]]) is not here: it is a valid PCN box with l and w swapped
+@pytest.mark.parametrize("order", [[1, 0, 2, 3, 4, 5, 6, 7], [4, 5, 6, 7, 0, 1, 2, 3], list(range(7, -1, -1))])
+@pytest.mark.parametrize(
+    "fn",
+    [
+        lambda c: to_canonical(np.zeros((2, 3)), c),
+        lambda c: from_canonical(np.zeros((2, 3)), c),
+        canonical_transform,
+        canonical_params,
+    ],
+)
+def test_canonical_frame_rejects_corners_out_of_order(fn, order):
+    with pytest.raises(ValueError, match="box: expected 8 box corners in PCN order"):
+        fn(_box().corners()[order])
+
+
+@pytest.mark.parametrize("rtol", [np.nan, np.inf, "x", None, True, 0.0, -1e-4])
+def test_box_from_corners_rejects_bad_rtol(rtol):
+    with pytest.raises(ValueError, match="rtol: expected a"):
+        box_from_corners(_box().corners(), rtol=rtol)
+
+
+@pytest.mark.parametrize("fn", [farthest_point_sampling, farthest_point_sampling_bucket])
+def test_fps_indices_do_not_depend_on_scale_or_offset(fn):
+    cloud = np.random.default_rng(0).standard_normal((1000, 3))
+    ref = fn(cloud, 100)
+    assert len(set(ref.tolist())) == 100
+    for scale in (1e-30, 1e39, 1e-300, 1e300):
+        np.testing.assert_array_equal(fn(cloud * scale, 100), ref, err_msg=f"scale {scale}")
+    np.testing.assert_array_equal(fn(cloud * 1e-3 + 1e3, 100), ref)
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: points_in_box(np.zeros((2, 3)), _box().to_array()), "box: expected a Box3D, got ndarray"),
+        (lambda: velo_to_cam(np.zeros((2, 3)), None), "calib: expected a KittiCalib, got NoneType"),
+        (lambda: cam_to_velo(np.zeros((2, 3)), {}), "calib: expected a KittiCalib, got dict"),
+        (lambda: box_from_kitti_label([0, 1, 9], [1.5, 1.6, 4], 0.0, None), "calib: expected a KittiCalib"),
+        (lambda: box_to_kitti_label(_box().to_array(), _calib()), "box: expected a Box3D, got ndarray"),
+        (lambda: box_to_kitti_label(_box(), None), "calib: expected a KittiCalib, got NoneType"),
+    ],
+)
+def test_box_functions_reject_wrong_types(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+SINGULAR = [np.zeros((3, 3)), np.diag([1.0, 1.0, 0.0]), np.arange(1.0, 10.0).reshape(3, 3)]  # last: only by rounding
+
+
+@pytest.mark.parametrize("m", SINGULAR)
+def test_singular_calib_and_transform(m):
+    with pytest.raises(ValueError, match="R0_rect: expected an invertible matrix"):
+        KittiCalib(m, np.eye(3, 4))
+    with pytest.raises(ValueError, match="Tr_velo_to_cam: expected an invertible matrix"):
+        KittiCalib(np.eye(3), np.concatenate([m, np.ones((3, 1))], axis=1))
+    with pytest.raises(ValueError, match="T: expected an invertible matrix"):
+        invert_rigid(rigid(m, np.ones(3)))
+
+
+def test_calib_from_file_errors_name_the_file(tmp_path):
+    r0 = "R0_rect: 1 0 0 0 1 0 0 0 1\n"
+    tr = "Tr_velo_to_cam: 0 -1 0 0 0 0 -1 0 1 0 0 0\n"
+    cases = {
+        "short.txt": (r0.replace(" 1\n", "\n") + tr, r"R0_rect to be 9 numbers in .*short\.txt"),
+        "text.txt": (r0 + tr.replace("-1 0 1", "-1 x 1"), r"Tr_velo_to_cam to be 12 numbers in .*text\.txt"),
+        "nan.txt": (r0.replace("0 1 0", "0 nan 0") + tr, r"bad calibration in .*nan\.txt: R0_rect: expected finite"),
+        "flat.txt": (r0.replace("0 0 1", "0 0 0") + tr, r"flat\.txt: R0_rect: expected an invertible matrix"),
+        "calib_cam_to_cam.txt": ("calib_time: 09-Jan-2012 13:57:47\n" + r0 + tr, None),  # unused entries are fine
+    }
+    for name, (text, match) in cases.items():
+        (tmp_path / name).write_text(text)
+        if match is None:
+            assert KittiCalib.from_file(tmp_path / name).R0_rect[2, 2] == 1.0
+            continue
+        with pytest.raises(ValueError, match=match):
+            KittiCalib.from_file(tmp_path / name)
+    (tmp_path / "binary.txt").write_bytes(b"\xff\xfe\x00R0")
+    with pytest.raises(ValueError, match=r"path: expected a text calib file, .*binary\.txt"):
+        KittiCalib.from_file(tmp_path / "binary.txt")
+    with pytest.raises(FileNotFoundError, match=r"missing\.txt"):
+        KittiCalib.from_file(tmp_path / "missing.txt")
+    with pytest.raises(ValueError, match="path: expected a str or Path, got NoneType"):
+        KittiCalib.from_file(None)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("s", [1e-200, 1e-120, 1e120, 1e200])
+def test_box_rejects_sizes_without_a_finite_positive_volume(s):
+    with pytest.raises(ValueError, match="size: expected .* a finite positive volume"):
+        Box3D([0.0, 0, 0], [s, s, s], 0.3)
+
+
+def test_iou_at_extreme_scales_and_far_from_the_origin():
+    half_shifted = box_iou_3d(Box3D([0.0, 0, 0], [2.0, 1, 1], 0.0), Box3D([1.0, 0, 0], [2.0, 1, 1], 0.0))
+    for s in (1e-100, 1e100):  # volumes still representable
+        a = Box3D([0.0, 0, 0], [2 * s, s, s], 0.0)
+        assert box_iou_3d(a, a) == pytest.approx(1.0)
+        assert box_iou_3d(a, Box3D([s, 0, 0], [2 * s, s, s], 0.0)) == pytest.approx(half_shifted)
+    a, b = Box3D([0.0, 0, 0], [4.0, 2, 1.5], 0.3), Box3D([0.5, 0, 0], [4.0, 2, 1.5], 0.5)
+    for offset in (1e6, 1e8, 1e10):  # e.g. UTM coordinates
+        shifted = [Box3D(box.center + offset, box.size, box.yaw) for box in (a, b)]
+        assert box_iou_3d(*shifted) == pytest.approx(box_iou_3d(a, b), rel=1e-6)
+    unit = Box3D([0.0, 0, 0], [1.0, 1, 1], 0.0)
+    for far in (1e100, 1e300):  # the far box's corners collapse to one point: it must not count as overlapping
+        assert box_iou_3d(unit, Box3D([far, far, 0.0], [1.0, 1, 1], 0.2)) == 0.0
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: ball_query(np.zeros((1, 3)), np.zeros((3, 3)), 0.5, 10**9), r"k: expected Q \* k <= MAX_SAMPLES"),
+        (lambda: ball_query(np.zeros((10**4, 3)), np.zeros((3, 3)), 0.5, 10**4), r"k: expected Q \* k <= MAX_SAMPL"),
+        (lambda: sample_surface(np.eye(3), [[0, 1, 2]], 10**10, 0), "m: expected an integer >= 1 and <= 10000000"),
+        (lambda: resample_indices(5, 10**12, 0), "m: expected an integer >= 1 and <= 10000000"),
+        (lambda: resample(np.zeros((5, 3)), MAX_SAMPLES + 1, 0), "m: expected an integer >= 1 and <= 10000000"),
+    ],
+)
+def test_sampling_rejects_huge_counts(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_sampling_bounds_leave_ordinary_use_alone():
+    assert ball_query(np.zeros((2, 3)), np.zeros((3, 3)), 0.5, 1000).shape == (2, 1000)  # k > N: padded
+    assert resample_indices(10**12, 3, 0).shape == (3,)  # a large population is fine: only the output is bounded
+
+
+@pytest.mark.parametrize(
+    "R",
+    [np.zeros((3, 3)), 2 * np.eye(3), np.diag([1.0, 1.0, -1.0]), np.eye(3) + 1e-3, rigid(np.zeros((3, 3)), np.ones(3))],
+)
+def test_rotation_error_rejects_non_rotations(R):
+    with pytest.raises(ValueError, match=r"R_est: expected a rotation \(orthonormal within 1e-06, det \+1\)"):
+        rotation_error_deg(R, np.eye(3))
+    with pytest.raises(ValueError, match=r"R_gt: expected a rotation"):
+        rotation_error_deg(np.eye(3), R)
+
+
+def test_rotation_error_accepts_float32_rotations():
+    R = random_rotation(0)
+    assert rotation_error_deg(R.astype(np.float32), R) == pytest.approx(0.0, abs=1e-3)
