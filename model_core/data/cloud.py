@@ -8,6 +8,7 @@ names the file in its errors: the path, the stream's ``name`` or an explicit ``n
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import BinaryIO, NamedTuple, TypeAlias
 
@@ -64,6 +65,44 @@ def open_sink(sink: str | os.PathLike[str] | BinaryIO) -> tuple[BinaryIO, bool]:
     if hasattr(sink, "write"):
         return sink, False
     raise TypeError(f"path_or_buffer: expected a path or a binary stream, got {type(sink).__name__}")
+
+
+_ATTRIBUTE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # goes into a file's header as it is
+
+
+def writable_points(points: np.ndarray) -> np.ndarray:
+    """A writer's ``points``: an (N, 3) array of real numbers (not complex, bool or objects)."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3 or points.dtype.kind not in "fiu":
+        raise ValueError(f"points: expected an (N, 3) array of real numbers, got {points.dtype} of shape "
+                         f"{points.shape}")
+    return points
+
+
+def writable_colors(colors: np.ndarray | None, n: int) -> np.ndarray | None:
+    """A writer's ``colors`` as (n, 3) uint8: integer rgb in 0-255 (floats are refused, not guessed at); None stays
+    None."""
+    if colors is None:
+        return None
+    colors = np.asarray(colors)
+    if colors.shape != (n, 3) or colors.dtype.kind not in "iu":
+        raise ValueError(f"colors: expected integer rgb in 0-255 (uint8) of shape ({n}, 3), got {colors.dtype} of "
+                         f"shape {colors.shape}")
+    if colors.size and (colors.min() < 0 or colors.max() > 255):
+        raise ValueError("colors: values must lie in 0-255")
+    return colors.astype(np.uint8)
+
+
+def writable_extra(key: object, value: np.ndarray, n: int, taken: dict[str, np.ndarray]) -> np.ndarray:
+    """A writer's ``extra[key]``: a name of ASCII letters, digits and underscores that is not in ``taken`` (the
+    file's other columns), and an (n,) array of real numbers."""
+    if not isinstance(key, str) or not _ATTRIBUTE_NAME.fullmatch(key):
+        raise ValueError(f"extra[{key!r}]: expected a name of ASCII letters, digits and underscores, not starting "
+                         "with a digit")
+    value = np.asarray(value)
+    if key in taken or value.shape != (n,) or value.dtype.kind not in "fiu":
+        raise ValueError(f"extra[{key!r}]: expected a new ({n},) numeric attribute, got {value.dtype} {value.shape}")
+    return value
 
 
 def check_cloud(cloud: PointCloud, label: str, nonfinite: str = "raise") -> PointCloud:

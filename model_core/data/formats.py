@@ -30,6 +30,9 @@ def _format_of(source: Source, filename_or_format: str | None) -> tuple[str, str
         if not isinstance(source, str | os.PathLike):
             raise ValueError("filename_or_format: required when the input is bytes or a stream")
         filename_or_format = str(source)
+    if not isinstance(filename_or_format, str):
+        raise ValueError(f"filename_or_format: expected a file name or one of {FORMATS}, got "
+                         f"{type(filename_or_format).__name__}")
     text = filename_or_format.strip().lower().lstrip(".")
     if text in FORMATS:
         return text, ""
@@ -122,13 +125,7 @@ def load_points(
     if fmt == "bin":
         if columns is None:
             columns = 5 if filename.endswith(".pcd.bin") else 4
-        data, label = read_source(path_or_bytes, label)
-        if nonfinite == "drop":  # read_float32_bin rejects non-finite values, so decode here
-            if len(data) % (4 * columns):
-                read_float32_bin(data, columns, name=label)  # raises the size error
-            values = np.frombuffer(data, dtype="<f4").reshape(-1, columns)
-        else:
-            values = read_float32_bin(data, columns, name=label)
+        values = read_float32_bin(path_or_bytes, columns, name=label, finite=nonfinite != "drop")
         return check_cloud(cloud_from_columns(values, label), label, nonfinite or "raise")
     data, label = read_source(path_or_bytes, label)
     values = read_npy(data, label) if fmt == "npy" else _read_table(data, label)

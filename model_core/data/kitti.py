@@ -19,6 +19,7 @@ import numpy as np
 
 from model_core.data.cloud import Source, read_source, source_label
 from model_core.geometry.boxes import Box3D, KittiCalib, box_from_kitti_label, points_in_box
+from model_core.geometry.validation import as_points
 
 
 class KittiObject(NamedTuple):
@@ -43,11 +44,13 @@ def _text(source: Source, name: str | None) -> tuple[str, str]:
         raise ValueError(f"{label}: not a text file ({err})") from err
 
 
-def read_float32_bin(path_or_bytes: Source, columns: int, *, name: str | None = None) -> np.ndarray:
+def read_float32_bin(
+    path_or_bytes: Source, columns: int, *, name: str | None = None, finite: bool = True
+) -> np.ndarray:
     """Read a headerless little-endian float32 scan as an (N, columns) array.
 
-    Raises ValueError naming the file when its size is not a multiple of 4 * columns bytes or a
-    value is not finite.
+    Raises ValueError naming the file when its size is not a multiple of 4 * columns bytes or, unless
+    ``finite=False`` (NaN/inf are then left for the caller), a value is not finite.
     """
     if not isinstance(columns, int) or columns < 3:
         raise ValueError(f"columns: expected an int >= 3, got {columns!r}")
@@ -60,10 +63,10 @@ def read_float32_bin(path_or_bytes: Source, columns: int, *, name: str | None = 
             "truncated, or another column count"
         )
     values = np.frombuffer(data, dtype="<f4").reshape(-1, columns).astype(np.float32)  # (N, columns)
-    finite = np.isfinite(values)
-    if not finite.all():
-        bad = int(np.flatnonzero(~finite.all(axis=1))[0])
-        raise ValueError(f"{label}: {int((~finite).sum())} non-finite values (first in row {bad})")
+    ok = np.isfinite(values)
+    if finite and not ok.all():
+        bad = int(np.flatnonzero(~ok.all(axis=1))[0])
+        raise ValueError(f"{label}: {int((~ok).sum())} non-finite values (first in row {bad})")
     return values
 
 
@@ -158,7 +161,10 @@ def read_kitti_calib(path_or_bytes: Source, *, name: str | None = None) -> Kitti
     for key in ("R0_rect", "Tr_velo_to_cam"):
         if key not in matrices:
             raise ValueError(f"{label}: calib has no {key} (keys: {sorted(matrices)})")
-    return KittiCalib(R0_rect=matrices["R0_rect"], Tr_velo_to_cam=matrices["Tr_velo_to_cam"])
+    try:
+        return KittiCalib(R0_rect=matrices["R0_rect"], Tr_velo_to_cam=matrices["Tr_velo_to_cam"])
+    except ValueError as e:  # e.g. a singular R0_rect
+        raise ValueError(f"{label}: {e}") from e
 
 
 def read_kitti_plane(path_or_bytes: Source, *, name: str | None = None) -> np.ndarray:
@@ -176,18 +182,29 @@ def kitti_frame_objects(
     velodyne: np.ndarray,
     labels: list[KittiObject],
     calib: KittiCalib,
-    classes: tuple[str, ...] | None = ("Car",),
+    classes: str | tuple[str, ...] | list[str] | set[str] | None = ("Car",),
 ) -> list[tuple[KittiObject, Box3D, np.ndarray]]:
     """The labelled objects of one frame with their velodyne boxes and the points inside them.
 
-    velodyne: (N, C >= 3) scan, velodyne frame; labels: the frame's ``read_kitti_labels``; classes: the label
-    types to keep (None keeps all but DontCare).
+    velodyne: (N, C >= 3) scan, velodyne frame; labels: the frame's ``read_kitti_labels``; calib: its
+    ``read_kitti_calib``; classes: the label types to keep, compared whole: a tuple, list or set of names, or one
+    name as a str (never its substrings: "Car" does not keep "Ca"); None keeps all but DontCare.
     Returns [(object, Box3D in the velodyne frame, points (n, 3) float32 inside the box)] in label order.
     """
     velodyne = np.asarray(velodyne)
     if velodyne.ndim != 2 or velodyne.shape[1] < 3:
         raise ValueError(f"velodyne: expected an (N, C >= 3) array, got shape {velodyne.shape}")
-    xyz = velodyne[:, :3]  # (N, 3)
+    xyz = as_points(velodyne[:, :3], "velodyne", min_points=0)  # (N, 3) float64; refuses non-numeric, NaN, inf
+    if not isinstance(labels, list | tuple) or not all(isinstance(obj, KittiObject) for obj in labels):
+        raise ValueError(f"labels: expected a list of KittiObject (read_kitti_labels), got {type(labels).__name__}")
+    if not isinstance(calib, KittiCalib):
+        raise ValueError(f"calib: expected a KittiCalib (read_kitti_calib), got {type(calib).__name__}")
+    if isinstance(classes, str):
+        classes = (classes,)
+    if classes is not None and (not isinstance(classes, tuple | list | set | frozenset)
+                                or not all(isinstance(c, str) for c in classes)):
+        raise ValueError(f"classes: expected label type names (a tuple, list or set of str, or a str) or None, got "
+                         f"{classes!r}")
     result = []
     for obj in labels:
         if obj.type == "DontCare" or (classes is not None and obj.type not in classes):

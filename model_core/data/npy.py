@@ -1,10 +1,11 @@
 """.npy arrays from untrusted bytes: the header is read and checked before numpy allocates anything.
 
-``np.load`` (which this replaces for bytes in memory) trusts the header: a 128-byte file declaring shape (10**12, 3) makes it allocate 11 TiB up front
-(MemoryError), and a damaged header surfaces as OverflowError, SyntaxError or tokenize's TokenError, not only
-ValueError. ``read_npy`` turns every unreadable file into a ValueError naming it, and reads only once the
-data the header declares is there; ``declared_shape`` gives the shape from the header alone, so a caller can
-refuse a file that is too large before reading it (as ``ply.declared_vertices`` does); ``npy_bytes`` writes one.
+``np.load`` (which this replaces for bytes in memory) trusts the header: a 128-byte file declaring shape
+(10**12, 3) makes it allocate 11 TiB up front (MemoryError), and a damaged header surfaces as OverflowError,
+SyntaxError or tokenize's TokenError, not only ValueError. ``read_npy`` turns every unreadable file into a
+ValueError naming it, and reads only once the data the header declares is there; ``declared_shape`` gives the
+shape from the header alone, so a caller can refuse a file that is too large before reading it (as
+``ply.declared_vertices`` does); ``npy_bytes`` writes one.
 """
 
 from __future__ import annotations

@@ -21,10 +21,20 @@ import lzf
 import numpy as np
 import pypcd4
 
-from model_core.data.cloud import PointCloud, Source, check_cloud, open_sink, read_source
+from model_core.data.cloud import (
+    PointCloud,
+    Source,
+    check_cloud,
+    open_sink,
+    read_source,
+    writable_colors,
+    writable_extra,
+    writable_points,
+)
 
 _ENCODINGS = ("ascii", "binary", "binary_compressed")
 _PCD_TYPES = {"f": "F", "u": "U", "i": "I"}
+_PCD_SIZES = {"f": (4, 8), "u": (1, 2, 4, 8), "i": (1, 2, 4, 8)}  # what read_pcd reads (pypcd4 has no float16)
 _PAD_PREFIX = "#$%&~~"  # pypcd4's name for padding fields declared as "_"
 MAX_VALUES_PER_POINT = 1024  # the widest PCL point type, the ESF descriptor, has 640
 
@@ -165,6 +175,9 @@ def _decode(data: bytes, label: str) -> PointCloud:
     missing = [axis for axis in "xyz" if axis not in meta.fields]
     if missing:
         raise ValueError(f"{label}: PCD has no fields {missing} (fields: {list(meta.fields)})")
+    counts = {field: count for field, count in zip(meta.fields, meta.count, strict=True) if field in ("x", "y", "z")}
+    if any(count != 1 for count in counts.values()):
+        raise ValueError(f"{label}: PCD fields x y z must have COUNT 1, got {counts}")
     points = np.stack([rows[axis] for axis in "xyz"], axis=1).astype(np.float32)  # (N, 3)
     colors = None
     extra: dict[str, np.ndarray] = {}
@@ -199,30 +212,17 @@ def read_pcd(path_or_bytes: Source, *, name: str | None = None, nonfinite: str =
 def _columns(
     points: np.ndarray, colors: np.ndarray | None, extra: dict[str, np.ndarray] | None, ascii_rgb: bool
 ):
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3 or not np.issubdtype(points.dtype, np.number):
-        raise ValueError(f"points: expected an (N, 3) numeric array, got shape {points.shape}")
+    points = writable_points(points)
     n = points.shape[0]
+    colors = writable_colors(colors, n)
     columns: dict[str, np.ndarray] = {axis: points[:, i].astype(np.float32) for i, axis in enumerate("xyz")}
     if colors is not None:
-        colors = np.asarray(colors)
-        if colors.shape != (n, 3) or np.issubdtype(colors.dtype, np.floating):
-            raise ValueError(
-                f"colors: expected an ({n}, 3) integer array in 0-255, got {colors.dtype} {colors.shape}"
-            )
-        if colors.size and (colors.min() < 0 or colors.max() > 255):
-            raise ValueError("colors: values must lie in 0-255")
         c = colors.astype(np.uint32)
         packed = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]  # (N,) 0x00RRGGBB
         # Binary files store rgb as float32 bits (PCL's PointXYZRGB); ASCII stores the integer (U 4).
         columns["rgb"] = packed if ascii_rgb else packed.view(np.float32)
     for key, value in (extra or {}).items():
-        value = np.asarray(value)
-        if key in columns or value.shape != (n,) or value.dtype.kind not in "fiu":
-            raise ValueError(
-                f"extra[{key!r}]: expected a new ({n},) numeric attribute, got {value.dtype} {value.shape}"
-            )
-        columns[key] = value
+        columns[key] = writable_extra(key, value, n, columns)
     return n, columns
 
 
@@ -239,7 +239,7 @@ def pcd_bytes(
     n, columns = _columns(points, colors, extra, ascii_rgb=encoding == "ascii")
     dtypes = [np.dtype(v.dtype).newbyteorder("<") for v in columns.values()]
     for key, dt in zip(columns, dtypes, strict=True):
-        if dt.kind not in _PCD_TYPES or dt.itemsize not in (1, 2, 4, 8):
+        if dt.itemsize not in _PCD_SIZES.get(dt.kind, ()):
             raise ValueError(f"extra[{key!r}]: dtype {dt} cannot be stored in a PCD")
     header = (
         "\n".join(

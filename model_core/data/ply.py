@@ -23,7 +23,16 @@ from typing import BinaryIO
 import numpy as np
 import plyfile
 
-from model_core.data.cloud import PointCloud, Source, check_cloud, open_sink, read_source
+from model_core.data.cloud import (
+    PointCloud,
+    Source,
+    check_cloud,
+    open_sink,
+    read_source,
+    writable_colors,
+    writable_extra,
+    writable_points,
+)
 
 _COLOR_NAMES = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue"))
 
@@ -51,7 +60,7 @@ def _mappable(data: bytes) -> BinaryIO:
     """``data`` as a real file that numpy can memory-map: an anonymous in-memory file on Linux, a temporary one
     elsewhere."""
     f = os.fdopen(os.memfd_create("ply", os.MFD_CLOEXEC), "w+b") if hasattr(os, "memfd_create") \
-        else tempfile.TemporaryFile()
+        else tempfile.TemporaryFile()  # noqa: SIM115 (closed by the caller)
     f.write(data)
     f.seek(0)
     return f
@@ -151,6 +160,9 @@ def _vertex_cloud(ply: plyfile.PlyData, label: str) -> PointCloud:
     missing = [axis for axis in "xyz" if axis not in names]
     if missing:
         raise ValueError(f"{label}: PLY vertex element lacks properties {missing} (has {list(names)})")
+    for prop in names:
+        if vertex.dtype[prop].kind == "O":
+            raise ValueError(f"{label}: list property {prop!r} on vertices is not supported")
     points = np.stack([vertex[axis] for axis in "xyz"], axis=1).astype(np.float32)  # (N, 3)
     used = {"x", "y", "z"}
     colors = None
@@ -163,8 +175,6 @@ def _vertex_cloud(ply: plyfile.PlyData, label: str) -> PointCloud:
     for prop in names:
         if prop in used:
             continue
-        if vertex.dtype[prop].kind == "O":
-            raise ValueError(f"{label}: list property {prop!r} on vertices is not supported")
         extra[prop] = np.ascontiguousarray(vertex[prop])
     return PointCloud(points, colors, extra)
 
@@ -217,30 +227,36 @@ def read_ply_mesh(path_or_bytes: Source, *, name: str | None = None) -> tuple[Po
     return vertices, _triangles(ply, len(vertices.points), label)
 
 
+_PLY_TYPES = ("i1", "u1", "i2", "u2", "i4", "u4", "f4", "f8")  # PLY's scalar types, as numpy kind and size
+
+
+def _ply_column(key: str, value: np.ndarray) -> np.ndarray:
+    """``extra[key]`` in a PLY type: 64-bit integers (numpy's default int) become 32-bit ones when they fit."""
+    if value.dtype.kind in "iu" and value.dtype.itemsize == 8:
+        narrow = np.iinfo(f"{value.dtype.kind}4")
+        if value.size and (value.min() < narrow.min or value.max() > narrow.max):
+            raise ValueError(f"extra[{key!r}]: values outside [{narrow.min}, {narrow.max}] cannot be stored in a PLY "
+                             f"(it has no 64-bit integers), got {value.min()}..{value.max()}")
+        value = value.astype(narrow.dtype)
+    if f"{value.dtype.kind}{value.dtype.itemsize}" not in _PLY_TYPES:
+        raise ValueError(f"extra[{key!r}]: dtype {value.dtype} cannot be stored in a PLY; expected one of {_PLY_TYPES}")
+    return value
+
+
 def _vertex_array(
     points: np.ndarray, colors: np.ndarray | None, extra: dict[str, np.ndarray] | None
 ) -> np.ndarray:
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3 or not np.issubdtype(points.dtype, np.number):
-        raise ValueError(f"points: expected an (N, 3) numeric array, got shape {points.shape}")
+    points = writable_points(points)
     n = points.shape[0]
+    colors = writable_colors(colors, n)
     dtype_fields: list[tuple[str, str]] = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     columns: dict[str, np.ndarray] = {axis: points[:, i] for i, axis in enumerate("xyz")}
     if colors is not None:
-        colors = np.asarray(colors)
-        if colors.shape != (n, 3):
-            raise ValueError(f"colors: expected an ({n}, 3) array, got shape {colors.shape}")
-        if np.issubdtype(colors.dtype, np.floating):
-            raise ValueError("colors: expected integer rgb in 0-255 (uint8), got floats")
-        if colors.size and (colors.min() < 0 or colors.max() > 255):
-            raise ValueError("colors: values must lie in 0-255")
         for i, channel in enumerate(("red", "green", "blue")):
             dtype_fields.append((channel, "u1"))
             columns[channel] = colors[:, i]
     for key, value in (extra or {}).items():
-        value = np.asarray(value)
-        if key in columns or value.shape != (n,):
-            raise ValueError(f"extra[{key!r}]: expected a new ({n},) attribute, got shape {value.shape}")
+        value = _ply_column(key, writable_extra(key, value, n, columns))
         dtype_fields.append((key, value.dtype.newbyteorder("<").str))
         columns[key] = value
     vertex = np.empty(n, dtype=dtype_fields)
@@ -263,11 +279,14 @@ def write_ply(
     ASCII with ``binary=False``."""
     if byte_order not in ("<", ">"):
         raise ValueError(f"byte_order: expected '<' or '>', got {byte_order!r}")
-    elements = [plyfile.PlyElement.describe(_vertex_array(points, colors, extra), "vertex")]
+    vertex = _vertex_array(points, colors, extra)
+    elements = [plyfile.PlyElement.describe(vertex, "vertex")]
     if faces is not None:
         faces = np.asarray(faces)
-        if faces.ndim != 2 or faces.shape[1] != 3:
-            raise ValueError(f"faces: expected an (F, 3) integer array, got shape {faces.shape}")
+        if faces.ndim != 2 or faces.shape[1] != 3 or faces.dtype.kind not in "iu":
+            raise ValueError(f"faces: expected an (F, 3) integer array, got {faces.dtype} of shape {faces.shape}")
+        if faces.size and (faces.min() < 0 or faces.max() >= len(vertex)):
+            raise ValueError(f"faces: vertex indices must lie in [0, {len(vertex)}), got {faces.min()}..{faces.max()}")
         face = np.empty(len(faces), dtype=[("vertex_indices", "O")])
         face["vertex_indices"] = list(faces.astype(np.int32))
         elements.append(plyfile.PlyElement.describe(face, "face", val_types={"vertex_indices": "i4"}))

@@ -18,6 +18,7 @@ import struct
 import time
 
 import numpy as np
+import plyfile
 import pytest
 from hypothesis import HealthCheck, given, settings
 
@@ -115,6 +116,16 @@ def test_ply_count_the_header_pattern_does_not_match_is_not_a_crash():
     assert read_ply(data, name="c.ply").points.shape == (0, 3)
 
 
+@pytest.mark.parametrize("text", [True, False])
+def test_ply_list_typed_xyz_is_a_value_error_naming_the_file(text):
+    vertex = np.empty(2, dtype=[("x", "O"), ("y", "<f4"), ("z", "<f4")])
+    vertex["x"], vertex["y"], vertex["z"] = [np.zeros(2, np.float32), np.ones(1, np.float32)], 0, 0
+    buf = io.BytesIO()
+    plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex", val_types={"x": "f4"})], text=text).write(buf)
+    _refused(lambda d: read_ply(d, name="l.ply"), buf.getvalue(), r"l\.ply: list property 'x' on vertices is not "
+             r"supported")  # was numpy's "setting an array element with a sequence."
+
+
 # --- PCD ---
 
 
@@ -140,6 +151,16 @@ def test_pcd_binary_sizes_are_checked_against_the_file():
     short = packed[:offset] + struct.pack("<II", 10**6, uncompressed) + packed[offset + 8:]
     _refused(lambda d: read_pcd(d, name="c.pcd"), short, r"c\.pcd: PCD binary_compressed data says 1000000 compressed")
     assert declared_data_bytes(packed) == 480 and declared_data_bytes(b"junk") is None
+
+
+@pytest.mark.parametrize("encoding", ["ascii", "binary"])
+def test_pcd_xyz_with_count_above_one_is_a_value_error_naming_the_file(encoding):
+    table = POINTS.reshape(30, 4)  # x twice, y, z: 16-byte rows
+    body = "".join(f"{a} {b} {c} {d}\n" for a, b, c, d in table).encode() if encoding == "ascii" else table.tobytes()
+    data = (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 2 1 1\nWIDTH 30\nHEIGHT 1\n"
+            b"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 30\nDATA " + encoding.encode() + b"\n" + body)
+    _refused(lambda d: read_pcd(d, name="c.pcd"), data,
+             r"c\.pcd: PCD fields x y z must have COUNT 1, got \{'x': 2, 'y': 1, 'z': 1\}")  # was "no field of name x"
 
 
 # --- every format: mutated valid files ---

@@ -210,6 +210,64 @@ def test_write_ply_validates():
         ply_bytes(np.zeros((4, 3)), np.zeros((4, 3)))
 
 
+# writers: bad arguments are ValueErrors naming them, never numpy's or plyfile's errors or a file that cannot be read
+WRITERS = [pytest.param(ply_bytes, id="ply"), pytest.param(pcd_bytes, id="pcd")]
+
+
+@pytest.mark.parametrize("write", WRITERS)
+@pytest.mark.parametrize("colors", [np.full((4, 3), "a"), np.full((4, 3), 7, dtype=object), np.ones((4, 3), bool),
+                                    np.zeros((4, 3)), np.zeros((4, 2), np.uint8)])
+def test_writers_refuse_colours_that_are_not_integer_rgb(write, colors):
+    with pytest.raises(ValueError, match=r"colors: expected integer rgb in 0-255 \(uint8\) of shape \(4, 3\)"):
+        write(np.zeros((4, 3)), colors)
+
+
+@pytest.mark.parametrize("write", WRITERS)
+@pytest.mark.parametrize("dtype", [complex, bool, object])
+def test_writers_refuse_points_that_are_not_real_numbers(write, dtype):
+    with pytest.raises(ValueError, match=rf"points: expected an \(N, 3\) array of real numbers, got {np.dtype(dtype)}"):
+        write(np.ones((4, 3), dtype=dtype))  # complex ones lost their imaginary part with only a ComplexWarning
+
+
+@pytest.mark.parametrize("write", WRITERS)
+@pytest.mark.parametrize("key", ["a b", "a\nDATA ascii", "", "1st", "é", 3])
+def test_writers_refuse_extra_names_that_would_corrupt_the_header(write, key):
+    with pytest.raises(ValueError, match=r"extra\[.*\]: expected a name of ASCII letters, digits and underscores"):
+        write(np.zeros((4, 3)), extra={key: np.zeros(4, np.float32)})
+
+
+@pytest.mark.parametrize("write", WRITERS)
+@pytest.mark.parametrize("value", [np.full(4, 1, dtype=object), np.full(4, "a"), np.zeros(4, complex),
+                                   np.zeros(4, bool), np.zeros(4, np.float16)])
+def test_writers_refuse_extra_dtypes_they_cannot_store(write, value):
+    with pytest.raises(ValueError, match=r"extra\['foo'\]: (expected a new \(4,\) numeric attribute|dtype float16 "
+                                         r"cannot be stored in a P)"):
+        write(np.zeros((4, 3)), extra={"foo": value})
+
+
+def test_ply_writes_64_bit_integer_extras_as_32_bit_when_they_fit():
+    points = np.zeros((3, 3), np.float32)
+    label, big = np.array([0, 5, -7]), np.array([0, 1, 2**31], dtype=np.int64)
+    unsigned = np.array([0, 1, 2**32 - 1], dtype=np.uint64)
+    result = read_ply(ply_bytes(points, extra={"label": label, "unsigned": unsigned}))
+    assert result.extra["label"].dtype == np.int32 and result.extra["label"].tolist() == [0, 5, -7]
+    assert result.extra["unsigned"].dtype == np.uint32 and result.extra["unsigned"].tolist() == unsigned.tolist()
+    with pytest.raises(ValueError, match=r"extra\['big'\]: values outside \[-2147483648, 2147483647\] cannot be "
+                                         r"stored in a PLY"):
+        ply_bytes(points, extra={"big": big})
+
+
+@pytest.mark.parametrize("faces, match", [
+    ([[0, 1, -2]], r"faces: vertex indices must lie in \[0, 4\), got -2\.\.1"),
+    ([[0, 1, 4]], r"faces: vertex indices must lie in \[0, 4\), got 0\.\.4"),
+    ([[0, 1, 2.5]], r"faces: expected an \(F, 3\) integer array, got float64 of shape \(1, 3\)"),
+    ([[0, 1, 2, 3]], r"faces: expected an \(F, 3\) integer array, got int64 of shape \(1, 4\)"),
+])
+def test_write_ply_checks_faces(faces, match):
+    with pytest.raises(ValueError, match=match):
+        write_ply(io.BytesIO(), np.zeros((4, 3)), faces=faces)
+
+
 # --- PCD ---
 
 
@@ -323,6 +381,13 @@ def test_pcd_count_greater_than_one():
     )
 
 
+@pytest.mark.parametrize("encoding", ["ascii", "binary", "binary_compressed"])
+def test_pcd_extra_dtypes_read_pcd_reads_are_written_and_read_back(encoding):
+    extra = {dt: np.arange(4).astype(dt) for dt in ("i1", "u1", "i2", "u2", "i4", "u4", "i8", "u8", "f4", "f8")}
+    result = read_pcd(pcd_bytes(np.ones((4, 3)), encoding=encoding, extra=extra))
+    assert all(result.extra[k].dtype == v.dtype and np.array_equal(result.extra[k], v) for k, v in extra.items())
+
+
 # --- KITTI and raw float32 scans ---
 
 CALIB_TEXT = """P0: 7.07e+02 0 6.04e+02 0 0 7.07e+02 1.8e+02 0 0 0 1 0
@@ -429,6 +494,26 @@ def test_kitti_frame_objects_crops_points_in_box():
         kitti_frame_objects(scan[:, :2], [obj], calib)
 
 
+def test_kitti_frame_objects_matches_whole_class_names_and_names_bad_arguments():
+    calib = read_kitti_calib(CALIB_TEXT.encode())
+    car = KittiObject("Car", 0.0, 0, 0.0, np.zeros(4), np.array([1.5, 1.6, 3.9]), np.array([0, 1.6, 10.0]), 0.0)
+    ca = car._replace(type="Ca")
+    scan = np.zeros((5, 4), np.float32)
+    for classes in ("Car", ["Car"], {"Car"}, ("Car",)):  # a str is one name, never substrings of it
+        assert [o.type for o, _, _ in kitti_frame_objects(scan, [car, ca], calib, classes=classes)] == ["Car"]
+    for classes in (5, ["Car", 5]):
+        with pytest.raises(ValueError, match=r"classes: expected label type names"):
+            kitti_frame_objects(scan, [car], calib, classes=classes)
+    for labels in (5, ["Car 0 0 0"]):
+        with pytest.raises(ValueError, match=r"labels: expected a list of KittiObject"):
+            kitti_frame_objects(scan, labels, calib)
+    with pytest.raises(ValueError, match=r"calib: expected a KittiCalib"):
+        kitti_frame_objects(scan, [car], {"R0_rect": np.eye(3)})
+    scan[2, 1] = np.nan
+    with pytest.raises(ValueError, match=r"velodyne: expected finite values"):
+        kitti_frame_objects(scan, [car], calib)
+
+
 # --- PCN layout, VoteNet ScanNet, Scan2CAD boxes ---
 
 
@@ -531,11 +616,29 @@ def test_load_points_dispatch(tmp_path, cloud):
     ]
 
 
+@pytest.mark.parametrize("nonfinite", [None, "drop"])
+@pytest.mark.parametrize("columns", [0, 1.5, -1, 2, "4"])
+def test_load_points_checks_bin_columns(columns, nonfinite):
+    with pytest.raises(ValueError, match=r"columns: expected an int >= 3"):  # was ZeroDivisionError, TypeError ...
+        load_points(np.zeros((4, 4), np.float32).tobytes(), "a.bin", columns=columns, nonfinite=nonfinite)
+
+
+def test_load_points_drops_nonfinite_bin_rows():
+    values = np.arange(16, dtype=np.float32).reshape(4, 4)
+    values[1, 2] = np.nan
+    assert load_points(values.tobytes(), "a.bin", nonfinite="drop").points.tolist() == values[[0, 2, 3], :3].tolist()
+    with pytest.raises(ValueError, match=r"a\.bin: 1 non-finite values \(first in row 1\)"):
+        load_points(values.tobytes(), "a.bin")
+
+
 def test_load_points_errors():
     with pytest.raises(ValueError, match=r"filename_or_format: unsupported format 'a\.las'"):
         load_points(b"", "a.las")
     with pytest.raises(ValueError, match=r"filename_or_format: required"):
         load_points(b"")
+    for fmt in (5, b"ply"):
+        with pytest.raises(ValueError, match=r"filename_or_format: expected a file name or one of \('ply'"):
+            load_points(b"", fmt)
     with pytest.raises(ValueError, match=r"t\.txt: rows have different numbers of values \[2, 3\]"):
         load_points(b"1 2 3\n4 5\n", "t.txt")
     with pytest.raises(ValueError, match=r"t\.xyz: expected an \(N, C >= 3\) table"):
