@@ -34,9 +34,11 @@ OUTPUT_POINTS = 16384  # the completion's default size (the paper's)
 # is far outside any crop, and keeps the network's float32 arithmetic finite (at ~1e30 it overflows to NaN)
 CANONICAL_LIMIT = 10.0
 # A box's centre coordinates (sensor frame) and dimensions, metres: beyond these the answer, float32 in the sensor
-# frame, loses its precision (1e4 m: ~1 mm) or overflows; no vehicle is 100 m long
+# frame, loses its precision (1e4 m: ~1 mm) or overflows; no vehicle is 100 m long, and none is under 1 cm (a box
+# that small is degenerate: the canonical frame, in box lengths, would blow its points up by over 100x)
 SENSOR_LIMIT_M = 1e4
 MAX_BOX_SIZE_M = 100.0
+MIN_BOX_SIZE_M = 0.01
 
 
 class ModelLoadError(RuntimeError):
@@ -100,8 +102,9 @@ def _check_box(box: Any) -> None:
         raise ValueError(f"box: expected a Box3D, got {type(box).__name__}")
     if np.abs(box.center).max() > SENSOR_LIMIT_M:
         raise ValueError(f"box: expected a centre within {SENSOR_LIMIT_M:g} m of the sensor, got {box.center.tolist()}")
-    if box.size.max() > MAX_BOX_SIZE_M:
-        raise ValueError(f"box: expected a vehicle's size, at most {MAX_BOX_SIZE_M:g} m, got {box.size.tolist()}")
+    if box.size.max() > MAX_BOX_SIZE_M or box.size.min() < MIN_BOX_SIZE_M:
+        raise ValueError(f"box: expected a vehicle's size, each of l, w, h in [{MIN_BOX_SIZE_M:g}, {MAX_BOX_SIZE_M:g}] "
+                         f"m, got {box.size.tolist()}")
 
 
 class CompletionModel:
@@ -155,17 +158,20 @@ class CompletionPipeline:
         """Complete one scan.
 
         points: (N, 3), N >= 1; in the sensor frame when `box` is given (then the answer is too), else in the
-        canonical object frame. num_points: 1 .. the model's dense output size.
+        canonical object frame. model: a loaded model's name, None for the default. num_points: an integer from 1
+        to the model's dense output size.
         """
         t0 = time.perf_counter()
-        name = model or self.default
-        if name not in self.models:
-            raise ValueError(f"model: expected one of {sorted(self.models)}, got {name!r}")
+        name = self.default if model is None else model
+        if not isinstance(name, str) or name not in self.models:
+            raise ValueError(f"model: expected one of {sorted(self.models)} or None, got {name!r}")
         net = self.models[name]
         pts = as_points(points, "points", min_points=1)
         if box is not None:
             _check_box(box)
-        if not isinstance(num_points, int | np.integer) or not 1 <= num_points <= net.num_dense:
+        if isinstance(num_points, bool) or not isinstance(num_points, int | np.integer) or not (
+            1 <= num_points <= net.num_dense
+        ):
             raise ValueError(f"num_points: expected an integer in [1, {net.num_dense}], got {num_points!r}")
         canonical = to_canonical(pts, box) if box is not None else pts
         check_within(canonical, "points", CANONICAL_LIMIT,

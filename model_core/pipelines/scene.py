@@ -17,6 +17,8 @@ Way of a request (REFERENCES.md §2, ``docs/scene.md``):
    ``mesh_resolution``^3 grid (densely only near the surface, found on a half-resolution grid first); marching
    cubes at 0 and the mesh is placed in the box. An object whose decoded
    field has no 0 crossing falls back to the class-mean embedding, then to the box itself (``mesh_source``).
+   A network that gives NaN or Inf (a fault of the model, not of the request) raises ``RuntimeError``, never a
+   fallback mesh.
 
 Models: three manifest entries with ``task`` "scene-detector", "scene-encoder" and "scene-decoder" (written by
 ``python -m export scene``), each sha256-checked. Shapes: N points, K objects, R grid resolution.
@@ -33,7 +35,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from model_core.geometry.validation import check_within
+from model_core.geometry.validation import as_points, check_count, check_within
 from model_core.pipelines.completion import MANIFEST, ModelLoadError, open_session, read_manifest
 from model_core.pipelines.scene_decode import (
     VOTENET_NMS_IOU,
@@ -88,7 +90,10 @@ class _Session:
         self.inputs = [i.name for i in self.session.get_inputs()]
 
     def run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
-        return self.session.run(None, feeds)
+        out = self.session.run(None, feeds)
+        if not all(np.isfinite(o).all() for o in out):  # a fault of the model, not of the input
+            raise RuntimeError(f"{self.name}: the network gave non-finite output for a valid input")
+        return out
 
 
 def _check_int(value: Any, name: str, lo: int, hi: int) -> int:
@@ -98,17 +103,16 @@ def _check_int(value: Any, name: str, lo: int, hi: int) -> int:
 
 
 def _check_scene_points(points: Any, max_points: int) -> np.ndarray:
-    """(N, 3) or (N, 6) float64 scene points, finite, with room-scale coordinates."""
+    """(N, 3) or (N, 6) float64 scene points: real numbers, finite (``as_points``), with room-scale coordinates."""
     try:
-        pts = np.asarray(points, dtype=np.float64)
+        arr = np.asarray(points)
     except (TypeError, ValueError) as e:
         raise ValueError(f"points: expected an (N, 3) or (N, 6) array of numbers ({e})") from None
-    if pts.ndim != 2 or pts.shape[1] not in (3, 6):
-        raise ValueError(f"points: expected shape (N, 3) xyz or (N, 6) xyz rgb, got {pts.shape}")
-    if not 1 <= len(pts) <= max_points:
-        raise ValueError(f"points: expected 1 to {max_points} points, got {len(pts)}")
-    if not np.isfinite(pts).all():
-        raise ValueError("points: expected finite numbers (found NaN or inf)")
+    if arr.ndim != 2 or arr.shape[1] not in (3, 6):
+        raise ValueError(f"points: expected shape (N, 3) xyz or (N, 6) xyz rgb, got {arr.shape}")
+    if not 1 <= len(arr) <= max_points:
+        raise ValueError(f"points: expected 1 to {max_points} points, got {len(arr)}")
+    pts = as_points(arr, "points", dims=arr.shape[1])
     check_within(pts[:, :3], "points", SCENE_LIMIT_M, "room-scale coordinates in metres (subtract a local "
                  "origin from georeferenced scans)")
     return pts
@@ -118,6 +122,7 @@ class ScenePipeline:
     """Detector + shape encoder + decoder of a models folder, loaded once (sha256-checked)."""
 
     def __init__(self, models_dir: str | Path, threads: int = 2, max_input_points: int = 500_000) -> None:
+        self.max_input_points = check_count(max_input_points, "max_input_points")
         models_dir = Path(models_dir)
         manifest = read_manifest(models_dir)
         found: dict[str, tuple[str, dict]] = {}
@@ -144,7 +149,6 @@ class ScenePipeline:
         dec = self.decoder.entry["config"]
         self.class_means = np.asarray(dec["class_means"], dtype=np.float32)  # (NC, C)
         self.extent = float(dec.get("extent", 0.55))
-        self.max_input_points = int(max_input_points)
 
     @property
     def model_versions(self) -> dict[str, str]:
@@ -227,9 +231,11 @@ class ScenePipeline:
     ) -> SceneResult:
         """Detect and mesh every object of one scan: points (N, 3) xyz or (N, 6) xyz rgb (0-255), z up, metres.
 
-        score_threshold in [0, 1]; max_objects 1..``MAX_OBJECTS``; mesh_resolution ``MIN``..``MAX_MESH_RESOLUTION``.
-        stop: polled before the shape codes and before each object's mesh; when it returns True the work ends with
+        score_threshold in [0, 1]; max_objects 1..``MAX_OBJECTS``; mesh_resolution ``MIN``..``MAX_MESH_RESOLUTION``;
+        seed: an integer >= 0 (the detector's subset and the objects' resampling). stop: None or a callable, polled
+        before the shape codes and before each object's mesh; when it returns True the work ends with
         ``TimeoutError`` (a server's deadline: the largest request, 128 objects at 64^3, takes over a minute).
+        Every argument is checked (``ValueError``) before any work.
         """
         t0 = time.perf_counter()
         pts = _check_scene_points(points, self.max_input_points)
@@ -239,6 +245,9 @@ class ScenePipeline:
             raise ValueError(f"score_threshold: expected a number in [0, 1], got {score_threshold!r}")
         max_objects = _check_int(max_objects, "max_objects", 1, MAX_OBJECTS)
         mesh_resolution = _check_int(mesh_resolution, "mesh_resolution", MIN_MESH_RESOLUTION, MAX_MESH_RESOLUTION)
+        seed = check_count(seed, "seed", minimum=0)
+        if stop is not None and not callable(stop):
+            raise ValueError(f"stop: expected a callable or None, got {type(stop).__name__}")
         det = self.detect(pts, float(score_threshold), max_objects, seed=seed)
         t1 = time.perf_counter()
         n = len(det["boxes"])

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from model_core.geometry.boxes import Box3D, box_iou_3d
-from model_core.geometry.validation import as_points, check_count
+from model_core.geometry.validation import as_points, as_rng, check_count, check_finite, check_positive
 
 __all__ = [
     "DecodedBoxes",
@@ -57,8 +57,13 @@ class DecodedBoxes(NamedTuple):
 
 
 def height_above_floor(xyz: np.ndarray, percentile: float = 1.0) -> np.ndarray:
-    """(N, 1) float32 height above the floor, floor = the ``percentile``-th percentile of z (VoteNet / RfD-Net)."""
+    """(N, 1) float32 height above the floor, floor = the ``percentile``-th percentile of z (VoteNet / RfD-Net).
+
+    percentile: in [0, 100]."""
     pts = as_points(xyz, "xyz")
+    percentile = check_finite(percentile, "percentile")
+    if not 0.0 <= percentile <= 100.0:
+        raise ValueError(f"percentile: expected a number in [0, 100], got {percentile}")
     return (pts[:, 2:3] - np.percentile(pts[:, 2], percentile)).astype(np.float32)
 
 
@@ -87,23 +92,31 @@ def detector_input(xyz: np.ndarray, rgb: np.ndarray | None, m1: int) -> tuple[np
     return np.concatenate(feats, axis=1), fps_indices(xyz, m1)
 
 
-def subsample_indices(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
-    """(m,) indices into n points: without replacement when n >= m, else all of them plus random repeats."""
+def subsample_indices(n: int, m: int, rng: int | np.random.Generator) -> np.ndarray:
+    """(m,) indices into n points: without replacement when n >= m, else all of them plus random repeats.
+
+    n, m >= 1; rng: a numpy Generator or an int seed (``as_rng``)."""
+    n, m, rng = check_count(n, "n"), check_count(m, "m"), as_rng(rng, "rng")
     if n >= m:
         return rng.choice(n, m, replace=False)
     return np.concatenate([rng.permutation(n), rng.choice(n, m - n, replace=True)])
 
 
 def angle_to_class(angle: np.ndarray, num_bins: int) -> tuple[np.ndarray, np.ndarray]:
-    """Headings (radians, any range) -> (bin (…,) int64, residual (…,) in [-pi/NH, pi/NH))."""
+    """Finite headings (radians, any range) -> (bin (…,) int64, residual (…,) in [-pi/NH, pi/NH)); num_bins >= 1."""
+    num_bins = check_count(num_bins, "num_bins")
+    angle = np.asarray(angle, dtype=np.float64)
+    if not np.isfinite(angle).all():
+        raise ValueError("angle: expected finite headings in radians, got NaN or Inf")
     per = 2 * math.pi / num_bins
-    shifted = np.mod(np.asarray(angle, dtype=np.float64) + per / 2, 2 * math.pi)
+    shifted = np.mod(angle + per / 2, 2 * math.pi)
     cls = np.minimum(np.floor(shifted / per).astype(np.int64), num_bins - 1)
     return cls, shifted - (cls * per + per / 2)
 
 
 def class_to_angle(cls: np.ndarray, residual: np.ndarray, num_bins: int) -> np.ndarray:
-    """Inverse of :func:`angle_to_class`, wrapped to [-pi, pi)."""
+    """Inverse of :func:`angle_to_class`, wrapped to [-pi, pi); num_bins >= 1."""
+    num_bins = check_count(num_bins, "num_bins")
     angle = np.asarray(cls, dtype=np.float64) * (2 * math.pi / num_bins) + np.asarray(residual, dtype=np.float64)
     return np.mod(angle + math.pi, 2 * math.pi) - math.pi
 
@@ -133,11 +146,16 @@ def decode_boxes(
     Args:
         center: (P, 3); heading_scores, heading_residuals: (P, NH), residuals in radians; size_scores: (P, NS);
         size_residuals: (P, NS, 3) metres; sem_scores: (P, NC) logits; objectness: (P, 2) logits;
-        mean_sizes: (NS, 3); min_size: sizes are clipped below at this (a residual can push a size to <= 0).
+        mean_sizes: (NS, 3); min_size: > 0, sizes are clipped below at this (a residual can push a size to <= 0).
     Returns:
         :class:`DecodedBoxes`; heading = best bin centre + that bin's residual, size = the best size class's mean +
         its residual, label = argmax of the class scores, score = softmax(objectness)[:, 1].
+    Raises:
+        ValueError naming the argument for a wrong shape or a NaN / Inf value. ``ScenePipeline`` checks the
+        network's outputs before they get here: NaN or Inf from the detector is a ``RuntimeError`` (a model fault)
+        there; no proposal is dropped silently.
     """
+    min_size = check_positive(min_size, "min_size")
     center = as_points(center, "center", min_points=0)
     p = len(center)
     nh = np.asarray(heading_scores).shape[-1] if np.ndim(heading_scores) == 2 else -1
@@ -170,13 +188,19 @@ def decode_boxes(
         raise ValueError(f"sem_scores: expected a ({p}, NC) array, got shape {sem.shape}")
     hs, hr = np.asarray(heading_scores, np.float64), np.asarray(heading_residuals, np.float64)
     ss, sr = np.asarray(size_scores, np.float64), np.asarray(size_residuals, np.float64)
+    obj = np.asarray(objectness, np.float64)
+    values = {"heading_scores": hs, "heading_residuals": hr, "size_scores": ss, "size_residuals": sr,
+              "sem_scores": sem, "objectness": obj, "mean_sizes": ms}
+    for name, a in values.items():
+        if not np.isfinite(a).all():
+            raise ValueError(f"{name}: expected finite values, got {int((~np.isfinite(a)).sum())} NaN or Inf")
     h_cls = hs.argmax(axis=1)
     heading = class_to_angle(h_cls, _take(hr, h_cls), nh)
     s_cls = ss.argmax(axis=1)
     size = np.maximum(ms[s_cls] + sr[np.arange(p), s_cls], min_size)  # (P, 3)
     sem_p = _softmax(sem)
     label = sem_p.argmax(axis=1)
-    score = _softmax(np.asarray(objectness, np.float64))[:, 1]
+    score = _softmax(obj)[:, 1]
     return DecodedBoxes(center, size, heading, label.astype(np.int64), score, _take(sem_p, label), sem_p)
 
 
@@ -192,8 +216,8 @@ def nms_3d(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.25, labels: np.
     whose footprint circles or z ranges do not meet are skipped before the exact IoU (it is 0 there).
 
     Args:
-        boxes: (K, 7) [cx, cy, cz, l, w, h, heading]; scores: (K,); iou: threshold in [0, 1];
-        labels: optional (K,) ints.
+        boxes: (K, 7) finite [cx, cy, cz, l, w, h, heading], sizes > 0; scores: (K,) finite; iou: threshold in
+        [0, 1]; labels: optional (K,) ints.
     Returns:
         (K',) int64 indices of the kept boxes, by descending score.
     """
@@ -203,7 +227,14 @@ def nms_3d(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.25, labels: np.
     s = np.asarray(scores, dtype=np.float64)
     if s.shape != (len(b),):
         raise ValueError(f"scores: expected shape ({len(b)},), got {s.shape}")
-    if not 0.0 <= float(iou) <= 1.0:
+    b = as_points(b, "boxes", min_points=0, dims=7)  # finite
+    flat = (b[:, 3:6] <= 0).any(axis=1)
+    if flat.any():
+        raise ValueError(f"boxes: expected sizes l, w, h > 0 in columns 3-5, got {int(flat.sum())} box(es) without")
+    if not np.isfinite(s).all():
+        raise ValueError(f"scores: expected finite values, got {int((~np.isfinite(s)).sum())} NaN or Inf")
+    iou = check_finite(iou, "iou")
+    if not 0.0 <= iou <= 1.0:
         raise ValueError(f"iou: expected a threshold in [0, 1], got {iou}")
     lab = np.zeros(len(b), dtype=np.int64) if labels is None else np.asarray(labels)
     if lab.shape != (len(b),):

@@ -91,7 +91,7 @@ def mesh_from_grid(values: np.ndarray, box: np.ndarray | None = None, extent: fl
     """Marching cubes at level 0 of decoder values on :func:`grid_points` (negative inside), placed in ``box``.
 
     Args:
-        values: (R^3,) or (R, R, R) decoder outputs tanh(f); box: (7,) or None to stay in the unit box frame.
+        values: (R^3,) or (R, R, R) finite decoder outputs tanh(f); box: (7,) or None to stay in the unit box frame.
     Returns:
         the mesh with outward normals (empty when the values do not cross 0).
     """
@@ -102,6 +102,8 @@ def mesh_from_grid(values: np.ndarray, box: np.ndarray | None = None, extent: fl
     if r < 2 or r**3 != v.size:
         raise ValueError(f"values: expected R^3 grid values with R >= 2, got {v.size} values")
     v = v.reshape(r, r, r)
+    if not np.isfinite(v).all():
+        raise ValueError(f"values: expected finite decoder values, got {int((~np.isfinite(v)).sum())} NaN or Inf")
     if not (v.min() < 0.0 < v.max()):
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
     step = 2 * extent / (r - 1)

@@ -182,7 +182,7 @@ def test_reconstruct_stops_between_objects_when_asked(models):
      ({"points": np.zeros((0, 3))}, "1 to"), ({"mesh_resolution": 65}, "mesh_resolution"),
      ({"mesh_resolution": 4}, "mesh_resolution"), ({"max_objects": 0}, "max_objects"),
      ({"max_objects": 10_000}, "max_objects"), ({"score_threshold": 1.5}, "score_threshold"),
-     ({"score_threshold": "high"}, "score_threshold"), ({"points": [["a", "b", "c"]]}, "numbers")],
+     ({"score_threshold": "high"}, "score_threshold"), ({"points": [["a", "b", "c"]]}, "numeric")],
 )
 def test_reconstruct_rejects_bad_input(models, kwargs, match):
     from model_core.pipelines.scene import ScenePipeline

@@ -18,7 +18,8 @@ def pipe(tiny_models_dir):
 
 
 BOX = Box3D(center=[12.0, -3.0, -0.98], size=[4.2, 1.7, 1.5], yaw=0.7)
-TINY_BOX = Box3D(center=[12.0, -3.0, -0.98], size=[1e-6, 1e-6, 1e-6], yaw=0.0)  # far too small for its points
+TINY_BOX = Box3D(center=[12.0, -3.0, -0.98], size=[1e-6, 1e-6, 1e-6], yaw=0.0)  # under a centimetre: no vehicle
+SMALL_BOX = Box3D(center=[12.0, -3.0, -0.98], size=[0.02, 0.02, 0.02], yaw=0.0)  # 0.5 m away is 25 box lengths
 
 
 def test_sensor_frame_answer_is_the_canonical_answer_mapped_back(pipe):
@@ -49,12 +50,18 @@ def test_any_input_size_gives_the_requested_output(pipe, n, model):
         ({"points": np.zeros((4, 2))}, "points"),
         ({"points": [[0, 0, 0]], "num_points": 0}, "num_points"),
         ({"points": [[0, 0, 0]], "num_points": 10**6}, "num_points"),
+        ({"points": [[0, 0, 0]], "num_points": True}, "num_points"),  # not read as 1
+        ({"points": [[0, 0, 0]], "num_points": 64.0}, "num_points"),
         ({"points": [[0, 0, 0]], "model": "x"}, "model"),
+        ({"points": [[0, 0, 0]], "model": ["s2unet"]}, "model"),  # unhashable: was a TypeError
+        ({"points": [[0, 0, 0]], "model": 0}, "model"),  # falsy: was the default model
+        ({"points": [[0, 0, 0]], "model": ""}, "model"),
         ({"points": [[0, 0, 0]], "box": "box"}, "box"),
         ({"points": [[1e30, 0, 0], [0, 0, 0]], "num_points": 64}, "canonical object frame"),  # float32 overflow
         ({"points": [[30.0, 2.0, -1.0]], "num_points": 64}, "canonical object frame"),  # metres, no box
         ({"points": BOX.center + [[500.0, 0, 0]], "box": BOX, "num_points": 64}, "near its box"),
-        ({"points": [[12.0, -3.0, -0.98], [12.5, -3.0, -1.0]], "box": TINY_BOX, "num_points": 64}, "near its box"),
+        ({"points": [[12.0, -3.0, -0.98], [12.5, -3.0, -1.0]], "box": TINY_BOX, "num_points": 64}, "vehicle's size"),
+        ({"points": [[12.0, -3.0, -0.98], [12.5, -3.0, -1.0]], "box": SMALL_BOX, "num_points": 64}, "near its box"),
         ({"points": [[0, 0, 0]], "box": Box3D([0, 0, 0], [1e300, 1, 1], 0.0)}, "vehicle's size"),  # inf on the way back
         ({"points": [[1e6, 0, 0]], "box": Box3D([1e6, 0, 0], [4, 2, 1.5], 0.0)}, "centre within"),
     ],

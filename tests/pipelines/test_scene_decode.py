@@ -20,6 +20,7 @@ from model_core.pipelines.scene_decode import (
     height_above_floor,
     nms_3d,
     select_detections,
+    subsample_indices,
 )
 
 MEAN_SIZES = np.array(
@@ -38,6 +39,19 @@ def test_heading_bins_round_trip():
     np.testing.assert_allclose(np.sin(back), np.sin(angles), atol=1e-9)
     assert (back >= -math.pi).all() and (back < math.pi).all()
     assert angle_to_class(np.array([0.0]), 12)[0][0] == 0  # bin 0 is centred on heading 0
+
+
+@pytest.mark.parametrize("num_bins", [0, -1, 1.5, True])
+def test_heading_bins_reject_a_bad_number_of_bins(num_bins):
+    with pytest.raises(ValueError, match="num_bins"):
+        angle_to_class(np.zeros(3), num_bins)
+    with pytest.raises(ValueError, match="num_bins"):
+        class_to_angle(np.zeros(3, dtype=np.int64), np.zeros(3), num_bins)
+
+
+def test_heading_bins_reject_a_nan_angle():  # was: class INT64_MIN
+    with pytest.raises(ValueError, match="angle: expected finite"):
+        angle_to_class(np.array([0.1, np.nan]), 12)
 
 
 def _one_hot_logits(idx: np.ndarray, n: int) -> np.ndarray:
@@ -90,18 +104,39 @@ def test_decode_inverts_the_target_encoding():
     assert dec.boxes.shape == (k, 7)
 
 
-def test_decode_rejects_mismatched_shapes():
-    p = 4
-    args = dict(
+def _decode_args(p: int = 4) -> dict[str, np.ndarray]:
+    return dict(
         center=np.zeros((p, 3)), heading_scores=np.zeros((p, 12)), heading_residuals=np.zeros((p, 12)),
         size_scores=np.zeros((p, 8)), size_residuals=np.zeros((p, 8, 3)), sem_scores=np.zeros((p, 8)),
-        objectness=np.zeros((p, 2)), mean_sizes=MEAN_SIZES,
+        objectness=np.zeros((p, 2)), mean_sizes=MEAN_SIZES.copy(),
     )  # fmt: skip
+
+
+def test_decode_rejects_mismatched_shapes():
+    p = 4
+    args = _decode_args(p)
     assert len(decode_boxes(**args).score) == p
     with pytest.raises(ValueError, match="size_residuals: expected shape"):
         decode_boxes(**{**args, "size_residuals": np.zeros((p, 8))})
     with pytest.raises(ValueError, match="objectness: expected shape"):
         decode_boxes(**{**args, "objectness": np.zeros((p + 1, 2))})
+
+
+@pytest.mark.parametrize(
+    "name", ["center", "heading_scores", "heading_residuals", "size_scores", "size_residuals", "sem_scores",
+             "objectness", "mean_sizes"],
+)  # fmt: skip
+def test_decode_rejects_non_finite_values(name):  # was: NaN scores or sizes passed through
+    args = _decode_args()
+    args[name].reshape(-1)[1] = np.nan
+    with pytest.raises(ValueError, match=f"{name}: expected finite"):
+        decode_boxes(**args)
+
+
+@pytest.mark.parametrize("min_size", [-1.0, 0.0, np.nan, True, "small"])
+def test_decode_rejects_a_min_size_that_is_not_positive(min_size):  # was: negative or NaN sizes
+    with pytest.raises(ValueError, match="min_size"):
+        decode_boxes(**_decode_args(), min_size=min_size)
 
 
 def test_nms_removes_a_duplicate_and_keeps_a_disjoint_box():
@@ -122,6 +157,42 @@ def test_nms_rejects_bad_input():
         nms_3d(np.zeros((3, 8)), np.zeros(3))
     with pytest.raises(ValueError, match="scores: expected shape"):
         nms_3d(np.zeros((3, 7)), np.zeros(2))
+
+
+A_BOX = [0.0, 0.0, 0.5, 1.0, 0.8, 1.0, 0.3]
+
+
+@pytest.mark.parametrize(
+    ("boxes", "scores", "iou", "match"),
+    [
+        ([[np.nan, 0, 0.5, 1, 0.8, 1, 0.3]], [0.9], 0.25, "boxes: expected finite"),
+        ([[0, 0, 0.5, 0.0, 0.8, 1, 0.3]], [0.9], 0.25, "boxes: expected sizes"),
+        ([[0, 0, 0.5, 1.0, -0.8, 1, 0.3]], [0.9], 0.25, "boxes: expected sizes"),
+        ([A_BOX], [np.nan], 0.25, "scores: expected finite"),
+        ([A_BOX], [0.9], "a", "iou: expected a number"),
+        ([A_BOX], [0.9], np.nan, "iou: expected a finite number"),
+        ([A_BOX], [0.9], 1.5, "iou: expected a threshold"),
+    ],
+)
+def test_nms_rejects_non_finite_or_flat_boxes_and_a_bad_threshold(boxes, scores, iou, match):
+    with pytest.raises(ValueError, match=match):
+        nms_3d(np.array(boxes, dtype=np.float64), np.array(scores), iou=iou)
+
+
+def test_subsample_indices_checks_its_arguments():
+    with pytest.raises(ValueError, match="n: expected an integer"):
+        subsample_indices(0, 5, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="m: expected an integer"):
+        subsample_indices(5, 2.0, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="rng"):
+        subsample_indices(5, 3, "rng")
+    np.testing.assert_array_equal(subsample_indices(5, 8, 3), subsample_indices(5, 8, np.random.default_rng(3)))
+
+
+@pytest.mark.parametrize("percentile", ["x", 150.0, np.nan])
+def test_height_above_floor_checks_the_percentile(percentile):
+    with pytest.raises(ValueError, match="percentile"):
+        height_above_floor(np.zeros((4, 3)), percentile)
 
 
 def test_fps_indices_are_an_fps_and_pad_small_clouds():
@@ -168,6 +239,16 @@ def test_coarse_to_fine_gives_the_dense_mesh_with_fewer_queries(resolution):
     assert len(a.faces) > 0
     np.testing.assert_allclose(b.vertices, a.vertices, atol=1e-6)
     np.testing.assert_array_equal(b.faces, a.faces)
+
+
+def test_mesh_from_grid_rejects_non_finite_values():  # was: an empty mesh, as if the values did not cross 0
+    from model_core.pipelines.scene_objects import grid_points, mesh_from_grid
+
+    values = _field(grid_points(16))
+    assert len(mesh_from_grid(values).faces) > 0
+    values[7] = np.nan
+    with pytest.raises(ValueError, match="values: expected finite"):
+        mesh_from_grid(values)
 
 
 def test_coarse_to_fine_at_or_below_the_coarse_size_is_dense():
