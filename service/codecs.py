@@ -35,6 +35,8 @@ from service.errors import (
     NotAcceptable,
     TooManyPoints,
     UnsupportedMediaType,
+    brief,
+    validation_message,
 )
 from service.schemas import BoxIn, CompleteOptions
 
@@ -73,10 +75,9 @@ def negotiate(accept: str | None, offered: tuple[str, ...] = ANSWER_TYPES) -> st
     wins ties and wildcards; no header means the first). Raises NotAcceptable when nothing offered is accepted."""
     if not accept or not accept.strip():
         return offered[0]
-    best, best_q = None, 0.0
-    for rank, item in enumerate(accept.split(",")):
+    items = []
+    for item in accept.split(","):
         parts = [p.strip() for p in item.split(";")]
-        kind = _ALIASES.get(parts[0].lower(), parts[0].lower())
         q = 1.0
         for param in parts[1:]:
             key, _, value = param.partition("=")
@@ -85,10 +86,16 @@ def negotiate(accept: str | None, offered: tuple[str, ...] = ANSWER_TYPES) -> st
                     q = float(value)
                 except ValueError:
                     q = 0.0
-        if not math.isfinite(q) or q <= 0:
+        items.append((_ALIASES.get(parts[0].lower(), parts[0].lower()), q if math.isfinite(q) else 0.0))
+    refused = {kind for kind, q in items if q <= 0}  # "type;q=0" refuses that type, even under a wildcard
+    best, best_q = None, 0.0
+    for rank, (kind, q) in enumerate(items):
+        if q <= 0:
             continue
         if kind in ("*/*", "application/*"):
-            candidates = list(offered)
+            candidates = [t for t in offered if t not in refused]
+            if not candidates:
+                continue
         elif kind in offered:
             candidates = [kind]
         else:
@@ -98,7 +105,7 @@ def negotiate(accept: str | None, offered: tuple[str, ...] = ANSWER_TYPES) -> st
         if score > best_q:
             best, best_q = candidates[0], score
     if best is None:
-        raise NotAcceptable(f"Accept: none of {accept!r} is offered here; offered: {', '.join(offered)}")
+        raise NotAcceptable(f"Accept: none of {brief(accept)} is offered here; offered: {', '.join(offered)}")
     return best
 
 
@@ -109,6 +116,8 @@ def check_points(values: Any, max_points: int, name: str = "points", columns: tu
                  shape: str = "an (N, 3) array") -> np.ndarray:
     """(N, C) float32 from anything array-like, C one of ``columns`` (``shape`` names them in messages);
     InvalidInput (422) or TooManyPoints (413) otherwise."""
+    if isinstance(values, list):  # parsed JSON, where numpy would also take "1.5" and true as numbers
+        _check_json_numbers(values, name, shape)
     try:
         with np.errstate(all="ignore"):  # what does not convert to a finite value is reported below
             arr = np.asarray(values, dtype=np.float64)
@@ -127,6 +136,21 @@ def check_points(values: Any, max_points: int, name: str = "points", columns: tu
         raise InvalidInput(f"{name}: {int((~finite).sum())} point(s) with NaN or Inf or beyond float32's range "
                            f"(first at index {int(np.flatnonzero(~finite)[0])})")
     return arr
+
+
+def _check_json_numbers(rows: list, name: str, shape: str) -> None:
+    """InvalidInput when a JSON point list holds anything but numbers (strings, true / false, null, objects);
+    rows that are not lists are left to the shape check. ~10 ms for 200,000 points."""
+    kinds = set()
+    for row in rows:
+        kinds.update(map(type, row) if isinstance(row, list) else (type(row),))
+    bad = kinds - {int, float, list}
+    if bad:
+        raise InvalidInput(f"{name}: expected {shape} of numbers, got values of JSON type "
+                           f"{', '.join(sorted(_JSON_TYPES.get(t, t.__name__) for t in bad))}")
+
+
+_JSON_TYPES = {str: "string", bool: "boolean", type(None): "null", dict: "object"}
 
 
 def box_from_model(box: BoxIn, name: str = "box") -> Box3D:
@@ -159,8 +183,7 @@ def parse_box_json(text: str | bytes) -> Box3D:
         errors = e.errors()
         if any(err.get("type") == "json_invalid" for err in errors):
             raise MalformedInput(f"box: not valid JSON ({errors[0].get('msg')})") from e
-        raise InvalidInput("box: " + "; ".join(f"{'.'.join(map(str, err['loc']))}: {err['msg']}"
-                                               for err in errors[:3])) from e
+        raise InvalidInput(validation_message(errors, "box")) from e
 
 
 # ------------------------------------------------------------------------------------------------- bodies
@@ -193,8 +216,7 @@ def _options(obj: Any, where: str) -> tuple[Any, CompleteOptions]:
     try:
         options = CompleteOptions.model_validate(rest)
     except ValidationError as e:
-        raise InvalidInput("; ".join(f"{where}.{'.'.join(map(str, err['loc']))}: {err['msg']}"
-                                     for err in e.errors()[:3])) from e
+        raise InvalidInput(validation_message(list(e.errors()), where)) from e
     return obj["points"], options
 
 
@@ -324,7 +346,7 @@ def decode_file(data: bytes, filename: str, max_points: int) -> np.ndarray:
     if suffix == "npy":
         return decode_npy(data, max_points, filename)
     if suffix not in FORMATS:
-        raise UnsupportedMediaType(f"file: cannot read {filename!r}; expected one of .{', .'.join(FORMATS)}")
+        raise UnsupportedMediaType(f"file: cannot read {brief(filename)}; expected one of .{', .'.join(FORMATS)}")
     check_declared_size(data, suffix, filename, max_points)
     try:
         cloud = load_points(data, filename)
@@ -343,8 +365,21 @@ async def read_form(request: Request, max_files: int = 3):
 
     try:
         return await request.form(max_files=max_files, max_fields=16)
-    except HTTPException as e:  # Starlette turns python-multipart errors into 400s
+    except HTTPException as e:  # Starlette turns most python-multipart errors into 400s
         raise MalformedInput(f"body: malformed multipart form ({e.detail})") from e
+    except ValueError as e:  # the parser's own errors (a wrong boundary, a part without headers) are ValueErrors
+        raise MalformedInput(f"body: malformed multipart form ({e})") from e
+
+
+def check_form_fields(form, allowed: tuple[str, ...], hint: str = "") -> None:
+    """InvalidInput for a form field not in ``allowed`` or given twice (a typo must not pass unnoticed)."""
+    unknown = sorted({k for k in form if k not in allowed})
+    if unknown:
+        raise InvalidInput(f"form: unknown field(s) {', '.join(brief(k) for k in unknown[:5])}; expected "
+                           f"{', '.join(map(repr, allowed))}" + (f" ({hint})" if hint else ""))
+    twice = [k for k in allowed if len(form.getlist(k)) > 1]
+    if twice:
+        raise InvalidInput(f"form: field(s) {', '.join(map(repr, twice))} given more than once")
 
 
 def form_file(form, field: str) -> UploadFile:
@@ -356,15 +391,21 @@ def form_file(form, field: str) -> UploadFile:
     return value
 
 
-async def read_points_body(request: Request, kind: str, max_points: int) -> tuple[np.ndarray, Any]:
+async def read_points_body(request: Request, kind: str, max_points: int, form_fields: tuple[str, ...] = ("file",),
+                           hint: str = "the options go in the query string") -> tuple[np.ndarray, Any]:
     """The points of a non-JSON body of media type ``kind`` (octet-stream, npy, PLY, or a multipart form's
-    ``file`` part) and the parsed form (None unless multipart), decoding in a worker thread."""
+    ``file`` part) and the parsed form (None unless multipart), decoding in a worker thread. A form may hold only
+    ``form_fields`` (``hint`` says where the rest go)."""
     from starlette.concurrency import run_in_threadpool
 
     if kind == MULTIPART:
-        form = await read_form(request, max_files=1)
-        upload = form_file(form, "file")
-        data, filename = await upload.read(), upload.filename or "upload"
+        form = await read_form(request, max_files=2)  # 2, so that a box sent as a file gets its own message
+        try:
+            check_form_fields(form, form_fields, hint)
+            upload = form_file(form, "file")
+            data, filename = await upload.read(), upload.filename or "upload"
+        finally:  # uploads over 1 MB are spooled to temporary files: free them now, not at garbage collection
+            await form.close()
         return await run_in_threadpool(decode_file, data, filename, max_points), form
     decoders = {OCTET: decode_octet, NPY: decode_npy, PLY: decode_ply}
     return await run_in_threadpool(decoders[kind], await request.body(), max_points), None

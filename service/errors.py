@@ -16,6 +16,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 log = logging.getLogger("service.errors")
 
@@ -95,6 +96,13 @@ STATUS: dict[type[Exception], tuple[int, str]] = {
 }
 
 
+def brief(value: object, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters: what error messages echo of the client's input, so that a
+    20 MiB model name or field name does not come back as a 20 MiB error."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 class ErrorBody(BaseModel):
     code: str
     message: str
@@ -125,10 +133,13 @@ def response_for(exc: Exception) -> JSONResponse:
     return error_response(status, code, message, headers)
 
 
-def _validation_message(errors: list[dict[str, Any]], limit: int = 3) -> str:
+def validation_message(errors: list[dict[str, Any]], prefix: str = "", limit: int = 3) -> str:
+    """``'prefix.loc: msg; ...'`` for pydantic's ``errors`` (each location part cut to 80 characters: field names
+    come from the client)."""
     parts = []
     for err in errors[:limit]:
-        where = ".".join(str(p) for p in err.get("loc", ()) if p != "body") or "body"
+        loc = ".".join(str(p)[:80] for p in err.get("loc", ()) if p != "body")
+        where = ".".join(x for x in (prefix, loc) if x) or "body"
         parts.append(f"{where}: {err.get('msg', 'invalid')}")
     more = len(errors) - limit
     return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
@@ -142,14 +153,24 @@ async def _on_request_validation(request: Request, exc: Exception) -> JSONRespon
     assert isinstance(exc, RequestValidationError | ValidationError)
     errors = list(exc.errors())
     if any(e.get("type") == "json_invalid" for e in errors):
-        return error_response(400, "malformed_input", "body: " + _validation_message(errors))
-    return error_response(422, "invalid_input", _validation_message(errors))
+        return error_response(400, "malformed_input", "body: " + validation_message(errors))
+    return error_response(422, "invalid_input", validation_message(errors))
 
 
 async def _on_http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     code = HTTPStatus(exc.status_code).phrase.lower().replace(" ", "_").replace("-", "_")
     return error_response(exc.status_code, code, str(exc.detail), dict(exc.headers or {}))
+
+
+# nginx's code for a request whose client closed the connection before the answer: no client reads it, but the
+# access log and the metrics count it as the client's doing, not as a server error
+CLIENT_CLOSED = 499
+
+
+async def _on_client_disconnect(request: Request, exc: Exception) -> JSONResponse:
+    log.info("client disconnected before its request body arrived in full")
+    return error_response(CLIENT_CLOSED, "client_closed_request", "the client closed the connection")
 
 
 async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
@@ -164,6 +185,7 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, _on_request_validation)
     app.add_exception_handler(ValidationError, _on_request_validation)
     app.add_exception_handler(StarletteHTTPException, _on_http_error)
+    app.add_exception_handler(ClientDisconnect, _on_client_disconnect)
     app.add_exception_handler(Exception, _on_unexpected)
 
 

@@ -103,13 +103,17 @@ class RequestContextMiddleware:
             elapsed = time.perf_counter() - t0
             self.metrics.http_in_flight.dec()
             route = _route_of(scope)
-            self.metrics.requests.labels(route, scope["method"], str(status)).inc()
+            method = scope["method"] if scope["method"] in _METHODS else "other"  # a few label values only
+            self.metrics.requests.labels(route, method, str(status)).inc()
             self.metrics.latency.labels(route).observe(elapsed)
             if route != "/metrics" and not route.startswith(("/v2/health", "/healthz", "/readyz")):
                 log.info("request", extra={"method": scope["method"], "path": scope["path"], "route": route,
                                            "status": status, "duration_ms": round(elapsed * 1e3, 2),
                                            "client": (scope.get("client") or ("", 0))[0]})
             request_id.reset(token)
+
+
+_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS", "TRACE", "CONNECT"})
 
 
 def _route_of(scope: MutableMapping[str, Any]) -> str:

@@ -22,7 +22,7 @@ from model_core.pipelines.completion import CompletionPipeline, CompletionResult
 from model_core.pipelines.scene import TASKS as SCENE_TASKS
 from model_core.pipelines.scene import ScenePipeline, SceneResult
 from service.codecs import Job
-from service.errors import InferenceTimeout, InvalidInput, NotFound, NotReady, Overloaded
+from service.errors import InferenceTimeout, InvalidInput, NotFound, NotReady, Overloaded, brief
 from service.metrics import Metrics
 from service.settings import Settings
 
@@ -191,15 +191,15 @@ class Runtime:
 
     def model_entry(self, name: str) -> dict[str, Any]:
         if name not in self.pipeline.models and name not in self._scene_models:
-            raise NotFound(f"model: no model named {name!r}; have {self.model_names()}")
+            raise NotFound(f"model: no model named {brief(name)}; have {self.model_names()}")
         return self.manifest["models"][name]
 
     def check_options(self, model: str | None, num_points: int) -> str:
         """The model name to use; InvalidInput for an unknown model or a num_points it cannot give."""
-        name = model or self.pipeline.default
+        name = self.pipeline.default if model is None else model
         if name not in self.pipeline.models:
             have = sorted(self.pipeline.models)
-            raise InvalidInput(f"model: expected a completion model, one of {have}, got {name!r}")
+            raise InvalidInput(f"model: expected a completion model, one of {have}, got {brief(name)}")
         limit = self.pipeline.models[name].num_dense
         if not 1 <= num_points <= limit:
             raise InvalidInput(f"num_points: expected an integer in [1, {limit}] for model {name!r}, got {num_points}")

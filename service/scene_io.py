@@ -22,7 +22,7 @@ from starlette.responses import Response
 
 from model_core.pipelines.scene import MAX_MESH_RESOLUTION, MAX_OBJECTS, MIN_MESH_RESOLUTION, SceneResult
 from service.codecs import JSON, PLY, FastJSONResponse, check_json_values, check_points, load_json, rounded
-from service.errors import InvalidInput
+from service.errors import InvalidInput, validation_message
 from service.schemas import Integer, Number
 
 GLB = "model/gltf-binary"
@@ -60,8 +60,7 @@ def options_from(values: dict[str, Any], where: str = "body") -> SceneOptions:
     try:
         return SceneOptions.model_validate(values)
     except ValidationError as e:
-        raise InvalidInput("; ".join(f"{where}.{'.'.join(map(str, err['loc']))}: {err['msg']}"
-                                     for err in e.errors()[:3])) from e
+        raise InvalidInput(validation_message(list(e.errors()), where)) from e
 
 
 def decode_scene_json(body: bytes, max_points: int) -> tuple[np.ndarray, SceneOptions]:

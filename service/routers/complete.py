@@ -82,7 +82,8 @@ async def _job_from_request(request: Request, kind: str, max_points: int, box: s
         if box is not None or model is not None or num_points is not None:
             raise InvalidInput("box, model, num_points: with a JSON body put them in the body, not the query string")
         return await run_in_threadpool(codecs.decode_json, await request.body(), max_points)
-    points, form = await codecs.read_points_body(request, kind, max_points)
+    points, form = await codecs.read_points_body(request, kind, max_points, ("file", "box"),
+                                                 "model and num_points go in the query string")
     form_box = None
     if form is not None:
         raw = form.get("box")

@@ -91,7 +91,11 @@ async def complete_kitti(
     name = runtime.check_options(model, num_points)
     async with runtime.queue.admit() as ticket:
         form = await codecs.read_form(request, max_files=3)
-        velodyne, label, calib = [await codecs.form_file(form, f).read() for f in ("velodyne", "label", "calib")]
+        try:
+            codecs.check_form_fields(form, ("velodyne", "label", "calib"))
+            velodyne, label, calib = [await codecs.form_file(form, f).read() for f in ("velodyne", "label", "calib")]
+        finally:  # free the spooled uploads now
+            await form.close()
         labels, objects = await run_in_threadpool(_decode_frame, velodyne, label, calib, settings.max_points, classes,
                                                    settings.max_batch_items)
         jobs = [Job(np.ascontiguousarray(pts, dtype=np.float32), box, model, num_points)

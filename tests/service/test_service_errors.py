@@ -299,7 +299,9 @@ def test_unsupported_upload_extension(client):
     ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1e300, 1, 1], "yaw": 0}}, "vehicle's size"),
     ({"points": [[0, 0, 0]], "box": {"center": [1e6, 0, 0], "size": [4, 2, 1.5], "yaw": 0}}, "centre within"),
     ({"points": [[0, 0, 0], [0.5, 0, 0]], "box": {"center": [0, 0, 0], "size": [1e-9, 1e-9, 1e-9], "yaw": 0}},
-     "near its box"),
+     "vehicle's size"),  # under a centimetre
+    ({"points": [[0, 0, 0], [0.5, 0, 0]], "box": {"center": [0, 0, 0], "size": [0.02, 0.02, 0.02], "yaw": 0}},
+     "near its box"),  # 0.5 m from a 2 cm box's centre is 25 box lengths
     ({"points": [[0, 0, 0]], "num_points": 0}, "num_points"),
     ({"points": [[0, 0, 0]], "num_points": 10**6}, "num_points"),
     ({"points": [[0, 0, 0]], "colour": "red"}, "colour"),

@@ -11,6 +11,7 @@ import pytest
 from model_core.data.kitti import kitti_frame_objects, read_kitti_calib, read_kitti_labels, read_velodyne_bin
 from model_core.data.ply import read_ply
 from model_core.geometry.boxes import Box3D, KittiCalib, box_to_kitti_label
+from tests.service.test_service_errors import _error
 
 ROOT = Path(__file__).resolve().parents[2]
 REAL_DATA = Path(os.environ.get("PCS_REAL_DATA", ROOT.parent / "shared" / "real-data"))
@@ -108,20 +109,25 @@ def test_vans_on_request_and_ply_answer(client, frame):
 
 
 def test_kitti_errors(client, frame):
-    bad = dict(frame, velodyne=("x.bin", b"\x00" * 17))
-    assert client.post("/complete/kitti", files=bad).status_code == 400
-    bad = dict(frame, label=("x.txt", b"Car 1 2 3\n"))
-    assert client.post("/complete/kitti", files=bad).status_code == 400
-    bad = dict(frame, calib=("x.txt", b"P0: 1 2 3\n"))
-    assert client.post("/complete/kitti", files=bad).status_code == 400
+    def error(status: int, code: str, **kw) -> str:
+        return _error(client.post("/complete/kitti", **kw), status, code)
+
+    assert "velodyne" in error(400, "malformed_input", files=dict(frame, velodyne=("x.bin", b"\x00" * 17)))
+    assert "label" in error(400, "malformed_input", files=dict(frame, label=("x.txt", b"Car 1 2 3\n")))
+    assert "calib" in error(400, "malformed_input", files=dict(frame, calib=("x.txt", b"P0: 1 2 3\n")))
+    lines = _calib_text(KittiCalib(R0_rect=np.eye(3), Tr_velo_to_cam=np.eye(3, 4))).splitlines()
+    singular = "\n".join("R0_rect: " + " ".join(["0"] * 9) if line.startswith("R0_rect") else line for line in lines)
+    message = error(400, "malformed_input", files=dict(frame, calib=("calib.txt", singular.encode())))
+    assert "calib" in message and "R0_rect" in message and "invertible" in message
     missing = {k: v for k, v in frame.items() if k != "calib"}
-    assert client.post("/complete/kitti", files=missing).status_code == 422
+    assert "calib" in error(422, "invalid_input", files=missing)
+    assert "'extra'" in error(422, "invalid_input", files=frame, data={"extra": "1"})
+    assert "files" in error(400, "malformed_input", files=dict(frame, extra=("x.txt", b"")))  # a 4th file
     nan = np.full((4, 4), np.nan, np.float32).tobytes()
-    assert client.post("/complete/kitti", files=dict(frame, velodyne=("x.bin", nan))).status_code == 422
-    assert client.post("/complete/kitti", files=frame, params={"model": "nope"}).status_code == 422
-    assert client.post("/complete/kitti", files=frame, headers={"Accept": "application/x-npy"}).status_code == 406
-    assert client.post("/complete/kitti", content=b"{}", headers={"Content-Type": "application/json"}
-                       ).status_code == 415
+    assert "velodyne" in error(422, "invalid_input", files=dict(frame, velodyne=("x.bin", nan)))
+    assert "model" in error(422, "invalid_input", files=frame, params={"model": "nope"})
+    error(406, "not_acceptable", files=frame, headers={"Accept": "application/x-npy"})
+    error(415, "unsupported_media_type", content=b"{}", headers={"Content-Type": "application/json"})
 
 
 def test_kitti_scan_over_the_point_limit_is_413(make_client, frame):

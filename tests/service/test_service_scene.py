@@ -13,6 +13,7 @@ import trimesh
 
 from model_core.data.ply import ply_bytes
 from model_core.pipelines.scene_objects import to_unit_box
+from tests.service.test_service_errors import _error
 
 GLB = "model/gltf-binary"
 
@@ -31,10 +32,23 @@ def _post(client, room, accept="application/json", **options):
     return client.post("/reconstruct-scene", json=body, headers={"Accept": accept})
 
 
-def test_json_answer_has_labelled_boxes_and_meshes_inside_them(client, room):
-    r = _post(client, room)
-    assert r.status_code == 200, r.text
-    out = r.json()
+@pytest.fixture(scope="module")
+def reference(client, room) -> dict[str, dict]:
+    """The JSON answers for the room with its colours ("rgb") and without ("xyz"), computed once (~4 s each)."""
+    out = {}
+    for name, pts in (("rgb", room), ("xyz", room[:, :3])):
+        r = _post(client, pts)
+        assert r.status_code == 200, r.text
+        out[name] = r.json()
+    return out
+
+
+def _boxes(answer: dict) -> list[dict]:
+    return [o["box"] for o in answer["objects"]]
+
+
+def test_json_answer_has_labelled_boxes_and_meshes_inside_them(reference, room):
+    out = reference["rgb"]
     assert out["num_points"] == len(room) and out["detector_points"] <= len(room)
     assert set(out["model"]) == {"scene-detector", "scene-encoder", "scene-decoder"}
     assert {"detect", "encode", "mesh", "total", "decode", "queue"} <= set(out["timing_ms"])
@@ -52,21 +66,20 @@ def test_json_answer_has_labelled_boxes_and_meshes_inside_them(client, room):
     assert scores == sorted(scores, reverse=True)
 
 
-def test_options_bound_the_answer(client, room):
-    out = _post(client, room, max_objects=2).json()
-    assert len(out["objects"]) <= 2
+def test_options_bound_the_answer(client, room, reference):
+    assert len(reference["rgb"]["objects"]) > 2
+    top = _post(client, room, max_objects=2).json()
+    assert _boxes(top) == _boxes(reference["rgb"])[:2]  # the two best of the unbounded answer
     none = _post(client, room, score_threshold=1.0).json()
     assert none["objects"] == []
 
 
-def test_same_scan_same_answer(client, room):
-    a, b = _post(client, room).json(), _post(client, room).json()
-    assert [o["box"] for o in a["objects"]] == [o["box"] for o in b["objects"]]
+def test_same_scan_same_answer(client, room, reference):
+    assert _boxes(_post(client, room).json()) == _boxes(reference["rgb"])
 
 
-def test_colour_columns_are_accepted_and_ignored(client, room):
-    with_rgb, xyz = _post(client, room).json(), _post(client, room[:, :3]).json()
-    assert [o["box"] for o in with_rgb["objects"]] == [o["box"] for o in xyz["objects"]]
+def test_colour_columns_are_accepted_and_ignored(reference):
+    assert _boxes(reference["rgb"]) == _boxes(reference["xyz"])
 
 
 def test_glb_answer_has_one_named_node_per_object(client, room):
@@ -99,9 +112,9 @@ def test_ply_answer_carries_object_ids_and_labels(client, room):
 
 
 @pytest.mark.parametrize("kind", ["octet", "npy", "ply", "multipart"])
-def test_binary_bodies_match_json(client, room, kind):
-    xyz = np.round(room[:, :3], 4).astype(np.float32)
-    ref = _post(client, xyz).json()
+def test_binary_bodies_match_json(client, room, reference, kind):
+    xyz = np.round(room[:, :3], 4).astype(np.float32)  # what _post sends for reference["xyz"]
+    ref = reference["xyz"]
     params = {"mesh_resolution": 16, "score_threshold": 0.05}
     if kind == "octet":
         r = client.post("/reconstruct-scene", params=params, content=xyz.tobytes(),
@@ -139,50 +152,47 @@ def test_binary_bodies_match_json(client, room, kind):
     ],
 )
 def test_bad_json_bodies(client, body, status, needle):
-    r = client.post("/reconstruct-scene", json=body)
-    assert r.status_code == status, r.text
-    err = r.json()["error"]
-    assert needle in err["message"] and err["code"]
+    assert needle in _error(client.post("/reconstruct-scene", json=body), status, "invalid_input")
 
 
 def test_nan_and_malformed(client):
     r = client.post("/reconstruct-scene", content=b'{"points": [[0, 0, NaN]]}',
                     headers={"Content-Type": "application/json"})
-    assert r.status_code == 422 and "NaN" in r.json()["error"]["message"]
+    assert "NaN" in _error(r, 422, "invalid_input")
     r = client.post("/reconstruct-scene", content=b'{"points": [[0, 0', headers={"Content-Type": "application/json"})
-    assert r.status_code == 400
+    assert "JSON" in _error(r, 400, "malformed_input")
     r = client.post("/reconstruct-scene", content=b"\0" * 13, headers={"Content-Type": "application/octet-stream"})
-    assert r.status_code == 400
+    assert "12" in _error(r, 400, "malformed_input")  # float32 x 3 a point
     deep = b'{"points": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"
     r = client.post("/reconstruct-scene", content=deep, headers={"Content-Type": "application/json"})
-    assert r.status_code == 400 and "nested too deeply" in r.json()["error"]["message"]
+    assert "nested too deeply" in _error(r, 400, "malformed_input")
 
 
 def test_query_options_with_json_and_bad_query(client):
     r = client.post("/reconstruct-scene?mesh_resolution=16", json={"points": [[0, 0, 0]]})
-    assert r.status_code == 422 and "query string" in r.json()["error"]["message"]
+    assert "query string" in _error(r, 422, "invalid_input")
     r = client.post("/reconstruct-scene?mesh_resolution=100", content=np.zeros((4, 3), np.float32).tobytes(),
                     headers={"Content-Type": "application/octet-stream"})
-    assert r.status_code == 422 and "mesh_resolution" in r.json()["error"]["message"]
+    assert "mesh_resolution" in _error(r, 422, "invalid_input")
 
 
 def test_not_acceptable_and_unsupported(client):
     r = client.post("/reconstruct-scene", json={"points": [[0, 0, 0]]}, headers={"Accept": "image/png"})
-    assert r.status_code == 406 and "model/gltf-binary" in r.json()["error"]["message"]
+    assert "model/gltf-binary" in _error(r, 406, "not_acceptable")
     r = client.post("/reconstruct-scene", content=b"x", headers={"Content-Type": "text/csv"})
-    assert r.status_code == 415
+    assert "text/csv" in _error(r, 415, "unsupported_media_type")
 
 
 def test_too_many_points_is_413(make_client):
     with make_client(max_scene_points=100) as c:
         r = c.post("/reconstruct-scene", json={"points": np.zeros((101, 3)).tolist()})
-        assert r.status_code == 413 and "at most 100" in r.json()["error"]["message"]
+        assert "at most 100" in _error(r, 413, "too_many_points")
         r = c.post("/reconstruct-scene", content=np.zeros((101, 3), np.float32).tobytes(),
                    headers={"Content-Type": "application/octet-stream"})
-        assert r.status_code == 413
+        assert "at most 100" in _error(r, 413, "too_many_points")
         flat = b'{"points": [[' + b",".join([b"0.5"] * 700) + b"]]}"  # more numbers than 100 xyz+rgb points have
         r = c.post("/reconstruct-scene", content=flat, headers={"Content-Type": "application/json"})
-        assert r.status_code == 413 and "comma-separated" in r.json()["error"]["message"]
+        assert "comma-separated" in _error(r, 413, "too_many_points")
         rgb = np.random.default_rng(0).uniform(0, 1, size=(100, 6)).round(3)  # the most points, with colours
         r = c.post("/reconstruct-scene", json={"points": rgb.tolist(), "score_threshold": 0.5, "max_objects": 4})
         assert r.status_code == 200, r.text
