@@ -140,7 +140,8 @@ def check_points(values: Any, max_points: int, name: str = "points", columns: tu
 
 def _check_json_numbers(rows: list, name: str, shape: str) -> None:
     """InvalidInput when a JSON point list holds anything but numbers (strings, true / false, null, objects);
-    rows that are not lists are left to the shape check. ~10 ms for 200,000 points."""
+    rows that are not lists are left to the shape check. As long as the conversion to an array that follows:
+    0.5 ms for 2048 points, 50 ms for 200,000 (2026-12-18, AMD EPYC)."""
     kinds = set()
     for row in rows:
         kinds.update(map(type, row) if isinstance(row, list) else (type(row),))

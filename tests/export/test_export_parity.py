@@ -79,12 +79,27 @@ def test_shipped_models_match_their_manifest():
         if "quantized_from" in entry:  # int8: close to its fp32 source on car partials (export/quantize.py)
             cars = [d for k, d in entry["parity_vs_fp32"].items() if k.startswith("validation partial")]
             assert cars and max(d["mean_abs"] for d in cars) <= 2e-3, name
-        else:
+        elif entry.get("task") != "completion":  # the completion models' parity is measured below, not read
             assert max(entry["parity_max_abs_diff"].values()) <= 1e-4, name
-        if entry.get("task") == "completion" and "quantized_from" not in entry:  # bench rebuilds torch from it
-            from model_core.nets.onnx_weights import state_dict_from_onnx
-            from model_core.train.completion import build_model
-
-            template = build_model(entry["arch"], entry["config"]).state_dict()
-            assert set(state_dict_from_onnx(path, template)) == set(template), name
     assert json.loads((models / "manifest.json").read_text())["models"]
+
+
+@pytest.mark.parametrize("name", ["s2unet", "pcn"])
+def test_shipped_completion_model_matches_torch_rebuilt_from_it(name):
+    """The shipped file itself: ONNX Runtime on it and the torch module rebuilt from its initializers alone (as
+    bench/model.py `torch_module` does without a checkpoint) agree to 1e-4 at 1, 37 and 2048 input points."""
+    from model_core.nets.onnx_weights import state_dict_from_onnx
+    from model_core.pipelines.completion import read_manifest
+    from model_core.train.completion import build_model
+    from tests.conftest import ROOT
+
+    entry = read_manifest(ROOT / "models")["models"][name]
+    assert entry["task"] == "completion" and "quantized_from" not in entry
+    path = ROOT / "models" / entry["file"]
+    net = build_model(entry["arch"], entry["config"])
+    weights = state_dict_from_onnx(path, net.state_dict())
+    assert set(weights) == set(net.state_dict())
+    net.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in weights.items()})
+    diffs = parity(net.eval(), path, (1, 37, 2048))
+    assert set(diffs) == {1, 37, 2048}
+    assert max(diffs.values()) <= 1e-4, diffs

@@ -332,7 +332,9 @@ def test_shape_losses():
     loss = retrieval_loss(z, target)
     assert loss.item() == pytest.approx((1 + 4) / 2)
     loss.backward()
-    assert z.grad is not None
+    # d/dz of mean_b ||z_b - t_b||^2 is 2 (z - t) / B; with B = 2 that is z - t, here -t (z = 0)
+    torch.testing.assert_close(z.grad, (z.detach() - target) * 2 / z.shape[0])
+    torch.testing.assert_close(z.grad, -target)
     assert sign_loss(torch.ones(1, 3), torch.ones(1, 3)).item() == 0.0
     with pytest.raises(ValueError, match="z, z_target"):
         retrieval_loss(torch.zeros(2, 4), torch.zeros(2, 5))
