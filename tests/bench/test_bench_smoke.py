@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from bench.__main__ import parse_args
-from bench.clouds import partial_cloud
+from bench.clouds import SEMI_AXES, partial_cloud
 from bench.load import check_answer, encode_body
 from bench.report import cpu_flags, cpu_model, fmt_num, render_markdown
 from bench.server import free_port, server_env
@@ -144,9 +145,17 @@ def test_time_interleaved_calls_each_function_in_turn():
     from bench.model import time_interleaved
 
     calls = []
-    times = time_interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, runs=3, warmup=1)
+    naps = {"a": 0.001, "b": 0.004}  # seconds each call sleeps: its wall time (ms) is at least that
+
+    def nap(k: str) -> None:
+        calls.append(k)
+        time.sleep(naps[k])
+
+    times = time_interleaved({"a": lambda: nap("a"), "b": lambda: nap("b")}, runs=3, warmup=1)
     assert calls == ["a", "b"] + ["a", "b", "b", "a", "a", "b"]  # warm-up, then rotated rounds
-    assert set(times) == {"a", "b"} and all(len(v) == 3 and min(v) >= 0 for v in times.values())
+    assert set(times) == {"a", "b"} and all(len(v) == 3 for v in times.values())
+    for k, v in times.items():  # milliseconds, timing the call itself (generous upper bound: a loaded machine)
+        assert all(1e3 * naps[k] * 0.99 <= t < 1e3 * naps[k] + 2000 for t in v), (k, v)
     with pytest.raises(ValueError, match="runs: expected >= 1"):
         time_interleaved({"a": lambda: None}, runs=0)
 
@@ -222,8 +231,9 @@ def test_partial_cloud_is_seeded_and_in_the_canonical_box():
     a, b = partial_cloud(500, seed=7), partial_cloud(500, seed=7)
     assert a.shape == (500, 3) and a.dtype == np.float32 and np.array_equal(a, b)
     assert not np.array_equal(a, partial_cloud(500, seed=8))
-    assert np.abs(a).max(axis=0) == pytest.approx([0.5, 0.2, 0.2], abs=0.02)
-    assert (a[:, 2] > -0.05).all()
+    np.testing.assert_allclose(((a / np.asarray(SEMI_AXES)) ** 2).sum(axis=1), 1.0, atol=1e-6)  # on the ellipsoid
+    assert (a[:, 2] > -0.05).all()  # the visible half
+    assert a[:, 2].min() < -0.04 and a[:, 2].max() > 0.9 * SEMI_AXES[2]  # all of it
     with pytest.raises(ValueError, match="n: expected an integer >= 1"):
         partial_cloud(0)
 
@@ -273,29 +283,42 @@ def test_time_runs_calls_warmup_then_runs():
     from bench.model import time_runs
 
     calls = []
-    times = time_runs(lambda: calls.append(1), runs=4, warmup=2)
-    assert len(calls) == 6 and len(times) == 4 and all(t >= 0 for t in times)
+    times = time_runs(lambda: (calls.append(1), time.sleep(0.002)), runs=4, warmup=2)
+    assert len(calls) == 6 and len(times) == 4
+    assert all(2.0 * 0.99 <= t < 2.0 + 2000 for t in times), times  # ms of a 2 ms call
     with pytest.raises(ValueError, match="runs: expected >= 1"):
         time_runs(lambda: None, runs=0)
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
-def test_completion_width_times_each_width_and_pcn(capsys):
+def test_completion_width_reports_each_width_and_pcn_with_its_parameter_count(capsys):
+    """One row per network, labelled by its config and with that config's parameter count; two calls (six exported
+    networks) cover the width sweep and a grown stage-4 layout. The times themselves are not checked here."""
     from bench.completion_width import main
+    from model_core.nets.pcn import PCN
+    from model_core.nets.s2unet import S2UNet, S2UNetConfig
 
+    def rows() -> dict[str, tuple[str, float]]:
+        lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(("| S2U", "| PCN"))]
+        cells = [ln.strip("| ").split(" | ") for ln in lines]
+        assert all(len(c) == 3 for c in cells), lines
+        return {name: (params, float(ms)) for name, params, ms in cells}
+
+    def millions(net) -> str:
+        return f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f}"
+
+    pcn = millions(PCN())
     assert main(["--runs", "1", "--points", "64", "--threads", "1"]) == 0
-    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("| S2U", "| PCN"))]
-    names = ["| S2U-Net, C = 64", "| S2U-Net, C = 96", "| S2U-Net, C = 128", "| PCN"]
-    assert [r.split(" | ")[0] for r in rows] == names
-    assert all(float(r.rstrip(" |").split(" | ")[-1]) > 0 for r in rows)
-    assert main(["--runs", "1", "--points", "64", "--threads", "1", "--fold-head", "0", "16"]) == 0
-    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("| S2U", "| PCN"))]
-    names = ["| S2U-Net, stage 4 + fold head 0", "| S2U-Net, stage 4 + fold head 16", "| PCN"]
-    assert [r.split(" | ")[0] for r in rows] == names
-    assert float(rows[1].split(" | ")[1]) > float(rows[0].split(" | ")[1])  # the head adds parameters
-    assert main(["--runs", "1", "--points", "64", "--threads", "1", "--local-input", "16"]) == 0
-    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("| S2U", "| PCN"))]
-    assert [r.split(" | ")[0] for r in rows] == ["| S2U-Net, stage 4 + observed points 16", "| PCN"]
+    got = rows()
+    want = {f"S2U-Net, C = {c}": millions(S2UNet(S2UNetConfig(channels=c, refine=512))) for c in (64, 96, 128)}
+    assert list(got) == [*want, "PCN"]
+    assert {k: v[0] for k, v in got.items()} == {**want, "PCN": pcn}
+    assert all(0 < ms < 60_000 for _, ms in got.values())
+    assert main(["--runs", "1", "--points", "64", "--threads", "1", "--fold-head", "16"]) == 0
+    got = rows()
+    grown = S2UNet(S2UNetConfig(refine=512, head_context=512, fold_head=16))
+    assert {k: v[0] for k, v in got.items()} == {"S2U-Net, stage 4 + fold head 16": millions(grown), "PCN": pcn}
+
 
 
 def test_gemm_ceiling_times_the_layer_in_three_runtimes():

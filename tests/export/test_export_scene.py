@@ -10,6 +10,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 from model_core.nets.shape_prior import ShapePrior, ShapePriorConfig
 from model_core.nets.skip_propagation import SkipPropagationConfig, SkipPropagationEncoder
@@ -152,6 +153,11 @@ def test_reconstruct_gives_closed_meshes_inside_their_boxes(models):
     for obj in res.objects:
         assert obj.label in pipe.classes and 0.0 <= obj.score <= 1.0
         assert obj.mesh_source in ("encoder", "class_mean", "box") and len(obj.mesh.faces) > 0
+        closed = trimesh.Trimesh(obj.mesh.vertices, obj.mesh.faces)  # merged vertices: no open edge, one winding
+        assert closed.is_watertight and closed.is_winding_consistent, obj.mesh_source
+        assert closed.volume > 0  # outward normals
+        if obj.mesh_source == "box":  # the fallback is the box itself
+            assert closed.volume == pytest.approx(float(np.prod(obj.box[3:6])), rel=1e-6)
         local = to_unit_box(obj.mesh.vertices, obj.box)
         assert np.all(np.abs(local) <= 0.55 + 1e-6)  # the grid's extent, scaled to the box
     again = pipe.reconstruct(_room(3), score_threshold=0.0, max_objects=5, mesh_resolution=12)

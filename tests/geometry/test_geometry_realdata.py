@@ -50,9 +50,16 @@ def _label(frame: str, index: int) -> list[str]:
 
 
 def test_real_calib_round_trips():
-    calib = KittiCalib.from_file(KITTI / "object" / "calib" / "000000.txt")
-    assert calib.R0_rect[0, 0] == pytest.approx(0.9999128)
-    assert calib.Tr_velo_to_cam[2, 3] == pytest.approx(-0.3321029)
+    path = KITTI / "object" / "calib" / "000000.txt"
+    calib = KittiCalib.from_file(path)
+    entries = dict(line.split(":", 1) for line in path.read_text().splitlines() if ":" in line)
+    np.testing.assert_array_equal(calib.R0_rect, np.array(entries["R0_rect"].split(), dtype=np.float64).reshape(3, 3))
+    np.testing.assert_array_equal(
+        calib.Tr_velo_to_cam, np.array(entries["Tr_velo_to_cam"].split(), dtype=np.float64).reshape(3, 4)
+    )
+    for rot in (calib.R0_rect, calib.Tr_velo_to_cam[:, :3]):  # rotations, to the file's 7 significant digits
+        np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-6)
+        assert np.linalg.det(rot) == pytest.approx(1.0, abs=1e-6)
     pts = np.random.default_rng(0).uniform(-50, 50, (200, 3))
     np.testing.assert_allclose(cam_to_velo(velo_to_cam(pts, calib), calib), pts, atol=1e-9)
     # KITTI axes: camera z ~ velodyne x (forward), camera x ~ -velodyne y

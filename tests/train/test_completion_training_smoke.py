@@ -156,6 +156,34 @@ def test_config_rejects_unknown_repulsion_key(tmp_path):
         load_config(bad, "s2unet")
 
 
+def _check_against_brute_force(summary, ckpt, cars, n_cars):
+    """The distance metrics of `compare`'s 'all' row, recomputed with all-pairs distances (no k-d tree) on the same
+    picks and the checkpoint's own outputs (the tiny net's 128 dense points need no FPS to 16384)."""
+    import numpy as np
+    from scipy.spatial.distance import cdist
+
+    from model_core.data.cars import CarShards
+    from model_core.evaluate.completion import pick_test_partials
+
+    data = CarShards(str(cars), split="train")
+    net = load_checkpoint(ckpt)[0]
+    rows = []
+    for car, partial in pick_test_partials(data, n_cars, 0):
+        assert len(partial) <= 4096  # compare's max_input_points: the input goes in as it is
+        with torch.inference_mode():
+            coarse, dense = net(torch.from_numpy(np.asarray(partial, np.float32))[None])
+        out, gt = dense[0].numpy().astype(np.float64), data.gt[car].astype(np.float64)
+        d, d_coarse = cdist(out, gt), cdist(coarse[0].numpy().astype(np.float64), gt)
+        near_other = cdist(out, out) + np.diag(np.full(len(out), np.inf))
+        rows.append({"out_to_gt": d.min(1).mean(), "gt_to_out": d.min(0).mean(),
+                     "coarse_cd_l1": (d_coarse.min(1).mean() + d_coarse.min(0).mean()) / 2,
+                     "spacing": near_other.min(1).mean(), "input_to_out": cdist(partial, out).min(1).mean()})
+    want = {k: 1e3 * np.mean([r[k] for r in rows]) for k in rows[0]}
+    want["cd_l1"] = (want["out_to_gt"] + want["gt_to_out"]) / 2
+    assert {k: summary[k] for k in want} == pytest.approx(want, rel=1e-5)
+    assert min(want.values()) > 0
+
+
 def test_checkpoint_comparison_scores_a_trained_checkpoint(cars, tmp_path):
     from model_core.evaluate.checkpoints import METRICS, compare, markdown
 
@@ -165,7 +193,8 @@ def test_checkpoint_comparison_scores_a_trained_checkpoint(cars, tmp_path):
     result = compare([ckpt], str(cars), split="train", n_cars=3)
     assert result[ckpt]["all"]["count"] == 3
     assert sum(m["count"] for g, m in result[ckpt].items() if g != "all") == 3  # each car in one bucket
-    assert all(result[ckpt]["all"][k] >= 0 for k in METRICS)
+    assert set(METRICS) <= set(result[ckpt]["all"])
+    _check_against_brute_force(result[ckpt]["all"], ckpt, cars, n_cars=3)
     assert ckpt in markdown(result)
     split = compare([ckpt], str(cars), split="train", n_cars=3, split_halves=(0.0, 0.003))
     assert set(split) == {ckpt, f"{ckpt} split 0 mm", f"{ckpt} split 3 mm"}
@@ -173,7 +202,8 @@ def test_checkpoint_comparison_scores_a_trained_checkpoint(cars, tmp_path):
     merged = compare([ckpt], str(cars), split="train", n_cars=3, merge=True)
     assert set(merged) == {ckpt, f"{ckpt} merge input"}
     assert "patch_thickness" not in merged[f"{ckpt} merge input"]["all"]  # the merged cloud has no patches
-    assert merged[f"{ckpt} merge input"]["all"]["input_to_out"] >= 0
+    assert merged[f"{ckpt} merge input"]["all"]["input_to_out"] == pytest.approx(0.0, abs=1e-6)  # inputs kept
+    assert result[ckpt]["all"]["input_to_out"] > 1e-3  # ... which the network's own output does not hold
     with pytest.raises(ValueError, match="checkpoints"):
         compare([], str(cars))
 

@@ -207,10 +207,24 @@ def test_scene_evaluation_rows_do_not_depend_on_the_other_methods(detector_run, 
     """Adding a method (the prior's encoder, a weak encoder) leaves the detections and every other method's rows as
     they were: each scene and each (detection, method) draws from its own generator."""
     from model_core.evaluate import scene as scene_eval
+    from model_core.synth.furniture import CLASSES
 
-    # match the first detection to the first GT object so that the shape rows exist (the 2-step detector's boxes
-    # are not good enough for a real match); the metrics are then computed as usual
-    monkeypatch.setattr(scene_eval, "match_detections", lambda *a: [(0, 0)] if len(a[0]) else [])
+    # the 2-step detector's boxes are not good enough for a match, so the room's top detections take the GT boxes
+    # and labels (scores, features and input points stay the detector's); the real matcher then pairs each with
+    # its GT object and the shape rows exist; the metrics are computed as usual
+    real_detect, rooms = scene_eval._detect_room, SceneShards(scenes, "train")
+    substituted = {}
+
+    def detect_with_gt_boxes(detector, num_points, vert, seed, room, score_threshold):
+        det = real_detect(detector, num_points, vert, seed, room, score_threshold)
+        gt = rooms[room][1]
+        m = min(len(det.boxes), len(gt))
+        boxes, labels = det.boxes.copy(), det.labels.copy()
+        boxes[:m], labels[:m] = gt[:m, :7], gt[:m, 7]
+        substituted[room] = m
+        return det._replace(boxes=boxes, labels=labels)
+
+    monkeypatch.setattr(scene_eval, "_detect_room", detect_with_gt_boxes)
     (tmp_path / "c.toml").write_text(WEAK_TOML)
     weak = train_weak("pe", "random", detector_run, prior_run, scenes, tmp_path / "weak", tmp_path / "c.toml")
     kw = dict(data_dir=scenes, split="train", scenes=2, mesh_resolution=8, n_samples=200, mesh_score_threshold=-1.0)
@@ -218,7 +232,12 @@ def test_scene_evaluation_rows_do_not_depend_on_the_other_methods(detector_run, 
     more = scene_eval.run(detector_run, prior_run, {"pe_random": weak}, out=tmp_path / "b", **kw)
     assert alone["ap25"] == more["ap25"]
     base = [r for r in more["rows"] if r["method"] in ("box", "class_mean")]
-    assert len(alone["rows"]) == len(base) >= 4  # 2 scenes x (box, class mean)
+    assert min(substituted.values()) >= 1
+    for i, m in substituted.items():  # every substituted detection found its GT object: (box, class mean) rows each
+        assert sum(r["scene"] == i for r in alone["rows"]) == 2 * m, (i, m)
+        got = [r["class"] for r in alone["rows"] if r["scene"] == i and r["method"] == "box"]
+        assert got == [CLASSES[int(c)] for c in rooms[i][1][:m, 7]]  # by score: the GT order
+    assert len(alone["rows"]) == len(base) == 2 * sum(substituted.values())
     for a, b in zip(alone["rows"], base, strict=True):
         assert a.keys() == b.keys()
         for k in a:
