@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -45,8 +44,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.task == "scene":
         from export.scene import export_scene, metrics_for
+        from model_core.train.checks import read_json
 
-        metrics = metrics_for(json.loads(Path(args.metrics).read_text()), args.weak) if args.metrics else None
+        metrics = metrics_for(read_json(args.metrics, "metrics"), args.weak) if args.metrics else None
         entries = export_scene(args.detector, args.prior, args.weak, args.models_dir, args.version, metrics,
                                detector_points=args.detector_points)
         print(json.dumps({k: {f: e[f] for f in ("arch", "file", "sha256", "parity_max_abs_diff")}

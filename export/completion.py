@@ -7,6 +7,7 @@ The graph takes `points` (1, N, 3) float32 with N dynamic (any N >= 1) and retur
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -100,6 +101,9 @@ def manifest_entry(
 def metrics_for(result: dict[str, Any], name: str, source: str = "docs/results/completion.json") -> dict[str, Any]:
     """The headline numbers of one model from an evaluation JSON (`python -m model_core.evaluate completion`),
     read from the file `source`."""
+    if not isinstance(result, dict):
+        raise ValueError(f"metrics: {source} holds a {type(result).__name__}; expected the JSON object written by "
+                         "`python -m model_core.evaluate completion`")
     out: dict[str, Any] = {"source": source}
     syn = result.get("synthetic", {}).get("summary", {}).get(name)
     if syn:
@@ -111,6 +115,28 @@ def metrics_for(result: dict[str, Any], name: str, source: str = "docs/results/c
     if reg:
         out["registration"] = reg
     return out
+
+
+def check_target(models_dir: Path, name: str, file: str, task: str, arch: str | None = None) -> None:
+    """Raise ``ValueError`` before an export when writing ``file`` as entry ``name`` of ``models_dir``'s manifest would
+    mix models: the file belongs to another entry, or entry ``name`` is another task's (or, when ``arch`` is given,
+    another architecture's)."""
+    path = models_dir / MANIFEST
+    if not path.exists():
+        return
+    from model_core.train.checks import read_json
+
+    manifest = read_json(path, "manifest")
+    entries = manifest.get("models", {}) if isinstance(manifest, dict) else {}
+    owners = sorted(k for k, e in entries.items() if k != name and isinstance(e, dict) and e.get("file") == file)
+    if owners:
+        raise ValueError(f"out: {models_dir / file} is the file of manifest entry {owners[0]!r}; expected a file of "
+                         f"its own for {name!r} (e.g. --out {models_dir / (name + '.onnx')})")
+    old = entries.get(name)
+    if isinstance(old, dict) and (old.get("task") != task or (arch and old.get("arch") != arch)):
+        want = f"a {task} entry of arch {arch!r}" if arch else f"a {task} entry"
+        raise ValueError(f"name: manifest entry {name!r} is a {old.get('task')} model (arch {old.get('arch')!r}); "
+                         f"expected {want} to replace (or another name or models folder)")
 
 
 def update_manifest(models_dir: Path, name: str, entry: dict[str, Any]) -> Path:
@@ -128,20 +154,35 @@ def export_completion(
     version: str = "1",
     metrics_file: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Export one checkpoint to `out` (an .onnx path inside the models folder) and record it in the manifest."""
+    """Export one checkpoint to `out` (an .onnx path inside the models folder) and record it in the manifest.
+
+    Everything is checked before the file is written (the checkpoint, `out`, the metrics file, the manifest entry),
+    and the graph is written beside `out` and moved over it only once its parity check has passed, so a failed
+    export leaves the models folder and its manifest as they were."""
+    from model_core.train.checks import read_json
     from model_core.train.completion import load_checkpoint
 
-    model, ckpt = load_checkpoint(checkpoint)
     out = Path(out)
     if out.suffix != ".onnx":
         raise ValueError(f"out: expected a path ending in .onnx, got {out}")
-    name = name or model.config_dict()["arch"]
-    export_onnx(model, out)
-    diffs = parity(model, out)
-    worst = max(diffs.values())
-    if worst > 1e-4:
-        raise RuntimeError(f"parity: ONNX Runtime and PyTorch differ by {worst:.2e} (> 1e-4): {diffs}")
-    metrics = metrics_for(json.loads(Path(metrics_file).read_text()), name, str(metrics_file)) if metrics_file else None
+    if out.is_dir():
+        raise ValueError(f"out: {out} is a folder; expected a path ending in .onnx")
+    model, ckpt = load_checkpoint(checkpoint)
+    arch = model.config_dict()["arch"]
+    name = name or arch
+    result = read_json(metrics_file, "metrics") if metrics_file else None
+    metrics = metrics_for(result, name, str(metrics_file)) if metrics_file else None
+    check_target(out.parent, name, out.name, "completion", arch)
+    tmp = out.with_name(f".{out.stem}.tmp.onnx")
+    try:
+        export_onnx(model, tmp)
+        diffs = parity(model, tmp)
+        worst = max(diffs.values())
+        if worst > 1e-4:
+            raise RuntimeError(f"parity: ONNX Runtime and PyTorch differ by {worst:.2e} (> 1e-4): {diffs}")
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
     entry = manifest_entry(name, model, out, ckpt, version, metrics, diffs)
     update_manifest(out.parent, name, entry)
     return entry

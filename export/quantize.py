@@ -15,6 +15,7 @@ docs/completion.md.
 
 from __future__ import annotations
 
+import os
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,7 @@ from typing import Any
 import numpy as np
 from onnxruntime.quantization import CalibrationDataReader
 
-from export.completion import metrics_for, update_manifest
+from export.completion import check_target, metrics_for, update_manifest
 from model_core.pipelines.completion import read_manifest, sha256_file
 
 # ops quantised in QDQ form (ONNX Runtime fuses each DQ -> op -> Q into one int8 kernel, or drops Q/DQ pairs
@@ -192,15 +193,9 @@ def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], s
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     models_dir = Path(models_dir)
-    entries = read_manifest(models_dir).get("models", {})
-    if entries.get(source, {}).get("task") != "completion":
-        have = sorted(k for k, v in entries.items() if v.get("task") == "completion")
-        raise ValueError(f"source: expected a completion model of {models_dir / 'manifest.json'} ({have}), "
-                         f"got {source!r}")
+    src, name = check_source(models_dir, source, name)
     if not calibration:
         raise ValueError("calibration: expected at least one (N, 3) cloud")
-    src = entries[source]
-    name = name or f"{source}_int8"
     fp32_path, out = models_dir / src["file"], models_dir / f"{name}.onnx"
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
@@ -208,10 +203,18 @@ def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], s
         graph = onnx.load(str(pre))
         keep_float = coordinate_nodes(graph)
         keep_float += [n for n in float_for_speed(graph) if n not in keep_float]
-        quantize_static(str(pre), str(out), _Reader(calibration), quant_format=QuantFormat.QDQ,
+        staged = Path(tmp) / out.name  # moved into the models folder only once it is complete
+        quantize_static(str(pre), str(staged), _Reader(calibration), quant_format=QuantFormat.QDQ,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=False,
                         op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_exclude=keep_float,
                         calibrate_method=CalibrationMethod.MinMax)
+        parity_int8 = parity_vs_float(fp32_path, staged, checks if checks is not None else parity_clouds())
+        tmp_out = out.with_name(f".{out.stem}.tmp.onnx")
+        try:
+            tmp_out.write_bytes(staged.read_bytes())
+            os.replace(tmp_out, out)
+        finally:
+            tmp_out.unlink(missing_ok=True)
     entry = {k: v for k, v in src.items() if k not in ("parity_max_abs_diff", "metrics")}
     entry.update({
         "version": version or src.get("version", "1"),
@@ -225,18 +228,50 @@ def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], s
         "calibration": {"inputs": len(calibration), "points": [int(len(c)) for c in calibration],
                         "source": "training sampler of the cars dataset (train split)"},
         "kept_float": keep_float,
-        "parity_vs_fp32": parity_vs_float(fp32_path, out, checks if checks is not None else parity_clouds()),
+        "parity_vs_fp32": parity_int8,
         "metrics": metrics or {},
     })
     update_manifest(models_dir, name, entry)
     return entry
 
 
+def check_source(models_dir: Path, source: str, name: str | None) -> tuple[dict[str, Any], str]:
+    """(manifest entry of `source`, the result's name) after checking, from the manifest alone, that `source` is an
+    fp32 completion model whose file is there and that `name` does not overwrite it or another kind of entry."""
+    from model_core.pipelines.completion import ModelLoadError
+
+    try:
+        entries = read_manifest(models_dir).get("models", {})
+    except ModelLoadError as e:
+        raise ValueError(f"{e}; expected the models folder of `python -m export completion` (--models-dir)") from None
+    have = sorted(k for k, v in entries.items() if v.get("task") == "completion" and "quantized_from" not in v)
+    src = entries.get(source, {})
+    if src.get("task") != "completion":
+        raise ValueError(f"source: expected a completion model of {models_dir / 'manifest.json'} ({have}), "
+                         f"got {source!r}")
+    if "quantized_from" in src:
+        raise ValueError(f"source: {source!r} is already quantised (from {src['quantized_from'].get('name')!r}); "
+                         f"expected an fp32 model ({have})")
+    if not (models_dir / src.get("file", "")).is_file():
+        raise ValueError(f"source: {models_dir / src.get('file', '?')} (the file of {source!r}) does not exist; "
+                         "expected the exported fp32 model (`python -m export completion`)")
+    name = name or f"{source}_int8"
+    if name == source:
+        raise ValueError(f"name: expected a name other than the source's {source!r} (it would overwrite the fp32 "
+                         f"model), e.g. {source}_int8")
+    check_target(models_dir, name, f"{name}.onnx", "completion", src.get("arch"))
+    return src, name
+
+
 def quantize_cli(models_dir: str, model: str, data: str, name: str | None, count: int, version: str | None,
                  metrics_file: str | None) -> dict[str, Any]:
-    import json
+    from model_core.train.checks import check_dataset, read_json
 
-    name = name or f"{model}_int8"
-    metrics = metrics_for(json.loads(Path(metrics_file).read_text()), name, metrics_file) if metrics_file else None
+    # everything is checked before the calibration data are read
+    _, name = check_source(Path(models_dir), model, name)
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"calibration: expected an integer >= 1 calibration inputs, got {count!r}")
+    check_dataset(data, ("train", "val"), "cars")
+    metrics = metrics_for(read_json(metrics_file, "metrics"), name, metrics_file) if metrics_file else None
     return quantize_completion(models_dir, calibration_inputs(data, count), model, name, version, metrics,
                                parity_clouds(data))

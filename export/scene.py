@@ -15,6 +15,8 @@ grouping radius, grid extent) is written into the entries' ``config``, so servin
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from export.completion import update_manifest
+from export.completion import check_target, update_manifest
 from model_core.geometry.validation import check_count
 from model_core.nets.shape_prior import CBNDecoder
 from model_core.nets.votenet import VoteNet, VoteNetOutput
@@ -123,10 +125,19 @@ def export_scene(detector_ckpt: str | Path, prior_ckpt: str | Path, weak_ckpt: s
 
     ``detector_points``: how many points of a scan the served detector reads (default: its training density); the
     manifest keeps both (``num_points`` served, ``train_num_points``).
+
+    The three checkpoints and the manifest entries are checked before anything is written; the graphs are written
+    to a folder beside the models and moved in only once every parity check has passed.
     """
     from model_core.train.scene import load_detector, load_shape_prior, load_weak
 
     models_dir = Path(models_dir)
+    if models_dir.exists() and not models_dir.is_dir():
+        raise ValueError(f"models_dir: {models_dir} is a file; expected a folder")
+    for name, file, task in (("votenet", "votenet.onnx", "scene-detector"),
+                             ("shape-encoder", "shape_encoder.onnx", "scene-encoder"),
+                             ("shape-decoder", "shape_decoder.onnx", "scene-decoder")):
+        check_target(models_dir, name, file, task)
     detector, det_ckpt = load_detector(detector_ckpt)
     det_train = det_ckpt.get("train_config", {})
     cfg = detector.cfg
@@ -135,7 +146,13 @@ def export_scene(detector_ckpt: str | Path, prior_ckpt: str | Path, weak_ckpt: s
         detector_points, "detector_points", minimum=cfg.sa_points[0])
     prior, prior_ck = load_shape_prior(prior_ckpt)  # the decoder's training record (and, without weak, the prior)
     if weak_ckpt is not None:
-        encoder, prior, weak = load_weak(weak_ckpt)
+        encoder, weak_prior, weak = load_weak(weak_ckpt)
+        own = prior.state_dict()
+        theirs = weak_prior.state_dict()
+        if own.keys() != theirs.keys() or any(not torch.equal(own[k], theirs[k]) for k in own):
+            raise ValueError(f"weak: {weak_ckpt} was trained on another shape prior than --prior {prior_ckpt} "
+                             f"(its record: {weak['weak'].get('prior_ckpt')}); expected the prior it decodes with")
+        prior = weak_prior
         variant = weak["weak"]["variant"]
         wcfg = weak.get("train_config", {})
         enc_points, radius = int(wcfg.get("object_points", 2048)), float(wcfg.get("group_radius", 1.0))
@@ -145,6 +162,24 @@ def export_scene(detector_ckpt: str | Path, prior_ckpt: str | Path, weak_ckpt: s
         encoder, variant = prior.encoder, "prior"
         enc_points = int(prior_ck["train_config"].get("encoder_points") or prior_ck["train_config"]["n_surface"])
         radius, enc_arch, enc_training = 1.0, "respointnet-prior", {"steps": prior_ck.get("step")}
+    models_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=models_dir, prefix=".export-") as staging:
+        entries = _export_all(Path(staging), detector, det_ckpt, det_train, train_points, served_points, prior,
+                              prior_ck, encoder, variant, enc_points, radius, enc_arch, enc_training, version,
+                              metrics, tolerance)
+        for e in entries.values():
+            os.replace(Path(staging) / e["file"], models_dir / e["file"])
+    for name, e in entries.items():
+        update_manifest(models_dir, name, e)
+    return entries
+
+
+def _export_all(models_dir: Path, detector: VoteNet, det_ckpt: dict, det_train: dict, train_points: int,
+                served_points: int, prior: Any, prior_ck: dict, encoder: nn.Module, variant: str, enc_points: int,
+                radius: float, enc_arch: str, enc_training: dict, version: str, metrics: dict | None,
+                tolerance: float) -> dict[str, dict]:
+    """The three graphs written into ``models_dir`` (a staging folder) and their checked manifest entries."""
+    cfg = detector.cfg
     entries: dict[str, dict] = {}
 
     # detector
@@ -216,7 +251,6 @@ def export_scene(detector_ckpt: str | Path, prior_ckpt: str | Path, weak_ckpt: s
         worst = max(e["parity_max_abs_diff"].values())
         if worst > tolerance:
             raise RuntimeError(f"parity: {name}: ONNX Runtime and PyTorch differ by {worst:.2e} (> {tolerance})")
-        update_manifest(models_dir, name, e)
     return entries
 
 
@@ -226,8 +260,13 @@ def metrics_for(result: dict[str, Any], weak_ckpt: str | Path | None) -> dict[st
     The detector gets mAP@0.25 / @0.5; the encoder the overall shape metrics of the method whose name maps to
     ``weak_ckpt`` in the evaluation (``result["weak"]``), else of the class-mean baseline.
     """
+    try:
+        ap25, ap50 = result["ap25"]["mAP"], result["ap50"]["mAP"]
+    except (KeyError, TypeError):
+        raise ValueError("metrics: expected the JSON written by `python -m model_core.evaluate scene` (with ap25 and "
+                         "ap50 mAP)") from None
     src = {"source": "docs/results/scene.json", "scenes": result.get("scenes"), "split": result.get("split")}
-    det = {**src, "mAP@0.25": result["ap25"]["mAP"], "mAP@0.5": result["ap50"]["mAP"]}
+    det = {**src, "mAP@0.25": ap25, "mAP@0.5": ap50}
     method = next((n for n, p in result.get("weak", {}).items() if weak_ckpt and Path(p) == Path(weak_ckpt)),
                   "class_mean")
     shapes = {m: v.get("overall") for m, v in result.get("shapes", {}).get(method, {}).items()}

@@ -11,6 +11,40 @@ import os
 from pathlib import Path
 
 DEFAULT_REAL = Path(__file__).resolve().parents[2].parent / "shared" / "real-data"
+PARTS = ("synthetic", "real", "registration", "figures")
+
+
+def _count(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def _pairs(parser: argparse.ArgumentParser, flag: str, items: list[str], what: str) -> dict[str, str]:
+    """{name: value} from NAME=VALUE items; anything else is a usage error naming the flag."""
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name or not value:
+            parser.error(f"{flag}: expected NAME={what}, got {item!r}")
+        out[name] = value
+    return out
+
+
+def _notes(parser: argparse.ArgumentParser, items: list[str]) -> dict[int, str]:
+    """{step: text} from STEP:TEXT items (--curve-note)."""
+    out = {}
+    for item in items:
+        step, sep, text = item.partition(":")
+        if not sep or not step.strip().isdigit():
+            parser.error(f"--curve-note: expected STEP:TEXT with an integer step, got {item!r}")
+        out[int(step)] = text
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -27,9 +61,9 @@ def main(argv: list[str] | None = None) -> None:
     comp.add_argument("--data", default=None, help="car dataset folder (held-out 'test' split)")
     comp.add_argument("--real", default=os.environ.get("PCS_REAL_DATA", str(DEFAULT_REAL)))
     comp.add_argument("--out", default="docs/results/completion")
-    comp.add_argument("--cars", type=int, default=500)
-    comp.add_argument("--pairs", type=int, default=200)
-    comp.add_argument("--parts", nargs="+", default=["synthetic", "real", "registration", "figures"])
+    comp.add_argument("--cars", type=_count, default=500)
+    comp.add_argument("--pairs", type=_count, default=200)
+    comp.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS))
     comp.add_argument("--figures-dir", default="docs/img")
     comp.add_argument("--curve-note", nargs="*", default=[], metavar="STEP:TEXT",
                       help="mark a step on the training curves (e.g. a change of loss)")
@@ -40,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
     ckpt.add_argument("checkpoints", nargs="+")
     ckpt.add_argument("--data", required=True, help="car dataset folder")
     ckpt.add_argument("--split", default="val")
-    ckpt.add_argument("--cars", type=int, default=60)
+    ckpt.add_argument("--cars", type=_count, default=60)
     ckpt.add_argument("--split-patches", type=float, nargs="*", default=[], metavar="HALF",
                       help="also score each output with its patches split into two layers, +-HALF (canonical "
                            "units) either side of each patch along its normal")
@@ -48,6 +82,20 @@ def main(argv: list[str] | None = None) -> None:
                       help="also score each output with the input points added to it before the final FPS")
     _scene_parser(sub)
     args = parser.parse_args(argv)
+    if args.task == "completion":  # checked before the (long) evaluation, not after it
+        runs = _pairs(parser, "--runs", args.runs, "RUN[+RUN...]")
+        notes = _notes(parser, args.curve_note)
+        if "synthetic" in args.parts and not args.data:
+            parser.error("--parts synthetic: expected --data (a cars dataset folder with a test split)")
+        if args.data and {"synthetic", "figures"} & set(args.parts):
+            from model_core.train.checks import check_dataset
+
+            try:
+                check_dataset(args.data, ("test",), "cars")
+            except ValueError as e:
+                parser.error(str(e))
+    if args.task == "scene":
+        args.weak_runs = _pairs(parser, "--weak", args.weak, "CHECKPOINT")
     if args.task == "checkpoints":
         from model_core.evaluate.checkpoints import compare, markdown
 
@@ -77,10 +125,8 @@ def main(argv: list[str] | None = None) -> None:
         from model_core.pipelines.completion import CompletionPipeline
 
         learned = [n for n in args.models if n != "input"]
-        runs = dict(r.split("=", 1) for r in args.runs)
         paths = make_figures(CompletionPipeline(args.models_dir, names=tuple(learned)), learned, args.data,
-                             args.real, args.figures_dir, runs,
-                             notes={int(n.split(":", 1)[0]): n.split(":", 1)[1] for n in args.curve_note})
+                             args.real, args.figures_dir, runs, notes=notes)
         print("figures:", *map(str, paths))
 
 
@@ -91,7 +137,7 @@ def _scene_parser(sub) -> None:
     scene.add_argument("--weak", nargs="*", default=[], help="name=checkpoint pairs of `... train scene-weak` runs")
     scene.add_argument("--data", required=True, help="scene dataset folder")
     scene.add_argument("--split", default="test")
-    scene.add_argument("--scenes", type=int, default=50)
+    scene.add_argument("--scenes", type=_count, default=50)
     scene.add_argument("--mesh-resolution", type=int, default=32)
     scene.add_argument("--seed", type=int, default=0, help="draws of the detector's input points and the groups")
     scene.add_argument("--no-prior-encoder", action="store_true", help="leave out the prior's-encoder reference row")
@@ -102,7 +148,7 @@ def _scene_parser(sub) -> None:
     draws.add_argument("--detector", required=True, nargs="+", help="one or more detector checkpoints")
     draws.add_argument("--data", required=True, help="scene dataset folder")
     draws.add_argument("--split", default="val")
-    draws.add_argument("--scenes", type=int, default=20)
+    draws.add_argument("--scenes", type=_count, default=20)
     draws.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     draws.add_argument("--num-points", type=int, default=None,
                        help="detector input points per room (default: its training num_points)")
@@ -111,7 +157,7 @@ def _scene_parser(sub) -> None:
     served.add_argument("--models-dir", default="models")
     served.add_argument("--data", required=True, help="scene dataset folder")
     served.add_argument("--split", default="val")
-    served.add_argument("--scenes", type=int, default=20)
+    served.add_argument("--scenes", type=_count, default=20)
     served.add_argument("--seeds", type=int, nargs="+", default=[0])
     served.add_argument("--out", default=None, help="writes <out>.md and <out>.json")
     real = sub.add_parser("scene-real", help="the served scene pipeline on the real ScanNet scans (+ pictures)")
@@ -125,9 +171,9 @@ def _scene_parser(sub) -> None:
 def _scene(args) -> None:
     from model_core.evaluate.scene import markdown_report, run
 
-    weak = dict(w.split("=", 1) for w in args.weak)
-    result = run(args.detector, args.prior, weak, args.data, args.out, args.scenes, args.split, args.mesh_resolution,
-                 seed=args.seed, prior_encoder=not args.no_prior_encoder, num_points=args.num_points)
+    result = run(args.detector, args.prior, args.weak_runs, args.data, args.out, args.scenes, args.split,
+                 args.mesh_resolution, seed=args.seed, prior_encoder=not args.no_prior_encoder,
+                 num_points=args.num_points)
     print(markdown_report(result))
 
 

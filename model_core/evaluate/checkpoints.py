@@ -80,13 +80,17 @@ def compare(checkpoints: list[str], data_dir: str, split: str = "val", n_cars: i
     import torch
 
     from model_core.data.cars import CarShards
+    from model_core.geometry.validation import check_count
+    from model_core.train.checks import check_dataset
     from model_core.train.completion import load_checkpoint
 
     if not checkpoints:
         raise ValueError("checkpoints: expected at least one checkpoint path")
+    check_count(n_cars, "n_cars")
+    nets = {c: load_checkpoint(c)[0] for c in checkpoints}  # every checkpoint checked before the data are read
+    check_dataset(data_dir, (split,), "cars")
     data = CarShards(data_dir, split=split)
     picks = pick_test_partials(data, n_cars, 0)
-    nets = {c: load_checkpoint(c)[0] for c in checkpoints}
     keys = ([(c, None) for c in checkpoints] + [(c, h) for c in checkpoints for h in split_halves]
             + [(c, MERGE) for c in checkpoints if merge])
     rows: dict[str, list[dict]] = {_key(c, h): [] for c, h in keys}

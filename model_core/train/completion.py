@@ -20,7 +20,6 @@ import json
 import math
 import os
 import time
-import tomllib
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -35,6 +34,7 @@ from model_core.losses.repulsion import repulsion
 from model_core.nets.pcn import PCN, PCNConfig
 from model_core.nets.s2unet import S2UNet, S2UNetConfig, widen_state
 from model_core.pipelines.completion import OUTPUT_POINTS
+from model_core.train import checks
 
 
 @dataclass(frozen=True)
@@ -74,30 +74,40 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.coarse_region not in ("random", "ball"):
             raise ValueError(f"coarse_region: expected 'random' or 'ball', got {self.coarse_region!r}")
+        checks.check_ranges(
+            self, "train",
+            positive=("steps", "batch_size", "decay_every", "input_points", "gt_points", "coarse_subset",
+                      "emd_subset", "min_input_points", "repulsion_k", "checkpoint_every", "log_every"),
+            non_negative=("seed", "threads"), positive_float=("lr", "repulsion_h"),
+            non_negative_float=("lr_min", "repulsion"))
+        checks.above("train", "lr_decay", self.lr_decay, 0.0, 1.0)
+        ramp = self.gamma_ramp
+        if not ramp or not all(isinstance(p, tuple) and len(p) == 2 and checks._number(p[0]) and p[0] >= 0
+                               and checks._number(p[1]) and p[1] >= 0 for p in ramp):
+            raise ValueError(f"config: [train] gamma_ramp: expected [[step, gamma], ...] with steps and gammas >= 0, "
+                             f"got {ramp!r}")
+        if not (len(self.box_jitter) == 3 and all(checks._number(x) and x >= 0 for x in self.box_jitter)):
+            raise ValueError(f"config: [train] box_jitter: expected 3 numbers >= 0 (yaw, centre, log-scale), "
+                             f"got {self.box_jitter!r}")
 
 
 def load_config(path: str | Path | None, model: str) -> tuple[TrainConfig, S2UNetConfig | PCNConfig]:
-    """Read a TOML file with optional [train] and [model] tables; unknown keys are an error."""
-    raw = tomllib.loads(Path(path).read_text()) if path else {}
-    unknown = set(raw) - {"train", "model"}
-    if unknown:
-        raise ValueError(f"config: unknown tables {sorted(unknown)}; expected [train] and [model]")
-
-    def build(cls, table):
-        names = {f.name for f in fields(cls)}
-        bad = set(table) - names
-        if bad:
-            raise ValueError(
-                f"config: unknown keys {sorted(bad)} for {cls.__name__}; expected some of {sorted(names)}"
-            )
-        conv = {
-            k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
-            for k, v in table.items()
-        }
-        return cls(**conv)
-
+    """Read a TOML file with optional [train] and [model] tables; unknown tables or keys, values of another type
+    and out-of-range values are a ``ValueError`` naming the key."""
+    if model not in ("s2unet", "pcn"):
+        raise ValueError(f"model: expected 's2unet' or 'pcn', got {model!r}")
+    raw = checks.read_toml(path)
+    checks.config_tables(raw, {"train", "model"}, path)
     model_cls = S2UNetConfig if model == "s2unet" else PCNConfig
-    return build(TrainConfig, raw.get("train", {})), build(model_cls, raw.get("model", {}))
+    train_cfg = checks.build_config(TrainConfig, raw.get("train", {}), "train")
+    model_cfg = checks.build_config(model_cls, raw.get("model", {}), "model")
+    checks.check_model_ranges(model_cfg)
+    if model == "s2unet" and model_cfg.knn > model_cfg.num_coarse:
+        raise ValueError(f"config: [model] knn: expected <= num_coarse = {model_cfg.num_coarse}, got {model_cfg.knn}")
+    if train_cfg.coarse_subset > model_cfg.num_coarse:
+        raise ValueError(f"config: [train] coarse_subset: expected <= [model] num_coarse = {model_cfg.num_coarse}, "
+                         f"got {train_cfg.coarse_subset}")
+    return train_cfg, model_cfg
 
 
 def build_model(arch: str, cfg: dict | S2UNetConfig | PCNConfig | None = None) -> nn.Module:
@@ -106,15 +116,45 @@ def build_model(arch: str, cfg: dict | S2UNetConfig | PCNConfig | None = None) -
         raise ValueError(f"arch: expected 's2unet' or 'pcn', got {arch!r}")
     cls, cfg_cls = (S2UNet, S2UNetConfig) if arch == "s2unet" else (PCN, PCNConfig)
     if isinstance(cfg, dict):
-        cfg = cfg_cls(**{k: v for k, v in cfg.items() if k != "arch"})
+        table = {k: v for k, v in cfg.items() if k != "arch"}
+        bad = set(table) - {f.name for f in fields(cfg_cls)}
+        if bad:
+            raise ValueError(f"model_config: unknown keys {sorted(bad)} for {arch}; expected some of "
+                             f"{sorted(f.name for f in fields(cfg_cls))}")
+        cfg = cfg_cls(**table)
     return cls(cfg or cfg_cls())
 
 
+CHECKPOINT = "a checkpoint written by `python -m model_core.train completion` (runs/<name>/last.pt)"
+
+
+def _model_defaults(arch: str) -> dict:
+    """The config dict of a default network of `arch` (what a key missing from an older checkpoint stands for)."""
+    return {"arch": arch, **asdict(S2UNetConfig() if arch == "s2unet" else PCNConfig())}
+
+
 def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict]:
-    """(model in eval mode, checkpoint dict) from a checkpoint written by `train`."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    model = build_model(ckpt["model_config"]["arch"], ckpt["model_config"])
-    model.load_state_dict(ckpt["model"])
+    """(model in eval mode, checkpoint dict) from a checkpoint written by `train`; a missing or unreadable file,
+    another kind of checkpoint, or weights that do not fit the checkpoint's own model config are a ValueError."""
+    ckpt = checks.load_torch(path, "checkpoint", CHECKPOINT)
+    cfg = ckpt.get("model_config")
+    if not isinstance(cfg, dict) or not isinstance(ckpt.get("model"), dict):
+        raise ValueError(f"checkpoint: {path} has no model weights and model_config; expected {CHECKPOINT}")
+    if cfg.get("arch") not in ("s2unet", "pcn"):
+        raise ValueError(f"checkpoint: {path} is a {cfg.get('arch')!r} checkpoint; expected an s2unet or pcn one")
+    try:
+        model = build_model(cfg["arch"], cfg)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"checkpoint: {path}: its model_config does not build a network: {e}") from None
+    own = model.state_dict()
+    state = ckpt["model"]
+    missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+    resized = sorted(k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape))
+    if missing or unexpected or resized:
+        raise ValueError(f"checkpoint: {path}: the weights do not match its own model_config (missing "
+                         f"{missing[:3]}, unexpected {unexpected[:3]}, other shape {resized[:3]}); expected "
+                         "the weights and config that `train` saved together")
+    model.load_state_dict(state)
     return model.eval(), ckpt
 
 
@@ -233,10 +273,18 @@ def warm_start(path: str | Path, model: nn.Module) -> list[str]:
     The optimiser and the step start afresh.
     """
     if str(path).endswith(".onnx"):
+        if not Path(path).is_file():
+            raise ValueError(f"init_from: no such file {path}; expected a training checkpoint or a shipped .onnx")
         state, width = _onnx_state(path), None
     else:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        state, width = ckpt["model"], ckpt.get("model_config", {}).get("channels")
+        ckpt = checks.load_torch(path, "init_from", f"{CHECKPOINT} or a shipped .onnx model")
+        if not isinstance(ckpt.get("model"), dict):
+            raise ValueError(f"init_from: {path} has no model weights; expected {CHECKPOINT}")
+        cfg = ckpt.get("model_config") or {}
+        arch = "s2unet" if isinstance(model, S2UNet) else "pcn"
+        if cfg.get("arch", arch) != arch:
+            raise ValueError(f"init_from: {path} is a {cfg.get('arch')!r} checkpoint; expected a {arch!r} one")
+        state, width = ckpt["model"], cfg.get("channels")
     own = model.state_dict()
     if isinstance(model, S2UNet) and width and width < model.cfg.channels:  # a wider expansion (widen_state)
         state = widen_state(state, own, width, model.cfg.channels, model.cfg.up_ratio)
@@ -289,24 +337,43 @@ def train(
 
     cfg, model_cfg = load_config(config_path, arch)
     if steps is not None:
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"steps: expected an integer >= 1, got {steps!r}")
         cfg = replace(cfg, steps=steps)
+    # everything that can be checked before the (long) data loading and training: the dataset's manifest, the run
+    # folder that would be resumed (same network, same [model] config, same data) and the warm start
+    manifest = checks.check_dataset(data_dir, ("train",), "cars")
+    if cfg.gt_points > int(manifest.get("gt_points", 16384)):
+        raise ValueError(f"config: [train] gt_points: expected <= {manifest.get('gt_points', 16384)} (the dataset's "
+                         f"ground-truth points), got {cfg.gt_points}")
+    out = Path(out_dir)
+    model_dict = {"arch": arch, **asdict(model_cfg)}
+    previous = checks.check_resume(out, model_dict, _model_defaults(arch))
+    if previous is not None:
+        was = (previous.get("data") or {}).get("version")
+        if was and manifest.get("version") and was != manifest["version"]:
+            raise ValueError(f"out: {out} was trained on {was!r}; --data {data_dir} is {manifest['version']!r}; "
+                             "expected the same dataset to resume, or a new folder (init_from to warm-start)")
     rank, world, device = _dist_setup()
     if cfg.threads and device.type == "cpu":
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed + rank)
     rng = np.random.default_rng(cfg.seed + 1000 * rank)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    data = CarShards(data_dir, split="train")
 
     model = build_model(arch, model_cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt_path = out / "last.pt"
-    step = resume(ckpt_path, model, opt, device)
-    if not step and cfg.init_from:
+    if previous is None and cfg.init_from:
         added = warm_start(cfg.init_from, model)
         if rank == 0:
             print(f"warm start from {cfg.init_from}; new tensors: {added or 'none'}")
+    elif previous is not None and rank == 0:
+        changed = checks.config_differences(previous.get("train_config") or {}, asdict(cfg))
+        print(f"resuming {ckpt_path} at step {previous['step']}"
+              + (f"; [train] changed: {'; '.join(changed)}" if changed else ""))
+    data = CarShards(data_dir, split="train")
+    out.mkdir(parents=True, exist_ok=True)
+    step = resume(ckpt_path, model, opt, device)
     if step:
         rng = np.random.default_rng([cfg.seed, rank, step])
         torch.manual_seed(cfg.seed + rank + step)

@@ -36,9 +36,8 @@ import json
 import math
 import os
 import time
-import tomllib
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -61,6 +60,7 @@ from model_core.pipelines.scene_decode import (
 )
 from model_core.pipelines.scene_objects import group_object_points
 from model_core.synth.furniture import CLASSES
+from model_core.train import checks
 from model_core.train.completion import _dist_setup, resume
 
 # ----------------------------------------------------------------------------------------------------------
@@ -86,6 +86,18 @@ class DetectorTrainConfig:
     seed: int = 0
     threads: int = 0  # torch intra-op threads on CPU (0 = torch default)
 
+    def __post_init__(self) -> None:
+        checks.check_ranges(self, "train", positive=("steps", "batch_size", "num_points", "checkpoint_every",
+                                                     "log_every"),
+                            non_negative=("seed", "threads"), positive_float=("lr",),
+                            non_negative_float=("weight_decay", "heading_cls_weight", "rotation"))
+        checks.above("train", "lr_decay", self.lr_decay, 0.0, 1.0)
+        checks.at_least("train", "scale", self.scale, 0.0, integer=False)
+        if self.scale >= 1:
+            raise ValueError(f"config: [train] scale: expected a number in [0, 1), got {self.scale!r}")
+        for d in self.decay_at:
+            checks.at_least("train", "decay_at", d, 0)
+
 
 @dataclass(frozen=True)
 class ShapePriorTrainConfig:
@@ -106,6 +118,22 @@ class ShapePriorTrainConfig:
     seed: int = 0
     threads: int = 0
     bn_recalibration_batches: int = 64  # after training: batch-norm statistics re-estimated over this many batches
+
+    def __post_init__(self) -> None:
+        checks.check_ranges(self, "train", positive=("steps", "batch_size", "shapes_per_class", "n_surface", "n_near",
+                                                     "n_uniform", "pool_factor", "checkpoint_every", "log_every"),
+                            non_negative=("shape_seed_base", "encoder_points", "seed", "threads",
+                                          "bn_recalibration_batches"),
+                            positive_float=("lr",))
+        if self.encoder_points > self.n_surface * self.pool_factor:
+            raise ValueError(f"config: [train] encoder_points: expected <= n_surface x pool_factor = "
+                             f"{self.n_surface * self.pool_factor} (the cached surface points), got "
+                             f"{self.encoder_points}")
+        for pair in self.lr_schedule:
+            if not (len(pair) == 2 and checks._number(pair[0]) and pair[0] >= 0 and checks._number(pair[1])
+                    and pair[1] > 0):
+                raise ValueError(f"config: [train] lr_schedule: expected [[from_step, lr], ...] with steps >= 0 and "
+                                 f"lr > 0, got {self.lr_schedule!r}")
 
 
 @dataclass(frozen=True)
@@ -128,28 +156,26 @@ class WeakTrainConfig:
     seed: int = 0
     threads: int = 0
 
-
-def _tupled(v: Any) -> Any:
-    return tuple(_tupled(x) for x in v) if isinstance(v, list | tuple) else v
-
-
-def _build(cls: type, table: dict, what: str) -> Any:
-    names = {f.name for f in fields(cls)}
-    bad = set(table) - names
-    if bad:
-        raise ValueError(f"config: unknown keys {sorted(bad)} in [{what}]; expected some of {sorted(names)}")
-    return cls(**{k: _tupled(v) for k, v in table.items()})
+    def __post_init__(self) -> None:
+        checks.check_ranges(self, "train", positive=("steps", "batch_size", "max_objects", "object_points",
+                                                     "cache_points", "checkpoint_every", "log_every"),
+                            non_negative=("max_scenes", "num_points", "seed", "threads"),
+                            positive_float=("lr", "group_radius"), non_negative_float=("crop_scale",))
+        checks.above("train", "nms_iou", self.nms_iou, 0.0, 1.0)
+        if not checks._number(self.score_threshold):
+            raise ValueError(f"config: [train] score_threshold: expected a finite number, got {self.score_threshold!r}")
 
 
 def load_config(path: str | Path | None, train_cls: type, model_cls: type | None) -> tuple[Any, Any]:
-    """Read a TOML file with optional [train] and [model] tables (``model_cls`` None: no [model] allowed)."""
-    raw = tomllib.loads(Path(path).read_text()) if path else {}
-    allowed = {"train", "model"} if model_cls is not None else {"train"}
-    unknown = set(raw) - allowed
-    if unknown:
-        raise ValueError(f"config: unknown tables {sorted(unknown)}; expected some of {sorted(allowed)}")
-    model = _build(model_cls, raw.get("model", {}), "model") if model_cls is not None else None
-    return _build(train_cls, raw.get("train", {}), "train"), model
+    """Read a TOML file with optional [train] and [model] tables (``model_cls`` None: no [model] allowed); unknown
+    tables or keys, values of another type and out-of-range values are a ``ValueError`` naming the key."""
+    raw = checks.read_toml(path)
+    checks.config_tables(raw, {"train", "model"} if model_cls is not None else {"train"}, path)
+    model = None
+    if model_cls is not None:
+        model = checks.build_config(model_cls, raw.get("model", {}), "model")
+        checks.check_model_ranges(model)
+    return checks.build_config(train_cls, raw.get("train", {}), "train"), model
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -161,28 +187,46 @@ def _save(path: Path, state: dict) -> None:
     os.replace(path.with_suffix(".tmp"), path)
 
 
+def _load(path: str | Path, arch: str | tuple[str, ...], what: str, label: str) -> dict:
+    """The checkpoint dict at ``path`` after checking it exists, reads, and is one of ``arch`` (``what``: the
+    trainer that writes it; ``label`` names the argument in the messages)."""
+    archs = (arch,) if isinstance(arch, str) else arch
+    expected = f"a {what} checkpoint (last.pt of `python -m model_core.train {what}`)"
+    ckpt = checks.load_torch(path, label, expected, weights_only=False)
+    cfg = ckpt.get("model_config")
+    got = cfg.get("arch") if isinstance(cfg, dict) else None
+    if got not in archs or not isinstance(ckpt.get("model"), dict):
+        raise ValueError(f"{label}: {path} is not a {what} checkpoint (model_config arch {got!r}); expected "
+                         f"{expected}")
+    return ckpt
+
+
+def _load_state(model: nn.Module, state: dict, path: str | Path, label: str) -> None:
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[0]
+        raise ValueError(f"{label}: {path}: the weights do not match its model_config ({first})") from None
+
+
 def load_detector(path: str | Path) -> tuple[VoteNet, dict]:
     """(VoteNet in eval mode, checkpoint dict) from a checkpoint written by :func:`train_detector`."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    if ckpt.get("model_config", {}).get("arch") != "votenet":
-        raise ValueError(f"path: {path} is not a VoteNet checkpoint")
+    ckpt = _load(path, "votenet", "scene-detector", "detector")
     model = VoteNet(VoteNetConfig.from_dict(ckpt["model_config"]))
-    model.load_state_dict(ckpt["model"])
+    _load_state(model, ckpt["model"], path, "detector")
     return model.eval(), ckpt
 
 
-def _prior_from(state: dict, config: dict) -> ShapePrior:
+def _prior_from(state: dict, config: dict, path: str | Path = "checkpoint", label: str = "prior") -> ShapePrior:
     prior = ShapePrior(ShapePriorConfig(**{k: v for k, v in config.items() if k != "arch"}))
-    prior.load_state_dict(state)
+    _load_state(prior, state, path, label)
     return prior.eval()
 
 
 def load_shape_prior(path: str | Path) -> tuple[ShapePrior, dict]:
     """(ShapePrior in eval mode with its class means, checkpoint dict) from :func:`train_shape_prior`."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    if ckpt.get("model_config", {}).get("arch") != "shape_prior":
-        raise ValueError(f"path: {path} is not a shape-prior checkpoint")
-    return _prior_from(ckpt["model"], ckpt["model_config"]), ckpt
+    ckpt = _load(path, "shape_prior", "shape-prior", "prior")
+    return _prior_from(ckpt["model"], ckpt["model_config"], path), ckpt
 
 
 def load_weak(path: str | Path) -> tuple[nn.Module, ShapePrior, dict]:
@@ -191,16 +235,16 @@ def load_weak(path: str | Path) -> tuple[nn.Module, ShapePrior, dict]:
     The encoder is a ``ResPointNetEncoder`` (``ckpt["weak"]["variant"] == "pe"``: call ``encoder(points)``) or a
     ``SkipPropagationEncoder`` (``"sp"``: ``encoder(points, proposal_features)``).
     """
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    cfg = ckpt.get("model_config", {})
+    ckpt = _load(path, ("respointnet", "skip_propagation"), "scene-weak", "weak")
+    cfg = ckpt["model_config"]
+    if not isinstance(ckpt.get("prior"), dict) or not isinstance(ckpt.get("weak"), dict):
+        raise ValueError(f"weak: {path} has no prior or weak record; expected a scene-weak checkpoint")
     if cfg.get("arch") == "respointnet":
         encoder: nn.Module = ResPointNetEncoder(cfg["hidden"], cfg["c_dim"])
-    elif cfg.get("arch") == "skip_propagation":
-        encoder = SkipPropagationEncoder(SkipPropagationConfig(**{k: v for k, v in cfg.items() if k != "arch"}))
     else:
-        raise ValueError(f"path: {path} is not a weak-supervision checkpoint")
-    encoder.load_state_dict(ckpt["model"])
-    prior = _prior_from(ckpt["prior"]["model"], ckpt["prior"]["model_config"])
+        encoder = SkipPropagationEncoder(SkipPropagationConfig(**{k: v for k, v in cfg.items() if k != "arch"}))
+    _load_state(encoder, ckpt["model"], path, "weak")
+    prior = _prior_from(ckpt["prior"]["model"], ckpt["prior"]["model_config"], path, "weak")
     return encoder.eval(), prior, ckpt
 
 
@@ -357,10 +401,12 @@ def train_detector(
     expected = 1 + (3 if cfg.use_color else 0)
     if model_cfg.in_features != expected:
         raise ValueError(f"config: [model] in_features must be {expected} with use_color = {cfg.use_color}")
-    rank, world, device = _setup(cfg)
+    checks.check_dataset(data_dir, ("train",), "scenes")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    checks.check_resume(out, {"arch": "votenet", **asdict(model_cfg)}, {"arch": "votenet", **asdict(VoteNetConfig())})
     data = SceneShards(data_dir, "train")
+    rank, world, device = _setup(cfg)
+    out.mkdir(parents=True, exist_ok=True)
     model = VoteNet(model_cfg).to(device)
     s = model_cfg.sa_points[1]
     loss_cfg = VoteNetLossConfig(heading_cls=cfg.heading_cls_weight)
@@ -476,8 +522,10 @@ def train_shape_prior(out_dir: str | Path, config_path: str | Path | None = None
         raise ValueError(f"config: [train] classes must be a non-empty subset of {list(CLASSES)}, got {cfg.classes}")
     if model_cfg.num_classes != len(CLASSES):
         raise ValueError(f"config: [model] num_classes must be {len(CLASSES)} (class ids index class_means)")
-    rank, world, device = _setup(cfg)
     out = Path(out_dir)
+    checks.check_resume(out, {"arch": "shape_prior", **asdict(model_cfg)},
+                        {"arch": "shape_prior", **asdict(ShapePriorConfig())})
+    rank, world, device = _setup(cfg)
     cache = out / "sdf_cache"
     cache.mkdir(parents=True, exist_ok=True)
     shapes = [(c, cfg.shape_seed_base + i) for c in cfg.classes for i in range(cfg.shapes_per_class)]
@@ -627,11 +675,29 @@ def train_weak(
     cfg = cfg if steps is None else replace(cfg, steps=steps)
     if cfg.sp_init not in ("random", "prior"):
         raise ValueError(f"config: [train] sp_init must be 'random' or 'prior', got {cfg.sp_init!r}")
-    rank, world, device = _setup(cfg)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     detector, det_ckpt = load_detector(detector_ckpt)
     prior, _ = load_shape_prior(prior_ckpt)
+    out = Path(out_dir)
+    pcfg = prior.cfg
+    if variant == "pe":
+        expected = {"arch": "respointnet", "hidden": pcfg.encoder_hidden, "c_dim": pcfg.c_dim}
+    else:  # the proposal features are the detector's aggregation output
+        expected = {"arch": "skip_propagation",
+                    **asdict(SkipPropagationConfig(detector.cfg.agg_mlp[-1], pcfg.encoder_hidden, pcfg.c_dim))}
+    previous = checks.check_resume(out, expected, extra={"weak": {"variant": variant, "target": target}})
+    if previous is not None:
+        for key, given in (("detector_ckpt", detector_ckpt), ("prior_ckpt", prior_ckpt)):
+            was = previous["weak"].get(key)
+            if was and Path(was).resolve() != Path(given).resolve():
+                raise ValueError(f"out: {out} was trained with {key.split('_')[0]} {was}, not {given}; expected the "
+                                 "same checkpoints to resume it, or a new folder")
+    if not (out / "detections.npz").exists():
+        checks.check_dataset(data_dir, ("train",), "scenes")
+    if target == "random" and not (Path(prior_ckpt).parent / "embeddings.pt").exists():
+        raise ValueError(f"prior_ckpt: target='random' needs {Path(prior_ckpt).parent / 'embeddings.pt'} "
+                         "(written by train_shape_prior)")
+    rank, world, device = _setup(cfg)
+    out.mkdir(parents=True, exist_ok=True)
     for p in prior.parameters():
         p.requires_grad_(False)  # the decoder (and the prior's own encoder) stay frozen
     det_train = det_ckpt.get("train_config", {})
@@ -649,7 +715,6 @@ def train_weak(
             os.replace(out / "detections.tmp.npz", cache)
     del detector
 
-    pcfg = prior.cfg
     if variant == "pe":
         encoder: nn.Module = copy.deepcopy(prior.encoder)
         for p in encoder.parameters():

@@ -177,6 +177,30 @@ def test_weak_checkpoint_reloads(variant, target, detector_run, prior_run, scene
     assert dets["points"].shape[1:] == (48, 3) and dets["features"].shape[1] == 16
 
 
+def test_weak_resume_refuses_another_variant_target_or_detector(detector_run, prior_run, scenes, tmp_path):
+    """A weak run folder is resumed only by the same variant, target, detector and prior, never mixed."""
+    import shutil
+
+    (tmp_path / "c.toml").write_text(WEAK_TOML)
+    out = tmp_path / "run"
+    train_weak("pe", "mean", detector_run, prior_run, scenes, out, tmp_path / "c.toml")
+    with pytest.raises(ValueError, match="out: .* holds a 'respointnet' run; expected a new folder or a "
+                                         "'skip_propagation' run"):
+        train_weak("sp", "mean", detector_run, prior_run, scenes, out, tmp_path / "c.toml")
+    with pytest.raises(ValueError, match="holds another run \\(target: 'mean' -> 'random'\\)"):
+        train_weak("pe", "random", detector_run, prior_run, scenes, out, tmp_path / "c.toml")
+    other = tmp_path / "other_det.pt"
+    shutil.copy(detector_run, other)
+    with pytest.raises(ValueError, match="was trained with detector .*, not .*other_det.pt"):
+        train_weak("pe", "mean", other, prior_run, scenes, out, tmp_path / "c.toml")
+    with pytest.raises(ValueError, match="data: no such folder"):
+        train_weak("pe", "mean", detector_run, prior_run, tmp_path / "no-data", tmp_path / "new", tmp_path / "c.toml")
+    with pytest.raises(ValueError, match="detector: no such file"):
+        train_weak("pe", "mean", tmp_path / "nope.pt", prior_run, scenes, tmp_path / "new", tmp_path / "c.toml")
+    assert not (tmp_path / "new").exists()
+    assert train_weak("pe", "mean", detector_run, prior_run, scenes, out, tmp_path / "c.toml", steps=3).exists()
+
+
 def test_batch_norm_recalibration_matches_batch_statistics():
     """After re-estimating the statistics on one batch, eval mode computes what train mode computes on it."""
     from model_core.nets.shape_prior import ShapePrior, ShapePriorConfig
