@@ -12,13 +12,15 @@ COPY service/ service/
 RUN pip wheel --wheel-dir /wheels ".[serve]"
 
 FROM python:3.11-slim AS runtime
+# the container listens on 8000 (CMD and HEALTHCHECK); publish it elsewhere with -p, e.g. -p 9000:8000
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    PCS_MODEL_DIR=/app/models PCS_HOST=0.0.0.0 PCS_PORT=8000
+    PCS_MODEL_DIR=/app/models
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin pcs
 COPY --from=builder /wheels /wheels
 RUN pip install --no-index --find-links /wheels "pointcloud-service[serve]" && rm -rf /wheels
 WORKDIR /app
-COPY --chown=pcs:pcs models/ /app/models/
+COPY models/ /app/models/
+# (owned by root: the service user reads the models and cannot change them)
 USER pcs
 EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \

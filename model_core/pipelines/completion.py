@@ -67,14 +67,38 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
+MANIFEST_SHAPE = '{"models": {name: {"task": ..., "file": ..., "sha256": ...}}}'
+
+
 def read_manifest(models_dir: str | Path) -> dict[str, Any]:
+    """The manifest of ``models_dir``, its structure checked: ModelLoadError naming what is wrong (no file, not
+    JSON, no "models" object, an entry without its "file" and "sha256" strings)."""
     path = Path(models_dir) / MANIFEST
-    if not path.exists():
+    if not path.is_file():
         raise ModelLoadError(f"models: no {MANIFEST} in {Path(models_dir).resolve()}")
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ModelLoadError(f"models: {path} is not UTF-8 text ({e.reason} at byte {e.start}); expected JSON") from e
     except json.JSONDecodeError as e:
         raise ModelLoadError(f"models: {path} is not valid JSON ({e})") from e
+    models = data.get("models") if isinstance(data, dict) else None
+    if not isinstance(models, dict):
+        raise ModelLoadError(f"models: {path} has no \"models\" object; expected {MANIFEST_SHAPE}")
+    for name, entry in models.items():
+        named = isinstance(entry, dict) and all(isinstance(entry.get(k), str) and entry[k] for k in ("file", "sha256"))
+        if not named:
+            raise ModelLoadError(f"models: {path}: model {name!r} is not an object with \"file\" and \"sha256\" "
+                                 f"strings; expected {MANIFEST_SHAPE}")
+        if entry.get("task") == "completion":
+            try:
+                sizes = int(entry["outputs"]["dense"]["shape"][1]), int(entry.get("max_input_points", 4096))
+            except (KeyError, IndexError, TypeError, ValueError):
+                sizes = (0, 0)
+            if min(sizes) < 1:
+                raise ModelLoadError(f"models: {path}: completion model {name!r} needs outputs.dense.shape [1, M, 3] "
+                                     "and a max_input_points, both >= 1")
+    return data
 
 
 def open_session(name: str, entry: dict[str, Any], models_dir: str | Path, threads: int = 2) -> Any:
@@ -115,7 +139,7 @@ class CompletionModel:
         self.name = name
         self.entry = entry
         self.version = str(entry.get("version", "0"))
-        self.max_input_points = int(entry.get("max_input_points", 4096))
+        self.max_input_points = int(entry.get("max_input_points", 4096))  # both checked by read_manifest
         self.num_dense = int(entry["outputs"]["dense"]["shape"][1])
 
     def run(self, canonical: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -100,3 +102,20 @@ def test_corrupt_or_missing_model_fails_loading(tiny_models_dir, tmp_path):
         CompletionPipeline(bad, names=("pcn",))
     with pytest.raises(ModelLoadError, match="manifest"):
         CompletionPipeline(tmp_path / "nowhere")
+
+
+@pytest.mark.parametrize("text, word", [
+    (b"[1, 2]", '"models" object'),
+    (b'{"models": {"s2unet": "x"}}', "not an object"),
+    (b'{"models": {"s2unet": {"task": "completion", "sha256": "0"}}}', '"file"'),
+    (b'{"models": {"s2unet": {"task": "completion", "file": "a.onnx", "sha256": "0"}}}', "outputs.dense.shape"),
+    (b"\xff\xfe", "UTF-8"),
+])
+def test_a_malformed_manifest_is_a_model_load_error(tmp_path, text, word):
+    from model_core.pipelines.completion import ModelLoadError, read_manifest
+
+    (tmp_path / "manifest.json").write_bytes(text)
+    with pytest.raises(ModelLoadError, match=re.escape(word)):
+        read_manifest(tmp_path)
+    with pytest.raises(ModelLoadError, match=re.escape(word)):  # the server's start-up reads it the same way
+        CompletionPipeline(tmp_path)

@@ -289,3 +289,246 @@ def test_every_route_dependency_is_async(client):
     for route in routes:
         for call in calls(route.dependant):
             assert inspect.iscoroutinefunction(call), (route.path, call)
+
+
+# ------------------------------------------------------------------------------------------ CLI: bad input
+# Every failure of `pcserve` is one line on stderr naming what was wrong, with exit status 1 (the input, the models,
+# the settings) or 2 (the command line does not parse, or -o names a format the CLI cannot write); never a traceback.
+
+
+def _cli_fails(capsys, argv: list[str], code: int, *words: str) -> str:
+    capsys.readouterr()
+    try:
+        rc = cli_main(argv)
+    except SystemExit as e:  # argparse
+        rc = e.code
+    out, err = capsys.readouterr()
+    assert rc == code, (argv, rc, err)
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert err.startswith("pcserve"), err
+    for word in words:
+        assert word.lower() in err.lower(), (word, err)
+    return err
+
+
+def _scan(tmp_path: Path) -> Path:
+    path = tmp_path / "scan.npy"
+    np.save(path, np.random.default_rng(0).normal(scale=0.2, size=(50, 3)).astype(np.float32))
+    return path
+
+
+def _broken_inputs(tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    files = {
+        "empty.ply": b"",
+        "truncated.ply": b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\n"
+                         b"property float y\nproperty float z\nend_header\n" + b"\0" * 20,
+        "bad.npy": b"\x93NUMPY\x01\x00garbage",
+        "bad.pcd": b"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 10\n"
+                   b"HEIGHT 1\nPOINTS 10\nDATA binary\n\0\0",
+        "bad.bin": b"\0" * 7,
+        "bad.xyz": b"1 2 3\n4 five 6\n",
+        "binary.xyz": b"\xff\xfe\0" * 20,
+        "scan.foo": b"1 2 3\n",
+    }
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    np.save(tmp_path / "objects.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    np.save(tmp_path / "nan.npy", np.array([[np.nan, 0, 0], [1, 2, 3]], np.float32))
+    np.save(tmp_path / "flat.npy", np.zeros((5, 2), np.float32))
+    (tmp_path / "folder.ply").mkdir()
+    expect = {"missing.ply": "no such file", "empty.ply": "not a PLY", "truncated.ply": "truncated",
+              "bad.npy": ".npy", "objects.npy": "pickle", "nan.npy": "finite", "flat.npy": "shape (5, 2)",
+              "bad.pcd": "truncated", "bad.bin": "float32", "bad.xyz": "five", "binary.xyz": "not a text file",
+              "scan.foo": "expected one of .ply", "folder.ply": "is a folder"}
+    return {name: (tmp_path / name, word) for name, word in expect.items()}
+
+
+def test_cli_bad_input_files(tmp_path, capsys):
+    for name, (path, word) in _broken_inputs(tmp_path).items():
+        err = _cli_fails(capsys, ["complete", str(path), "-o", str(tmp_path / "out.ply"), "--models-dir",
+                                  str(MODELS)], 1, word)
+        assert name in err
+    assert not (tmp_path / "out.ply").exists()
+
+
+def test_cli_unreadable_input(tmp_path, capsys, monkeypatch):
+    scan = _scan(tmp_path)
+    real = __import__("os").access
+    monkeypatch.setattr("service.cli.os.access", lambda p, mode: False if Path(p) == scan else real(p, mode))
+    _cli_fails(capsys, ["complete", str(scan), "-o", str(tmp_path / "o.npy")], 1, "scan.npy", "cannot be read")
+
+
+def test_cli_bad_output_paths(tmp_path, capsys, monkeypatch):
+    scan = _scan(tmp_path)
+    (tmp_path / "folder.ply").mkdir()
+    cases = [(tmp_path / "nowhere" / "o.ply", 1, "nowhere does not exist"),
+             (scan / "o.ply", 1, "is not a folder"),
+             (tmp_path / "folder.ply", 1, "names a folder"),
+             (f"{tmp_path}/new.ply/", 1, "names a folder"),
+             (tmp_path / "o.bin", 2, "cannot write '.bin'"),
+             (tmp_path / "o.csv", 2, "expected a file name ending in one of .ply .pcd .npy .xyz .txt"),
+             (tmp_path / "noext", 2, "has no extension")]
+    for out, code, word in cases:
+        _cli_fails(capsys, ["complete", str(scan), "-o", str(out), "--models-dir", str(MODELS)], code, word)
+    assert not (tmp_path / "new.ply").exists()
+    real = __import__("os").access
+    monkeypatch.setattr("service.cli.os.access", lambda p, mode: False if Path(p) == tmp_path else real(p, mode))
+    _cli_fails(capsys, ["complete", str(scan), "-o", str(tmp_path / "o.ply")], 1, "o.ply", "permission denied")
+
+
+def test_cli_failed_write_leaves_no_partial_file(tmp_path, capsys, monkeypatch):
+    scan, out = _scan(tmp_path), tmp_path / "done.npy"
+    out.write_bytes(b"the previous result")
+
+    def full_disk(f, *args, **kwargs):
+        f.write(b"half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("service.cli.np.save", full_disk)
+    _cli_fails(capsys, ["complete", str(scan), "-o", str(out), "--num-points", "8", "--models-dir", str(MODELS)], 1,
+               "done.npy", "no space left")
+    assert out.read_bytes() == b"the previous result"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["done.npy", "scan.npy"]  # no temporary file left
+
+
+@pytest.mark.parametrize(("box", "word"), [
+    ("1,2,3", "got 3 values"), ("1,2,3,4,5,6,7,8", "got 8 values"), ("", "got 1 values"),
+    ("nan,0,0,4,2,1.5,0", "cx is 'nan'"), ("0,0,0,4,2,inf,0", "h is 'inf'"), ("0,0,0,4,2,1.5,1e400", "yaw"),
+    ("0,0,0,4,0,1.5,0", "size"), ("0,0,0,4,-2,1.5,0", "size"), ("a,0,0,4,2,1.5,0", "cx is 'a'"),
+    ("0,0,0,1e6,2,1.5,0", "vehicle's size")])
+def test_cli_bad_box(tmp_path, capsys, box, word):
+    _cli_fails(capsys, ["complete", str(_scan(tmp_path)), "-o", str(tmp_path / "o.npy"), f"--box={box}",
+                        "--models-dir", str(MODELS)], 1, "box", word)
+    assert not (tmp_path / "o.npy").exists()
+
+
+def test_cli_bad_model_counts_and_threads(tmp_path, capsys):
+    base = ["complete", str(_scan(tmp_path)), "-o", str(tmp_path / "o.npy"), "--models-dir", str(MODELS)]
+    _cli_fails(capsys, [*base, "--model", "nope"], 1, "--model 'nope'", "pcn, s2unet, s2unet_int8")
+    _cli_fails(capsys, [*base, "--model", "votenet"], 1, "expected one of")  # a scene model is no completion model
+    for n in ("0", "-1", "1e3", "abc", "2.5"):
+        _cli_fails(capsys, [*base, "--num-points", n], 2, "--num-points", "whole number >= 1", n)
+    _cli_fails(capsys, [*base, "--num-points", "99999999999999999999"], 1, "num_points", "18432")
+    for t in ("0", "-1", "100000", "x"):
+        _cli_fails(capsys, [*base, "--threads", t], 2, "--threads", "from 1 to 256")
+    _cli_fails(capsys, ["complete", str(tmp_path / "scan.npy")], 2, "required", "-o/--output")
+    _cli_fails(capsys, ["frobnicate"], 2, "invalid choice")
+    assert not (tmp_path / "o.npy").exists()
+
+
+def _manifests(tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    cases = {"not-json": (b"{not json", "not valid JSON"), "not-utf8": (b"\xff\xfe", "not UTF-8"),
+             "a-list": (b"[1, 2]", 'no "models" object'),
+             "entry-str": (b'{"models": {"s2unet": "x"}}', "is not an object"),
+             "no-file": (b'{"models": {"s2unet": {"task": "completion", "sha256": "0"}}}', 'with "file"'),
+             "no-outputs": (b'{"models": {"s2unet": {"task": "completion", "file": "a.onnx", "sha256": "0"}}}',
+                            "outputs.dense.shape"),
+             "no-completion": (b'{"models": {}}', "no completion model")}
+    out = {"missing": (tmp_path / "missing", "does not exist")}
+    for name, (data, word) in cases.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "manifest.json").write_bytes(data)
+        out[name] = (tmp_path / name, word)
+    (tmp_path / "empty").mkdir()
+    out["empty"] = (tmp_path / "empty", "no manifest.json")
+    return out
+
+
+def test_cli_bad_models_folder(tmp_path, capsys, monkeypatch):
+    scan = _scan(tmp_path)
+    for name, (folder, word) in _manifests(tmp_path).items():
+        monkeypatch.setenv("PCS_MODEL_DIR", str(folder))
+        _cli_fails(capsys, ["complete", str(scan), "-o", str(tmp_path / "o.npy")], 1, word, "PCS_MODEL_DIR"
+                   if name in ("missing", "empty") else name)
+        _cli_fails(capsys, ["models"], 1, "lists no models" if name == "no-completion" else word)
+        _cli_fails(capsys, ["serve"], 1, word)
+    _cli_fails(capsys, ["models", "--models-dir", str(scan)], 1, "is not a folder", "--models-dir")
+    # a model file that does not match its sha256: `models` lists it and exits 1, `serve` refuses before uvicorn
+    bad = tmp_path / "bad-sha"
+    shutil.copytree(MODELS, bad)
+    manifest = json.loads((bad / "manifest.json").read_text())
+    manifest["models"]["pcn"]["sha256"] = "0" * 64
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    monkeypatch.setenv("PCS_MODEL_DIR", str(bad))
+    capsys.readouterr()
+    assert cli_main(["models", "--json"]) == 1
+    states = {r["name"]: r["state"] for r in json.loads(capsys.readouterr().out)}
+    assert states["pcn"] == "sha256 mismatch" and states["s2unet"] == "ok"
+    _cli_fails(capsys, ["serve"], 1, "pcn", "sha256")
+    _cli_fails(capsys, ["complete", str(scan), "-o", str(tmp_path / "o.npy"), "--model", "pcn"], 1, "sha256")
+
+
+def test_cli_bad_settings_in_the_environment(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("PCS_PORT", "abc")
+    _cli_fails(capsys, ["models", "--models-dir", str(MODELS)], 1, "PCS_PORT='abc'", "integer")
+    monkeypatch.setenv("PCS_PORT", "70000")
+    monkeypatch.setenv("PCS_THREADS", "0")
+    _cli_fails(capsys, ["serve"], 1, "PCS_PORT='70000'", "PCS_THREADS='0'")
+
+
+def test_cli_serve_bad_address(capsys, monkeypatch):
+    import socket
+
+    import uvicorn
+
+    calls = []
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: calls.append(kw))
+    monkeypatch.setenv("PCS_MODEL_DIR", str(MODELS))
+    for port in ("0", "-1", "70000", "abc"):
+        _cli_fails(capsys, ["serve", f"--port={port}"], 2, "--port", "from 1 to 65535")
+    _cli_fails(capsys, ["serve", "--host", ""], 2, "--host", "bind address")
+    _cli_fails(capsys, ["serve", "--host", "999.1.1.1"], 1, "999.1.1.1", "not an address")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        _cli_fails(capsys, ["serve", "--port", str(port)], 1, f"127.0.0.1:{port}", "in use")
+    assert calls == []  # each refused before uvicorn
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()[1]
+    assert cli_main(["serve", "--port", str(free)]) == 0
+    assert calls[-1]["port"] == free and calls[-1]["host"] == "127.0.0.1"
+    monkeypatch.setenv("PCS_PORT", str(free))
+    assert cli_main(["serve"]) == 0 and calls[-1]["port"] == free
+
+
+# ------------------------------------------------------------------------------------ CLI: what it writes
+
+
+@pytest.mark.parametrize("ext", [".ply", ".pcd", ".npy", ".xyz", ".txt"])
+def test_cli_complete_writes_the_pipelines_points(tmp_path, car_scan, capsys, pipeline, ext):
+    """The written cloud: the requested size, in the sensor frame around the box (its centre at negative x, given
+    as `--box -15,...`), and read back it is exactly what the pipeline gave."""
+    from model_core.data.formats import load_points
+
+    pts, box = car_scan
+    box = [-box[0], *box[1:]]
+    pts = pts - np.float32([30.0, 0, 0])  # the same car, mirrored to x < 0 by a shift of its centre
+    np.save(tmp_path / "scan.npy", pts)
+    out = tmp_path / f"done{ext}"
+    capsys.readouterr()
+    assert cli_main(["complete", str(tmp_path / "scan.npy"), "-o", str(out), "--box", ",".join(map(str, box)),
+                     "--num-points", "500", "--models-dir", str(MODELS), "--threads", "1"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["num_points"] == 500 and report["frame"] == "sensor" and report["model"] == "s2unet"
+    back = load_points(out).points
+    b = Box3D(box[:3], box[3:6], box[6])
+    expected = pipeline.complete(pts, box=b, num_points=500).points
+    assert back.shape == (500, 3) and np.array_equal(back, expected)
+    local = to_canonical(back, b) * box[3]  # metres in the box's axes
+    assert (np.abs(local) <= 0.8 * np.array(box[3:6])).all()  # every point within 1.6x the box
+    assert np.linalg.norm(back.mean(0) - np.array(box[:3])) < 0.5
+    umask = __import__("os").umask(0)
+    __import__("os").umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_cli_subprocess_errors_are_one_line(tmp_path):
+    """Through a real process (`python -m service.cli`): stderr is one line and stdout empty."""
+    for argv, code in ([["complete", str(tmp_path / "missing.ply"), "-o", str(tmp_path / "o.ply")], 1],
+                       [["serve", "--port", "0"], 2]):
+        proc = subprocess.run([sys.executable, "-m", "service.cli", *argv], cwd=ROOT, capture_output=True,
+                              text=True, timeout=60)
+        assert proc.returncode == code and proc.stdout == "", proc
+        assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr, proc.stderr
