@@ -21,15 +21,74 @@ Shapes: C cars, Q partials, T partial points in total.
 from __future__ import annotations
 
 import json
+import math
+import os
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 VERSION = "cars-v1"
 SPLIT_SEED_BASE = {"train": 0, "val": 5_000_000, "test": 9_000_000}
+MAX_PER_SPLIT = 4_000_000  # the smallest gap between two seed bases: splits never share a seed
 GT_POINTS = 16384
+
+
+def check_counts(counts: Any, what: str = "cars") -> dict[str, int]:
+    """``counts`` (split name -> number of examples) checked: known splits, ints in ``[0, MAX_PER_SPLIT]`` (so the
+    seed ranges of the splits stay disjoint). Returns a plain ``dict[str, int]`` in the same order."""
+    if not isinstance(counts, dict):
+        raise ValueError(f"counts: expected a dict split -> number of {what}, got {type(counts).__name__}")
+    out: dict[str, int] = {}
+    for split, n in counts.items():
+        if split not in SPLIT_SEED_BASE:
+            raise ValueError(f"counts: unknown split {split!r}; expected some of {sorted(SPLIT_SEED_BASE)}")
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+            raise ValueError(f"counts[{split!r}]: expected an int >= 0 {what}, got {n!r}")
+        if n > MAX_PER_SPLIT:
+            raise ValueError(
+                f"counts[{split!r}]: expected at most {MAX_PER_SPLIT} {what} (beyond it the split's seeds would "
+                f"run into the next split's), got {n}"
+            )
+        out[split] = int(n)
+    return out
+
+
+def check_out_folder(out: Any) -> Path:
+    """The dataset folder ``out`` as a Path, raising ``ValueError`` unless it is new or an empty folder: a build
+    never mixes its files with another dataset's, overwrites one, or leaves an old manifest that would make an
+    unfinished build look complete."""
+    if not isinstance(out, str | os.PathLike) or not str(out):
+        raise ValueError(f"out: expected a folder path, got {out!r}")
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"out: {path} exists and is not a folder; expected a new or empty folder")
+    if path.is_dir():
+        held = sorted(p.name for p in path.iterdir())
+        if held:
+            what = "a dataset (manifest.json)" if "manifest.json" in held else "an unfinished build or other files"
+            shown = ", ".join(held[:5]) + (", ..." if len(held) > 5 else "")
+            raise ValueError(
+                f"out: {path} already holds {what}: {shown}; expected a new or empty folder (remove it or choose "
+                "another --out)"
+            )
+    return path
+
+
+def write_manifest(out: Path, manifest: dict) -> Path:
+    """Write ``out/manifest.json`` atomically (a temporary file, then a rename): it appears only whole, and last."""
+    path = out / "manifest.json"
+    tmp = out / "manifest.json.tmp"
+    tmp.write_text(json.dumps(manifest, indent=2))
+    os.replace(tmp, path)
+    return path
+
+
+def _check_int(value: Any, name: str, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -39,6 +98,19 @@ class CarDataConfig:
     range_min: float = 5.0
     range_max: float = 45.0
     shard_size: int = 200
+
+    def __post_init__(self) -> None:
+        _check_int(self.lidar_scans, "lidar_scans", 0)
+        _check_int(self.depth_views, "depth_views", 0)
+        if self.lidar_scans + self.depth_views < 1:
+            raise ValueError("lidar_scans, depth_views: expected at least one partial per car, got 0 and 0")
+        for name in ("range_min", "range_max"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name}: expected a positive number (metres), got {v!r}")
+        if self.range_max <= self.range_min:
+            raise ValueError(f"range_max: expected a number > range_min = {self.range_min}, got {self.range_max}")
+        _check_int(self.shard_size, "shard_size", 1)
 
 
 def generate_car(seed: int, cfg: CarDataConfig) -> dict:
@@ -62,7 +134,8 @@ def generate_car(seed: int, cfg: CarDataConfig) -> dict:
         partials.append(to_canonical(scan.points, box).astype(np.float32))
         sources.append(0)
         ranges.append(float(np.linalg.norm(box.center[:2])))
-    for view in depth_camera_views(mesh, n_views=cfg.depth_views, rng=rng):
+    views = depth_camera_views(mesh, n_views=cfg.depth_views, rng=rng) if cfg.depth_views else []
+    for view in views:
         if len(view) == 0:
             continue
         partials.append(to_canonical(view, own_box).astype(np.float32))
@@ -90,7 +163,7 @@ def _write_shard(path: Path, cars: list[dict]) -> None:
         area=np.array([c["area"] for c in cars], dtype=np.float32),
         car_seed=np.array([c["car_seed"] for c in cars], dtype=np.int64),
         body_type=np.array([c["body_type"] for c in cars], dtype="<U16"),
-        partial_xyz=np.concatenate(partials).astype(np.float32),
+        partial_xyz=(np.concatenate(partials) if partials else np.zeros((0, 3))).astype(np.float32),
         partial_ptr=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
         partial_car=np.array([i for i, c in enumerate(cars) for _ in c["partials"]], dtype=np.int64),
         partial_src=np.array([s for c in cars for s in c["src"]], dtype=np.int8),
@@ -101,17 +174,14 @@ def _write_shard(path: Path, cars: list[dict]) -> None:
 def build_cars(
     out: str | Path, counts: dict[str, int], cfg: CarDataConfig = CarDataConfig(), workers: int = 1
 ) -> Path:
-    """Generate the dataset into `out`; `counts` maps split name -> number of cars. Returns the manifest path."""
+    """Generate the dataset into `out` (a new or empty folder); `counts` maps split name -> number of cars.
+    Returns the manifest path. Every argument is checked before any work; the manifest is written last (atomically),
+    so an interrupted build leaves a folder without one, which no reader takes for a dataset."""
     from tqdm import tqdm
 
     from model_core.workers import worker_map
 
-    for split, n in counts.items():
-        if split not in SPLIT_SEED_BASE:
-            raise ValueError(f"counts: unknown split {split!r}; expected some of {sorted(SPLIT_SEED_BASE)}")
-        if n < 0:
-            raise ValueError(f"counts[{split!r}]: expected >= 0 cars, got {n}")
-    out = Path(out)
+    out, counts = check_build_args(out, counts, cfg, workers)
     out.mkdir(parents=True, exist_ok=True)
     shards: dict[str, list[str]] = {}
     with worker_map(workers) as imap:
@@ -139,9 +209,18 @@ def build_cars(
         "frame": "canonical (docs/conventions.md)",
         "shards": shards,
     }
-    path = out / "manifest.json"
-    path.write_text(json.dumps(manifest, indent=2))
-    return path
+    return write_manifest(out, manifest)
+
+
+def check_build_args(out: Any, counts: Any, cfg: Any, workers: Any) -> tuple[Path, dict[str, int]]:
+    """``build_cars``'s argument checks (``ValueError`` naming the argument), without building anything."""
+    from model_core.workers import check_workers
+
+    counts = check_counts(counts, "cars")
+    if not isinstance(cfg, CarDataConfig):
+        raise ValueError(f"cfg: expected a CarDataConfig, got {type(cfg).__name__}")
+    check_workers(workers)
+    return check_out_folder(out), counts
 
 
 def _generate_star(args: tuple[int, CarDataConfig]) -> dict:

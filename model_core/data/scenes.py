@@ -24,15 +24,18 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from model_core.data.cars import write_manifest
 
 if TYPE_CHECKING:
     from model_core.synth.scenes import ScanData
 
 VERSION = "scenes-v1"
 SPLIT_SEED_BASE = {"train": 0, "val": 5_000_000, "test": 9_000_000}
+MAX_POSES = 128  # 128 RGB-D frames of 320 x 240 rays: ~10 M rays, the most synth.scanners casts at once
 
 
 @dataclass(frozen=True)
@@ -44,8 +47,8 @@ class SceneDataConfig:
         mp = self.max_points
         if mp is not None and (isinstance(mp, bool) or not isinstance(mp, int) or mp < 1):
             raise ValueError(f"max_points: expected an int >= 1 or None, got {mp!r}")
-        if isinstance(self.n_poses, bool) or not isinstance(self.n_poses, int) or self.n_poses < 1:
-            raise ValueError(f"n_poses: expected an int >= 1, got {self.n_poses!r}")
+        if isinstance(self.n_poses, bool) or not isinstance(self.n_poses, int) or not 1 <= self.n_poses <= MAX_POSES:
+            raise ValueError(f"n_poses: expected an int in [1, {MAX_POSES}], got {self.n_poses!r}")
 
 
 def generate_scene(
@@ -87,24 +90,15 @@ def build_scenes(
     workers: int = 1,
     cfg: SceneDataConfig = SceneDataConfig(),  # noqa: B008 - frozen dataclass
 ) -> Path:
-    """Generate the dataset into `out`; `counts` maps split name -> number of scenes. Returns the manifest path."""
+    """Generate the dataset into `out` (a new or empty folder); `counts` maps split name -> number of scenes.
+    Returns the manifest path. Every argument is checked before any work; the manifest is written last (atomically),
+    so an interrupted build leaves a folder without one, which no reader takes for a dataset."""
     from tqdm import tqdm
 
     from model_core.synth.furniture import CLASSES
     from model_core.workers import worker_map
 
-    if not isinstance(counts, dict):
-        raise ValueError(f"counts: expected a dict split -> number of scenes, got {type(counts).__name__}")
-    for split, n in counts.items():
-        if split not in SPLIT_SEED_BASE:
-            raise ValueError(f"counts: unknown split {split!r}; expected some of {sorted(SPLIT_SEED_BASE)}")
-        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-            raise ValueError(f"counts[{split!r}]: expected an int >= 0 scenes, got {n!r}")
-        if n > 4_000_000:
-            raise ValueError(f"counts[{split!r}]: expected at most 4000000 scenes (the seed ranges), got {n}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
-    out = Path(out)
+    out, counts = check_build_args(out, counts, workers, cfg)
     files: dict[str, list[str]] = {}
     scenes: dict[str, list[dict]] = {}
     class_counts: dict[str, dict[str, int]] = {}
@@ -131,9 +125,19 @@ def build_scenes(
         "files": files,
         "scenes": scenes,
     }
-    path = out / "manifest.json"
-    path.write_text(json.dumps(manifest, indent=2))
-    return path
+    return write_manifest(out, manifest)
+
+
+def check_build_args(out: Any, counts: Any, workers: Any, cfg: Any) -> tuple[Path, dict[str, int]]:
+    """``build_scenes``'s argument checks (``ValueError`` naming the argument), without building anything."""
+    from model_core.data.cars import check_counts, check_out_folder
+    from model_core.workers import check_workers
+
+    counts = check_counts(counts, "scenes")
+    check_workers(workers)
+    if not isinstance(cfg, SceneDataConfig):
+        raise ValueError(f"cfg: expected a SceneDataConfig, got {type(cfg).__name__}")
+    return check_out_folder(out), counts
 
 
 class SceneShards:

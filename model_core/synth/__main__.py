@@ -279,8 +279,7 @@ def lidar_examples(path: Path, seed: int = 0) -> Path:
 
 def gallery(out: str | Path = "docs/img", sim_cars: int = 400, seed: int = 0) -> dict[str, Path]:
     """Write the five docs pictures into ``out``; returns name -> path. Prints timings and the range table."""
-    if isinstance(sim_cars, bool) or not isinstance(sim_cars, int) or sim_cars < 1:
-        raise ValueError(f"sim_cars: expected an int >= 1, got {sim_cars!r}")
+    _check_gallery_args(out, sim_cars, seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     from model_core.synth.lidar_stats import real_data_root
@@ -310,6 +309,15 @@ def gallery(out: str | Path = "docs/img", sim_cars: int = 400, seed: int = 0) ->
     return written
 
 
+def _check_gallery_args(out: str | Path, sim_cars: int, seed: int) -> None:
+    if isinstance(sim_cars, bool) or not isinstance(sim_cars, int) or sim_cars < 1:
+        raise ValueError(f"sim_cars: expected an int >= 1, got {sim_cars!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed: expected an int >= 0, got {seed!r}")
+    if Path(out).exists() and not Path(out).is_dir():
+        raise ValueError(f"out: {out} exists and is not a folder")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m model_core.synth", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -319,6 +327,11 @@ def main(argv: list[str] | None = None) -> None:
     g.add_argument("--sim-cars", type=int, default=400, help="simulated cars for the points-vs-range plot")
     g.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    try:  # a bad argument is a one-line error before any picture is drawn
+        _check_gallery_args(args.out, args.sim_cars, args.seed)
+    except ValueError as e:
+        msg = str(e)
+        parser.error("--sim-cars" + msg[len("sim_cars"):] if msg.startswith("sim_cars") else "--" + msg)
     gallery(args.out, args.sim_cars, args.seed)
 
 

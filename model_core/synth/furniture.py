@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 import trimesh
 
-from model_core.geometry.validation import check_count
+from model_core.geometry.validation import check_count, check_nonnegative
 
 __all__ = [
     "CLASSES",
@@ -772,9 +772,25 @@ def build_furniture(params: FurnitureParams) -> trimesh.Trimesh:
     if not isinstance(params, FurnitureParams):
         raise ValueError(f"params: expected a FurnitureParams, got {type(params).__name__}")
     _check_cls_style(params.cls, params.style)
-    size = np.asarray(params.size, dtype=float)
+    try:
+        size = np.asarray(params.size, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"params.size: expected 3 finite sizes >= 0.05 m, got {params.size!r}") from e
     if size.shape != (3,) or not np.all(np.isfinite(size)) or np.any(size < 0.05):
         raise ValueError(f"params.size: expected 3 finite sizes >= 0.05 m, got {params.size}")
+    for name in ("board", "leg"):
+        v = getattr(params, name)
+        if (isinstance(v, bool) or not isinstance(v, int | float | np.number) or not np.isfinite(v)
+                or not 0 < v < size.min()):
+            raise ValueError(f"params.{name}: expected a thickness in (0, {size.min():.3g}) m (under the smallest "
+                             f"size), got {v!r}")
+    if isinstance(params.count, bool) or not isinstance(params.count, int | np.integer) or not 0 <= params.count <= 16:
+        raise ValueError(f"params.count: expected an int in [0, 16], got {params.count!r}")
+    shape = params.shape
+    if (not isinstance(shape, tuple | list) or len(shape) != _N_SHAPE
+            or not all(isinstance(v, int | float | np.number) and not isinstance(v, bool) and 0 <= v < 1
+                       for v in shape)):
+        raise ValueError(f"params.shape: expected {_N_SHAPE} numbers in [0, 1), got {shape!r}")
     mesh = _BUILDERS[params.cls](params)
     lo, hi = mesh.bounds
     t = np.diag(np.append(size / (hi - lo), 1.0))
@@ -792,9 +808,12 @@ def make_furniture(cls: str, seed: int, style: str | None = None) -> tuple[trime
 
 def unit_box_transform(size: Sequence[float]) -> np.ndarray:
     """(4, 4) transform from the box frame to the unit box frame: each axis divided by its size (per axis)."""
-    s = np.asarray(size, dtype=float)
-    if s.shape != (3,) or not np.all(s > 0):
-        raise ValueError(f"size: expected 3 positive numbers, got {size}")
+    try:
+        s = np.asarray(size, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"size: expected 3 finite positive numbers, got {size!r}") from e
+    if s.shape != (3,) or not np.all(np.isfinite(s)) or not np.all(s > 0):
+        raise ValueError(f"size: expected 3 finite positive numbers, got {size}")
     return np.diag(np.append(1.0 / s, 1.0))
 
 
@@ -848,10 +867,14 @@ def sdf_samples(
         raise ValueError("mesh: expected a non-empty trimesh.Trimesh")
     if not mesh.is_watertight:
         raise ValueError("mesh: expected a watertight mesh (the sign of the SDF is undefined otherwise)")
+    if not np.all(np.isfinite(mesh.vertices)) or not np.all(mesh.extents > 0):
+        raise ValueError(f"mesh: expected finite vertices and a positive extent on every axis, got extents "
+                         f"{mesh.extents}")
     n_surface = check_count(n_surface, "n_surface", minimum=1)
     n_near = check_count(n_near, "n_near", minimum=0)
     n_uniform = check_count(n_uniform, "n_uniform", minimum=0)
     seed = check_count(seed, "seed", minimum=0)
+    check_nonnegative(sigma, "sigma")
     rng = np.random.default_rng(seed)
     lo, hi = mesh.bounds
     unit = mesh.copy()

@@ -27,7 +27,12 @@ import trimesh
 
 from model_core.geometry.boxes import Box3D
 from model_core.geometry.transforms import rotation_z
-from model_core.geometry.validation import check_count, check_nonnegative, check_positive
+from model_core.geometry.validation import check_count, check_finite, check_nonnegative, check_positive
+
+# The most rays one scan casts at once (~200-300 bytes of working memory each, so ~2-3 GB at the limit): far above
+# every default (HDL-64E: 64 x 2083 per turn; depth camera: 8 x 160 x 120; room sweep: 6 x 320 x 240), and a clear
+# ValueError instead of a MemoryError deep inside numpy or Open3D for absurd sensor settings.
+MAX_RAYS = 10_000_000
 
 # ----------------------------------------------------------------------------------------------------------------
 # validation and ray casting helpers
@@ -41,7 +46,41 @@ def _check_mesh(mesh: Any, name: str = "mesh") -> trimesh.Trimesh:
         raise ValueError(f"{name}: expected a mesh with at least 1 face, got 0 faces")
     if not np.all(np.isfinite(mesh.vertices)):
         raise ValueError(f"{name}: expected finite vertex coordinates")
+    faces = np.asarray(mesh.faces)
+    if faces.min() < 0 or faces.max() >= len(mesh.vertices):
+        raise ValueError(
+            f"{name}: expected face indices in [0, {len(mesh.vertices)}) (its vertex count), got "
+            f"[{faces.min()}, {faces.max()}]"
+        )
+    if not mesh.area > 0:
+        raise ValueError(f"{name}: expected a mesh with a positive surface area, got a degenerate one (area 0)")
     return mesh
+
+
+def _real(value: Any, name: str) -> float:
+    """``value`` as a float, raising ``ValueError`` unless it is a finite real number (not a bool or a string)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name}: expected a number, got {value!r}")
+    return check_finite(value, name)
+
+
+def _check_number(value: Any, name: str, lo: float, hi: float, lo_open: bool = False) -> None:
+    """Raise ``ValueError`` unless ``value`` is a finite number in [lo, hi] (``(lo, hi]`` with ``lo_open``)."""
+    v = _real(value, name)
+    if not (lo < v if lo_open else lo <= v) or not v <= hi:
+        raise ValueError(f"{name}: expected a number in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {value!r}")
+
+
+def _check_pair(value: Any, name: str) -> tuple[float, float]:
+    """``(low, high)``: two finite numbers; ``ValueError`` naming ``name`` otherwise (the order is checked later)."""
+    if isinstance(value, str) or not isinstance(value, tuple | list | np.ndarray) or len(value) != 2:
+        raise ValueError(f"{name}: expected a pair (low, high) of numbers, got {value!r}")
+    return _real(value[0], name), _real(value[1], name)
+
+
+def _check_ray_budget(n_rays: int, what: str) -> None:
+    if n_rays > MAX_RAYS:
+        raise ValueError(f"{what}: expected at most {MAX_RAYS:,} rays per scan, got {n_rays:,}")
 
 
 def _check_rng(rng: Any) -> np.random.Generator:
@@ -154,8 +193,12 @@ class LidarConfig:
     crop_floor: float = 0.05
 
     def __post_init__(self) -> None:
-        if not isinstance(self.beams, int) or self.beams < 2 or self.beams % 2:
+        if isinstance(self.beams, bool) or not isinstance(self.beams, int) or self.beams < 2 or self.beams % 2:
             raise ValueError(f"beams: expected an even int >= 2, got {self.beams!r}")
+        for name in ("elev_max_deg", "elev_upper_min_deg", "elev_lower_max_deg", "elev_min_deg", "az_step_deg",
+                     "mount_height", "range_noise", "dropout", "beam_dropout", "max_range", "speckle",
+                     "occlusion_prob", "crop_floor"):
+            _real(getattr(self, name), name)
         if not (
             self.elev_max_deg > self.elev_upper_min_deg >= self.elev_lower_max_deg > self.elev_min_deg
             and self.elev_min_deg > -90
@@ -168,6 +211,7 @@ class LidarConfig:
             )
         if not 0 < self.az_step_deg <= 10:
             raise ValueError(f"az_step_deg: expected a number in (0, 10], got {self.az_step_deg!r}")
+        _check_ray_budget(int(self.beams * np.ceil(360.0 / self.az_step_deg)), "beams, az_step_deg")
         check_positive(self.mount_height, "mount_height")
         check_nonnegative(self.range_noise, "range_noise")
         check_positive(self.max_range, "max_range")
@@ -177,11 +221,11 @@ class LidarConfig:
             if not 0 <= v < 1:
                 raise ValueError(f"{name}: expected a probability in [0, 1), got {v!r}")
         if self.reflectivity is not None:
-            r_lo, r_hi = self.reflectivity
+            r_lo, r_hi = _check_pair(self.reflectivity, "reflectivity")
             if not 0 < r_lo <= r_hi <= 1:
                 raise ValueError(f"reflectivity: expected 0 < low <= high <= 1 or None, got {self.reflectivity!r}")
         check_nonnegative(self.speckle, "speckle")
-        lo, hi = self.occlusion_frac
+        lo, hi = _check_pair(self.occlusion_frac, "occlusion_frac")
         if not 0 <= lo <= hi <= 1:
             raise ValueError(f"occlusion_frac: expected 0 <= low <= high <= 1, got {self.occlusion_frac!r}")
 
@@ -354,15 +398,17 @@ def random_vehicle_placement(
     yaw is uniform in [-pi, pi); the wheels touch the ground: ``center z = -mount_height + h/2``.
     """
     rng = _check_rng(rng)
-    s = np.asarray(size, dtype=np.float64)
+    try:
+        s = np.asarray(size, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"size: expected (l, w, h) with 3 positive numbers, got {size!r}") from e
     if s.shape != (3,) or not np.all(np.isfinite(s)) or not np.all(s > 0):
         raise ValueError(f"size: expected (l, w, h) with 3 positive numbers, got {size!r}")
     range_min = check_positive(range_min, "range_min")
     range_max = check_positive(range_max, "range_max")
     if range_max <= range_min:
         raise ValueError(f"range_max: expected a number > range_min = {range_min}, got {range_max}")
-    if not 0 < fov_deg <= 360:
-        raise ValueError(f"fov_deg: expected a number in (0, 360], got {fov_deg!r}")
+    _check_number(fov_deg, "fov_deg", 0, 360, lo_open=True)
     mount_height = check_positive(mount_height, "mount_height")
     for _ in range(1000):
         r = rng.gamma(2.0, 12.0)
@@ -436,15 +482,18 @@ def depth_camera_views(
     n_views = check_count(n_views, "n_views", 1)
     width = check_count(width, "width", 2)
     height = check_count(height, "height", 2)
-    if not 1 <= fov_deg <= 170:
-        raise ValueError(f"fov_deg: expected a number in [1, 170], got {fov_deg!r}")
+    _check_ray_budget(n_views * width * height, "n_views x width x height")
+    _check_number(fov_deg, "fov_deg", 1, 170)
     noise = check_nonnegative(noise, "noise")
-    e_lo, e_hi = (float(x) for x in elevation_deg)
+    e_lo, e_hi = _check_pair(elevation_deg, "elevation_deg")
     if not -90 <= e_lo <= e_hi <= 90:
         raise ValueError(f"elevation_deg: expected -90 <= low <= high <= 90, got {elevation_deg!r}")
-    up_v = np.asarray(up, dtype=np.float64)
-    if up_v.shape != (3,) or np.linalg.norm(up_v) < 1e-9:
-        raise ValueError(f"up: expected a non-zero 3-vector, got {up!r}")
+    try:
+        up_v = np.asarray(up, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"up: expected a finite non-zero 3-vector, got {up!r}") from e
+    if up_v.shape != (3,) or not np.all(np.isfinite(up_v)) or np.linalg.norm(up_v) < 1e-9:
+        raise ValueError(f"up: expected a finite non-zero 3-vector, got {up!r}")
     up_v = up_v / np.linalg.norm(up_v)
 
     lo, hi = mesh.bounds
@@ -579,8 +628,8 @@ def rgbd_room_sweep(
     rng = _check_rng(rng)
     width = check_count(width, "width", 2)
     height = check_count(height, "height", 2)
-    if not 1 <= fov_deg <= 170:
-        raise ValueError(f"fov_deg: expected a number in [1, 170], got {fov_deg!r}")
+    _check_ray_budget(n_poses * width * height, "n_poses x width x height")
+    _check_number(fov_deg, "fov_deg", 1, 170)
     noise = check_nonnegative(noise, "noise")
     noise_per_m = check_nonnegative(noise_per_m, "noise_per_m")
     max_depth = check_positive(max_depth, "max_depth")

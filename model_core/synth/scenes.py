@@ -109,7 +109,9 @@ class Scene:
 
     @property
     def boxes(self) -> np.ndarray:
-        """(K, 8) float32 cx cy cz dx dy dz heading class_id."""
+        """(K, 8) float32 cx cy cz dx dy dz heading class_id; (0, 8) for an empty room."""
+        if not self.objects:
+            return np.zeros((0, 8), dtype=np.float32)
         return np.stack([o.box for o in self.objects]).astype(np.float32)
 
 
@@ -558,7 +560,7 @@ def scan_scene(scene: Scene, rng: np.random.Generator | int, n_poses: int = 6) -
     k = len(scene.objects)
     palette = np.concatenate(
         [
-            np.stack([o.color for o in scene.objects]).astype(float),
+            np.stack([o.color for o in scene.objects]).astype(float) if k else np.zeros((0, 3)),
             scene.floor_color[None].astype(float),
             scene.wall_color[None].astype(float),
         ]
@@ -566,7 +568,7 @@ def scan_scene(scene: Scene, rng: np.random.Generator | int, n_poses: int = 6) -
     which = np.where(ins >= 0, ins, np.where(pts[:, 2] < 0.01, k, k + 1))  # floor vs wall for background
     rgb = np.clip(palette[which] + rng.normal(0, 8.0, (len(pts), 3)), 0, 255)
     classes = np.array([o.class_id for o in scene.objects], dtype=np.int64)
-    sem = np.where(ins >= 0, classes[np.clip(ins, 0, max(k - 1, 0))], -1)
+    sem = np.where(ins >= 0, classes[np.clip(ins, 0, max(k - 1, 0))], -1) if k else np.full(len(ins), -1)
     vert = np.concatenate([pts, rgb], axis=1).astype(np.float32)
     return ScanData(vert=vert, ins_label=ins, sem_label=sem.astype(np.int64), boxes=scene.boxes)
 
@@ -576,6 +578,8 @@ def save_scene_npz(path: str | Path, scan: ScanData, room_size: np.ndarray | Non
     if not isinstance(scan, ScanData):
         raise ValueError(f"scan: expected a ScanData, got {type(scan).__name__}")
     path = Path(path)
+    if path.suffix != ".npz":  # numpy would append ".npz" and the returned path would name no file
+        raise ValueError(f"path: expected a file name ending in .npz, got {str(path)!r}")
     extra = {} if room_size is None else {"room_size": np.asarray(room_size, dtype=np.float32)}
     np.savez_compressed(
         path,

@@ -553,14 +553,82 @@ def _details(p: VehicleParams, lay: _Layout) -> list[trimesh.Trimesh]:
 # public API
 
 
+_FLOAT_FIELDS = (
+    "length", "width", "height", "wheel_radius", "wheel_width", "rim_radius_frac", "rim_inset", "wheelbase",
+    "front_overhang", "ground_clearance", "belt_rear", "belt_front", "roof_width_frac", "cabin_inset",
+    "section_exponent_low", "section_exponent_high", "plan_exponent_front", "plan_exponent_rear", "end_width_frac",
+    "mirror_protrusion", "roof_rail_height",
+)
+# (low, high, low open, high open) for every float field; None = unbounded on that side
+_FLOAT_RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
+    "length": (0.0, None, True, False), "width": (0.0, None, True, False), "height": (0.0, None, True, False),
+    "wheel_radius": (0.0, None, True, False), "wheel_width": (0.0, None, True, False),
+    "rim_radius_frac": (0.0, 1.0, True, True), "rim_inset": (0.0, None, False, False),
+    "wheelbase": (0.0, None, True, False), "front_overhang": (0.0, None, True, False),
+    "ground_clearance": (0.0, None, False, False), "belt_rear": (0.0, 1.0, True, True),
+    "belt_front": (0.0, 1.0, True, True), "roof_width_frac": (0.0, 1.0, True, False),
+    "cabin_inset": (0.0, None, False, False), "section_exponent_low": (0.0, None, True, False),
+    "section_exponent_high": (0.0, None, True, False), "plan_exponent_front": (0.0, None, True, False),
+    "plan_exponent_rear": (0.0, None, True, False), "end_width_frac": (0.0, 1.0, True, False),
+    "mirror_protrusion": (0.0, None, False, False), "roof_rail_height": (0.0, None, False, False),
+}
+
+
+def _interval(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
+    if hi is None:
+        return f"a number {'>' if lo_open else '>='} {lo:g}"
+    return f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+
+
+def _check_profile(profile: Any) -> None:
+    try:
+        prof = np.asarray(profile, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"params.top_profile: expected (u, z) pairs, got {profile!r}") from e
+    if prof.ndim != 2 or prof.shape[1] != 2 or len(prof) < 2 or not np.all(np.isfinite(prof)):
+        raise ValueError(f"params.top_profile: expected at least 2 finite (u, z) pairs, got {profile!r}")
+    u, z = prof[:, 0], prof[:, 1]
+    if u[0] != 0.0 or u[-1] != 1.0 or not np.all(np.diff(u) > 0):
+        raise ValueError(f"params.top_profile: expected u strictly increasing from 0 (rear) to 1 (nose), got {u}")
+    if not (np.all(z > 0) and np.all(z <= 1.0) and z.max() == 1.0):
+        raise ValueError(f"params.top_profile: expected z in (0, 1] with the roof at 1 (the body height), got {z}")
+
+
 def _check_params(params: Any) -> VehicleParams:
     if not isinstance(params, VehicleParams):
         raise ValueError(f"params: expected a VehicleParams, got {type(params).__name__}")
     _check_body_type(params.body_type, "params.body_type")
-    for name in ("length", "width", "height", "wheel_radius", "wheel_width", "wheelbase"):
+    for name in _FLOAT_FIELDS:
         v = getattr(params, name)
-        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-            raise ValueError(f"params.{name}: expected a positive number, got {v!r}")
+        lo, hi, lo_open, hi_open = _FLOAT_RANGES[name]
+        ok = isinstance(v, int | float | np.floating | np.integer) and not isinstance(v, bool) and math.isfinite(v)
+        ok = ok and (v > lo if lo_open else v >= lo) and (hi is None or (v < hi if hi_open else v <= hi))
+        if not ok:
+            raise ValueError(f"params.{name}: expected {_interval(lo, hi, lo_open, hi_open)}, got {v!r}")
+    _check_profile(params.top_profile)
+    if params.bed is not None:
+        bed = params.bed
+        if (not isinstance(bed, tuple | list) or len(bed) != 3
+                or not all(isinstance(b, int | float) and math.isfinite(b) for b in bed)
+                or not (0 <= bed[0] < bed[1] <= 1 and 0 < bed[2] < 1)):
+            raise ValueError(f"params.bed: expected None or (u_start, u_end, floor) with 0 <= u_start < u_end <= 1 "
+                             f"and 0 < floor < 1, got {bed!r}")
+    if not isinstance(params.spoiler, bool | np.bool_):
+        raise ValueError(f"params.spoiler: expected a bool, got {params.spoiler!r}")
+    if params.roof_rail_height >= params.height / 2:
+        raise ValueError(f"params.roof_rail_height: expected < height / 2, got {params.roof_rail_height}")
+    if params.ground_clearance >= params.height / 2:
+        raise ValueError(f"params.ground_clearance: expected < height / 2, got {params.ground_clearance}")
+    if params.rim_inset >= params.wheel_width / 2:
+        raise ValueError(f"params.rim_inset: expected < wheel_width / 2, got {params.rim_inset}")
+    if params.width / 2 - params.mirror_protrusion - params.wheel_width - 0.065 <= 0:
+        raise ValueError(
+            "params.mirror_protrusion: expected width / 2 - mirror_protrusion > wheel_width + 0.065 (the wheels "
+            f"and their wells must fit inside the body), got width {params.width}, mirror_protrusion "
+            f"{params.mirror_protrusion}, wheel_width {params.wheel_width}"
+        )
+    if params.cabin_inset >= params.width / 2 - params.mirror_protrusion:
+        raise ValueError(f"params.cabin_inset: expected < the body half-width, got {params.cabin_inset}")
     if params.wheel_radius * 2.2 > params.height:
         raise ValueError(f"params.wheel_radius: expected < height / 2.2, got {params.wheel_radius}")
     if params.wheelbase + params.front_overhang >= params.length - params.wheel_radius:
@@ -622,6 +690,8 @@ def outer_surface_points(mesh: trimesh.Trimesh, n: int, seed: int) -> np.ndarray
     """
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"mesh: expected a non-empty trimesh.Trimesh, got {type(mesh).__name__}")
+    if not np.all(np.isfinite(mesh.vertices)) or not mesh.area > 0:
+        raise ValueError("mesh: expected finite vertices and a positive surface area, got a degenerate mesh")
     n = check_count(n, "n", minimum=1)
     seed = _check_seed(seed)
     rng = np.random.default_rng(seed)

@@ -63,3 +63,135 @@ def test_bad_arguments_are_value_errors(dataset, tmp_path):
         CarShards(tmp_path, "train")
     with pytest.raises(ValueError, match="counts"):
         build_cars(tmp_path, {"holdout": 1}, CFG)
+
+
+@pytest.mark.parametrize(("counts", "match"), [
+    ({"train": 1.5}, r"counts\['train'\]: expected an int >= 0"),  # was a TypeError from range(), after mkdir
+    ({"train": "2"}, r"counts\['train'\]: expected an int >= 0"),
+    ({"train": True}, r"counts\['train'\]: expected an int >= 0"),  # was built as one car
+    ({"train": 5_000_001}, r"counts\['train'\]: expected at most 4000000"),  # its seeds ran into val's
+    ([1, 2], "counts: expected a dict"),
+])
+def test_bad_counts_are_value_errors_before_any_file(tmp_path, counts, match):
+    out = tmp_path / "cars"
+    with pytest.raises(ValueError, match=match):
+        build_cars(out, counts, CFG)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"lidar_scans": -1}, "lidar_scans: expected an int >= 0"),  # was accepted as 0
+    ({"lidar_scans": 1.5}, "lidar_scans: expected an int >= 0"),
+    ({"shard_size": 0}, "shard_size: expected an int >= 1"),  # was range()'s "arg 3 must not be zero"
+    ({"range_min": 0.0}, "range_min: expected a positive number"),
+    ({"range_min": 30.0, "range_max": 20.0}, "range_max: expected a number > range_min"),
+    ({"range_max": float("nan")}, "range_max: expected a positive number"),
+    ({"lidar_scans": 0, "depth_views": 0}, "expected at least one partial per car"),
+])
+def test_bad_config_is_a_value_error_at_construction(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        CarDataConfig(**kwargs)
+
+
+def test_bad_workers_and_out_are_value_errors_before_any_file(tmp_path):
+    out = tmp_path / "cars"
+    with pytest.raises(ValueError, match="workers: expected an int >= 1"):  # the folder was made first
+        build_cars(out, {"train": 1}, CFG, workers=0)
+    assert not out.exists()
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match="out: .* exists and is not a folder"):  # was a FileExistsError
+        build_cars(tmp_path / "file", {"train": 1}, CFG)
+
+
+def test_depth_views_zero_builds_lidar_only(tmp_path):
+    """depth_views=0 used to fail inside depth_camera_views (n_views >= 1) after the folder was made."""
+    cfg = CarDataConfig(lidar_scans=1, depth_views=0, range_max=12.0, shard_size=1)
+    data = CarShards(build_cars(tmp_path / "cars", {"train": 1}, cfg).parent, "train")
+    assert set(data.partial_src.tolist()) <= {0}
+
+
+def test_a_shard_without_partials_is_written(tmp_path):
+    from model_core.data.cars import _write_shard
+
+    car = generate_car(0, CFG) | {"partials": [], "src": [], "range": []}
+    _write_shard(tmp_path / "s.npz", [car])  # np.concatenate([]) raised before
+    with np.load(tmp_path / "s.npz") as z:
+        assert z["partial_xyz"].shape == (0, 3) and z["partial_ptr"].tolist() == [0]
+
+
+def test_manifest_matches_the_shards(dataset):
+    import json
+
+    m = json.loads((dataset / "manifest.json").read_text())
+    assert m["counts"] == {"train": 3, "test": 1}
+    for split, n in m["counts"].items():
+        seeds = np.concatenate([np.load(dataset / f)["car_seed"] for f in m["shards"][split]])
+        assert seeds.tolist() == list(range(m["seed_base"][split], m["seed_base"][split] + n))
+    assert sorted(p.name for p in dataset.iterdir()) == sorted(["manifest.json", *sum(m["shards"].values(), [])])
+
+
+def test_a_folder_that_holds_a_dataset_is_refused(dataset):
+    """Building into it used to overwrite its shards and manifest and leave the old extra shards beside them."""
+    before = {p.name: p.stat().st_mtime_ns for p in dataset.iterdir()}
+    with pytest.raises(ValueError, match=r"out: .* already holds a dataset \(manifest.json\)"):
+        build_cars(dataset, {"train": 1}, CFG)
+    from model_core.data.scenes import build_scenes
+
+    with pytest.raises(ValueError, match=r"out: .* already holds a dataset"):
+        build_scenes(dataset, {"val": 1})
+    assert {p.name: p.stat().st_mtime_ns for p in dataset.iterdir()} == before
+
+
+def test_an_interrupted_build_never_looks_complete(tmp_path, monkeypatch):
+    """A failure half-way leaves shards but no manifest, and the folder is not silently built over again."""
+    import model_core.data.cars as cars_mod
+    from model_core.train.checks import check_dataset
+
+    written = []
+    real = cars_mod._write_shard
+
+    def fail_on_second(path, cars):
+        if written:
+            raise RuntimeError("simulated crash")
+        written.append(path)
+        real(path, cars)
+
+    monkeypatch.setattr(cars_mod, "_write_shard", fail_on_second)
+    out = tmp_path / "cars"
+    with pytest.raises(RuntimeError, match="simulated"):
+        build_cars(out, {"train": 2}, CarDataConfig(lidar_scans=1, depth_views=1, range_max=20.0, shard_size=1))
+    assert sorted(p.name for p in out.iterdir()) == ["train-000.npz"]
+    with pytest.raises(ValueError, match="no manifest.json"):
+        check_dataset(out, ("train",), "cars")
+    with pytest.raises(ValueError, match="root: no manifest.json"):
+        CarShards(out, "train")
+    monkeypatch.setattr(cars_mod, "_write_shard", real)
+    with pytest.raises(ValueError, match="out: .* already holds an unfinished build"):
+        build_cars(out, {"train": 2}, CFG)
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--count", "0"], "--count: expected an int >= 1 (training cars), got 0"),  # built an empty dataset before
+    (["--count", "-1"], "--count: expected an int >= 1"),  # a traceback before
+    (["--count", "1", "--val", "-2"], "--val: expected an int >= 0, got -2"),
+    (["--count", "1", "--workers", "0"], "--workers: expected an int >= 1, got 0"),
+    (["--count", "1", "--workers", "100000"], "--workers: expected an int in [1, "),  # tried 100000 processes
+    (["--count", "5000001"], "--count: expected at most 4000000 cars"),  # started 5 M cars into val's seeds
+])
+def test_cli_bad_arguments_are_one_line_errors(tmp_path, capsys, argv, message):
+    from model_core.data.__main__ import main
+
+    out = tmp_path / "cars"
+    with pytest.raises(SystemExit) as e:
+        main(["cars", *argv, "--out", str(out)])
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert e.value.code == 2 and last.startswith(f"python -m model_core.data cars: error: {message}")
+    assert not out.exists()
+
+
+def test_cli_refuses_an_existing_dataset(dataset, capsys):
+    from model_core.data.__main__ import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["cars", "--count", "1", "--out", str(dataset)])
+    assert e.value.code == 2 and "error: --out: " in capsys.readouterr().err

@@ -80,3 +80,41 @@ def test_bad_input(tmp_path):
     build_scenes(tmp_path, {"train": 0}, cfg=CFG)
     with pytest.raises(ValueError, match="split: 'val' is not in"):
         SceneShards(tmp_path, "val")
+
+
+def test_a_folder_that_holds_files_is_refused(built, tmp_path):
+    """Building into a dataset folder used to overwrite its manifest and mix the old scene files with the new."""
+    root, manifest_path = built
+    before = manifest_path.read_bytes()
+    with pytest.raises(ValueError, match=r"out: .* already holds a dataset \(manifest.json\)"):
+        build_scenes(root, {"train": 1}, cfg=CFG)
+    assert manifest_path.read_bytes() == before
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(ValueError, match="out: .* already holds an unfinished build or other files: notes.txt"):
+        build_scenes(tmp_path, {"train": 1}, cfg=CFG)
+    with pytest.raises(ValueError, match="out: .* exists and is not a folder"):  # was a NotADirectoryError
+        build_scenes(tmp_path / "notes.txt", {"train": 1}, cfg=CFG)
+
+
+def test_bad_arguments_are_checked_before_any_file(tmp_path):
+    out = tmp_path / "scenes"
+    with pytest.raises(ValueError, match="workers: expected an int in"):
+        build_scenes(out, {"train": 1}, workers=10**5)
+    with pytest.raises(ValueError, match="cfg: expected a SceneDataConfig"):
+        build_scenes(out, {"train": 1}, cfg={"max_points": 10})
+    with pytest.raises(ValueError, match=r"n_poses: expected an int in \[1, 128\]"):  # ~1e11 rays before
+        SceneDataConfig(n_poses=10**6)
+    assert not out.exists()
+
+
+def test_cli_bad_arguments_are_one_line_errors(tmp_path, capsys):
+    from model_core.data.__main__ import main
+
+    out = tmp_path / "scenes"
+    for argv, message in ((["--count", "-1"], "--count: expected an int >= 1 (training scenes), got -1"),
+                          (["--count", "1", "--test", "4000001"], "--test: expected at most 4000000 scenes")):
+        with pytest.raises(SystemExit) as e:
+            main(["scenes", *argv, "--out", str(out)])
+        last = capsys.readouterr().err.strip().splitlines()[-1]
+        assert e.value.code == 2 and last.startswith(f"python -m model_core.data scenes: error: {message}")
+    assert not out.exists()

@@ -33,3 +33,16 @@ def test_spawned_workers_after_torch_threads_have_run():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180, check=True)
     assert out.stdout.strip() == "[5, 4, 3, 2, 1]"
+
+
+def test_more_workers_than_cpus_is_a_value_error_before_any_process():
+    """worker_map(100000) used to ask multiprocessing for 100000 spawned interpreters."""
+    import os
+
+    from model_core.workers import check_workers, max_workers
+
+    assert max_workers() == max(8, 4 * (os.cpu_count() or 1))
+    assert check_workers(max_workers()) == max_workers()
+    with pytest.raises(ValueError, match=r"workers: expected an int in \[1, \d+\] \(4 per CPU of this machine\)"), \
+            worker_map(max_workers() + 1):
+        pass

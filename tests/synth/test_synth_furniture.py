@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -134,3 +136,45 @@ def test_sdf_deterministic():
 def test_bad_arguments_raise(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [  # each of these used to build silently (the final rescale hides it), hang, or fail inside manifold/scipy
+        ({"board": float("nan")}, "params.board"),
+        ({"board": -0.01}, "params.board"),
+        ({"board": 5.0}, "params.board"),
+        ({"leg": 0.0}, "params.leg"),
+        ({"count": -1}, "params.count"),
+        ({"count": 1.5}, "params.count"),
+        ({"count": 10**6}, "params.count"),  # a table with a million drawers: ran for minutes
+        ({"shape": ()}, "params.shape"),  # was an IndexError
+        ({"shape": (float("nan"),) * 8}, "params.shape"),
+        ({"size": "abc"}, "params.size"),
+    ],
+)
+def test_build_rejects_bad_params(change, match):
+    with pytest.raises(ValueError, match=match):
+        build_furniture(dataclasses.replace(sample_furniture_params("table", 0, "desk_drawers"), **change))
+
+
+def test_every_sampled_piece_passes_the_params_check():
+    """The new checks reject nothing ``sample_furniture_params`` draws: thicknesses stay under the smallest size."""
+    for cls in CLASSES:
+        for seed in range(2000):
+            p = sample_furniture_params(cls, seed)
+            assert 0 < p.board < min(p.size) and 0 < p.leg < min(p.size) and 0 <= p.count <= 16
+            assert len(p.shape) == 8 and all(0 <= v < 1 for v in p.shape)
+
+
+def test_sdf_and_unit_box_reject_bad_numbers():
+    box = trimesh.creation.box()
+    with pytest.raises(ValueError, match="sigma: expected a finite number"):  # NaN queries before
+        sdf_samples(box, 8, 8, 8, sigma=float("nan"))
+    with pytest.raises(ValueError, match="sigma: expected a non-negative"):  # numpy's "scale < 0" before
+        sdf_samples(box, 8, 8, 8, sigma=-1.0)
+    with pytest.raises(ValueError, match="size: expected 3 finite positive"):  # a zero row before
+        unit_box_transform([np.inf, 1.0, 1.0])
+    flat = trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0]], faces=[[0, 1, 2], [0, 2, 1]], process=False)
+    with pytest.raises(ValueError, match="mesh: expected finite vertices and a positive extent"):
+        sdf_samples(flat, 8)

@@ -29,3 +29,21 @@ def test_zbuffer_keeps_the_nearest_sample():
 def test_gallery_rejects_bad_count(tmp_path):
     with pytest.raises(ValueError, match="sim_cars: expected an int >= 1"):
         gallery(tmp_path, sim_cars=0)
+
+
+def test_gallery_checks_the_seed_before_drawing(tmp_path):
+    """A negative seed used to fail inside make_vehicle after the output folder was made."""
+    out = tmp_path / "img"
+    with pytest.raises(ValueError, match="seed: expected an int >= 0"):
+        gallery(out, sim_cars=1, seed=-1)
+    assert not out.exists()
+
+
+def test_gallery_command_gives_a_one_line_error(tmp_path, capsys):
+    from model_core.synth.__main__ import main
+
+    out = tmp_path / "img"
+    with pytest.raises(SystemExit) as e:
+        main(["gallery", "--out", str(out), "--seed", "-1"])
+    assert e.value.code == 2 and "error: --seed: expected an int >= 0, got -1" in capsys.readouterr().err
+    assert not out.exists()

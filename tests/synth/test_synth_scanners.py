@@ -201,6 +201,63 @@ def test_lidar_validation(car):
         random_vehicle_placement((4.0, 1.7, 1.5), rng, range_min=30, range_max=10)
 
 
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"reflectivity": 0.5}, "reflectivity: expected a pair"),  # was a TypeError from tuple unpacking
+    ({"reflectivity": (0.1,)}, "reflectivity: expected a pair"),
+    ({"occlusion_frac": 0.3}, "occlusion_frac: expected a pair"),
+    ({"elev_max_deg": "2"}, "elev_max_deg: expected a number"),  # was a TypeError in a comparison
+    ({"dropout": "0.1"}, "dropout: expected a number"),
+    ({"mount_height": "1.73"}, "mount_height: expected a number"),
+    ({"beams": 2**40}, "beams, az_step_deg: expected at most"),  # was accepted, then a MemoryError in a scan
+    ({"az_step_deg": 1e-6}, "beams, az_step_deg: expected at most"),
+])
+def test_lidar_config_rejects_malformed_settings(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        LidarConfig(**kwargs)
+
+
+def test_scanners_reject_degenerate_and_broken_meshes(car):
+    """A zero-area mesh used to scan to nothing (LiDAR) or to NaN cameras (depth views); a face pointing past the
+    vertex array went on to Open3D, which reads out of bounds."""
+    rng = np.random.default_rng(0)
+    flat = trimesh.Trimesh(vertices=np.zeros((3, 3)), faces=[[0, 1, 2]], process=False)
+    broken = trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0]], faces=[[0, 1, 5]], process=False)
+    for mesh, match in ((flat, "positive surface area"), (broken, "face indices")):
+        with pytest.raises(ValueError, match=f"mesh: expected .*{match}"):
+            scan_vehicle_lidar(mesh, _box(10), LidarConfig(), rng)
+        with pytest.raises(ValueError, match=f"mesh: expected .*{match}"):
+            depth_camera_views(mesh, 2, rng)
+    meshes, ids, bounds = _room()
+    with pytest.raises(ValueError, match=r"meshes\[1\]: expected .*positive surface area"):
+        rgbd_room_sweep([meshes[0], flat], [0, 1], bounds, rng=rng)
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"up": (0.0, 0.0, float("nan"))}, "up: expected a finite"),  # was accepted: NaN cameras, empty views
+    ({"up": "z"}, "up: expected a finite"),
+    ({"elevation_deg": 10.0}, "elevation_deg: expected a pair"),  # was a TypeError
+    ({"elevation_deg": (10.0,)}, "elevation_deg: expected a pair"),
+    ({"fov_deg": "50"}, "fov_deg: expected a number"),
+    ({"width": 4000, "height": 3000}, "n_views x width x height: expected at most"),
+])
+def test_depth_views_reject_malformed_settings(car, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        depth_camera_views(car, 2, np.random.default_rng(0), **kwargs)
+
+
+def test_placement_and_sweep_reject_malformed_settings():
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="size: expected"):  # numpy's own message named nothing
+        random_vehicle_placement("abc", rng)
+    with pytest.raises(ValueError, match="fov_deg: expected a number"):
+        random_vehicle_placement((4.0, 1.7, 1.5), rng, fov_deg="90")
+    meshes, ids, bounds = _room()
+    with pytest.raises(ValueError, match="fov_deg: expected a number"):
+        rgbd_room_sweep(meshes, ids, bounds, rng=rng, fov_deg="58")
+    with pytest.raises(ValueError, match="n_poses x width x height: expected at most"):
+        rgbd_room_sweep(meshes, ids, bounds, n_poses=1000, rng=rng)
+
+
 # ------------------------------------------------------------------------------------------------------- depth camera
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -188,3 +189,21 @@ def test_speed():
 def test_bad_arguments_raise(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_save_scene_npz_rejects_a_name_numpy_would_change(tmp_path):
+    """numpy appends ".npz" to such a name, so the returned path named no file."""
+    scan = ScanData(vert=np.zeros((1, 6), np.float32), ins_label=np.zeros(1, np.int64),
+                    sem_label=np.zeros(1, np.int64), boxes=np.zeros((0, 8), np.float32))
+    with pytest.raises(ValueError, match="path: expected a file name ending in .npz"):
+        save_scene_npz(tmp_path / "scene", scan)
+    assert not list(tmp_path.iterdir())
+    assert save_scene_npz(tmp_path / "scene.npz", scan).is_file()
+
+
+def test_an_empty_room_scans_to_background_only(scenes):
+    """A Scene without objects used to fail in np.stack ("need at least one array to stack")."""
+    empty = dataclasses.replace(scenes[0], objects=[])
+    assert empty.boxes.shape == (0, 8)
+    scan = scan_scene(empty, np.random.default_rng(0), n_poses=1)
+    assert len(scan.vert) > 0 and np.all(scan.ins_label == -1) and np.all(scan.sem_label == -1)

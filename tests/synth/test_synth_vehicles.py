@@ -169,3 +169,48 @@ def test_params_are_frozen() -> None:
     assert isinstance(p, VehicleParams)
     with pytest.raises(dataclasses.FrozenInstanceError):
         p.length = 1.0  # type: ignore[misc]
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [  # each of these used to build silently: a NaN mesh, or a wrong one hidden by the final rescale to the box
+        ({"front_overhang": float("nan")}, "params.front_overhang: expected a number > 0"),
+        ({"front_overhang": -5.0}, "params.front_overhang"),
+        ({"mirror_protrusion": float("nan")}, "params.mirror_protrusion"),
+        ({"mirror_protrusion": 5.0}, "params.mirror_protrusion"),  # body narrower than nothing
+        ({"rim_radius_frac": float("nan")}, "params.rim_radius_frac"),
+        ({"rim_radius_frac": 2.0}, "params.rim_radius_frac"),
+        ({"cabin_inset": float("nan")}, "params.cabin_inset"),
+        ({"section_exponent_low": 0.0}, "params.section_exponent_low"),  # was a ZeroDivisionError
+        ({"plan_exponent_front": float("nan")}, "params.plan_exponent_front"),
+        ({"belt_rear": float("nan")}, "params.belt_rear"),
+        ({"roof_width_frac": float("nan")}, "params.roof_width_frac"),
+        ({"ground_clearance": -1.0}, "params.ground_clearance"),
+        ({"ground_clearance": float("nan")}, "params.ground_clearance"),  # was scipy's "`y` must contain ..."
+        ({"roof_rail_height": 5.0}, "params.roof_rail_height"),
+        ({"top_profile": ()}, "params.top_profile"),  # was an IndexError
+        ({"top_profile": ((0.0, 0.5), (0.5, float("nan")), (1.0, 0.5))}, "params.top_profile"),
+        ({"bed": (0.1, 0.4, float("nan"))}, "params.bed"),
+    ],
+)
+def test_build_rejects_bad_params(change, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        build_vehicle(dataclasses.replace(sample_vehicle_params(0), **change))
+
+
+def test_every_sampled_car_passes_the_params_check() -> None:
+    """The checks reject nothing that ``sample_vehicle_params`` draws (so valid data is unchanged)."""
+    from model_core.synth.vehicles import _check_params
+
+    for seed in [*range(300), *range(5_000_000, 5_000_100), *range(9_000_000, 9_000_100)]:
+        _check_params(sample_vehicle_params(seed))
+    for body_type in BODY_TYPES:
+        for seed in range(100):
+            _check_params(sample_vehicle_params(seed, body_type))
+
+
+def test_outer_surface_points_reject_a_degenerate_mesh() -> None:
+    """A zero-area mesh used to return its one vertex n times."""
+    flat = trimesh.Trimesh(vertices=np.zeros((3, 3)), faces=[[0, 1, 2]], process=False)
+    with pytest.raises(ValueError, match="mesh: expected finite vertices and a positive surface area"):
+        outer_surface_points(flat, 10, 0)
