@@ -150,15 +150,23 @@ def _manifest(folder: Path, source: str) -> dict[str, dict[str, Any]]:
         raise CliError(f"{e} ({hint})") from e
 
 
-def _check_files(folder: Path, models: dict[str, dict[str, Any]]) -> None:
-    """CliError when a model file is missing or does not match the manifest's sha256."""
+def _file_state(folder: Path, entry: dict[str, Any]) -> str:
+    """"ok", "missing" or "sha256 mismatch" for the file of manifest ``entry``."""
     from model_core.pipelines.completion import sha256_file
 
+    path = folder / entry["file"]
+    if not path.is_file():
+        return "missing"
+    return "ok" if sha256_file(path) == entry["sha256"] else "sha256 mismatch"
+
+
+def _check_files(folder: Path, models: dict[str, dict[str, Any]]) -> None:
+    """CliError when a model file is missing or does not match the manifest's sha256."""
     for name, entry in models.items():
-        path = folder / entry["file"]
-        if not path.is_file():
+        state, path = _file_state(folder, entry), folder / entry["file"]
+        if state == "missing":
             raise CliError(f"models: model {name!r}: file {path} is missing (listed in {folder}/manifest.json)")
-        if sha256_file(path) != entry["sha256"]:
+        if state != "ok":
             raise CliError(f"models: model {name!r}: {path} does not match the sha256 in {folder}/manifest.json")
 
 
@@ -311,19 +319,13 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def _models(args: argparse.Namespace, settings: Settings) -> int:
-    from model_core.pipelines.completion import sha256_file
-
     folder, where = _models_folder(args.models_dir, settings)
     models = _manifest(folder, where)
     if not models:
         raise CliError(f"models: {folder}/manifest.json lists no models")
-    rows = []
-    for name, entry in models.items():
-        path = folder / entry["file"]
-        state = "missing" if not path.is_file() else ("ok" if sha256_file(path) == entry["sha256"] else
-                                                      "sha256 mismatch")
-        rows.append({"name": name, "task": entry.get("task"), "version": str(entry.get("version")),
-                     "file": str(path), "sha256": entry["sha256"], "state": state})
+    rows = [{"name": name, "task": entry.get("task"), "version": str(entry.get("version")),
+             "file": str(folder / entry["file"]), "sha256": entry["sha256"], "state": _file_state(folder, entry)}
+            for name, entry in models.items()]
     if args.json:
         print(json.dumps(rows, indent=2))
     else:

@@ -207,10 +207,7 @@ def check_dataset(root: str | Path, splits: tuple[str, ...], kind: str) -> dict[
     manifest = p / "manifest.json"
     if not manifest.is_file():
         raise ValueError(f"data: no manifest.json in {p}; expected a {kind} dataset folder ({build})")
-    try:
-        m = json.loads(manifest.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"data: {manifest} is not valid JSON: {e}") from None
+    m = read_json(manifest, "data")
     key = "shards" if kind == "cars" else "files"
     have = m.get(key) if isinstance(m, dict) else None
     if not isinstance(have, dict):
