@@ -311,8 +311,24 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
         raise CliError(f"models: no completion model in {folder}/manifest.json")
     _check_files(folder, models)
     _check_listen(host, port)
-    uvicorn.run("service.app:app", host=host, port=port, access_log=False, log_level=settings.log_level.lower())
+    app = _loaded_app(settings)
+    uvicorn.run(app, host=host, port=port, access_log=False, log_level=settings.log_level.lower())
     return 0
+
+
+def _loaded_app(settings: Settings) -> Any:
+    """The service app with its models already loaded, so that a file onnxruntime cannot load (its sha256
+    matching) is one CliError line here, not a traceback from uvicorn's lifespan; the lifespan warms them up."""
+    from model_core.pipelines.completion import CompletionPipeline, ModelLoadError
+    from service.app import create_app
+    from service.runtime import default_scene
+
+    try:
+        pipeline = CompletionPipeline(settings.model_dir, threads=settings.threads)
+        scene = default_scene(settings)
+    except ModelLoadError as e:
+        raise CliError(f"models: {e}") from e
+    return create_app(settings, pipeline_factory=lambda _: pipeline, scene_factory=lambda _: scene)
 
 
 # -------------------------------------------------------------------------------------------------- models

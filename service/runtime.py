@@ -130,7 +130,8 @@ class InferenceQueue:
         self._executor.shutdown(wait=True, cancel_futures=True)
 
 
-def _default_scene(settings: Settings) -> ScenePipeline | None:
+def default_scene(settings: Settings) -> ScenePipeline | None:
+    """The scene pipeline of ``settings.model_dir`` when its manifest lists scene models, else None."""
     manifest = read_manifest(settings.model_dir)
     if not any(e.get("task") in SCENE_TASKS for e in manifest.get("models", {}).values()):
         return None
@@ -169,7 +170,7 @@ class Runtime:
         t0 = time.perf_counter()
         factory = pipeline_factory or (lambda s: CompletionPipeline(s.model_dir, threads=s.threads))
         pipeline = factory(settings)
-        scene = (scene_factory or _default_scene)(settings)
+        scene = (scene_factory or default_scene)(settings)
         t1 = time.perf_counter()
         if settings.warmup:
             pipeline.warmup()

@@ -3,6 +3,7 @@ failures; plus the no-torch import, the CLI and the Dockerfile's structure."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import re
@@ -296,6 +297,14 @@ def test_every_route_dependency_is_async(client):
 # the settings) or 2 (the command line does not parse, or -o names a format the CLI cannot write); never a traceback.
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _cli_fails(capsys, argv: list[str], code: int, *words: str) -> str:
     capsys.readouterr()
     try:
@@ -456,6 +465,16 @@ def test_cli_bad_models_folder(tmp_path, capsys, monkeypatch):
     assert states["pcn"] == "sha256 mismatch" and states["s2unet"] == "ok"
     _cli_fails(capsys, ["serve"], 1, "pcn", "sha256")
     _cli_fails(capsys, ["complete", str(scan), "-o", str(tmp_path / "o.npy"), "--model", "pcn"], 1, "sha256")
+    # a file that matches its sha256 but is no ONNX model: `serve` says so in one line, before uvicorn starts
+    (bad / "pcn.onnx").write_bytes(b"not an onnx model")
+    manifest["models"]["pcn"]["sha256"] = hashlib.sha256(b"not an onnx model").hexdigest()
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    import uvicorn
+
+    calls = []
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: calls.append(a))
+    _cli_fails(capsys, ["serve", "--port", str(_free_port())], 1, "pcn", "onnxruntime cannot load")
+    assert calls == []
 
 
 def test_cli_bad_settings_in_the_environment(tmp_path, capsys, monkeypatch):
@@ -472,7 +491,7 @@ def test_cli_serve_bad_address(capsys, monkeypatch):
     import uvicorn
 
     calls = []
-    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: calls.append(kw))
+    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: calls.append({"app": app, **kw}))
     monkeypatch.setenv("PCS_MODEL_DIR", str(MODELS))
     for port in ("0", "-1", "70000", "abc"):
         _cli_fails(capsys, ["serve", f"--port={port}"], 2, "--port", "from 1 to 65535")
@@ -484,11 +503,12 @@ def test_cli_serve_bad_address(capsys, monkeypatch):
         port = taken.getsockname()[1]
         _cli_fails(capsys, ["serve", "--port", str(port)], 1, f"127.0.0.1:{port}", "in use")
     assert calls == []  # each refused before uvicorn
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        free = s.getsockname()[1]
+    free = _free_port()
     assert cli_main(["serve", "--port", str(free)]) == 0
     assert calls[-1]["port"] == free and calls[-1]["host"] == "127.0.0.1"
+    with TestClient(calls[-1]["app"]) as client:  # the app itself, its models loaded before uvicorn was called
+        assert client.get("/v2/health/ready").status_code == 200
+        assert "s2unet" in {m["name"] for m in client.get("/v2/models").json()["models"]}
     monkeypatch.setenv("PCS_PORT", str(free))
     assert cli_main(["serve"]) == 0 and calls[-1]["port"] == free
 
