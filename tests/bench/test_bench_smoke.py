@@ -318,6 +318,12 @@ def test_completion_width_reports_each_width_and_pcn_with_its_parameter_count(ca
     got = rows()
     grown = S2UNet(S2UNetConfig(refine=512, head_context=512, fold_head=16))
     assert {k: v[0] for k, v in got.items()} == {"S2U-Net, stage 4 + fold head 16": millions(grown), "PCN": pcn}
+    assert main(["--runs", "1", "--points", "64", "--threads", "1", "--local-input", "8", "16"]) == 0
+    got = rows()
+    want = {f"S2U-Net, stage 4 + observed points {w}": millions(S2UNet(S2UNetConfig(refine=512, head_context=512,
+                                                                                     local_input=w)))
+            for w in (8, 16)}
+    assert {k: v[0] for k, v in got.items()} == {**want, "PCN": pcn} and len(set(want.values())) == 2
 
 
 
