@@ -9,8 +9,9 @@ something to one of the formats, a deletion, a cut, a copied chunk) and feeds it
   tables, KITTI .bin, labels and calibration). A finding is any exception but ValueError, or a refusal that takes
   over 2 s.
 - `app`: the real app in-process (FastAPI's TestClient over the repository's `models/`): `/complete` with every
-  body type and multipart upload, `/complete/batch`, `/complete/kitti` (one of its three files damaged) and
-  `/reconstruct-scene`. A finding is a 5xx, or an error answer not in the service's one error shape.
+  body type and multipart upload, `/complete/batch`, `/complete/kitti` (one of its three files damaged),
+  `/v2/models/s2unet/infer` (JSON and binary tensors) and `/reconstruct-scene`. A finding is a 5xx, or an error
+  answer not in the service's error shape (the protocol's on the infer route).
 - `query`: the same valid requests with one or two query options set to a damaged value (or an unknown option
   added) and, half the time, an odd Accept header; findings as for `app`.
 
@@ -165,6 +166,14 @@ def valid_requests() -> list[tuple[str, str, dict]]:
     def body(data: bytes, kind: str, params: dict | None = None) -> dict:
         return {"content": data, "headers": {"Content-Type": kind}, "params": params}
 
+    oip = {"inputs": [{"name": "points", "datatype": "FP32", "shape": [len(points), 3],
+                       "data": points.reshape(-1).tolist()},
+                      {"name": "box", "datatype": "FP32", "shape": [7], "data": [0, 0, 0, 4, 1.8, 1.5, 0.3]}],
+           "parameters": {"num_points": 16}}
+    head = json.dumps({"inputs": [{"name": "points", "datatype": "FP32", "shape": [len(points), 3],
+                                   "parameters": {"binary_data_size": points.nbytes}}],
+                       "outputs": [{"name": "points", "parameters": {"binary_data": True}}],
+                       "parameters": {"num_points": 16}}).encode()
     velodyne = np.hstack([points * 2 + [10, 0, -1], np.ones((len(points), 1))]).astype("<f4").tobytes()
     return [
         ("json", "/complete", body(json.dumps({"points": points.tolist(), **small}).encode(), "application/json")),
@@ -186,6 +195,9 @@ def valid_requests() -> list[tuple[str, str, dict]]:
         ("kitti", "/complete/kitti", {"files": {"velodyne": ("v.bin", velodyne), "label": ("l.txt", KITTI_LABEL),
                                                 "calib": ("c.txt", KITTI_CALIB)},
                                       "params": {"num_points": 16, "min_points": 1}}),
+        ("oip json", "/v2/models/s2unet/infer", body(json.dumps(oip).encode(), "application/json")),
+        ("oip binary", "/v2/models/s2unet/infer", {"content": head + points.tobytes(),
+                                                   "headers": {"Inference-Header-Content-Length": str(len(head))}}),
         ("scene json", "/reconstruct-scene", body(json.dumps({"points": (points * 3).tolist(), "mesh_resolution": 8,
                                                               "max_objects": 2}).encode(), "application/json")),
         ("scene ply", "/reconstruct-scene", body(ply_bytes(points * 3, colors), "application/x-ply",
@@ -229,7 +241,7 @@ def fuzz_app(seconds: float, rng: random.Random, damage: str = "body") -> tuple[
             sent = _mutated_request(rng, kwargs) if damage == "body" else _request_with_damaged_options(rng, kwargs)
             r = client.post(route, **sent)
             counts[(name, r.status_code)] += 1
-            shaped = r.status_code < 400 or _error_shaped(r)
+            shaped = r.status_code < 400 or _error_shaped(r, route)
             if r.status_code >= 500 or not shaped:
                 data = sent.get("content") or next(iter(sent["files"].values()))[1]
                 findings.append(f"{name}: {r.status_code} {r.text[:160]} <- {data[:160]!r}, query "
@@ -260,10 +272,13 @@ def _request_with_damaged_options(rng: random.Random, kwargs: dict) -> dict:
     return out
 
 
-def _error_shaped(r) -> bool:
+def _error_shaped(r, route: str) -> bool:
+    """The service's error shape, or on the Open Inference Protocol's routes the protocol's."""
     try:
-        error = r.json()["error"]
-        return isinstance(error["code"], str) and isinstance(error["message"], str)
+        body = r.json()
+        if "/v2/models/" in route:
+            return isinstance(body["error"], str) and isinstance(body["code"], str)
+        return isinstance(body["error"]["code"], str) and isinstance(body["error"]["message"], str)
     except (ValueError, KeyError, TypeError):
         return False
 

@@ -22,7 +22,8 @@ from model_core.pipelines.scene import ScenePipeline
 from service import errors, logs
 from service.metrics import Metrics
 from service.middleware import BodyLimitMiddleware, RequestContextMiddleware
-from service.routers import complete, health, kitti, metrics, models, scene
+from service.oip import InferRequest
+from service.routers import complete, health, infer, kitti, metrics, models, scene
 from service.runtime import Runtime
 from service.scene_io import SceneRequest
 from service.schemas import BatchRequest, CompleteRequest
@@ -35,7 +36,8 @@ weakly-supervised shape prior) over ONNX Runtime.
 
 Send the points of one vehicle (JSON, float32 octet-stream, .npy, PLY or a multipart upload), with its box in the
 sensor frame (x forward, y left, z up, metres) or already in the canonical object frame; get back a dense completion
-in the same frame. Errors are always `{"error": {"code": ..., "message": ...}}`.
+in the same frame. Errors are `{"error": {"code": ..., "message": ...}}`; the Open Inference Protocol routes
+(`/v2/models/{name}/infer`, `/ready`) answer the protocol's `{"error": "...", "code": ...}`.
 """
 
 
@@ -47,7 +49,7 @@ def _openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
             schema = get_openapi(title=app.title, version=app.version, description=app.description,
                                  routes=app.routes)
             _, defs = models_json_schema([(CompleteRequest, "validation"), (BatchRequest, "validation"),
-                                                 (SceneRequest, "validation")],
+                                          (SceneRequest, "validation"), (InferRequest, "validation")],
                                          ref_template="#/components/schemas/{model}")
             schema.setdefault("components", {}).setdefault("schemas", {}).update(defs.get("$defs", {}))
             app.openapi_schema = schema
@@ -92,7 +94,8 @@ def create_app(settings: Settings | None = None,
     app.state.metrics = app_metrics
     app.state.runtime = None
     errors.install(app)
-    for router in (complete.router, kitti.router, scene.router, models.router, health.router, metrics.router):
+    for router in (complete.router, kitti.router, scene.router, models.router, infer.router, health.router,
+                   metrics.router):
         app.include_router(router)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes,
                        body_timeout_s=settings.body_timeout_s)

@@ -1,6 +1,7 @@
 """Domain exceptions of the service and their HTTP mapping, in this one place.
 
-Every error answer has the shape ``{"error": {"code": "...", "message": "..."}}``. Routers, codecs and the runtime
+Every error answer has the shape ``{"error": {"code": "...", "message": "..."}}`` (the Open Inference Protocol's
+routes: ``{"error": "...", "code": "..."}``, the protocol's own shape). Routers, codecs and the runtime
 raise the exceptions below (or ``ValueError`` from ``model_core``, which means invalid input); ``install`` registers
 the handlers that turn them, pydantic validation errors and Starlette's own HTTP errors into that shape.
 """
@@ -8,6 +9,7 @@ the handlers that turn them, pydantic validation errors and Starlette's own HTTP
 from __future__ import annotations
 
 import logging
+import re
 from http import HTTPStatus
 from typing import Any
 
@@ -114,8 +116,26 @@ class ErrorResponse(BaseModel):
     error: ErrorBody
 
 
-def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+class ProtocolErrorResponse(BaseModel):
+    """The error shape of the Open Inference Protocol's routes: the protocol's ``{"error": "<message>"}`` and the
+    service's error code."""
+
+    error: str
+    code: str
+
+
+# The Open Inference Protocol's own routes (``service.routers.infer``) answer errors in its shape,
+# ``{"error": "<message>"}``, which Triton and KServe clients read (tritonclient fails on an object there), with the
+# same ``code`` beside it; every other route, ``/v2/health`` and ``/v2/models`` included, answers the service's shape.
+_OIP_ROUTE = re.compile(r"^/v2/models/[^/]+(/versions/[^/]+)?/(infer|ready)$")
+
+
+def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None,
+                   path: str = "") -> JSONResponse:
+    """The error answer; ``path`` (the request's) picks the Open Inference Protocol's shape on its routes."""
+    body: dict[str, Any] = ({"error": message, "code": code} if _OIP_ROUTE.match(path)
+                            else {"error": {"code": code, "message": message}})
+    return JSONResponse(body, status_code=status, headers=headers)
 
 
 def status_of(exc: BaseException) -> tuple[int, str]:
@@ -125,12 +145,13 @@ def status_of(exc: BaseException) -> tuple[int, str]:
     return 500, "internal"
 
 
-def response_for(exc: Exception) -> JSONResponse:
-    """The error answer for a domain exception (also used by the ASGI middlewares, outside the handlers)."""
+def response_for(exc: Exception, path: str = "") -> JSONResponse:
+    """The error answer for a domain exception (also used by the ASGI middlewares, outside the handlers) to a
+    request for ``path``."""
     status, code = status_of(exc)
     headers = exc.headers if isinstance(exc, ServiceError) else None
     message = exc.message if isinstance(exc, ServiceError) else str(exc)
-    return error_response(status, code, message, headers)
+    return error_response(status, code, message, headers, path)
 
 
 def validation_message(errors: list[dict[str, Any]], prefix: str = "", limit: int = 3) -> str:
@@ -146,21 +167,21 @@ def validation_message(errors: list[dict[str, Any]], prefix: str = "", limit: in
 
 
 async def _on_service_error(request: Request, exc: Exception) -> JSONResponse:
-    return response_for(exc)
+    return response_for(exc, request.url.path)
 
 
 async def _on_request_validation(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError | ValidationError)
     errors = list(exc.errors())
     if any(e.get("type") == "json_invalid" for e in errors):
-        return error_response(400, "malformed_input", "body: " + validation_message(errors))
-    return error_response(422, "invalid_input", validation_message(errors))
+        return error_response(400, "malformed_input", "body: " + validation_message(errors), path=request.url.path)
+    return error_response(422, "invalid_input", validation_message(errors), path=request.url.path)
 
 
 async def _on_http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     code = HTTPStatus(exc.status_code).phrase.lower().replace(" ", "_").replace("-", "_")
-    return error_response(exc.status_code, code, str(exc.detail), dict(exc.headers or {}))
+    return error_response(exc.status_code, code, str(exc.detail), dict(exc.headers or {}), request.url.path)
 
 
 # nginx's code for a request whose client closed the connection before the answer: no client reads it, but the
@@ -170,12 +191,13 @@ CLIENT_CLOSED = 499
 
 async def _on_client_disconnect(request: Request, exc: Exception) -> JSONResponse:
     log.info("client disconnected before its request body arrived in full")
-    return error_response(CLIENT_CLOSED, "client_closed_request", "the client closed the connection")
+    return error_response(CLIENT_CLOSED, "client_closed_request", "the client closed the connection",
+                          path=request.url.path)
 
 
 async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error", extra={"error_type": type(exc).__name__})
-    return error_response(500, "internal", "internal server error")
+    return error_response(500, "internal", "internal server error", path=request.url.path)
 
 
 def install(app: FastAPI) -> None:
@@ -194,6 +216,6 @@ BODY_ROUTE_ERRORS = (400, 401, 406, 408, 413, 415, 422, 503, 504)
 
 
 # For the OpenAPI ``responses=`` of the routes.
-def responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+def responses(*statuses: int, model: type[BaseModel] = ErrorResponse) -> dict[int | str, dict[str, Any]]:
     descriptions = {s: c for s, c in STATUS.values()}
-    return {s: {"model": ErrorResponse, "description": descriptions.get(s, HTTPStatus(s).phrase)} for s in statuses}
+    return {s: {"model": model, "description": descriptions.get(s, HTTPStatus(s).phrase)} for s in statuses}

@@ -43,7 +43,7 @@ class BodyLimitMiddleware:
         declared = headers.get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > limit:
             exc = BodyTooLarge(f"body: Content-Length {int(declared)} is over the {limit}-byte limit")
-            await response_for(exc)(scope, receive, send)
+            await response_for(exc, scope.get("path", ""))(scope, receive, send)
             return
         received = 0
         deadline: float | None = None  # set at the route's first read

@@ -148,3 +148,37 @@ class ModelList(BaseModel):
 class Health(BaseModel):
     status: str
     ready: bool | None = None
+
+
+class ServerMetadata(BaseModel):
+    """``GET /v2``, the Open Inference Protocol's server metadata."""
+
+    name: str
+    version: str
+    extensions: list[str]
+
+
+class ModelReady(BaseModel):
+    name: str
+    ready: bool
+
+
+class TensorOut(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+    data: list[float] | None = Field(None, description="row-major, flat; absent when the tensor is sent in binary")
+    parameters: dict[str, Any] | None = Field(None, description="`binary_data_size` when the tensor follows the JSON")
+
+
+class InferResponse(BaseModel):
+    """``POST /v2/models/{name}/infer``'s answer (the Open Inference Protocol's ``$inference_response``)."""
+
+    model_config = ConfigDict(protected_namespaces=())
+
+    model_name: str
+    model_version: str
+    id: str | None = None
+    parameters: dict[str, Any] = Field(description="frame ('sensor' with a box, else 'canonical'), input_points, "
+                                                   "fidelity")
+    outputs: list[TensorOut]

@@ -440,3 +440,20 @@ def test_one_completion_request_stays_under_the_memory_target():
     r = measure(ROOT / "models", "s2unet", 4096, 1)
     assert 0 < r["request_mb"] < r["peak_mb"] < TARGET_MB
     assert r["later_peak_mb"] < TARGET_MB
+
+
+def test_protocol_bench_times_four_routes_that_agree(capsys):
+    """`python -m bench.protocol` on a small cloud: one row per route, ratios to /complete, and it refuses bad
+    arguments before starting a server."""
+    pytest.importorskip("tritonclient.http")
+    from bench.protocol import main
+
+    with pytest.raises(SystemExit):
+        main(["--runs", "0"])
+    assert main(["--points", "64", "--num-points", "256", "--runs", "2", "--threads", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "all four answers identical" in out
+    rows = [ln.strip("| ").split(" | ") for ln in out.splitlines() if ln.startswith(("| POST", "| infer"))]
+    assert [r[0] for r in rows] == ["POST /complete, octet-stream", "infer, binary tensors", "infer, JSON tensors",
+                                    "infer, tritonclient (binary)"]
+    assert rows[0][2] == "1.00" and all(float(r[1]) > 0 for r in rows)

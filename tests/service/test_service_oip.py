@@ -1,0 +1,277 @@
+"""The Open Inference Protocol routes (``/v2``, ``/v2/models/{name}/ready``, ``/v2/models/{name}/infer``): the
+same completion as ``POST /complete`` for the same cloud, JSON and binary tensors alike, the protocol's error shape
+for every bad request, and a real Triton client (``tritonclient.http``) against a real uvicorn server."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from service.oip import HEADER_LENGTH
+
+INFER = "/v2/models/{}/infer"
+
+
+def _cloud(n: int = 120, seed: int = 3) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return (rng.normal(size=(n, 3)) * [0.3, 0.1, 0.08]).astype(np.float32)
+
+
+def _tensor(name: str, values: np.ndarray, datatype: str = "FP32", nested: bool = False) -> dict:
+    data = values.tolist() if nested else values.reshape(-1).tolist()
+    return {"name": name, "datatype": datatype, "shape": list(values.shape), "data": data}
+
+
+def _binary_request(tensors: list[tuple[str, np.ndarray, str]], binary_out: bool = True,
+                    **extra) -> tuple[bytes, dict[str, str]]:
+    """A request with every tensor in binary after the JSON, framed by ``Inference-Header-Content-Length``."""
+    inputs, blobs = [], []
+    for name, values, datatype in tensors:
+        blob = np.ascontiguousarray(values).tobytes()
+        inputs.append({"name": name, "datatype": datatype, "shape": list(values.shape),
+                       "parameters": {"binary_data_size": len(blob)}})
+        blobs.append(blob)
+    head = json.dumps({"inputs": inputs, "outputs": [{"name": "points", "parameters": {"binary_data": binary_out}}],
+                       **extra}).encode()
+    return head + b"".join(blobs), {HEADER_LENGTH: str(len(head))}
+
+
+def _binary_points(r) -> tuple[dict, np.ndarray]:
+    n = int(r.headers[HEADER_LENGTH])
+    head = json.loads(r.content[:n])
+    out = head["outputs"][0]
+    assert out["parameters"]["binary_data_size"] == len(r.content) - n
+    return head, np.frombuffer(r.content[n:], "<f4").reshape(out["shape"])
+
+
+def _complete_octet(client, points: np.ndarray, model: str, num_points: int, box: list[float] | None = None):
+    query = f"?model={model}&num_points={num_points}" + (f"&box={','.join(map(str, box))}" if box else "")
+    r = client.post("/complete" + query, content=points.astype("<f4").tobytes(),
+                    headers={"Content-Type": "application/octet-stream", "Accept": "application/octet-stream"})
+    assert r.status_code == 200, r.text
+    return np.frombuffer(r.content, "<f4").reshape(-1, 3), r.headers
+
+
+def test_server_metadata_and_model_readiness(client):
+    meta = client.get("/v2").json()
+    assert meta["name"] == "pointcloud-service" and "binary_tensor_data" in meta["extensions"]
+    names = [m["name"] for m in client.get("/v2/models").json()["models"]]
+    for name in names:
+        version = client.get(f"/v2/models/{name}").json()["version"]
+        for path in (f"/v2/models/{name}/ready", f"/v2/models/{name}/versions/{version}/ready"):
+            r = client.get(path)
+            assert r.status_code == 200 and r.json() == {"name": name, "ready": True}
+    r = client.get("/v2/models/s2unet/versions/999/ready")
+    assert r.status_code == 404 and "999" in r.json()["error"] and r.json()["code"] == "not_found"
+    r = client.get("/v2/models/nope/ready")
+    assert r.status_code == 404 and isinstance(r.json()["error"], str)
+
+
+@pytest.mark.parametrize("model", ["s2unet", "pcn"])
+def test_json_infer_gives_the_completion_of_post_complete(client, model):
+    points = _cloud()
+    want, headers = _complete_octet(client, points, model, 2048)
+    body = {"id": "req-7", "parameters": {"num_points": 2048}, "inputs": [_tensor("points", points)]}
+    r = client.post(INFER.format(model), json=body)
+    assert r.status_code == 200, r.text
+    answer = r.json()
+    assert answer["model_name"] == model and answer["model_version"] == headers["x-model-version"]
+    assert answer["id"] == "req-7"
+    assert answer["parameters"]["frame"] == "canonical" and answer["parameters"]["input_points"] == len(points)
+    assert answer["parameters"]["fidelity"] == pytest.approx(float(headers["x-fidelity"]), rel=1e-6)
+    (out,) = answer["outputs"]
+    assert out["name"] == "points" and out["datatype"] == "FP32" and out["shape"] == [2048, 3]
+    got = np.array(out["data"], dtype=np.float32).reshape(out["shape"])
+    np.testing.assert_array_equal(got, want)  # float32 exactly: the JSON data is not rounded
+    assert "inference;dur=" in r.headers["server-timing"]
+
+
+def test_binary_nested_and_other_float_types_read_the_same_cloud(client):
+    points = _cloud(200)
+    want, _ = _complete_octet(client, points, "s2unet", 1024)
+    body, headers = _binary_request([("points", points[None], "FP32")], parameters={"num_points": 1024})
+    r = client.post(INFER.format("s2unet"), content=body, headers=headers)
+    assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+    head, got = _binary_points(r)
+    assert head["model_name"] == "s2unet" and got.shape == (1024, 3)
+    np.testing.assert_array_equal(got, want)
+    # the same cloud as nested JSON data, as FP64, and binary in with JSON out: the same answer
+    for request in ({"inputs": [_tensor("points", points, nested=True)], "parameters": {"num_points": 1024}},
+                    {"inputs": [_tensor("points", points.astype(np.float64), "FP64")],
+                     "parameters": {"num_points": 1024}}):
+        out = client.post(INFER.format("s2unet"), json=request).json()["outputs"][0]
+        np.testing.assert_array_equal(np.array(out["data"], np.float32).reshape(-1, 3), want)
+    body, headers = _binary_request([("points", points, "FP32")], binary_out=False, parameters={"num_points": 1024})
+    out = client.post(INFER.format("s2unet"), content=body, headers=headers).json()["outputs"][0]
+    np.testing.assert_array_equal(np.array(out["data"], np.float32).reshape(-1, 3), want)
+    # FP16 in binary: the cloud rounded to float16 is what gets completed
+    half = points.astype(np.float16)
+    want16, _ = _complete_octet(client, half.astype(np.float32), "s2unet", 1024)
+    body, headers = _binary_request([("points", half, "FP16")], parameters={"num_points": 1024})
+    np.testing.assert_array_equal(_binary_points(client.post(INFER.format("s2unet"), content=body,
+                                                             headers=headers))[1], want16)
+
+
+def test_a_box_input_answers_in_the_sensor_frame(client, car_scan):
+    points, box = car_scan
+    want, _ = _complete_octet(client, points, "s2unet", 512, box)
+    body, headers = _binary_request([("points", points, "FP32"), ("box", np.array(box, np.float64), "FP64")],
+                                    parameters={"num_points": 512})
+    head, got = _binary_points(client.post(INFER.format("s2unet"), content=body, headers=headers))
+    assert head["parameters"]["frame"] == "sensor"
+    np.testing.assert_array_equal(got, want)
+    # the version path serves the loaded version and no other
+    version = head["model_version"]
+    ok = client.post(f"/v2/models/s2unet/versions/{version}/infer", content=body, headers=headers)
+    np.testing.assert_array_equal(_binary_points(ok)[1], want)
+    r = client.post("/v2/models/s2unet/versions/0/infer", content=body, headers=headers)
+    assert r.status_code == 404 and r.json()["code"] == "not_found"
+
+
+def test_openapi_documents_the_protocol_and_its_examples_work(client):
+    spec = client.get("/openapi.json").json()
+    assert {"/v2", "/v2/models/{name}/ready", "/v2/models/{name}/infer"} <= set(spec["paths"])
+    op = spec["paths"]["/v2/models/{name}/infer"]["post"]
+    body = op["requestBody"]["content"]
+    schemas = spec["components"]["schemas"]
+    assert {"InferRequest", "TensorIn", "InferResponse", "ProtocolErrorResponse"} <= set(schemas)
+    assert op["responses"]["422"]["content"]["application/json"]["schema"]["$ref"].endswith("ProtocolErrorResponse")
+    for example in body["application/json"]["examples"].values():
+        r = client.post(INFER.format("s2unet"), json=example["value"])
+        assert r.status_code == 200, r.text
+        assert r.json()["outputs"][0]["shape"] == [example["value"]["parameters"]["num_points"], 3]
+
+
+def _points(data, shape=None, datatype="FP32", **extra) -> dict:
+    shape = shape if shape is not None else [len(data) // 3, 3]
+    return {"name": "points", "datatype": datatype, "shape": shape, "data": data, **extra}
+
+
+P = [0.1, 0.0, 0.05, -0.2, 0.1, 0.0]
+
+# request JSON -> (status, code, words of the message)
+BAD_JSON = [
+    ({"inputs": []}, 422, "invalid_input", ["'points'", "required"]),
+    ({"inputs": [_points(P)], "outputs": [{"name": "coarse"}]}, 422, "invalid_input", ["unknown output", "coarse"]),
+    ({"inputs": [_points(P)], "outputs": [{"name": "points"}, {"name": "points"}]}, 422, "invalid_input",
+     ["twice"]),
+    ({"inputs": [_points(P), _points(P)]}, 422, "invalid_input", ["'points' given 2 times"]),
+    ({"inputs": [{**_points(P), "name": "xyz"}]}, 422, "invalid_input", ["unknown tensor", "'xyz'"]),
+    ({"inputs": [_points(P, datatype="INT32")]}, 422, "invalid_input", ["datatype", "FP32", "INT32"]),
+    ({"inputs": [_points(P, shape=[6])]}, 422, "invalid_input", ["[N, 3]", "[6]"]),
+    ({"inputs": [_points(P, shape=[2, 3, 1])]}, 422, "invalid_input", ["[N, 3]"]),
+    ({"inputs": [_points(P, shape=[-2, 3])]}, 422, "invalid_input", ["sizes >= 0"]),
+    ({"inputs": [_points([], shape=[0, 3])]}, 422, "invalid_input", ["at least one point"]),
+    ({"inputs": [_points(P, shape=[3, 3])]}, 422, "invalid_input", ["holds 9 values", "has 6"]),
+    ({"inputs": [_points(P[:5] + ["0.1"])]}, 422, "invalid_input", ["numbers", "string"]),
+    ({"inputs": [_points(P[:5] + [True])]}, 422, "invalid_input", ["numbers", "boolean"]),
+    ({"inputs": [_points(P[:5] + [None])]}, 422, "invalid_input", ["numbers", "null"]),
+    ({"inputs": [_points(P[:5] + [1e300], datatype="FP64")]}, 422, "invalid_input", ["float32's range"]),
+    ({"inputs": [_points(P[:5] + [10**400])]}, 422, "invalid_input", ["float64's range"]),
+    ({"inputs": [{k: v for k, v in _points(P).items() if k != "data"}]}, 422, "invalid_input", ["neither"]),
+    ({"inputs": [_points(P, parameters={"binary_data_size": 24})]}, 422, "invalid_input", ["both"]),
+    ({"inputs": [_points(P, parameters={"shared_memory_region": "x"})]}, 422, "invalid_input",
+     ["shared_memory_region"]),
+    ({"inputs": [_points(P), {"name": "box", "datatype": "FP32", "shape": [6], "data": [0, 0, 0, 4, 2, 1]}]},
+     422, "invalid_input", ["inputs.box.shape", "[7]"]),
+    ({"inputs": [_points(P), {"name": "box", "datatype": "FP32", "shape": [7], "data": [0, 0, 0, 4, 0, 1, 0]}]},
+     422, "invalid_input", ["inputs.box", "size"]),
+    ({"inputs": [_points(P)], "parameters": {"num_points": 0}}, 422, "invalid_input", ["num_points", ">= 1"]),
+    ({"inputs": [_points(P)], "parameters": {"num_points": "64"}}, 422, "invalid_input", ["num_points"]),
+    ({"inputs": [_points(P)], "parameters": {"num_points": 10**6}}, 422, "invalid_input", ["num_points", "18432"]),
+    ({"inputs": [_points(P)], "parameters": {"priority": 1}}, 422, "invalid_input", ["unknown", "priority"]),
+    ({"inputs": [_points(P)], "parameters": {"binary_data_output": "yes"}}, 422, "invalid_input",
+     ["binary_data_output", "true or false"]),
+    ({"inputs": [_points(P)], "extra": 1}, 422, "invalid_input", ["extra"]),
+    ({"inputs": [_points(P, shape=[300_000, 3])]}, 413, "too_many_points", ["300000 points"]),
+    ([1, 2, 3], 422, "invalid_input", ["object"]),
+]
+
+
+@pytest.mark.parametrize("body,status,code,words", BAD_JSON)
+def test_each_bad_request_gets_its_status_in_the_protocols_error_shape(client, body, status, code, words):
+    r = client.post(INFER.format("s2unet"), content=json.dumps(body).encode())
+    assert r.status_code == status, r.text
+    error = r.json()
+    assert set(error) == {"error", "code"} and error["code"] == code and isinstance(error["error"], str)
+    for word in words:
+        assert word in error["error"], (word, error["error"])
+
+
+def test_bad_framing_media_type_model_and_query(client):
+    points = _cloud(10)
+    body, headers = _binary_request([("points", points, "FP32")])
+    cases = [
+        (body[:-4], headers, 400, "malformed_input", "only 116 follow"),
+        (body + b"xx", headers, 400, "malformed_input", "2 bytes after"),
+        (body, {HEADER_LENGTH: "abc"}, 400, "malformed_input", HEADER_LENGTH),
+        (body, {HEADER_LENGTH: str(len(body) + 1)}, 400, "malformed_input", HEADER_LENGTH),
+        (body, {}, 400, "malformed_input", "not valid JSON"),  # binary data without the header
+        (b"{", {}, 400, "malformed_input", "not valid JSON"),
+        (body, {**headers, "Content-Type": "text/plain"}, 415, "unsupported_media_type", "text/plain"),
+    ]
+    n = int(headers[HEADER_LENGTH])
+    head = body[:n].replace(b'"binary_data_size": 120', b'"binary_data_size": 60')
+    cases.append((head + body[n:], {HEADER_LENGTH: str(len(head))}, 422, "invalid_input", "expected 120"))
+    for content, hdrs, status, code, word in cases:
+        r = client.post(INFER.format("s2unet"), content=content, headers=hdrs)
+        assert (r.status_code, r.json()["code"]) == (status, code), r.text
+        assert word in r.json()["error"], r.json()
+    r = client.post(INFER.format("votenet"), content=body, headers=headers)
+    assert r.status_code == 404 and "/reconstruct-scene" in r.json()["error"]
+    r = client.post(INFER.format("nope"), content=body, headers=headers)
+    assert r.status_code == 404 and r.json()["code"] == "not_found"
+    r = client.post(INFER.format("s2unet") + "?num_points=5", content=body, headers=headers)
+    assert r.status_code == 422 and "num_points" in r.json()["error"]
+    # the rest of the service keeps its own error shape
+    r = client.get("/v2/models/nope")
+    assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
+
+
+def test_api_key_and_body_limit_answer_in_the_protocols_shape(make_client):
+    body = json.dumps({"inputs": [_points(P)]}).encode()
+    with make_client(api_key="s3cret", max_body_bytes=2048) as c:
+        r = c.post(INFER.format("s2unet"), content=body)
+        assert r.status_code == 401 and r.json()["code"] == "unauthorized" and "api key" in r.json()["error"]
+        assert c.get("/v2/models/s2unet/ready").status_code == 401
+        r = c.post(INFER.format("s2unet"), content=b" " * 4000, headers={"X-API-Key": "s3cret"})
+        assert r.status_code == 413 and r.json()["code"] == "body_too_large"
+        r = c.post(INFER.format("s2unet"), content=body, headers={"X-API-Key": "s3cret"})
+        assert r.status_code == 200 and r.json()["outputs"][0]["shape"] == [16384, 3]
+        assert c.get("/v2").status_code == 200  # server metadata, like the health probes, needs no key
+
+
+def test_a_triton_client_completes_clouds_through_a_real_server(tmp_path):
+    """tritonclient.http against uvicorn: health, metadata, readiness, JSON and binary tensors, and a readable
+    error for a bad request."""
+    th = pytest.importorskip("tritonclient.http")
+    from tritonclient.utils import InferenceServerException
+
+    from bench.server import Server
+    from tests.service.conftest import MODELS, ROOT
+
+    points = _cloud(300)
+    settings = {"PCS_MODEL_DIR": str(MODELS), "PCS_THREADS": "1", "PCS_LOG_LEVEL": "WARNING"}
+    with Server(settings, cwd=ROOT) as srv:
+        client = th.InferenceServerClient(srv.url.removeprefix("http://"))
+        assert client.is_server_live() and client.is_server_ready()
+        assert client.is_model_ready("s2unet") and not client.is_model_ready("nope")
+        assert "binary_tensor_data" in client.get_server_metadata()["extensions"]
+        answers = []
+        for binary in (True, False):
+            tensor = th.InferInput("points", list(points.shape), "FP32")
+            tensor.set_data_from_numpy(points, binary_data=binary)
+            result = client.infer("s2unet", [tensor], outputs=[th.InferRequestedOutput("points", binary_data=binary)],
+                                  parameters={"num_points": 2048}, request_id="t1")
+            assert result.get_response()["id"] == "t1"
+            answers.append(result.as_numpy("points"))
+        assert answers[0].shape == (2048, 3) and answers[0].dtype == np.float32
+        np.testing.assert_array_equal(answers[0], answers[1])
+        bad = th.InferInput("points", [1, 2], "FP32")
+        bad.set_data_from_numpy(np.zeros((1, 2), np.float32))
+        with pytest.raises(InferenceServerException) as err:
+            client.infer("s2unet", [bad])
+        assert "[N, 3]" in str(err.value) and err.value.status() == "422"
+        client.close()
