@@ -127,13 +127,13 @@ class ProtocolErrorResponse(BaseModel):
 # The Open Inference Protocol's own routes (``service.routers.infer``) answer errors in its shape,
 # ``{"error": "<message>"}``, which Triton and KServe clients read (tritonclient fails on an object there), with the
 # same ``code`` beside it; every other route, ``/v2/health`` and ``/v2/models`` included, answers the service's shape.
-_OIP_ROUTE = re.compile(r"^/v2/models/[^/]+(/versions/[^/]+)?/(infer|ready)$")
+_OIP_ROUTE = re.compile(r"/v2/models/[^/]+(/versions/[^/]+)?/(infer|ready)$")  # after any root_path prefix
 
 
 def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None,
                    path: str = "") -> JSONResponse:
     """The error answer; ``path`` (the request's) picks the Open Inference Protocol's shape on its routes."""
-    body: dict[str, Any] = ({"error": message, "code": code} if _OIP_ROUTE.match(path)
+    body: dict[str, Any] = ({"error": message, "code": code} if _OIP_ROUTE.search(path)
                             else {"error": {"code": code, "message": message}})
     return JSONResponse(body, status_code=status, headers=headers)
 
