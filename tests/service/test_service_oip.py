@@ -8,6 +8,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from service.oip import HEADER_LENGTH
 
@@ -275,3 +277,31 @@ def test_a_triton_client_completes_clouds_through_a_real_server(tmp_path):
             client.infer("s2unet", [bad])
         assert "[N, 3]" in str(err.value) and err.value.status() == "422"
         client.close()
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(n=st.integers(1, 40), dtype=st.sampled_from(["FP16", "FP32", "FP64"]), layout=st.sampled_from(
+    ["flat", "nested", "binary"]), batch=st.booleans(), with_box=st.booleans(), seed=st.integers(0, 2**16))
+def test_decode_reads_every_encoding_of_the_same_tensor_alike(n, dtype, layout, batch, with_box, seed):
+    """Unit level: whatever the datatype, nesting, batch axis or binary framing, the decoded cloud is the sent
+    values (as float32), the box the sent box, and the binary offsets line up when a box follows the points."""
+    from service.oip import DTYPES, decode_infer
+
+    rng = np.random.default_rng(seed)
+    cloud = (rng.normal(size=(n, 3)) * 3).astype(DTYPES[dtype])
+    sent = cloud[None] if batch else cloud
+    box = np.array([1.0, -2.0, 0.5, 4.0, 1.8, 1.5, 0.3], DTYPES[dtype])
+    tensors = [("points", sent)] + ([("box", box)] if with_box else [])
+    if layout == "binary":
+        body, headers = _binary_request([(name, v, dtype) for name, v in tensors], parameters={"num_points": 7})
+    else:
+        request = {"inputs": [_tensor(name, v, dtype, nested=layout == "nested") for name, v in tensors],
+                   "parameters": {"num_points": 7}}
+        body, headers = json.dumps(request).encode(), {}
+    got = decode_infer(body, headers.get(HEADER_LENGTH), max_points=1000, model="pcn")
+    np.testing.assert_array_equal(got.job.points, cloud.astype(np.float32))
+    assert got.job.model == "pcn" and got.job.num_points == 7
+    if with_box:
+        np.testing.assert_allclose(got.job.box.to_array(), box.astype(np.float64), rtol=0, atol=0)
+    else:
+        assert got.job.box is None
