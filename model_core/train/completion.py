@@ -22,6 +22,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -275,7 +276,8 @@ def warm_start(path: str | Path, model: nn.Module) -> list[str]:
     if str(path).endswith(".onnx"):
         if not Path(path).is_file():
             raise ValueError(f"init_from: no such file {path}; expected a training checkpoint or a shipped .onnx")
-        state, width = _onnx_state(path), None
+        state, cfg = _onnx_state(path)
+        width = cfg.get("channels")
     else:
         ckpt = checks.load_torch(path, "init_from", f"{CHECKPOINT} or a shipped .onnx model")
         if not isinstance(ckpt.get("model"), dict):
@@ -295,9 +297,9 @@ def warm_start(path: str | Path, model: nn.Module) -> list[str]:
     return sorted(set(own) - set(state))
 
 
-def _onnx_state(path: str | Path) -> dict[str, torch.Tensor]:
-    """The state dict of a shipped model: its network is rebuilt from the entry of the `manifest.json` beside it
-    (arch and config) and filled from the file's initializers."""
+def _onnx_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The state dict of a shipped model and its network config: the network is rebuilt from the entry of the
+    `manifest.json` beside it (arch and config) and filled from the file's initializers."""
     from model_core.nets.onnx_weights import state_dict_from_onnx
 
     path = Path(path)
@@ -307,7 +309,8 @@ def _onnx_state(path: str | Path) -> dict[str, torch.Tensor]:
     if entry is None:
         raise ValueError(f"init_from: {path} has no entry with an arch in {manifest}; expected a shipped model")
     template = build_model(entry["arch"], entry["config"]).state_dict()
-    return {k: torch.from_numpy(np.array(v)) for k, v in state_dict_from_onnx(path, template).items()}
+    state = {k: torch.from_numpy(np.array(v)) for k, v in state_dict_from_onnx(path, template).items()}
+    return state, dict(entry["config"])
 
 
 def _dist_setup() -> tuple[int, int, torch.device]:

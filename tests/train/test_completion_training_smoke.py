@@ -117,6 +117,12 @@ def test_warm_start_from_an_exported_model(cars, tmp_path):
     assert added and all(k.startswith("fold.") for k in added)
     for k, v in old.state_dict().items():
         assert torch.equal(grown.state_dict()[k], v), k
+    # a wider expansion from the exported file: widened as from a checkpoint, the same output at step 0
+    wide = build_model("s2unet", {**ckpt["model_config"], "channels": 2 * ckpt["model_config"]["channels"]}).eval()
+    assert warm_start(path, wide) == []
+    x = torch.randn(1, 20, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(wide(x)[1], old.eval()(x)[1], atol=1e-5, rtol=0)
     (models / "other.onnx").write_bytes(path.read_bytes())
     with pytest.raises(ValueError, match="no entry"):
         warm_start(models / "other.onnx", grown)
