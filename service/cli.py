@@ -160,16 +160,6 @@ def _file_state(folder: Path, entry: dict[str, Any]) -> str:
     return "ok" if sha256_file(path) == entry["sha256"] else "sha256 mismatch"
 
 
-def _check_files(folder: Path, models: dict[str, dict[str, Any]]) -> None:
-    """CliError when a model file is missing or does not match the manifest's sha256."""
-    for name, entry in models.items():
-        state, path = _file_state(folder, entry), folder / entry["file"]
-        if state == "missing":
-            raise CliError(f"models: model {name!r}: file {path} is missing (listed in {folder}/manifest.json)")
-        if state != "ok":
-            raise CliError(f"models: model {name!r}: {path} does not match the sha256 in {folder}/manifest.json")
-
-
 def _models_folder(models_dir: str | None, settings: Settings) -> tuple[Path, str]:
     """The models folder and where it came from: ``--models-dir``, else PCS_MODEL_DIR (or its default)."""
     if models_dir is not None:
@@ -309,7 +299,6 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
     models = _manifest(folder, where)
     if not any(v.get("task") == "completion" for v in models.values()):
         raise CliError(f"models: no completion model in {folder}/manifest.json")
-    _check_files(folder, models)
     _check_listen(host, port)
     app = _loaded_app(settings)
     uvicorn.run(app, host=host, port=port, access_log=False, log_level=settings.log_level.lower())
@@ -317,8 +306,9 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def _loaded_app(settings: Settings) -> Any:
-    """The service app with its models already loaded, so that a file onnxruntime cannot load (its sha256
-    matching) is one CliError line here, not a traceback from uvicorn's lifespan; the lifespan warms them up."""
+    """The service app with its models already loaded (each file's sha256 checked once, by the pipelines), so that
+    a missing, mismatched or unloadable model file is one CliError line here, not a traceback from uvicorn's
+    lifespan; the lifespan warms them up."""
     from model_core.pipelines.completion import CompletionPipeline, ModelLoadError
     from service.app import create_app
     from service.runtime import default_scene

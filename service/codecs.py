@@ -148,10 +148,10 @@ def _check_json_numbers(rows: list, name: str, shape: str) -> None:
     bad = kinds - {int, float, list}
     if bad:
         raise InvalidInput(f"{name}: expected {shape} of numbers, got values of JSON type "
-                           f"{', '.join(sorted(_JSON_TYPES.get(t, t.__name__) for t in bad))}")
+                           f"{', '.join(sorted(JSON_TYPE_NAMES.get(t, t.__name__) for t in bad))}")
 
 
-_JSON_TYPES = {str: "string", bool: "boolean", type(None): "null", dict: "object"}
+JSON_TYPE_NAMES = {str: "string", bool: "boolean", type(None): "null", dict: "object"}
 
 
 def box_from_model(box: BoxIn, name: str = "box") -> Box3D:

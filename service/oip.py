@@ -34,7 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from model_core.geometry.boxes import Box3D
 from model_core.pipelines.completion import CompletionResult
-from service.codecs import Job, check_json_values, check_points, load_json
+from service.codecs import JSON_TYPE_NAMES, Job, check_json_values, check_points, load_json
 from service.errors import InvalidInput, MalformedInput, TooManyPoints, brief, validation_message
 from service.schemas import Integer
 
@@ -107,9 +107,8 @@ def _flat_numbers(data: Any, name: str) -> np.ndarray:
         level = [w for v in level for w in (v if isinstance(v, list) else (v,))]
     kinds = {type(v) for v in level} - {int, float}
     if kinds:
-        names = {str: "string", bool: "boolean", type(None): "null", dict: "object"}
         raise InvalidInput(f"{name}.data: expected numbers, got values of JSON type "
-                           f"{', '.join(sorted(names.get(k, k.__name__) for k in kinds))}")
+                           f"{', '.join(sorted(JSON_TYPE_NAMES.get(k, k.__name__) for k in kinds))}")
     try:
         with np.errstate(over="ignore"):
             return np.array(level, dtype=np.float64)

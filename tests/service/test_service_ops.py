@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from bench.server import free_port
 from model_core.data.ply import read_ply, write_ply
 from model_core.geometry.boxes import Box3D
 from model_core.geometry.frames import to_canonical
@@ -297,14 +298,6 @@ def test_every_route_dependency_is_async(client):
 # the settings) or 2 (the command line does not parse, or -o names a format the CLI cannot write); never a traceback.
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _cli_fails(capsys, argv: list[str], code: int, *words: str) -> str:
     capsys.readouterr()
     try:
@@ -473,7 +466,7 @@ def test_cli_bad_models_folder(tmp_path, capsys, monkeypatch):
 
     calls = []
     monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: calls.append(a))
-    _cli_fails(capsys, ["serve", "--port", str(_free_port())], 1, "pcn", "onnxruntime cannot load")
+    _cli_fails(capsys, ["serve", "--port", str(free_port())], 1, "pcn", "onnxruntime cannot load")
     assert calls == []
 
 
@@ -503,7 +496,7 @@ def test_cli_serve_bad_address(capsys, monkeypatch):
         port = taken.getsockname()[1]
         _cli_fails(capsys, ["serve", "--port", str(port)], 1, f"127.0.0.1:{port}", "in use")
     assert calls == []  # each refused before uvicorn
-    free = _free_port()
+    free = free_port()
     assert cli_main(["serve", "--port", str(free)]) == 0
     assert calls[-1]["port"] == free and calls[-1]["host"] == "127.0.0.1"
     with TestClient(calls[-1]["app"]) as client:  # the app itself, its models loaded before uvicorn was called
