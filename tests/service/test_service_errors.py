@@ -169,12 +169,12 @@ def test_stalled_upload_gets_408_and_gives_its_queue_place_back(make_client, pat
 
 
 def test_slow_steady_upload_is_read_and_its_deadline_starts_after_it(make_client):
-    # 5 chunks 0.1 s apart: within the 2 s body limit; the 0.25 s request deadline (queue + inference) starts once
-    # the body is in, so the slow upload does not use it up.
+    # 5 gaps of 0.3 s (1.5 s in all): within the 5 s body limit, and longer than the 1 s request deadline (queue +
+    # inference), which starts once the body is in, so the slow upload does not use it up.
     body = json.dumps(SMALL).encode()
     chunks = [body[i:i + 8] for i in range(0, 40, 8)] + [body[40:]]
-    with make_client(body_timeout_s=2.0, request_timeout_s=0.25, max_concurrency=1, queue_size=0) as c:
-        status, _, answer = c.portal.call(_upload, c.app, "/complete", "application/json", chunks, 0.1)
+    with make_client(body_timeout_s=5.0, request_timeout_s=1.0, max_concurrency=1, queue_size=0) as c:
+        status, _, answer = c.portal.call(_upload, c.app, "/complete", "application/json", chunks, 0.3)
         assert status == 200, answer
         assert json.loads(answer)["num_points"] == 16
         assert c.app.state.runtime.queue.admitted == 0
@@ -427,14 +427,14 @@ def test_full_queue_gives_503_with_retry_after(make_client):
 
 def test_timeout_gives_504_and_frees_the_slot(make_client):
     def wrap(p):
-        gated = Gated(p, delay=0.6)
+        gated = Gated(p, delay=3.0)
         gated.gate.set()
         return gated
 
     with make_client(wrap=wrap, request_timeout_s=0.2, max_concurrency=1, queue_size=0) as c:
         t0 = time.perf_counter()
         r = c.post("/complete", json=SMALL)
-        assert time.perf_counter() - t0 < 0.55
+        assert time.perf_counter() - t0 < 2.0  # answered at the deadline, not after the 3 s thread
         assert "0.2 s" in _error(r, 504, "timeout")
         queue = c.app.state.runtime.queue
         # The thread still runs: its slot stays taken until it ends, then frees itself.
@@ -445,9 +445,10 @@ def test_timeout_gives_504_and_frees_the_slot(make_client):
 
 def test_timed_out_batch_stops_at_the_next_cloud_and_frees_its_slot(make_client):
     calls = []
+    holder = {}
 
     def wrap(p):
-        gated = Gated(p, delay=0.25)
+        gated = holder["gated"] = Gated(p, delay=0.25)
         gated.gate.set()
         inner = gated.complete
 
@@ -458,12 +459,14 @@ def test_timed_out_batch_stops_at_the_next_cloud_and_frees_its_slot(make_client)
         gated.complete = complete
         return gated
 
-    with make_client(wrap=wrap, request_timeout_s=0.5, max_concurrency=1, queue_size=0) as c:
+    with make_client(wrap=wrap, request_timeout_s=1.0, max_concurrency=1, queue_size=0) as c:
         r = c.post("/complete/batch", json={"items": [SMALL] * 40})
         _error(r, 504, "timeout")
         queue = c.app.state.runtime.queue
-        _wait_for(lambda: queue.admitted == 0, timeout=4.0)  # 40 x 0.25 s would be 10 s
-        assert len(calls) <= 8, len(calls)
+        _wait_for(lambda: queue.admitted == 0, timeout=5.0)  # 40 x 0.25 s would be 10 s
+        assert len(calls) <= 8, len(calls)  # 1.0 s / 0.25 s = 4 clouds, plus the one running at the deadline
+        # The slot is free again: a request without the artificial delay gets it (no race with the 1 s limit).
+        holder["gated"].delay = 0.0
         assert c.post("/complete", json=SMALL).status_code == 200
 
 

@@ -234,4 +234,5 @@ def test_timed_out_scene_stops_between_objects_and_frees_its_slot(make_client, r
         while queue.admitted and time.monotonic() < end:
             time.sleep(0.05)
         assert queue.admitted == 0 and queue.running == 0
+        queue.timeout_s = 30.0  # the slot is free: the next request must get it, not race the 0.5 s limit
         assert c.post("/complete", json={"points": [[0.1, 0.0, 0.0]], "num_points": 8}).status_code == 200
