@@ -457,3 +457,19 @@ def test_protocol_bench_times_four_routes_that_agree(capsys):
     assert [r[0] for r in rows] == ["POST /complete, octet-stream", "infer, binary tensors", "infer, JSON tensors",
                                     "infer, tritonclient (binary)"]
     assert rows[0][2] == "1.00" and all(float(r[1]) > 0 for r in rows)
+
+
+def test_synth_bench_times_each_step_once_per_seed(capsys):
+    """bench.synth calls each step once per seed, in order, and prints one row per step; 0 seeds is refused."""
+    from bench.synth import main, time_each
+
+    seen = []
+    ms = time_each(seen.append, [3, 1, 2])
+    assert seen == [3, 1, 2] and len(ms) == 3 and all(t >= 0 for t in ms)
+    with pytest.raises(SystemExit) as e:
+        main(["--cars", "0"])
+    assert e.value.code == 2 and "--cars" in capsys.readouterr().err
+    assert main(["--cars", "1", "--scenes", "1"]) == 0
+    rows = [ln.strip("| ").split(" | ") for ln in capsys.readouterr().out.splitlines()[2:]]
+    assert [r[0].split(" (")[0] for r in rows] == ["vehicle mesh", "car example", "room"]
+    assert all(r[1] == "1" and float(r[2]) > 0 for r in rows)

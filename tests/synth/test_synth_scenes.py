@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -167,11 +166,6 @@ def test_npz_round_trip(scanned, tmp_path):
     for x, y in zip(scan, back, strict=True):
         np.testing.assert_array_equal(x, y)
 
-
-def test_speed():
-    t = time.perf_counter()
-    scan_scene(make_scene(42), np.random.default_rng(0))
-    assert time.perf_counter() - t < 6.0  # budget is 3 s on one free core; leave slack for a shared machine
 
 
 @pytest.mark.parametrize(

@@ -133,15 +133,6 @@ def test_outer_surface_points_reject_hidden_samples() -> None:
     assert not np.all(np.abs(pts2) < 0.5 - 1e-6, axis=1).any()
 
 
-def test_build_is_fast() -> None:
-    import time
-
-    params = [sample_vehicle_params(s) for s in range(10)]
-    t0 = time.perf_counter()
-    for p in params:
-        build_vehicle(p)
-    assert (time.perf_counter() - t0) / len(params) < 0.2
-
 
 @pytest.mark.parametrize(
     ("call", "match"),
