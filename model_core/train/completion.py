@@ -328,6 +328,80 @@ def _dist_setup() -> tuple[int, int, torch.device]:
     return rank, world, device
 
 
+def _check_run(arch: str, data_dir: str | Path, out: Path, cfg: TrainConfig,
+               model_cfg: S2UNetConfig | PCNConfig) -> dict | None:
+    """Everything that can be checked before the (long) data loading and training: the dataset's manifest, the
+    run folder that would be resumed (same network, same [model] config, same data). -> the checkpoint being
+    resumed (its metadata), or None for a new run."""
+    manifest = checks.check_dataset(data_dir, ("train",), "cars")
+    if cfg.gt_points > int(manifest.get("gt_points", 16384)):
+        raise ValueError(f"config: [train] gt_points: expected <= {manifest.get('gt_points', 16384)} (the dataset's "
+                         f"ground-truth points), got {cfg.gt_points}")
+    previous = checks.check_resume(out, {"arch": arch, **asdict(model_cfg)}, _model_defaults(arch))
+    if previous is not None:
+        was = (previous.get("data") or {}).get("version")
+        if was and manifest.get("version") and was != manifest["version"]:
+            raise ValueError(f"out: {out} was trained on {was!r}; --data {data_dir} is {manifest['version']!r}; "
+                             "expected the same dataset to resume, or a new folder (init_from to warm-start)")
+    return previous
+
+
+def step_losses(net: nn.Module, model: S2UNet | PCN, inputs: torch.Tensor, gt: torch.Tensor, cfg: TrainConfig,
+                gamma: float, fps_keep: float, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    """One training step's loss and its terms, {loss, emd_coarse, cd_fine, repulsion}: the expanded coarse points
+    (a random set or a ball, `coarse_subset` of them), EMD(coarse, GT subset) + gamma * CD-L1(fine, the GT region
+    they stand for) (+ repulsion). ``net`` is ``model`` or its DDP wrapper."""
+    if cfg.coarse_region == "ball":  # placed on this step's coarse cloud (one more encoder pass, no gradient)
+        with torch.no_grad():
+            subset = ball_subset(model.coarse(model.encoder(inputs)), cfg.coarse_subset, rng)
+    else:  # one random set for the whole batch
+        subset = torch.randperm(model.cfg.num_coarse, device=inputs.device)[: cfg.coarse_subset]
+    coarse, fine = net(inputs, subset)
+    gt_sub = gt[:, torch.from_numpy(rng.choice(gt.shape[1], cfg.gt_points, replace=False)).to(inputs.device)]
+    emd = emd_subset(coarse, gt_sub, cfg.emd_subset).mean()
+    scored = fps_kept(fine, fps_keep) if cfg.fine_fps else fine
+    cd = chamfer(scored, expanded_region(gt, coarse, subset, cfg.gt_points, rng)).mean()
+    loss = emd + gamma * cd
+    rep = torch.zeros((), device=inputs.device)
+    if cfg.repulsion:
+        rep = repulsion(fine, cfg.repulsion_h, cfg.repulsion_k).mean()
+        loss = loss + cfg.repulsion * rep
+    return {"loss": loss, "emd_coarse": emd, "cd_fine": cd, "repulsion": rep}
+
+
+LOG_COLUMNS = ["step", "lr", "gamma", "loss", "emd_coarse", "cd_fine", "sec_per_step", "wall_s", "repulsion"]
+
+
+def _open_log(path: Path, write_header: bool) -> tuple[Any, Any, list[str]]:
+    """(file, csv writer, columns) of the run's train_log.csv, appended to; a log from before the repulsion
+    column keeps its columns."""
+    columns = LOG_COLUMNS
+    if path.exists() and path.stat().st_size:
+        columns = path.read_text().splitlines()[0].split(",")
+        write_header = False
+    f = path.open("a", newline="")
+    writer = csv.writer(f)
+    if write_header:
+        writer.writerow(columns)
+    return f, writer, columns
+
+
+def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, cfg: TrainConfig,
+                     data_manifest: dict) -> None:
+    """Write the checkpoint next to ``path`` and rename it into place, so an interrupted save never leaves a
+    broken ``last.pt``."""
+    state = {
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "step": step,
+        "model_config": model.config_dict(),
+        "train_config": asdict(cfg),
+        "data": data_manifest,
+    }
+    torch.save(state, path.with_name("tmp.pt"))
+    os.replace(path.with_name("tmp.pt"), path)
+
+
 def train(
     arch: str,
     data_dir: str | Path,
@@ -343,20 +417,8 @@ def train(
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f"steps: expected an integer >= 1, got {steps!r}")
         cfg = replace(cfg, steps=steps)
-    # everything that can be checked before the (long) data loading and training: the dataset's manifest, the run
-    # folder that would be resumed (same network, same [model] config, same data) and the warm start
-    manifest = checks.check_dataset(data_dir, ("train",), "cars")
-    if cfg.gt_points > int(manifest.get("gt_points", 16384)):
-        raise ValueError(f"config: [train] gt_points: expected <= {manifest.get('gt_points', 16384)} (the dataset's "
-                         f"ground-truth points), got {cfg.gt_points}")
     out = Path(out_dir)
-    model_dict = {"arch": arch, **asdict(model_cfg)}
-    previous = checks.check_resume(out, model_dict, _model_defaults(arch))
-    if previous is not None:
-        was = (previous.get("data") or {}).get("version")
-        if was and manifest.get("version") and was != manifest["version"]:
-            raise ValueError(f"out: {out} was trained on {was!r}; --data {data_dir} is {manifest['version']!r}; "
-                             "expected the same dataset to resume, or a new folder (init_from to warm-start)")
+    previous = _check_run(arch, data_dir, out, cfg, model_cfg)
     rank, world, device = _dist_setup()
     if cfg.threads and device.type == "cpu":
         torch.set_num_threads(cfg.threads)
@@ -382,16 +444,7 @@ def train(
         torch.manual_seed(cfg.seed + rank + step)
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
-    log_path = out / "train_log.csv"
-    header = ["step", "lr", "gamma", "loss", "emd_coarse", "cd_fine", "sec_per_step", "wall_s", "repulsion"]
-    new_log = not (log_path.exists() and log_path.stat().st_size)
-    if not new_log:  # a log from before the repulsion column keeps its columns
-        header = log_path.read_text().splitlines()[0].split(",")
-    log_file = log_path.open("a", newline="")
-    log = csv.writer(log_file)
-    if new_log and rank == 0:
-        log.writerow(header)
-    num_coarse = model.cfg.num_coarse
+    log_file, log, columns = _open_log(out / "train_log.csv", write_header=rank == 0)
     # the share of the dense cloud the pipeline's final FPS keeps (1 for PCN: exactly OUTPUT_POINTS already)
     fps_keep = min(1.0, OUTPUT_POINTS / (model.cfg.num_dense if arch == "s2unet" else model.cfg.num_fine))
     t_start, t_last = time.time(), time.time()
@@ -401,55 +454,23 @@ def train(
         for group in opt.param_groups:
             group["lr"] = lr
         inputs, gt = (t.to(device) for t in make_batch(data, cfg, rng))
-        if cfg.coarse_region == "ball":  # placed on this step's coarse cloud (one more encoder pass, no gradient)
-            with torch.no_grad():
-                subset = ball_subset(model.coarse(model.encoder(inputs)), cfg.coarse_subset, rng)
-        else:  # one random set for the whole batch
-            subset = torch.randperm(num_coarse, device=device)[: cfg.coarse_subset]
-        coarse, fine = net(inputs, subset)
-        gt_sub = gt[:, torch.from_numpy(rng.choice(gt.shape[1], cfg.gt_points, replace=False)).to(device)]
-        emd = emd_subset(coarse, gt_sub, cfg.emd_subset).mean()
-        scored = fps_kept(fine, fps_keep) if cfg.fine_fps else fine
-        cd = chamfer(scored, expanded_region(gt, coarse, subset, cfg.gt_points, rng)).mean()
-        loss = emd + gamma * cd
-        rep = torch.zeros((), device=device)
-        if cfg.repulsion:
-            rep = repulsion(fine, cfg.repulsion_h, cfg.repulsion_k).mean()
-            loss = loss + cfg.repulsion * rep
+        terms = step_losses(net, model, inputs, gt, cfg, gamma, fps_keep, rng)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        terms["loss"].backward()
         opt.step()
         step += 1
         bar.update(1)
         if rank == 0 and step % cfg.log_every == 0:
             now = time.time()
-            log.writerow(
-                [
-                    step,
-                    f"{lr:.3g}",
-                    gamma,
-                    f"{loss.item():.6f}",
-                    f"{emd.item():.6f}",
-                    f"{cd.item():.6f}",
-                    f"{(now - t_last) / cfg.log_every:.3f}",
-                    f"{now - t_start:.1f}",
-                    f"{rep.item():.6f}",
-                ][: len(header)]
-            )
+            row = {"step": step, "lr": f"{lr:.3g}", "gamma": gamma,
+                   **{k: f"{v.item():.6f}" for k, v in terms.items()},
+                   "sec_per_step": f"{(now - t_last) / cfg.log_every:.3f}", "wall_s": f"{now - t_start:.1f}"}
+            log.writerow([row[c] for c in columns])
             log_file.flush()
-            bar.set_postfix(emd=f"{emd.item():.4f}", cd=f"{cd.item():.4f}")
+            bar.set_postfix(emd=f"{terms['emd_coarse'].item():.4f}", cd=f"{terms['cd_fine'].item():.4f}")
             t_last = now
         if rank == 0 and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
-            state = {
-                "model": model.state_dict(),
-                "optimizer": opt.state_dict(),
-                "step": step,
-                "model_config": model.config_dict(),
-                "train_config": asdict(cfg),
-                "data": data.manifest,
-            }
-            torch.save(state, out / "tmp.pt")
-            os.replace(out / "tmp.pt", ckpt_path)
+            _save_checkpoint(ckpt_path, model, opt, step, cfg, data.manifest)
     bar.close()
     log_file.close()
     if rank == 0:

@@ -232,3 +232,19 @@ def test_config_rejects_an_unknown_coarse_region(cars, tmp_path):
     cfg.write_text(TOML.format(steps=1).replace("repulsion = 0.3", 'coarse_region = "everywhere"'))
     with pytest.raises(ValueError, match="coarse_region"):
         train("s2unet", cars, tmp_path / "run", cfg)
+
+
+def test_a_log_from_before_the_repulsion_column_keeps_its_columns(tmp_path):
+    """Resuming appends rows under the log's own header: a log written before the repulsion column stays 8 wide."""
+    from model_core.train.completion import LOG_COLUMNS, _open_log
+
+    path = tmp_path / "train_log.csv"
+    f, writer, columns = _open_log(path, write_header=True)
+    f.close()
+    assert columns == LOG_COLUMNS and path.read_text().strip() == ",".join(LOG_COLUMNS)
+    path.write_text(",".join(LOG_COLUMNS[:-1]) + "\n")
+    f, writer, columns = _open_log(path, write_header=True)
+    writer.writerow(range(len(columns)))
+    f.close()
+    assert columns == LOG_COLUMNS[:-1]
+    assert path.read_text().splitlines() == [",".join(LOG_COLUMNS[:-1]), "0,1,2,3,4,5,6,7"]
