@@ -730,9 +730,7 @@ def train_weak(
     means = prior.class_means.detach().to(device)  # (NC, C)
     by_class: dict[int, torch.Tensor] = {}
     if target == "random":
-        emb_path = Path(prior_ckpt).parent / "embeddings.pt"
-        if not emb_path.exists():
-            raise ValueError(f"prior_ckpt: target='random' needs {emb_path} (written by train_shape_prior)")
+        emb_path = Path(prior_ckpt).parent / "embeddings.pt"  # its existence was checked before any work
         emb = torch.load(emb_path, map_location="cpu", weights_only=False)
         by_class = {k: emb["embeddings"][emb["labels"] == k].to(device) for k in range(len(CLASSES))}
     labels = dets["labels"]

@@ -197,6 +197,11 @@ def test_weak_resume_refuses_another_variant_target_or_detector(detector_run, pr
         train_weak("pe", "mean", detector_run, prior_run, tmp_path / "no-data", tmp_path / "new", tmp_path / "c.toml")
     with pytest.raises(ValueError, match="detector: no such file"):
         train_weak("pe", "mean", tmp_path / "nope.pt", prior_run, scenes, tmp_path / "new", tmp_path / "c.toml")
+    lone = tmp_path / "lone" / "last.pt"  # a prior checkpoint without the embeddings.pt written beside it
+    lone.parent.mkdir()
+    shutil.copy(prior_run, lone)
+    with pytest.raises(ValueError, match="target='random' needs .*embeddings.pt"):
+        train_weak("pe", "random", detector_run, lone, scenes, tmp_path / "new", tmp_path / "c.toml")
     assert not (tmp_path / "new").exists()
     assert train_weak("pe", "mean", detector_run, prior_run, scenes, out, tmp_path / "c.toml", steps=3).exists()
 
