@@ -331,6 +331,33 @@ def _detect_room(detector: Any, num_points: int, vert: np.ndarray, seed: int, ro
                         score_threshold, VOTENET_NMS_IOU, 256)
 
 
+def _object_meshes(prior, prior_points: int | None, encoders: dict, xyz: np.ndarray, box: np.ndarray, label: int,
+                   features: np.ndarray, rng_seed: list[int], mesh_resolution: int, extent: float) -> dict:
+    """{method: mesh} for one matched detection: the box itself, the prior's class mean, the prior's own encoder on
+    the grouped scan points (when ``prior_points`` is given) and each weak encoder. Each encoder groups the points
+    with a generator of its own from ``rng_seed``, so no method's points depend on which others run."""
+    import torch
+
+    from model_core.pipelines.scene_objects import box_mesh, group_object_points
+
+    meshes = {"box": box_mesh(box),
+              "class_mean": _decode_mesh(prior, prior.class_means[label], box, mesh_resolution, extent)}
+    if prior_points is not None:  # the prior's own encoder on the scan, no weak supervision (a reference row)
+        rng = np.random.default_rng(rng_seed)
+        pts = torch.from_numpy(group_object_points(xyz, box, prior_points, 1.0, rng))[None]
+        with torch.no_grad():
+            meshes["prior_encoder"] = _decode_mesh(prior, prior.encoder(pts), box, mesh_resolution, extent)
+    for name, (enc, enc_prior, ckpt) in encoders.items():
+        wcfg = ckpt.get("train_config", {})
+        rng = np.random.default_rng(rng_seed)
+        pts = torch.from_numpy(group_object_points(xyz, box, int(wcfg.get("object_points", 2048)),
+                                                   float(wcfg.get("group_radius", 1.0)), rng))[None]
+        with torch.no_grad():
+            z = enc(pts, torch.from_numpy(features)[None]) if ckpt["weak"]["variant"] == "sp" else enc(pts)
+        meshes[name] = _decode_mesh(enc_prior, z, box, mesh_resolution, extent)
+    return meshes
+
+
 def run(
     detector_ckpt: str | Path,
     prior_ckpt: str | Path,
@@ -357,10 +384,7 @@ def run(
     detections with objectness > ``mesh_score_threshold`` matched to a GT object (same class, IoU >= 0.25).
     ``num_points``: detector input points per room (default: as many as the detector was trained on).
     """
-    import torch
-
     from model_core.data.scenes import SceneShards
-    from model_core.pipelines.scene_objects import box_mesh, group_object_points
     from model_core.synth.furniture import CLASSES
     from model_core.synth.scenes import make_scene
     from model_core.train.scene import load_detector, load_shape_prior, load_weak
@@ -392,29 +416,12 @@ def run(
         scene = make_scene(int(data.seeds[i]))
         for j, k in pairs:
             d = int(keep[j])
-            box, label = det.boxes[d], int(det.labels[d])
-            gt_mesh = scene.objects[k].mesh
-            meshes = {"box": box_mesh(box),
-                      "class_mean": _decode_mesh(prior, prior.class_means[label], box, mesh_resolution, extent)}
-            if prior_encoder:  # the prior's own encoder on the scan, no weak supervision (a reference row)
-                rng = np.random.default_rng([seed, i, d])
-                pts = torch.from_numpy(group_object_points(xyz, box, prior_points, 1.0, rng))[None]
-                with torch.no_grad():
-                    meshes["prior_encoder"] = _decode_mesh(prior, prior.encoder(pts), box, mesh_resolution, extent)
-            for name, (enc, enc_prior, ckpt) in encoders.items():
-                wcfg = ckpt.get("train_config", {})
-                rng = np.random.default_rng([seed, i, d])
-                pts = torch.from_numpy(group_object_points(xyz, box, int(wcfg.get("object_points", 2048)),
-                                                           float(wcfg.get("group_radius", 1.0)), rng))[None]
-                with torch.no_grad():
-                    if ckpt["weak"]["variant"] == "sp":
-                        z = enc(pts, torch.from_numpy(det.features[d])[None])
-                    else:
-                        z = enc(pts)
-                meshes[name] = _decode_mesh(enc_prior, z, box, mesh_resolution, extent)
+            rng_seed = [seed, i, d]
+            meshes = _object_meshes(prior, prior_points if prior_encoder else None, encoders, xyz, det.boxes[d],
+                                    int(det.labels[d]), det.features[d], rng_seed, mesh_resolution, extent)
             for method, mesh in meshes.items():
-                rows.append({"scene": i, "class": CLASSES[label], "method": method,
-                             **_shape_metrics(mesh, gt_mesh, xyz, box, n_samples, seed)})
+                rows.append({"scene": i, "class": CLASSES[int(det.labels[d])], "method": method,
+                             **_shape_metrics(mesh, scene.objects[k].mesh, xyz, det.boxes[d], n_samples, seed)})
     result = {
         "scenes": n,
         "split": split,
