@@ -386,20 +386,23 @@ def _open_log(path: Path, write_header: bool) -> tuple[Any, Any, list[str]]:
     return f, writer, columns
 
 
+def save_atomic(path: Path, state: dict) -> None:
+    """``torch.save`` to a file beside ``path``, then rename it into place: an interrupted save never leaves a
+    broken checkpoint (both trainers write theirs this way)."""
+    torch.save(state, path.with_suffix(".tmp"))
+    os.replace(path.with_suffix(".tmp"), path)
+
+
 def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, cfg: TrainConfig,
                      data_manifest: dict) -> None:
-    """Write the checkpoint next to ``path`` and rename it into place, so an interrupted save never leaves a
-    broken ``last.pt``."""
-    state = {
+    save_atomic(path, {
         "model": model.state_dict(),
         "optimizer": opt.state_dict(),
         "step": step,
         "model_config": model.config_dict(),
         "train_config": asdict(cfg),
         "data": data_manifest,
-    }
-    torch.save(state, path.with_name("tmp.pt"))
-    os.replace(path.with_name("tmp.pt"), path)
+    })
 
 
 def train(

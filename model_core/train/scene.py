@@ -61,7 +61,7 @@ from model_core.pipelines.scene_decode import (
 from model_core.pipelines.scene_objects import group_object_points
 from model_core.synth.furniture import CLASSES
 from model_core.train import checks
-from model_core.train.completion import _dist_setup, resume
+from model_core.train.completion import _dist_setup, resume, save_atomic
 
 # ----------------------------------------------------------------------------------------------------------
 # configs
@@ -182,11 +182,6 @@ def load_config(path: str | Path | None, train_cls: type, model_cls: type | None
 # checkpoints
 
 
-def _save(path: Path, state: dict) -> None:
-    torch.save(state, path.with_suffix(".tmp"))
-    os.replace(path.with_suffix(".tmp"), path)
-
-
 def _load(path: str | Path, arch: str | tuple[str, ...], what: str, label: str) -> dict:
     """The checkpoint dict at ``path`` after checking it exists, reads, and is one of ``arch`` (``what``: the
     trainer that writes it; ``label`` names the argument in the messages)."""
@@ -294,7 +289,7 @@ def _loop(
             "train_config": asdict(cfg),
             **extra_state,
         }
-        _save(ckpt_path, state)
+        save_atomic(ckpt_path, state)
 
     bar = tqdm(total=cfg.steps, initial=step, disable=rank != 0, desc=f"train {name}")
     while step < cfg.steps:
@@ -560,8 +555,8 @@ def train_shape_prior(out_dir: str | Path, config_path: str | Path | None = None
         ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
         ckpt["model"] = {k: v.cpu() for k, v in model.state_dict().items()}
         ckpt["shapes"] = [{"cls": c, "seed": s} for c, s in shapes]
-        _save(out / "last.pt", ckpt)
-        _save(out / "embeddings.pt", {"embeddings": emb, "labels": lab, "shapes": ckpt["shapes"]})
+        save_atomic(out / "last.pt", ckpt)
+        save_atomic(out / "embeddings.pt", {"embeddings": emb, "labels": lab, "shapes": ckpt["shapes"]})
     _finish(out, rank, world, done, wall)
     return out / "last.pt"
 
