@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     base = SPLIT_SEED_BASE["val"]
     cars = [base + i for i in range(a.cars)]
     steps = {
-        "vehicle mesh (make_vehicle)": (lambda s: make_vehicle(s), cars),
+        "vehicle mesh (make_vehicle)": (make_vehicle, cars),
         "car example (generate_car: mesh, GT, 4 LiDAR scans, 8 depth views)":
             (lambda s: generate_car(s, CarDataConfig()), cars),
         "room (generate_scene: furniture, 6 RGB-D poses)":

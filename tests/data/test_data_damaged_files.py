@@ -171,7 +171,7 @@ def test_mutated_files_give_a_cloud_or_a_value_error(fmt):
     data, read = valid_files()[fmt]
     read(data)  # the unmutated file is valid
 
-    @settings(max_examples=250, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+    @settings(max_examples=250, deadline=None, suppress_health_check=list(HealthCheck))
     @given(mutated(data))
     def check(damaged: bytes) -> None:
         start = time.perf_counter()

@@ -528,7 +528,7 @@ FUZZ_BODIES = [
 ]
 
 
-@settings(max_examples=600, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@settings(max_examples=600, deadline=None, suppress_health_check=list(HealthCheck))
 @given(request=st.sampled_from(FUZZ_BODIES).flatmap(
     lambda item: mutated(item[1]).map(lambda damaged: (item[0], damaged, item[2]))))
 def test_mutated_bodies_get_an_answer_or_a_4xx_never_a_5xx(client, request):

@@ -279,7 +279,7 @@ def test_a_triton_client_completes_clouds_through_a_real_server(tmp_path):
         client.close()
 
 
-@settings(max_examples=200, deadline=None, derandomize=True)
+@settings(max_examples=200, deadline=None)
 @given(n=st.integers(1, 40), dtype=st.sampled_from(["FP16", "FP32", "FP64"]), layout=st.sampled_from(
     ["flat", "nested", "binary"]), batch=st.booleans(), with_box=st.booleans(), seed=st.integers(0, 2**16))
 def test_decode_reads_every_encoding_of_the_same_tensor_alike(n, dtype, layout, batch, with_box, seed):
