@@ -37,6 +37,16 @@ def _header(data: bytes) -> tuple[tuple[int, ...], bool, np.dtype, int]:
         shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
     else:
         raise ValueError(f"unsupported .npy format version {version}")
+    if dtype.subdtype is not None:  # such as ('<f4', (3,)); np.load itself cannot read these back
+        raise ValueError(f"a sub-array dtype {dtype}; expected a plain dtype, the axes in the shape")
+    # numpy's parser takes any Python int (and bools, which are ints) as a dimension; numpy can hold only
+    # non-negative dimensions whose product (zeros aside) fits its index type
+    if any(isinstance(n, bool) or not isinstance(n, int) for n in shape):
+        raise ValueError(f"shape {shape}: expected whole-number dimensions")
+    if any(n < 0 for n in shape):
+        raise ValueError(f"negative dimension in shape {shape}")
+    if math.prod(n for n in shape if n) > np.iinfo(np.intp).max:
+        raise ValueError(f"shape {shape} is larger than numpy can index")
     return shape, fortran, dtype, f.tell()
 
 
@@ -66,14 +76,12 @@ def read_npy(data: bytes, label: str = "npy") -> np.ndarray:
         raise ValueError(f"{label}: not a readable .npy array ({type(err).__name__}: {err})") from err
     if dtype.hasobject:
         raise ValueError(f"{label}: a .npy array of Python objects (dtype {dtype}) is not read (no pickles)")
-    if any(n < 0 for n in shape):
-        raise ValueError(f"{label}: not a readable .npy array (negative dimension in shape {shape})")
     expected = math.prod(shape) * dtype.itemsize
     if expected > len(data) - offset:
         raise ValueError(f"{label}: the .npy header declares shape {shape} of {dtype} ({expected} bytes of data), "
                          f"the file holds {len(data) - offset}")
     try:
         flat = np.frombuffer(data, dtype=dtype, count=math.prod(shape), offset=offset).copy()  # writable, owned
+        return flat.reshape(shape, order="F" if fortran else "C")
     except ValueError as err:  # e.g. a dtype of zero bytes
         raise ValueError(f"{label}: not a readable .npy array ({err})") from err
-    return flat.reshape(shape, order="F" if fortran else "C")

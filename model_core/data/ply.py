@@ -39,7 +39,8 @@ _COLOR_NAMES = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diff
 
 _TRIANGLE_LISTS = {"face": {"vertex_indices": 3, "vertex_index": 3}}  # plyfile maps lists of known length
 _HEADER_END = re.compile(rb"end_header\r?\n")
-_ELEMENT = re.compile(rb"^(element[ \t]+\S+[ \t]+)(\d+)", re.M)
+# an element line and its count, read as plyfile reads header lines (stripped, split on whitespace)
+_ELEMENT = re.compile(rb"^([ \t]*element[ \t]+(\S+)[ \t]+)(\S+)", re.M)
 
 
 def _header_end(data: bytes) -> int | None:
@@ -48,12 +49,28 @@ def _header_end(data: bytes) -> int | None:
     return end.end() if end else None
 
 
+def _element_counts(header: bytes) -> list[tuple[str, int]]:
+    """(name, count) of each element line of a PLY header. plyfile takes any count Python's int() reads ('+5',
+    '1_000', ' -0'); this takes decimal digits only, so the counts checked here are the ones plyfile uses."""
+    counts = []
+    for match in _ELEMENT.finditer(header):
+        name, count = match.group(2).decode(errors="replace"), match.group(3)
+        if not count.isdigit():
+            got = count.decode(errors="replace")
+            raise ValueError(f"element {name!r}: expected a count in decimal digits, got {got!r}")
+        counts.append((name, int(count)))
+    return counts
+
+
 def declared_vertices(data: bytes) -> int | None:
     """The vertex count a PLY header declares, read from the header alone (None without a readable one): lets a
     caller refuse a file that is too large before any of it is parsed."""
     end = _header_end(data) if data.startswith(b"ply") else None
-    match = re.search(rb"^element[ \t]+vertex[ \t]+(\d+)", data[:end], re.M) if end else None
-    return int(match.group(1)) if match else None
+    try:
+        counts = dict(_element_counts(data[:end])) if end else {}
+    except ValueError:  # the reader refuses such a header
+        return None
+    return counts.get("vertex")
 
 
 def _mappable(data: bytes) -> BinaryIO:
@@ -85,8 +102,11 @@ def _layout(data: bytes) -> tuple[plyfile.PlyData, list[int], int] | None:
     if end is None:
         return None
     header = data[:end]
+    counts = [n for _name, n in _element_counts(header)]
     layout = plyfile.PlyData.read(io.BytesIO(_ELEMENT.sub(rb"\g<1>0", header)))
-    return layout, [int(m.group(2)) for m in _ELEMENT.finditer(header)], end
+    if len(counts) != len(layout.elements):  # an element line the pattern does not see
+        raise ValueError(f"the header has {len(layout.elements)} elements, {len(counts)} of them read")
+    return layout, counts, end
 
 
 def _ascii_vertices(data: bytes, layout: plyfile.PlyData, counts: list[int], end: int) -> plyfile.PlyData | None:
@@ -128,14 +148,12 @@ def _parse(data: bytes, label: str, vertices_only: bool = False) -> plyfile.PlyD
     if not data.startswith(b"ply"):
         raise ValueError(f"{label}: not a PLY file (it does not start with 'ply')")
     try:
-        header = _layout(data)
-        # a count plyfile reads but the pattern does not ("-0") leaves the counts short: plyfile's own path
-        known = header is not None and len(header[1]) == len(header[0].elements)
-        if known:
+        header = _layout(data)  # None without an end_header line plyfile may still read (CR line ends)
+        if header is not None:
             _check_counts(data, *header, label)
         if b"format ascii" not in data[:256]:
             return _read_binary(data)
-        fast = _ascii_vertices(data, *header) if vertices_only and known else None
+        fast = _ascii_vertices(data, *header) if vertices_only and header is not None else None
         return fast if fast is not None else plyfile.PlyData.read(io.BytesIO(data))
     except (plyfile.PlyParseError, ValueError, TypeError, IndexError, EOFError, OverflowError) as err:
         raise ValueError(f"{label}: malformed PLY: {err}") from err

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
 import resource
 import struct
 import time
@@ -25,7 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from bench.fuzz import valid_files
 from model_core.data.npy import declared_shape, npy_bytes, read_npy
 from model_core.data.pcd import declared_data_bytes, pcd_bytes, read_pcd
-from model_core.data.ply import ply_bytes, read_ply, read_ply_mesh
+from model_core.data.ply import declared_vertices, ply_bytes, read_ply, read_ply_mesh
 from tests.mutations import mutated
 
 POINTS = np.random.default_rng(0).normal(size=(40, 3)).astype(np.float32)
@@ -60,9 +61,14 @@ def test_npy_reads_every_format_version_and_order(version, order):
 @pytest.mark.parametrize("damage, match", [
     (lambda b: b.replace(b"(40, 3)", b"(1000000000000, 3)"),
      r"a\.npy: the \.npy header declares shape \(1000000000000, 3\)"),
-    (lambda b: b.replace(b"(40, 3)", b"(99999999999999999999999999999999, 3)"), r"a\.npy: the \.npy header declares"),
+    (lambda b: b.replace(b"(40, 3)", b"(99999999999999999999999999999999, 3)"),
+     r"a\.npy: not a readable \.npy array \(ValueError: shape .* is larger than numpy can index"),
+    (lambda b: b.replace(b"(40, 3)", b"(0, 99999999999999999999999999999999)"),
+     r"a\.npy: not a readable \.npy array \(ValueError: shape .* is larger than numpy can index"),
+    (lambda b: b.replace(b"(40, 3)", b"(True, 3)"), r"a\.npy: not a readable \.npy array \(ValueError: shape \(True, "
+                                                    r"3\): expected whole-number dimensions"),
     (lambda b: b.replace(b"(40, 3), }", b"(40, 3), \x8e"), r"a\.npy: not a readable \.npy array \(TokenError"),
-    (lambda b: b.replace(b"(40, 3)", b"(-40, 3)"), r"a\.npy: not a readable \.npy array \(negative dimension"),
+    (lambda b: b.replace(b"(40, 3)", b"(-40, 3)"), r"a\.npy: not a readable \.npy array \(ValueError: negative dimension"),
     (lambda b: b.replace(b"'shape'", b"'shzpe'"), r"a\.npy: not a readable \.npy array"),
     (lambda b: b.replace(b"False", b"Falsen"), r"a\.npy: not a readable \.npy array"),
     (lambda b: b[:-5], r"a\.npy: the \.npy header declares shape \(40, 3\) of float32 \(480 bytes of data\), the "
@@ -72,6 +78,16 @@ def test_npy_reads_every_format_version_and_order(version, order):
 ])
 def test_npy_damaged_headers_are_value_errors(damage, match):
     _refused(lambda d: read_npy(d, "a.npy"), damage(NPY), match)
+
+
+def test_npy_sub_array_dtype_is_a_value_error():
+    """A descr such as ('<f4', (3,)) puts an axis inside the dtype, which np.load itself fails to read back; before,
+    the reshape to the header's (N,) raised numpy's unlabelled error."""
+    header = b"{'descr': ('<f4', (3,)), 'fortran_order': False, 'shape': (40,), }"
+    header += b" " * (-(len(header) + 11) % 64) + b"\n"
+    data = b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + POINTS.tobytes()
+    _refused(lambda d: read_npy(d, "s.npy"), data, r"s\.npy: not a readable \.npy array \(ValueError: a sub-array dtype")
+    assert declared_shape(data) is None
 
 
 def test_npy_object_arrays_are_refused_without_unpickling():
@@ -110,10 +126,25 @@ def test_ply_element_counts_the_file_cannot_hold_are_refused_before_allocation(b
              r"m\.ply: the PLY header declares 3 vertex, 300000000000 face rows")
 
 
-def test_ply_count_the_header_pattern_does_not_match_is_not_a_crash():
-    # plyfile reads "-0" as 0 rows (and ignores the data after them); the fast ASCII path used to crash on it
-    data = ply_bytes(POINTS, binary=False).replace(b"element vertex 40", b"element vertex -0")
-    assert read_ply(data, name="c.ply").points.shape == (0, 3)
+@pytest.mark.parametrize("binary", [True, False])
+@pytest.mark.parametrize("count", [b"-0", b"+40", b"4_0", b"0x28", b"+10000000000"])
+def test_ply_count_in_other_than_decimal_digits_is_a_value_error(binary, count):
+    # plyfile reads any count int() reads: "-0" gave 0 points of 40 without a word, "+10000000000" slipped past the
+    # size check and asked for 112 GiB, and "4_0" was read as 4 by the old pattern and as 40 by plyfile
+    data = ply_bytes(POINTS, binary=binary).replace(b"element vertex 40", b"element vertex " + count)
+    _refused(lambda d: read_ply(d, name="c.ply"), data,
+             rf"c\.ply: malformed PLY: element 'vertex': expected a count in decimal digits, got '{re.escape(count.decode())}'")
+    assert declared_vertices(data) is None
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_ply_element_lines_are_read_as_plyfile_reads_them(binary):
+    # plyfile strips each header line: an indented element line is still an element line, for the size check too
+    data = ply_bytes(POINTS, binary=binary).replace(b"element vertex 40", b"  element vertex 40")
+    assert np.array_equal(read_ply(data, name="c.ply").points, POINTS) and declared_vertices(data) == 40
+    huge = data.replace(b"  element vertex 40", b"  element vertex 10000000000")
+    assert declared_vertices(huge) == 10**10
+    _refused(lambda d: read_ply(d, name="c.ply"), huge, r"c\.ply: the PLY header declares 10000000000 vertex rows")
 
 
 @pytest.mark.parametrize("text", [True, False])
