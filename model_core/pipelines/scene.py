@@ -239,7 +239,8 @@ class ScenePipeline:
         """
         t0 = time.perf_counter()
         pts = _check_scene_points(points, self.max_input_points)
-        if isinstance(score_threshold, bool) or not isinstance(score_threshold, int | float) or not (
+        number = int | float | np.integer | np.floating
+        if isinstance(score_threshold, bool) or not isinstance(score_threshold, number) or not (
             0.0 <= score_threshold <= 1.0
         ):
             raise ValueError(f"score_threshold: expected a number in [0, 1], got {score_threshold!r}")

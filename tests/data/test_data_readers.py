@@ -114,6 +114,18 @@ def test_ply_mesh_quads_are_fan_triangulated():
     assert faces.tolist() == [[0, 1, 2], [0, 2, 3]]
 
 
+@pytest.mark.parametrize("index_type", [b"float", b"double"])
+def test_ply_mesh_face_indices_that_are_not_integers_are_a_value_error(index_type):
+    # "3 0 1 2.5" was read as the face (0, 1, 2)
+    text = (
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        b"element face 1\nproperty list uchar " + index_type + b" vertex_indices\nend_header\n"
+        b"0 0 0\n1 0 0\n1 1 0\n3 0 1 2.5\n"
+    )
+    with pytest.raises(ValueError, match=r"m\.ply: PLY face indices are of type float\d+; expected integers"):
+        read_ply_mesh(text, name="m.ply")
+
+
 def _plyfile_bytes(vertex: np.ndarray, text: bool, byte_order: str = "<", first: list | None = None) -> bytes:
     elements = (first or []) + [plyfile.PlyElement.describe(vertex, "vertex")]
     stream = io.BytesIO()

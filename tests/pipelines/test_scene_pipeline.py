@@ -48,6 +48,13 @@ def test_reconstruct_checks_every_argument_before_any_work(pipe, monkeypatch, kw
         pipe.reconstruct(args.pop("points"), score_threshold=0.0, max_objects=1, mesh_resolution=8, **args)
 
 
+@pytest.mark.parametrize("threshold", [np.float32(0.5), np.float64(0.5), np.int64(1)])
+def test_numpy_scalars_are_numbers_for_score_threshold(pipe, threshold):
+    # np.float32(0.5) was refused as "expected a number in [0, 1]"
+    objects = pipe.reconstruct(_room(), score_threshold=threshold, max_objects=4, mesh_resolution=8).objects
+    assert all(o.score > threshold for o in objects)
+
+
 @pytest.mark.parametrize("value", [0, -5, 1.5, True, None])
 def test_max_input_points_is_checked_at_construction(value):
     with pytest.raises(ValueError, match="max_input_points"):
