@@ -23,6 +23,7 @@ from starlette.datastructures import UploadFile
 from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 
+from model_core.data.cloud import count_lines
 from model_core.data.formats import FORMATS, load_points
 from model_core.data.npy import declared_shape, npy_bytes, read_npy
 from model_core.data.pcd import declared_data_bytes, declared_points
@@ -311,7 +312,7 @@ def check_declared_size(data: bytes, suffix: str, name: str, max_points: int) ->
         shape = declared_shape(data)
         declared, what = (shape[0] if shape else None), f"rows in its .npy header (shape {shape})"
     elif suffix in ("xyz", "txt", "csv"):
-        lines = data.count(b"\n") + (not data.endswith(b"\n"))
+        lines = count_lines(data)  # every line break the parsers split on, \r alone included
         declared = lines if lines > max_points + TEXT_EXTRA_LINES else None
         what = "lines"
     else:

@@ -58,6 +58,20 @@ def read_source(source: Source, name: str | None = None) -> tuple[bytes, str]:
     raise TypeError(f"source: expected a path, bytes or a binary stream, got {type(source).__name__}")
 
 
+# Every line boundary str.splitlines() knows, as UTF-8 (bytes.splitlines() and numpy's text reader take \n, \r and
+# \r\n), besides \n and \r, which are counted on their own
+_OTHER_LINE_BREAKS = (b"\x0b", b"\x0c", b"\x1c", b"\x1d", b"\x1e", "\x85".encode(), "\u2028".encode(),
+                      "\u2029".encode())
+
+
+def count_lines(data: bytes) -> int:
+    """How many lines ``str.splitlines()`` splits UTF-8 ``data`` into (\r\n counts once), counted without decoding
+    or splitting it; no fewer than ``bytes.splitlines()`` or numpy's text reader find. For refusing an oversized
+    file before it is parsed."""
+    breaks = data.count(b"\n") + data.count(b"\r") - data.count(b"\r\n") + sum(map(data.count, _OTHER_LINE_BREAKS))
+    return breaks + (bool(data) and not data.endswith((b"\n", b"\r", *_OTHER_LINE_BREAKS)))
+
+
 def open_sink(sink: str | os.PathLike[str] | BinaryIO) -> tuple[BinaryIO, bool]:
     """A binary stream for ``sink`` (a path or a stream); the flag says whether the caller must close it."""
     if isinstance(sink, str | os.PathLike):

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from starlette.responses import JSONResponse, Response
 
+from model_core.data.cloud import count_lines
 from model_core.data.kitti import kitti_frame_objects, read_kitti_calib, read_kitti_labels, read_velodyne_bin
 from model_core.pipelines.completion import CompletionResult
 from service import codecs
@@ -44,7 +45,7 @@ MAX_LABEL_LINES = 1024
 
 def _decode_frame(velodyne: bytes, label: bytes, calib: bytes, max_points: int, classes: tuple[str, ...],
                   max_objects: int):
-    lines = label.count(b"\n")
+    lines = count_lines(label)  # every line break read_kitti_labels splits on, \r alone included
     if lines > MAX_LABEL_LINES:
         raise InvalidInput(f"label: {lines} lines, a KITTI label file has at most {MAX_LABEL_LINES}")
     if len(velodyne) % 16:

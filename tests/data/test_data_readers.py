@@ -11,8 +11,10 @@ import numpy as np
 import plyfile
 import pypcd4
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
-from model_core.data.cloud import PointCloud
+from model_core.data.cloud import PointCloud, count_lines
 from model_core.data.formats import load_points
 from model_core.data.kitti import (
     KittiObject,
@@ -659,3 +661,12 @@ def test_load_points_errors():
         load_points(
             b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nend_header\n", "u.ply"
         )
+
+
+@given(st.text(alphabet=st.sampled_from(list("ab ,\n\r\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029")), max_size=40))
+def test_count_lines_bounds_every_way_the_readers_split_lines(text):
+    # what the size guards count before a file is parsed: never fewer lines than a reader will find
+    data = text.encode()
+    n = count_lines(data)
+    assert n == len(text.splitlines())
+    assert len(data.splitlines()) <= n

@@ -223,12 +223,16 @@ def test_files_declaring_too_many_points_are_413_before_parsing(make_client):
     with make_client(max_points=100) as c:
         assert "5000000 vertices in its PLY header" in _error(_post(c, ply, PLY), 413, "too_many_points")
         for name, data, needle in (("s.ply", ply, "PLY header"), ("s.pcd", pcd, "5000000 points in its PCD header"),
-                                   ("s.xyz", table, "300 lines"), ("s.csv", table.replace(b" ", b","), "300 lines")):
+                                   ("s.xyz", table, "300 lines"), ("s.csv", table.replace(b" ", b","), "300 lines"),
+                                   # \r alone ends a line for the parsers: these were parsed whole, then refused
+                                   ("r.xyz", table.replace(b"\n", b"\r"), "300 lines"),
+                                   ("f.txt", table.replace(b"\n", b"\x0c"), "300 lines")):
             r = c.post("/complete", files={"file": (name, data)})
             assert needle in _error(r, 413, "too_many_points"), name
         # At the limit (and a few comment lines over it) the table is read, not refused for its lines.
         ok = b"# x y z\n" * 10 + b"0.1 0.2 0.3\n" * 100
-        assert c.post("/complete", files={"file": ("s.xyz", ok)}, params={"num_points": 8}).status_code == 200
+        for data in (ok, ok.replace(b"\n", b"\r\n")):  # \r\n is one line break, not two
+            assert c.post("/complete", files={"file": ("s.xyz", data)}, params={"num_points": 8}).status_code == 200
 
 
 def test_json_with_more_values_than_points_can_have_is_413_before_parsing(make_client):

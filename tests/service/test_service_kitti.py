@@ -142,8 +142,9 @@ def test_more_objects_than_a_request_may_complete_are_422(make_client, frame):
     with make_client(max_batch_items=4) as c:
         r = c.post("/complete/kitti", files=many, params={"num_points": 16})
         assert r.status_code == 422 and "5 Car objects, at most 4" in r.json()["error"]["message"]
-        r = c.post("/complete/kitti", files=dict(frame, label=("x.txt", b"\n" * 2000)))
-        assert r.status_code == 422 and "2000 lines" in r.json()["error"]["message"]
+        for ends in (b"\n", b"\r", b"\x0c"):  # every line break read_kitti_labels splits on (\r alone was let through)
+            r = c.post("/complete/kitti", files=dict(frame, label=("x.txt", (car.encode() + ends) * 2000)))
+            assert r.status_code == 422 and "2000 lines" in r.json()["error"]["message"], ends
         assert c.post("/complete/kitti", files=frame, params={"num_points": 16}).status_code == 200  # 2 cars
 
 
