@@ -210,6 +210,17 @@ class Runtime:
         """Refuse a job the pipeline would refuse, before it takes a place in the queue."""
         self.check_options(job.model, job.num_points)
 
+    def check_jobs(self, jobs: list[Job], where: Callable[[int], str]) -> None:
+        """Blocking: every job checked as the pipeline will check it (options, box, the points' range) before any
+        of them runs, so a bad tenth cloud costs no inference on the first nine; an error names its job by the
+        prefix ``where(i)`` (``"items.3."``, ``"label: object 4 (Car): "``)."""
+        for i, job in enumerate(jobs):
+            try:
+                self.check_options(job.model, job.num_points)
+                self.pipeline.prepare(job.points, box=job.box, model=job.model, num_points=job.num_points)
+            except (InvalidInput, ValueError) as e:
+                raise InvalidInput(f"{where(i)}{e}") from e
+
     def complete_one(self, job: Job) -> CompletionResult:
         """Blocking: one job through the pipeline (call it from the queue's thread pool)."""
         t0 = time.perf_counter()

@@ -176,16 +176,11 @@ class CompletionPipeline:
                 rng.normal(scale=0.2, size=(64, 3)), model=name, num_points=min(2048, net.num_dense)
             )
 
-    def complete(
+    def prepare(
         self, points: Any, box: Box3D | None = None, model: str | None = None, num_points: int = OUTPUT_POINTS
-    ) -> CompletionResult:
-        """Complete one scan.
-
-        points: (N, 3), N >= 1; in the sensor frame when `box` is given (then the answer is too), else in the
-        canonical object frame. model: a loaded model's name, None for the default. num_points: an integer from 1
-        to the model's dense output size.
-        """
-        t0 = time.perf_counter()
+    ) -> tuple[str, np.ndarray, np.ndarray]:
+        """Every argument of ``complete`` checked (ValueError) with no inference: (the model's name, the points
+        as float, the points in the canonical frame). A batch checks all its clouds this way before it runs any."""
         name = self.default if model is None else model
         if not isinstance(name, str) or name not in self.models:
             raise ValueError(f"model: expected one of {sorted(self.models)} or None, got {name!r}")
@@ -202,6 +197,20 @@ class CompletionPipeline:
                      "the car's points near its box, in box lengths from the box centre" if box is not None else
                      "points in the canonical object frame (the car is about 1 long; send sensor-frame points with "
                      "their box)")
+        return name, pts, canonical
+
+    def complete(
+        self, points: Any, box: Box3D | None = None, model: str | None = None, num_points: int = OUTPUT_POINTS
+    ) -> CompletionResult:
+        """Complete one scan.
+
+        points: (N, 3), N >= 1; in the sensor frame when `box` is given (then the answer is too), else in the
+        canonical object frame. model: a loaded model's name, None for the default. num_points: an integer from 1
+        to the model's dense output size.
+        """
+        t0 = time.perf_counter()
+        name, pts, canonical = self.prepare(points, box, model, num_points)
+        net = self.models[name]
         model_in = canonical
         if len(canonical) > net.max_input_points:
             model_in = canonical[farthest_point_sampling_bucket(canonical, net.max_input_points)]

@@ -132,8 +132,7 @@ async def complete_batch(request: Request, runtime: RuntimeDep, settings: Settin
     async with runtime.queue.admit() as ticket:
         jobs = await run_in_threadpool(codecs.decode_batch, await request.body(), settings.max_points,
                                        settings.max_batch_items)
-        for job in jobs:
-            runtime.validate(job)
+        await run_in_threadpool(runtime.check_jobs, jobs, lambda i: f"items.{i}.")
         results = await ticket.run(lambda: runtime.complete_many(jobs, ticket.expired))
 
     def encode() -> JSONResponse:

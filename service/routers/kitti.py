@@ -68,7 +68,7 @@ def _decode_frame(velodyne: bytes, label: bytes, calib: bytes, max_points: int, 
     try:
         return labels, kitti_frame_objects(scan, labels, calibration, classes)
     except ValueError as e:  # a label box the geometry refuses (non-positive size)
-        raise InvalidInput(str(e)) from e
+        raise InvalidInput(f"label: {e}") from e
 
 
 @router.post("/complete/kitti", summary="Complete every car of a KITTI frame", openapi_extra=_BODY,
@@ -99,8 +99,11 @@ async def complete_kitti(
             await form.close()
         labels, objects = await run_in_threadpool(_decode_frame, velodyne, label, calib, settings.max_points, classes,
                                                    settings.max_batch_items)
-        jobs = [Job(np.ascontiguousarray(pts, dtype=np.float32), box, model, num_points)
-                for _, box, pts in objects if len(pts) >= min_points]
+        kept = [(obj, box, pts) for obj, box, pts in objects if len(pts) >= min_points]
+        jobs = [Job(np.ascontiguousarray(pts, dtype=np.float32), box, model, num_points) for _, box, pts in kept]
+        index = {id(obj): j for j, obj in enumerate(labels)}
+        await run_in_threadpool(runtime.check_jobs, jobs,
+                                lambda i: f"label: object {index[id(kept[i][0])]} ({kept[i][0].type}): ")
         t0 = time.perf_counter()
         results = iter(await ticket.run(lambda: runtime.complete_many(jobs, ticket.expired)))
         infer_ms = (time.perf_counter() - t0) * 1e3

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from model_core.geometry.boxes import Box3D
-from model_core.geometry.frames import to_canonical
+from model_core.geometry.frames import from_canonical, to_canonical
 from model_core.pipelines.completion import CompletionPipeline, ModelLoadError
 
 
@@ -71,6 +71,17 @@ def test_any_input_size_gives_the_requested_output(pipe, n, model):
 def test_bad_input_is_a_value_error_before_onnxruntime(pipe, kwargs, match):
     with pytest.raises(ValueError, match=match):
         pipe.complete(**kwargs)
+    with pytest.raises(ValueError, match=match):  # the checks a batch runs on every cloud before it runs any
+        pipe.prepare(**kwargs)
+
+
+def test_prepare_gives_the_model_and_the_canonical_points_without_inference(pipe, monkeypatch):
+    pts = BOX.center + np.random.default_rng(0).normal(scale=0.5, size=(20, 3))
+    monkeypatch.setattr(pipe.models["pcn"], "run", None)  # any inference would fail
+    name, points, canonical = pipe.prepare(pts, box=BOX, model="pcn", num_points=64)
+    assert name == "pcn" and np.array_equal(points, pts)
+    np.testing.assert_allclose(from_canonical(canonical, BOX), pts, atol=1e-9)
+    assert pipe.prepare((pts - BOX.center) / 10, num_points=64)[0] == pipe.default
 
 
 def test_the_coordinate_limit_is_ten_car_lengths_in_either_frame(pipe):

@@ -201,6 +201,16 @@ def test_batch_errors_name_the_item(client):
     r = client.post("/complete/batch", json={"items": [{"points": [[0, 0, 0]]}, {"points": [[0, 0]]}]})
     assert r.status_code == 422 and "items.1.points" in r.json()["error"]["message"]
     assert client.post("/complete/batch", json={"items": []}).status_code == 422
+    ok = {"points": [[0.1, 0.0, 0.0]], "num_points": 8}
+    far_box = {"center": [20_000.0, 0.0, 0.0], "size": [4.0, 1.8, 1.5], "yaw": 0.0}
+    for bad, needle in (({"model": "pcm"}, "items.2.model: expected a completion model"),
+                        ({"num_points": 99_999}, "items.2.num_points: expected an integer in [1, "),
+                        ({"box": far_box}, "items.2.box: expected a centre within"),
+                        ({"points": [[50.0, 0.0, 0.0]]}, "items.2.points: expected points in the canonical")):
+        r = client.post("/complete/batch", json={"items": [ok, ok, {**ok, **bad}]})
+        # the options, the box and the points' range were named without their item (and found only after
+        # the items before them had run)
+        assert r.status_code == 422 and needle in r.json()["error"]["message"], (bad, r.text)
     assert client.post("/complete/batch", json={"items": [{"points": [[0, 0, 0]]}]},
                        headers={"Accept": NPY}).status_code == 406
     assert client.post("/complete/batch", content=b"\x00" * 12,

@@ -267,6 +267,22 @@ def test_batch_clouds_together_count_against_max_points(make_client):
         assert c.post("/complete/batch", json={"items": [{"points": pts, "num_points": 8}] * 2}).status_code == 200
 
 
+def test_a_bad_cloud_anywhere_in_a_batch_is_refused_before_any_cloud_runs(make_client):
+    calls = []
+
+    class Counting(Gated):
+        def complete(self, *args, **kwargs):
+            calls.append(1)
+            return self.inner.complete(*args, **kwargs)
+
+    ok = {"points": [[0.1, 0.0, 0.0]], "num_points": 8}
+    bad = {**ok, "box": {"center": [20_000.0, 0.0, 0.0], "size": [4.0, 1.8, 1.5], "yaw": 0.0}}
+    with make_client(wrap=Counting) as c:
+        assert "items.2.box" in _error(c.post("/complete/batch", json={"items": [ok, ok, bad]}), 422, "invalid_input")
+        assert calls == []  # the two good clouds used to run first
+        assert c.post("/complete/batch", json={"items": [ok, ok]}).status_code == 200 and len(calls) == 2
+
+
 # ------------------------------------------------------------------------------------------------------ 415
 
 
@@ -380,6 +396,9 @@ class Gated:
 
     def warmup(self) -> None:
         pass
+
+    def prepare(self, *args, **kwargs):
+        return self.inner.prepare(*args, **kwargs)
 
     def complete(self, *args, **kwargs):
         self.gate.wait(timeout=20)
@@ -504,7 +523,8 @@ def test_damaged_file_headers_are_4xx_not_500(make_client):
     with make_client(max_points=100) as c:
         for body, kind, status, needle in (
             (npy.replace(b"(40, 3), }", b"(40, 3), \x8e"), NPY, 400, "not a readable .npy array"),
-            (npy.replace(b"(40, 3)", b"(99999999999999999999999999999999, 3)"), NPY, 413, "rows in its .npy header"),
+            (npy.replace(b"(40, 3)", b"(99999999999999999999999999999999, 3)"), NPY, 400,
+             "larger than numpy can index"),  # no such array can exist: malformed, not merely too large
             (npy.replace(b"(40, 3)", b"(90, 3)"), NPY, 400, "(1080 bytes of data), the file holds 480"),
             (ply.replace(b" 7 7 7", b" 935 7 7", 1), PLY, 400, "malformed PLY"),
             (json.dumps({"points": [[1e300, 0, 0]]}).encode(), "application/json", 422, "beyond float32's range"),

@@ -173,3 +173,15 @@ def test_real_kitti_frame(client):
         pts, center, size = np.asarray(o["points"]), np.array(o["box"]["center"]), np.array(o["box"]["size"])
         assert pts.shape == (256, 3) and o["input_points"] >= 10
         assert np.linalg.norm(pts.mean(0) - center) < np.linalg.norm(size)
+
+
+def test_a_label_the_pipeline_refuses_is_named_by_its_object(client, frame):
+    lines = _label_text().splitlines()
+    car = lines[1].split()
+    for value, needle in (("400.0", "label: object 1 (Car): box: expected a vehicle's size"),
+                          ("0.0", "label: ")):
+        bad = lines[:1] + [" ".join(car[:10] + [value] + car[11:])] + lines[2:]  # the car's length
+        r = client.post("/complete/kitti", files=dict(frame, label=("x.txt", ("\n".join(bad) + "\n").encode())),
+                        params={"num_points": 16})
+        # was "box: ..." and "dims_hwl: ...", naming neither the label file nor the object
+        assert r.status_code == 422 and r.json()["error"]["message"].startswith(needle), (value, r.text)
