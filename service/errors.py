@@ -195,9 +195,16 @@ async def _on_client_disconnect(request: Request, exc: Exception) -> JSONRespons
                           path=request.url.path)
 
 
+def internal_error(exc: BaseException, path: str) -> JSONResponse:
+    """The 500 for an exception no handler knows, its traceback logged (call it inside the request's context,
+    so that the log record has the request id)."""
+    log.error("unhandled error", exc_info=exc, extra={"error_type": type(exc).__name__})
+    return error_response(500, "internal", "internal server error", path=path)
+
+
 async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
-    log.exception("unhandled error", extra={"error_type": type(exc).__name__})
-    return error_response(500, "internal", "internal server error", path=request.url.path)
+    # reached only without RequestContextMiddleware, which answers these itself (with the request id)
+    return internal_error(exc, request.url.path)
 
 
 def install(app: FastAPI) -> None:

@@ -16,9 +16,10 @@ import uuid
 from collections.abc import MutableMapping
 from typing import Any
 
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import BodyTimeout, BodyTooLarge, response_for
+from service.errors import BodyTimeout, BodyTooLarge, internal_error, response_for
 from service.logs import request_id
 from service.metrics import Metrics
 
@@ -89,16 +90,23 @@ class RequestContextMiddleware:
         status = 500
         t0 = time.perf_counter()
 
+        started = False
+
         async def send_with_id(message: Message) -> None:
-            nonlocal status
+            nonlocal status, started
             if message["type"] == "http.response.start":
-                status = message["status"]
+                status, started = message["status"], True
                 message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode("latin-1"))]
             await send(message)
 
         self.metrics.http_in_flight.inc()
         try:
-            await self.app(scope, receive, send_with_id)
+            try:
+                await self.app(scope, receive, send_with_id)
+            except Exception as exc:  # no handler knew it: the 500 is answered here, inside the request's
+                if started:  # context, so it carries the request id and so does the traceback's log record
+                    raise
+                await internal_error(exc, scope.get("path", ""))(scope, receive, send_with_id)
         finally:
             elapsed = time.perf_counter() - t0
             self.metrics.http_in_flight.dec()
@@ -117,7 +125,15 @@ _METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"
 
 
 def _route_of(scope: MutableMapping[str, Any]) -> str:
-    """The route template (``/v2/models/{name}``), never the raw path, so metric labels stay few."""
+    """The route template (``/v2/models/{name}``), never the raw path, so metric labels stay few. A request
+    answered before routing (the body limit's 413) and the plain Starlette routes (``/docs``) leave no route in
+    the scope: the app's routes are matched against the path for them."""
     route = scope.get("route")
+    if route is None:
+        app = scope.get("app")
+        for candidate in getattr(getattr(app, "router", None), "routes", ()):
+            if candidate.matches(scope)[0] != Match.NONE:  # PARTIAL: the path, with another method
+                route = candidate
+                break
     path = getattr(route, "path_format", None) or getattr(route, "path", None)
     return path if isinstance(path, str) else "unmatched"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import io
 import json
+import logging
 import threading
 import time
 
@@ -575,9 +576,23 @@ def test_unexpected_errors_are_500_in_the_same_shape(pipeline, make_settings):
     from service.app import create_app
 
     app = create_app(make_settings(), pipeline_factory=lambda s: Broken(pipeline))
+    logger, lines = logging.getLogger("service"), []
+    handler = logging.Handler()
+    handler.setFormatter(next(h.formatter for h in logger.handlers if getattr(h, "_pcs_json", False)))
+    handler.emit = lambda record: lines.append(json.loads(handler.format(record)))  # as it is written, in context
+    logger.addHandler(handler)
     with TestClient(app, raise_server_exceptions=False) as c:
-        r = c.post("/complete", json=SMALL)
+        try:
+            r = c.post("/complete", json=SMALL, headers={"X-Request-ID": "trace-42"})
+        finally:
+            logger.removeHandler(handler)
         assert _error(r, 500, "internal") == "internal server error"  # no internals leak out
+        # the answer and the traceback's log record carry the request id (both lacked it: Starlette answered the
+        # 500 outside the middleware that sets it)
+        assert r.headers["x-request-id"] == "trace-42"
+        unhandled = [line for line in lines if line["msg"] == "unhandled error"]
+        assert len(unhandled) == 1 and unhandled[0]["request_id"] == "trace-42"
+        assert "the runtime fell over" in json.dumps(unhandled[0])  # the traceback is in the record
         assert c.app.state.runtime.queue.admitted == 0
         assert c.get("/v2/health/ready").status_code == 200
         assert 'route="/complete",status="500"' in c.get("/metrics").text

@@ -72,6 +72,18 @@ def test_metrics_count_requests_by_route_and_status(client):
     assert re.search(r'pcs_requests_total\{method="POST",route="/complete",status="200"\} [1-9]', text)
     assert re.search(r'pcs_requests_total\{method="POST",route="/complete",status="422"\} [1-9]', text)
     assert re.search(r'pcs_requests_total\{method="GET",route="/v2/models/\{name\}",status="404"\} [1-9]', text)
+    # answered before routing (the body limit) or by a plain Starlette route: counted under their route too (both
+    # were "unmatched"); a path no route knows still is
+    too_long = client.post("/complete", content=b"{}", headers={"Content-Type": "application/json",
+                                                                "Content-Length": "99999999999"})
+    assert too_long.status_code == 413
+    client.get("/docs")
+    client.get("/no/such/path")
+    text = client.get("/metrics").text
+    assert re.search(r'pcs_requests_total\{method="POST",route="/complete",status="413"\} [1-9]', text)
+    assert re.search(r'pcs_requests_total\{method="GET",route="/docs",status="200"\} [1-9]', text)
+    assert re.search(r'pcs_requests_total\{method="GET",route="unmatched",status="404"\} [1-9]', text)
+    assert not re.search(r'route="unmatched",status="(200|413)"', text)
     for name in ("pcs_request_duration_seconds_bucket", 'pcs_inference_duration_seconds_bucket{le="0.005",'
                  'model="s2unet"}', "pcs_queue_depth", "pcs_inference_in_flight", "pcs_http_requests_in_flight",
                  "pcs_ready 1.0"):
