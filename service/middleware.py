@@ -19,7 +19,7 @@ from typing import Any
 from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import BodyTimeout, BodyTooLarge, internal_error, response_for
+from service.errors import BodyTimeout, BodyTooLarge, UnsupportedMediaType, internal_error, response_for
 from service.logs import request_id
 from service.metrics import Metrics
 
@@ -28,7 +28,9 @@ _VALID_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
 
 
 class BodyLimitMiddleware:
-    """413 past ``max_body_bytes``; 408 when the body is not complete ``body_timeout_s`` after the first read."""
+    """413 past ``max_body_bytes``; 408 when the body is not complete ``body_timeout_s`` after the first read; 415
+    for a compressed body (``Content-Encoding`` other than identity), which no route decodes (its gzip bytes were
+    read as JSON, or as float32 points)."""
 
     def __init__(self, app: ASGIApp, max_body_bytes: int, body_timeout_s: float) -> None:
         self.app = app
@@ -41,6 +43,12 @@ class BodyLimitMiddleware:
             return
         limit = self.max_body_bytes
         headers = dict(scope.get("headers") or [])
+        coding = headers.get(b"content-encoding", b"identity").decode("latin-1").strip().lower()
+        if coding not in ("", "identity"):
+            exc = UnsupportedMediaType(f"Content-Encoding: {coding[:40]} is not decoded here; send the body "
+                                       "uncompressed (identity)")
+            await response_for(exc, scope.get("path", ""))(scope, receive, send)
+            return
         declared = headers.get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > limit:
             exc = BodyTooLarge(f"body: Content-Length {int(declared)} is over the {limit}-byte limit")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import gzip
 import io
 import json
 import logging
@@ -291,6 +292,17 @@ def test_a_bad_cloud_anywhere_in_a_batch_is_refused_before_any_cloud_runs(make_c
 def test_unsupported_content_type(client, kind):
     headers = {"Content-Type": kind} if kind else {}
     _error(client.post("/complete", content=b"1 2 3", headers=headers), 415, "unsupported_media_type")
+
+
+@pytest.mark.parametrize("coding", ["gzip", "br", "GZIP", "deflate, gzip"])
+def test_a_compressed_body_is_415_not_read_as_points(client, coding):
+    # gzip bytes were parsed as JSON (400) or, 12 bytes at a time, as float32 points; "br" on a plain body was a 200
+    body = gzip.compress(json.dumps(SMALL).encode())
+    for kind in ("application/json", "application/octet-stream"):
+        r = client.post("/complete", content=body, headers={"Content-Type": kind, "Content-Encoding": coding})
+        assert "Content-Encoding" in _error(r, 415, "unsupported_media_type")
+    plain = client.post("/complete", json=SMALL, headers={"Content-Encoding": "identity"})
+    assert plain.status_code == 200
 
 
 def test_unsupported_upload_extension(client):
