@@ -150,7 +150,7 @@ def _check_tensor(t: TensorIn, max_points: int) -> None:
         raise InvalidInput(f"inputs.{t.name}.datatype: expected one of {list(DTYPES)}, got {brief(t.datatype)}")
     extra = sorted(set(t.parameters) - {"binary_data_size"})
     if extra:
-        raise InvalidInput(f"inputs.{t.name}.parameters: unknown {[brief(k) for k in extra]}; "
+        raise InvalidInput(f"inputs.{t.name}.parameters: unknown {', '.join(brief(k) for k in extra)}; "
                            f"only 'binary_data_size' is read")
     shape = t.shape
     if any(d < 0 for d in shape):
@@ -185,7 +185,7 @@ def _outputs(req: InferRequest) -> dict[str, bool]:
             raise InvalidInput(f"outputs: {out.name!r} asked for twice")
         extra = sorted(set(out.parameters) - {"binary_data"})
         if extra:
-            raise InvalidInput(f"outputs.{out.name}.parameters: unknown {[brief(k) for k in extra]}; "
+            raise InvalidInput(f"outputs.{out.name}.parameters: unknown {', '.join(brief(k) for k in extra)}; "
                                f"only 'binary_data' is read")
         chosen[out.name] = _flag(out.parameters.get("binary_data", default), f"outputs.{out.name}.binary_data")
     return chosen
@@ -206,7 +206,7 @@ def decode_infer(body: bytes, header_length: str | None, max_points: int, model:
         raise InvalidInput(validation_message(list(e.errors()))) from e
     unknown = sorted(set(req.parameters) - set(REQUEST_PARAMETERS))
     if unknown:
-        raise InvalidInput(f"parameters: unknown {[brief(k) for k in unknown]}; this server reads "
+        raise InvalidInput(f"parameters: unknown {', '.join(brief(k) for k in unknown)}; this server reads "
                            f"{list(REQUEST_PARAMETERS)}")
     num_points = req.parameters.get("num_points", default_points)
     if not isinstance(num_points, int) or isinstance(num_points, bool) or num_points < 1:

@@ -35,7 +35,8 @@ class SceneOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     score_threshold: Number = Field(
-        0.5, ge=0.0, le=1.0, description="detection score (objectness x class probability) to keep an object")
+        0.5, ge=0.0, le=1.0, allow_inf_nan=False,
+        description="detection score (objectness x class probability) to keep an object")
     max_objects: Integer = Field(64, ge=1, le=MAX_OBJECTS, description="most objects in the answer, by score")
     mesh_resolution: Integer = Field(32, ge=MIN_MESH_RESOLUTION, le=MAX_MESH_RESOLUTION,
                                  description="marching-cubes grid per object (R^3 decoder queries)")

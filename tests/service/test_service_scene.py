@@ -159,6 +159,9 @@ def test_nan_and_malformed(client):
     r = client.post("/reconstruct-scene", content=b'{"points": [[0, 0, NaN]]}',
                     headers={"Content-Type": "application/json"})
     assert "NaN" in _error(r, 422, "invalid_input")
+    r = client.post("/reconstruct-scene", content=b'{"points": [[0, 0, 0]], "score_threshold": NaN}',
+                    headers={"Content-Type": "application/json"})
+    assert "score_threshold: Input should be a finite number" in _error(r, 422, "invalid_input")  # was "<= 1"
     r = client.post("/reconstruct-scene", content=b'{"points": [[0, 0', headers={"Content-Type": "application/json"})
     assert "JSON" in _error(r, 400, "malformed_input")
     r = client.post("/reconstruct-scene", content=b"\0" * 13, headers={"Content-Type": "application/octet-stream"})
