@@ -19,7 +19,7 @@ import numpy as np
 
 from model_core.data.cloud import Source, read_source, source_label
 from model_core.geometry.boxes import Box3D, KittiCalib, box_from_kitti_label, points_in_box
-from model_core.geometry.validation import as_points
+from model_core.geometry.validation import as_array, as_points
 
 
 class KittiObject(NamedTuple):
@@ -191,7 +191,7 @@ def kitti_frame_objects(
     name as a str (never its substrings: "Car" does not keep "Ca"); None keeps all but DontCare.
     Returns [(object, Box3D in the velodyne frame, points (n, 3) float32 inside the box)] in label order.
     """
-    velodyne = np.asarray(velodyne)
+    velodyne = as_array(velodyne, "velodyne")
     if velodyne.ndim != 2 or velodyne.shape[1] < 3:
         raise ValueError(f"velodyne: expected an (N, C >= 3) array, got shape {velodyne.shape}")
     xyz = as_points(velodyne[:, :3], "velodyne", min_points=0)  # (N, 3) float64; refuses non-numeric, NaN, inf

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from model_core.geometry.validation import as_points, as_rng, check_count, check_positive
+from model_core.geometry.validation import as_array, as_points, as_rng, check_count, check_positive
 
 __all__ = [
     "MAX_SAMPLES",
@@ -191,7 +191,7 @@ def sample_surface(
         ``points (M, 3)`` float64 and ``face_index (M,)`` int64 (the face each point lies on).
     """
     v = as_points(vertices, "vertices", min_points=3)
-    f = np.asarray(faces)
+    f = as_array(faces, "faces")
     if f.ndim != 2 or f.shape[1] != 3 or len(f) < 1 or not np.issubdtype(f.dtype, np.integer):
         raise ValueError(f"faces: expected an (F, 3) integer array with F >= 1, got {f.shape} {f.dtype}")
     if f.min() < 0 or f.max() >= len(v):

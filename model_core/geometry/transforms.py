@@ -10,7 +10,15 @@ import math
 
 import numpy as np
 
-from model_core.geometry.validation import as_matrix, as_points, as_rng, as_vector, check_finite, check_invertible
+from model_core.geometry.validation import (
+    as_array,
+    as_matrix,
+    as_points,
+    as_rng,
+    as_vector,
+    check_finite,
+    check_invertible,
+)
 
 __all__ = [
     "rotation_z",
@@ -94,7 +102,7 @@ _ROTATION_ATOL = 1e-6  # max |R R^T - I| of a matrix accepted as a rotation (flo
 
 def _as_rotation(value, name: str) -> np.ndarray:
     """A ``(3, 3)`` rotation, or the rotation block of a ``(4, 4)`` rigid transform: orthonormal, det +1."""
-    arr = np.asarray(value)
+    arr = as_array(value, name)
     R = _as_transform(arr, name)[:3, :3] if arr.shape == (4, 4) else as_matrix(arr, name, (3, 3))
     deviation = float(np.abs(R @ R.T - np.eye(3)).max())
     det = float(np.linalg.det(R))
@@ -121,8 +129,8 @@ def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
 def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> float:
     """Euclidean distance ``|t_est - t_gt|`` between ``(3,)`` translations (or the translations of ``(4,
     4)``)."""
-    a = np.asarray(t_est)
-    b = np.asarray(t_gt)
+    a = as_array(t_est, "t_est")
+    b = as_array(t_gt, "t_gt")
     a = _as_transform(a, "t_est")[:3, 3] if a.shape == (4, 4) else as_vector(a, "t_est", 3)
     b = _as_transform(b, "t_gt")[:3, 3] if b.shape == (4, 4) else as_vector(b, "t_gt", 3)
     return float(np.linalg.norm(a - b))

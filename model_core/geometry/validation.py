@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "as_array",
     "as_points",
     "as_vector",
     "as_matrix",
@@ -27,11 +28,17 @@ __all__ = [
 ]
 
 
-def _as_numeric(value: Any, name: str, dtype: type) -> np.ndarray:
+def as_array(value: Any, name: str) -> np.ndarray:
+    """``np.asarray(value)``, with ragged nested lists a ValueError naming ``name`` (numpy's own says only
+    "setting an array element with a sequence")."""
     try:
-        arr = np.asarray(value)
-    except (ValueError, TypeError) as e:  # ragged nested lists
+        return np.asarray(value)
+    except (ValueError, TypeError) as e:
         raise ValueError(f"{name}: expected a numeric array, got {type(value).__name__} ({e})") from e
+
+
+def _as_numeric(value: Any, name: str, dtype: type) -> np.ndarray:
+    arr = as_array(value, name)
     if not np.issubdtype(arr.dtype, np.number):
         raise ValueError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
     if np.issubdtype(arr.dtype, np.complexfloating):

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from model_core.data.kitti import kitti_frame_objects
 from model_core.geometry.boxes import (
     Box3D,
     KittiCalib,
@@ -22,7 +23,7 @@ from model_core.geometry.sampling import (
     resample_indices,
     sample_surface,
 )
-from model_core.geometry.transforms import invert_rigid, random_rotation, rigid, rotation_error_deg
+from model_core.geometry.transforms import invert_rigid, random_rotation, rigid, rotation_error_deg, translation_error
 from model_core.geometry.validation import (
     as_matrix,
     as_points,
@@ -271,3 +272,19 @@ def test_rotation_error_rejects_non_rotations(R):
 def test_rotation_error_accepts_float32_rotations():
     R = random_rotation(0)
     assert rotation_error_deg(R.astype(np.float32), R) == pytest.approx(0.0, abs=1e-3)
+
+
+RAGGED = [[1.0, 2.0], [3.0]]
+
+
+@pytest.mark.parametrize(("call", "name"), [
+    (lambda: translation_error(RAGGED, [0, 0, 0]), "t_est"),
+    (lambda: translation_error([0, 0, 0], RAGGED), "t_gt"),
+    (lambda: rotation_error_deg(RAGGED, np.eye(3)), "R_est"),
+    (lambda: sample_surface(np.eye(3), [[0, 1, 2], [0, 1]], 10, 0), "faces"),
+    (lambda: kitti_frame_objects(RAGGED, [], None), "velodyne"),
+])
+def test_ragged_nested_lists_are_a_value_error_naming_the_argument(call, name):
+    # numpy's own message ("setting an array element with a sequence") named no argument
+    with pytest.raises(ValueError, match=rf"^{name}: expected a numeric array"):
+        call()
