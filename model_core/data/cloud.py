@@ -47,6 +47,8 @@ def read_source(source: Source, name: str | None = None) -> tuple[bytes, str]:
         return bytes(source), label
     if isinstance(source, str | os.PathLike):
         path = Path(source)
+        if path.is_dir():
+            raise IsADirectoryError(f"{label}: a directory; expected a point-cloud file")
         if not path.is_file():
             raise FileNotFoundError(f"{label}: no such file")
         return path.read_bytes(), label
@@ -55,7 +57,7 @@ def read_source(source: Source, name: str | None = None) -> tuple[bytes, str]:
         if not isinstance(data, bytes | bytearray):
             raise ValueError(f"{label}: expected a binary stream, got one that returns {type(data).__name__}")
         return bytes(data), label
-    raise TypeError(f"source: expected a path, bytes or a binary stream, got {type(source).__name__}")
+    raise ValueError(f"source: expected a path, bytes or a binary stream, got {type(source).__name__}")
 
 
 # Every line boundary str.splitlines() knows, as UTF-8 (bytes.splitlines() and numpy's text reader take \n, \r and

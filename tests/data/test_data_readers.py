@@ -670,3 +670,12 @@ def test_count_lines_bounds_every_way_the_readers_split_lines(text):
     n = count_lines(data)
     assert n == len(text.splitlines())
     assert len(data.splitlines()) <= n
+
+
+def test_a_source_that_is_no_file_is_named(tmp_path):
+    with pytest.raises(IsADirectoryError, match=r"a directory; expected a point-cloud file"):  # was "no such file"
+        load_points(tmp_path, "ply")
+    with pytest.raises(FileNotFoundError, match=r"no such file"):
+        load_points(tmp_path / "missing.ply")
+    with pytest.raises(ValueError, match=r"source: expected a path, bytes or a binary stream, got int"):  # TypeError
+        load_points(123, "ply")
