@@ -44,6 +44,9 @@ def _text(source: Source, name: str | None) -> tuple[str, str]:
         raise ValueError(f"{label}: not a text file ({err})") from err
 
 
+MAX_BIN_COLUMNS = 1024  # values a row of a headerless scan may have (KITTI 4, nuScenes 5)
+
+
 def read_float32_bin(
     path_or_bytes: Source, columns: int, *, name: str | None = None, finite: bool = True
 ) -> np.ndarray:
@@ -52,8 +55,8 @@ def read_float32_bin(
     Raises ValueError naming the file when its size is not a multiple of 4 * columns bytes or, unless
     ``finite=False`` (NaN/inf are then left for the caller), a value is not finite.
     """
-    if not isinstance(columns, int) or columns < 3:
-        raise ValueError(f"columns: expected an int >= 3, got {columns!r}")
+    if isinstance(columns, bool) or not isinstance(columns, int) or not 3 <= columns <= MAX_BIN_COLUMNS:
+        raise ValueError(f"columns: expected an int in [3, {MAX_BIN_COLUMNS}], got {columns!r}")
     data, label = read_source(path_or_bytes, name)
     row = 4 * columns
     if len(data) % row:

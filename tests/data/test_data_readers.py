@@ -631,9 +631,9 @@ def test_load_points_dispatch(tmp_path, cloud):
 
 
 @pytest.mark.parametrize("nonfinite", [None, "drop"])
-@pytest.mark.parametrize("columns", [0, 1.5, -1, 2, "4"])
+@pytest.mark.parametrize("columns", [0, 1.5, -1, 2, "4", True, 10**30])
 def test_load_points_checks_bin_columns(columns, nonfinite):
-    with pytest.raises(ValueError, match=r"columns: expected an int >= 3"):  # was ZeroDivisionError, TypeError ...
+    with pytest.raises(ValueError, match=r"columns: expected an int in \[3, 1024\]"):  # was ZeroDivisionError, TypeError ...
         load_points(np.zeros((4, 4), np.float32).tobytes(), "a.bin", columns=columns, nonfinite=nonfinite)
 
 
