@@ -178,7 +178,10 @@ def read_kitti_plane(path_or_bytes: Source, *, name: str | None = None) -> np.nd
     rows = [r for r in rows if r[0].upper() not in ("WIDTH", "HEIGHT")]
     if len(rows) != 1 or len(rows[0]) != 4:
         raise ValueError(f"{label}: expected one line of 4 plane coefficients, got {rows}")
-    return _floats(rows[0], label, "plane")
+    plane = _floats(rows[0], label, "plane")
+    if not np.any(plane[:3]):
+        raise ValueError(f"{label}: the plane's normal (a, b, c) is zero; expected a plane, got {plane.tolist()}")
+    return plane
 
 
 def kitti_frame_objects(

@@ -481,6 +481,8 @@ def test_kitti_calib(tmp_path):
 def test_kitti_plane():
     plane = read_kitti_plane(b"# Matrix\nWIDTH 4\nHEIGHT 1\n-7.05e-03 -9.99e-01 -1.98e-02 1.68e+00 \n")
     assert plane.tolist() == [-7.05e-03, -9.99e-01, -1.98e-02, 1.68]
+    with pytest.raises(ValueError, match=r"p\.txt: the plane's normal \(a, b, c\) is zero"):  # was returned as is
+        read_kitti_plane(b"0 0 0 1.68\n", name="p.txt")
 
 
 def test_kitti_frame_objects_crops_points_in_box():
