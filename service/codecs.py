@@ -71,9 +71,23 @@ def media_type(content_type: str | None) -> str:
     return _ALIASES.get(base, base)
 
 
+def _specificity(media_range: str, kind: str) -> int:
+    """How closely ``media_range`` (``*/*``, ``type/*`` or a type) names ``kind``: 2 exactly, 1 by its type, 0 by
+    ``*/*``; -1 when it does not match."""
+    if media_range == kind:
+        return 2
+    if media_range == "*/*":
+        return 0
+    if media_range.endswith("/*") and kind.split("/", 1)[0] == media_range[:-2]:
+        return 1
+    return -1
+
+
 def negotiate(accept: str | None, offered: tuple[str, ...] = ANSWER_TYPES) -> str:
-    """The answer type for an ``Accept`` header: the offered type with the highest q (the first offered one
-    wins ties and wildcards; no header means the first). Raises NotAcceptable when nothing offered is accepted."""
+    """The answer type for an ``Accept`` header (RFC 9110 12.5.1): each offered type takes the q of the most
+    specific media range that matches it (``model/*``, ``application/*``, ``*/*``), so ``type;q=0`` refuses a
+    type even under a wildcard; the highest q wins, then a type named outright over one matched by a wildcard,
+    then the first offered. No header means the first. Raises NotAcceptable when nothing offered is accepted."""
     if not accept or not accept.strip():
         return offered[0]
     items = []
@@ -88,23 +102,15 @@ def negotiate(accept: str | None, offered: tuple[str, ...] = ANSWER_TYPES) -> st
                 except ValueError:
                     q = 0.0
         items.append((_ALIASES.get(parts[0].lower(), parts[0].lower()), q if math.isfinite(q) else 0.0))
-    refused = {kind for kind, q in items if q <= 0}  # "type;q=0" refuses that type, even under a wildcard
-    best, best_q = None, 0.0
-    for rank, (kind, q) in enumerate(items):
-        if q <= 0:
+    best, best_key = None, (0.0, -1)
+    for kind in offered:  # in order: the first offered wins ties
+        matches = [(_specificity(media_range, kind), q) for media_range, q in items]
+        specificity = max(spec for spec, _ in matches)
+        if specificity < 0:
             continue
-        if kind in ("*/*", "application/*"):
-            candidates = [t for t in offered if t not in refused]
-            if not candidates:
-                continue
-        elif kind in offered:
-            candidates = [kind]
-        else:
-            continue
-        # Exact types beat wildcards at equal q.
-        score = q + (0.0 if kind.endswith("*") else 1e-6) - rank * 1e-9
-        if score > best_q:
-            best, best_q = candidates[0], score
+        key = (max(q for spec, q in matches if spec == specificity), specificity)
+        if key[0] > 0 and key > best_key:
+            best, best_key = kind, key
     if best is None:
         raise NotAcceptable(f"Accept: none of {brief(accept)} is offered here; offered: {', '.join(offered)}")
     return best

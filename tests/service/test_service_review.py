@@ -72,6 +72,30 @@ def test_a_refused_type_is_not_chosen_through_a_wildcard(client, accept):
     assert r.status_code == 200 and not r.headers["content-type"].startswith("application/json")
 
 
+SCENE_ANSWERS = ("application/json", "model/gltf-binary", "application/x-ply")
+
+
+@pytest.mark.parametrize(("accept", "chosen"), [
+    ("application/json;q=0, application/*", "application/x-ply"),  # was GLB: application/* read as */*
+    ("model/*", "model/gltf-binary"),  # was 406: only */* and application/* were ranges
+    ("application/*;q=0, */*", "model/gltf-binary"),  # the more specific range refuses the application types
+    ("*/*, application/x-ply", "application/x-ply"),  # named outright beats a wildcard at equal q
+    ("model/*;q=0.5, application/json;q=0.4", "model/gltf-binary"),
+    ("", "application/json"),
+])
+def test_accept_ranges_follow_rfc_9110(accept, chosen):
+    from service.codecs import negotiate
+
+    assert negotiate(accept, SCENE_ANSWERS) == chosen
+
+
+def test_a_range_that_refuses_every_offered_type_is_406(client):
+    _error(client.post("/complete", json=SMALL, headers={"Accept": "application/*;q=0, */*"}), 406, "not_acceptable")
+    r = client.post("/reconstruct-scene", json={"points": [[0, 0, 0]]},
+                    headers={"Accept": "model/*;q=0, application/*;q=0"})
+    _error(r, 406, "not_acceptable")
+
+
 def test_refusing_everything_offered_is_406(client):
     accept = ("application/json;q=0, application/octet-stream;q=0, application/x-npy;q=0, application/x-ply;q=0, "
               "*/*")
