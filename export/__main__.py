@@ -12,7 +12,10 @@ from __future__ import annotations
 import argparse
 import json
 
+from model_core.cli import one_line_errors
 
+
+@one_line_errors("python -m export")
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m export")
     sub = parser.add_subparsers(dest="task", required=True)

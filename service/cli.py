@@ -184,6 +184,13 @@ def _check_input(path: Path) -> None:
 
 def _check_output(text: str) -> Path:
     """The ``-o`` path, checked before any work is done."""
+    try:
+        return _check_output_path(text)
+    except PermissionError:  # a folder on the way this process cannot enter (Path.is_dir raises for it)
+        raise CliError(f"-o {text}: cannot write there (permission denied)") from None
+
+
+def _check_output_path(text: str) -> Path:
     out = Path(text)
     if text.endswith(("/", os.sep)) or out.is_dir():
         raise CliError(f"-o {text}: names a folder; expected a file name ending in one of {' '.join(OUTPUTS)}")
@@ -242,6 +249,9 @@ def _complete(args: argparse.Namespace, settings: Settings) -> int:
     box = _box(args.box) if args.box is not None else None  # --box= (empty) is an error, not no box
     source = Path(args.input)
     _check_input(source)
+    if out.exists() and os.path.samefile(source, out):
+        raise CliError(f"-o {args.output}: is the input file; the completion would overwrite the scan it is made "
+                       "from (choose another -o)")
     folder, where = _models_folder(args.models_dir, settings)
     models = _manifest(folder, where)
     completion = sorted(k for k, v in models.items() if v.get("task") == "completion")

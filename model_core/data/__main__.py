@@ -13,10 +13,13 @@ from __future__ import annotations
 
 import argparse
 
+from model_core.cli import one_line_errors
+
 _FLAGS = {"counts['train']": "--count", "counts['val']": "--val", "counts['test']": "--test",
           "workers": "--workers", "out": "--out"}
 
 
+@one_line_errors("python -m model_core.data")
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m model_core.data")
     sub = parser.add_subparsers(dest="kind", required=True)

@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from model_core.cli import check_writable_folder
+
 VERSION = "cars-v1"
 SPLIT_SEED_BASE = {"train": 0, "val": 5_000_000, "test": 9_000_000}
 MAX_PER_SPLIT = 4_000_000  # the smallest gap between two seed bases: splits never share a seed
@@ -74,7 +76,7 @@ def check_out_folder(out: Any) -> Path:
                 f"out: {path} already holds {what}: {shown}; expected a new or empty folder (remove it or choose "
                 "another --out)"
             )
-    return path
+    return check_writable_folder(path, "out")
 
 
 def write_manifest(out: Path, manifest: dict) -> Path:

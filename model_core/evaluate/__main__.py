@@ -10,6 +10,8 @@ import argparse
 import os
 from pathlib import Path
 
+from model_core.cli import check_writable_folder, one_line_errors
+
 DEFAULT_REAL = Path(__file__).resolve().parents[2].parent / "shared" / "real-data"
 PARTS = ("synthetic", "real", "registration", "figures")
 
@@ -47,6 +49,15 @@ def _notes(parser: argparse.ArgumentParser, items: list[str]) -> dict[int, str]:
     return out
 
 
+def _outputs(args) -> list[Path]:
+    """The folders a task writes into (results, pictures)."""
+    out = [Path(args.out).parent] if getattr(args, "out", None) else []
+    if args.task == "completion" and "figures" in args.parts or args.task == "scene-real":
+        out.append(Path(args.figures_dir))
+    return out
+
+
+@one_line_errors("python -m model_core.evaluate")
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m model_core.evaluate")
     sub = parser.add_subparsers(dest="task", required=True)
@@ -59,7 +70,8 @@ def main(argv: list[str] | None = None) -> None:
     )
     comp.add_argument("--models-dir", default="models")
     comp.add_argument("--data", default=None, help="car dataset folder (held-out 'test' split)")
-    comp.add_argument("--real", default=os.environ.get("PCS_REAL_DATA", str(DEFAULT_REAL)))
+    comp.add_argument("--real", default=None, help="real-data folder (default: $PCS_REAL_DATA or ../shared/real-data; "
+                      "skipped when that is absent, an error when a folder given here is)")
     comp.add_argument("--out", default="docs/results/completion")
     comp.add_argument("--cars", type=_count, default=500)
     comp.add_argument("--pairs", type=_count, default=200)
@@ -82,7 +94,16 @@ def main(argv: list[str] | None = None) -> None:
                       help="also score each output with the input points added to it before the final FPS")
     _scene_parser(sub)
     args = parser.parse_args(argv)
+    for folder in _outputs(args):  # checked before the (long) work, not after it
+        try:
+            check_writable_folder(folder, "--out" if folder == Path(args.out).parent else "--figures-dir")
+        except ValueError as e:
+            parser.error(str(e))
     if args.task == "completion":  # checked before the (long) evaluation, not after it
+        if args.real is not None and not Path(args.real).is_dir():
+            parser.error(f"--real {args.real}: no such folder (leave --real out to skip absent real data)")
+        real = args.real if args.real is not None else os.environ.get("PCS_REAL_DATA", str(DEFAULT_REAL))
+        args.real = real
         runs = _pairs(parser, "--runs", args.runs, "RUN[+RUN...]")
         notes = _notes(parser, args.curve_note)
         if "synthetic" in args.parts and not args.data:

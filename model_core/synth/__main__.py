@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from model_core.cli import check_writable_folder, one_line_errors
+
 RANGE_EDGES = (0.0, 10.0, 15.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0)
 LIDAR_EXAMPLE_RANGES = (8.0, 20.0, 40.0)
 # vehicles per body type in the 24-car gallery (the common types get one more)
@@ -316,8 +318,10 @@ def _check_gallery_args(out: str | Path, sim_cars: int, seed: int) -> None:
         raise ValueError(f"seed: expected an int >= 0, got {seed!r}")
     if Path(out).exists() and not Path(out).is_dir():
         raise ValueError(f"out: {out} exists and is not a folder")
+    check_writable_folder(out, "out")  # also under a file, or in a folder this process cannot write
 
 
+@one_line_errors("python -m model_core.synth")
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m model_core.synth", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

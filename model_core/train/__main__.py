@@ -14,7 +14,10 @@ from __future__ import annotations
 
 import argparse
 
+from model_core.cli import check_writable_folder, one_line_errors
 
+
+@one_line_errors("python -m model_core.train")
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m model_core.train")
     sub = parser.add_subparsers(dest="task", required=True)
@@ -30,6 +33,7 @@ def main(argv: list[str] | None = None) -> None:
     comp.add_argument("--steps", type=int, default=None, help="override [train] steps")
     _scene_parsers(sub)
     args = parser.parse_args(argv)
+    check_writable_folder(args.out, "--out")  # the run folder, before the data and the network are loaded
     if args.task == "completion":
         from model_core.train.completion import train
 

@@ -390,6 +390,25 @@ def test_cli_bad_output_paths(tmp_path, capsys, monkeypatch):
     _cli_fails(capsys, ["complete", str(scan), "-o", str(tmp_path / "o.ply")], 1, "o.ply", "permission denied")
 
 
+def test_cli_refuses_to_overwrite_its_input(tmp_path, capsys):
+    scan = _scan(tmp_path)
+    before = scan.read_bytes()
+    (tmp_path / "link.npy").symlink_to(scan)
+    for out in (scan, tmp_path / "link.npy"):  # the scan was replaced by its completion, exit 0
+        _cli_fails(capsys, ["complete", str(scan), "-o", str(out), "--models-dir", str(MODELS)], 1, "is the input file")
+    assert scan.read_bytes() == before
+
+
+def test_cli_output_folder_that_cannot_be_entered(tmp_path, capsys, monkeypatch):
+    # Path.is_dir raises PermissionError under a folder without x permission: it was "[Errno 13] ...", no -o
+    def denied(self):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr("service.cli.Path.is_dir", denied)
+    _cli_fails(capsys, ["complete", str(_scan(tmp_path)), "-o", str(tmp_path / "locked" / "o.ply")], 1,
+               "-o ", "cannot write there (permission denied)")
+
+
 def test_cli_failed_write_leaves_no_partial_file(tmp_path, capsys, monkeypatch):
     scan, out = _scan(tmp_path), tmp_path / "done.npy"
     out.write_bytes(b"the previous result")

@@ -1,0 +1,73 @@
+"""The `python -m` commands of model_core and export (model_core/cli.py): a bad argument or file is one line on
+stderr and a non-zero exit, never a traceback, and is found before any long work."""
+
+from __future__ import annotations
+
+import pytest
+
+from model_core.cli import check_writable_folder, one_line_errors
+
+
+def _fails(capsys, main, argv: list[str], code: int, *words: str) -> str:
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exit_.value.code == code, (argv, err)
+    last = err.strip().splitlines()[-1]  # argparse's errors come after its usage lines
+    assert "Traceback" not in err and "error: " in last, err
+    for word in words:
+        assert word in last, (word, err)
+    return err
+
+
+def test_expected_errors_are_one_line_and_bugs_keep_their_traceback(capsys, monkeypatch):
+    def main(argv):
+        raise {"value": ValueError("steps: expected an int >= 1, got 0"), "os": FileNotFoundError("x.pt: no such "
+               "file"), "bug": KeyError("a bug")}[argv[0]]
+
+    run = one_line_errors("prog")(main)
+    assert _fails(capsys, run, ["value"], 1).strip() == "prog: error: steps: expected an int >= 1, got 0"
+    _fails(capsys, run, ["os"], 1, "prog: error: x.pt: no such file")
+    with pytest.raises(KeyError):
+        run(["bug"])
+    monkeypatch.setenv("PCS_LOG_LEVEL", "debug")
+    with pytest.raises(ValueError):  # the traceback, for whoever asks for it
+        run(["value"])
+
+
+def test_check_writable_folder(tmp_path, monkeypatch):
+    assert check_writable_folder(tmp_path / "new" / "deeper", "--out") == tmp_path / "new" / "deeper"
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match=r"^--out: .*file/sub: .*file is a file; expected a folder"):
+        check_writable_folder(tmp_path / "file" / "sub", "--out")
+    monkeypatch.setattr("model_core.cli.os.access", lambda path, mode: False)
+    with pytest.raises(ValueError, match=r"^--out: .*: cannot write in .* \(permission denied\)"):
+        check_writable_folder(tmp_path / "new", "--out")
+
+
+def test_train_export_evaluate_synth_and_data_commands_name_what_is_wrong(tmp_path, capsys):
+    from export.__main__ import main as export_main
+    from model_core.data.__main__ import main as data_main
+    from model_core.evaluate.__main__ import main as evaluate_main
+    from model_core.synth.__main__ import main as synth_main
+    from model_core.train.__main__ import main as train_main
+
+    (tmp_path / "file").write_text("x")
+    under_a_file = str(tmp_path / "file" / "sub")
+    # each was a traceback, or (evaluate, synth, data) found only once the work was done or under way
+    _fails(capsys, train_main, ["completion", "--model", "pcn", "--data", str(tmp_path / "nope"), "--out",
+                                str(tmp_path / "run")], 1, "python -m model_core.train: error: ", "nope")
+    _fails(capsys, train_main, ["completion", "--model", "pcn", "--data", str(tmp_path), "--out", under_a_file],
+           1, "--out: ", "is a file; expected a folder")
+    _fails(capsys, export_main, ["completion", "--checkpoint", str(tmp_path / "nope.pt"), "--out",
+                                 str(tmp_path / "x.onnx")], 1, "python -m export: error: ", "nope.pt")
+    _fails(capsys, evaluate_main, ["completion", "--parts", "registration", "--models-dir", str(tmp_path / "nope")],
+           1, "python -m model_core.evaluate: error: ")
+    _fails(capsys, evaluate_main, ["completion", "--parts", "registration", "--out", under_a_file + "/r"], 2,
+           "--out: ", "is a file")
+    _fails(capsys, evaluate_main, ["completion", "--parts", "real", "--real", str(tmp_path / "nope")], 2,
+           "--real ", "no such folder")
+    _fails(capsys, synth_main, ["gallery", "--out", under_a_file], 2, "--out: ", "is a file")
+    _fails(capsys, data_main, ["cars", "--count", "1", "--out", under_a_file], 2, "--out: ", "is a file")
+    assert not (tmp_path / "run").exists()
