@@ -115,12 +115,13 @@ def scene_glb(result: SceneResult) -> bytes:
 
 
 def _empty_glb(extras: dict[str, Any]) -> bytes:
-    """A valid glTF 2.0 binary with one empty scene (header + a space-padded JSON chunk, no buffers)."""
+    """A valid glTF 2.0 binary with one empty scene (header + a space-padded JSON chunk, no buffers). The scene
+    has no ``nodes`` key: the schema wants at least one node where the key is present."""
     import json
     import struct
 
     doc = json.dumps({"asset": {"version": "2.0", "generator": "pointcloud-service"}, "scene": 0,
-                      "scenes": [{"nodes": [], "extras": extras}]}, separators=(",", ":")).encode()
+                      "scenes": [{"extras": extras}]}, separators=(",", ":")).encode()
     doc += b" " * (-len(doc) % 4)
     return struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(doc)) + struct.pack("<I4s", len(doc), b"JSON") + doc
 

@@ -217,6 +217,11 @@ def test_no_object_is_a_valid_empty_answer(client, room, accept):
     assert r.headers["X-Num-Objects"] == "0"
     if accept == GLB:
         assert len(trimesh.load(io.BytesIO(r.content), file_type="glb").geometry) == 0
+        magic, version, length, chunk, kind = struct.unpack_from("<4sIII4s", r.content)
+        doc = json.loads(r.content[20:20 + chunk])
+        assert (magic, version, length, kind) == (b"glTF", 2, len(r.content), b"JSON")
+        # glTF 2.0's schema: an array present holds at least one item (the scene had "nodes": [])
+        assert all(v != [] for scene in doc["scenes"] for v in scene.values()) and doc["asset"]["version"] == "2.0"
     elif accept == "application/x-ply":
         assert len(PlyData.read(io.BytesIO(r.content))["vertex"]) == 0
     else:
