@@ -257,7 +257,8 @@ def icp(source: np.ndarray, target: np.ndarray, cfg: RegistrationConfig) -> np.n
 
 
 def translation_error_at(T: np.ndarray, T_gt: np.ndarray, origin: np.ndarray) -> float:
-    """Translation error (eq. 5) with both transforms expressed in a frame centred at `origin` (the car).
+    """Translation error (eq. 5) with both transforms expressed in a frame centred at `origin` (the car, in the
+    coordinates of the frame the transforms map from: |T origin - T_gt origin|).
 
     With the sensor as origin, a rotation error of 1 degree alone moves a car 20 m away by 35 cm, so the sensor-frame
     translation would mostly re-count the rotation error; the paper's numbers (7 deg with 14 cm) are only possible
@@ -316,7 +317,8 @@ def evaluate_registration(pipe, names, cfg: RegistrationConfig = RegistrationCon
             estimates[name] = icp(c2, c1, cfg)
         for name, T in estimates.items():
             rot = rotation_error_deg(T[:3, :3], T_gt[:3, :3])
-            errors[name].append((rot, translation_error_at(T, T_gt, box1.center)))
+            # T and T_gt map frame-2 coordinates to frame 1: the car they act on is where frame 2 sees it
+            errors[name].append((rot, translation_error_at(T, T_gt, box2.center)))
     summary = {}
     for name, errs in errors.items():
         e = np.array(errs)
