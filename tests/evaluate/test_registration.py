@@ -29,3 +29,20 @@ def test_the_translation_error_is_how_far_the_estimate_puts_the_car_from_where_i
     shifted[:3, 3] += [0.03, -0.04, 0.0]  # a pure shift of 5 cm is 5 cm wherever it is measured
     for origin in (box1.center, box2.center, np.zeros(3)):
         np.testing.assert_allclose(translation_error_at(shifted, T_gt, origin), 0.05, atol=1e-12)
+
+
+def test_the_experiment_measures_each_pair_at_the_car():
+    from dataclasses import replace
+
+    from model_core.evaluate.completion import BOX_NOISE, _noisy, evaluate_registration, icp
+
+    cfg = RegistrationConfig(pairs=3)
+    summary = evaluate_registration(None, [], cfg, seed_base=100)["summary"]["partial"]
+    sc, sy, ss = BOX_NOISE["label"]
+    cfg = replace(cfg, box_sigma_center=sc, box_sigma_yaw_deg=sy, box_sigma_size=ss)
+    errors = []
+    for i in range(3):  # the same pairs by hand (the boxes' noise is drawn first, as there)
+        p1, box1, p2, box2, T_gt, rng = simulate_pair(100 + i, cfg)
+        _noisy(box1, cfg, rng), _noisy(box2, cfg, rng)
+        errors.append(translation_error_at(icp(p2, p1, cfg), T_gt, box2.center))
+    np.testing.assert_allclose(summary["translation_cm"], np.mean(errors) * 100, rtol=1e-9)
