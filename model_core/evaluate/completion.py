@@ -28,11 +28,15 @@ from model_core.geometry.sampling import resample
 from model_core.geometry.transforms import invert_rigid, rigid, rotation_error_deg, rotation_z
 from model_core.pipelines.completion import OUTPUT_POINTS, CompletionPipeline
 
+# input-size buckets, inclusive bounds: the "< 50, 50-300, 300-1000, > 1000" read as half-open ranges, so
+# 300 is in "300-1000" and 1000 in ">1000"
 BUCKETS = ((1, 49, "<50"), (50, 299, "50-300"), (300, 999, "300-1000"), (1000, 10**9, ">1000"))
 UNIFORMITY_P = (0.004, 0.008, 0.012)
 
 
 def bucket_of(n: int) -> str:
+    if not BUCKETS[0][0] <= n <= BUCKETS[-1][1]:
+        raise ValueError(f"n: expected a number of input points in [1, {BUCKETS[-1][1]}], got {n}")
     return next(name for lo, hi, name in BUCKETS if lo <= n <= hi)
 
 
