@@ -219,9 +219,9 @@ def _triangles(ply: plyfile.PlyData, n_vertices: int, label: str) -> np.ndarray:
     polygons = face[key]
     if len(polygons) == 0:
         return np.zeros((0, 3), dtype=np.int64)
-    kind = np.asarray(polygons[0]).dtype.kind  # one list type for every face
-    if kind not in "iu":
-        raise ValueError(f"{label}: PLY face indices are of type {np.asarray(polygons[0]).dtype}; expected integers")
+    index_type = np.asarray(polygons[0]).dtype  # one list type for every face
+    if index_type.kind not in "iu":
+        raise ValueError(f"{label}: PLY face indices are of type {index_type}; expected integers")
     lengths = np.fromiter((len(p) for p in polygons), dtype=np.int64, count=len(polygons))
     if (lengths < 3).any():
         raise ValueError(f"{label}: PLY face {int(np.flatnonzero(lengths < 3)[0])} has fewer than 3 vertices")

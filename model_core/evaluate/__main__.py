@@ -49,11 +49,11 @@ def _notes(parser: argparse.ArgumentParser, items: list[str]) -> dict[int, str]:
     return out
 
 
-def _outputs(args) -> list[Path]:
-    """The folders a task writes into (results, pictures)."""
-    out = [Path(args.out).parent] if getattr(args, "out", None) else []
+def _outputs(args) -> list[tuple[str, Path]]:
+    """(flag, folder) for each folder a task writes into: its results, its pictures."""
+    out = [("--out", Path(args.out).parent)] if getattr(args, "out", None) else []
     if args.task == "completion" and "figures" in args.parts or args.task == "scene-real":
-        out.append(Path(args.figures_dir))
+        out.append(("--figures-dir", Path(args.figures_dir)))
     return out
 
 
@@ -94,16 +94,16 @@ def main(argv: list[str] | None = None) -> None:
                       help="also score each output with the input points added to it before the final FPS")
     _scene_parser(sub)
     args = parser.parse_args(argv)
-    for folder in _outputs(args):  # checked before the (long) work, not after it
+    for flag, folder in _outputs(args):  # checked before the (long) work, not after it
         try:
-            check_writable_folder(folder, "--out" if folder == Path(args.out).parent else "--figures-dir")
+            check_writable_folder(folder, flag)
         except ValueError as e:
             parser.error(str(e))
-    if args.task == "completion":  # checked before the (long) evaluation, not after it
+    if args.task == "completion":
         if args.real is not None and not Path(args.real).is_dir():
             parser.error(f"--real {args.real}: no such folder (leave --real out to skip absent real data)")
-        real = args.real if args.real is not None else os.environ.get("PCS_REAL_DATA", str(DEFAULT_REAL))
-        args.real = real
+        if args.real is None:
+            args.real = os.environ.get("PCS_REAL_DATA", str(DEFAULT_REAL))
         runs = _pairs(parser, "--runs", args.runs, "RUN[+RUN...]")
         notes = _notes(parser, args.curve_note)
         if "synthetic" in args.parts and not args.data:

@@ -101,7 +101,7 @@ async def complete_kitti(
                                                    settings.max_batch_items)
         kept = [(obj, box, pts) for obj, box, pts in objects if len(pts) >= min_points]
         jobs = [Job(np.ascontiguousarray(pts, dtype=np.float32), box, model, num_points) for _, box, pts in kept]
-        index = {id(obj): j for j, obj in enumerate(labels)}
+        index = {id(obj): j for j, obj in enumerate(labels)}  # each object's line in the label file (label_index)
         await run_in_threadpool(runtime.check_jobs, jobs,
                                 lambda i: f"label: object {index[id(kept[i][0])]} ({kept[i][0].type}): ")
         t0 = time.perf_counter()
@@ -110,7 +110,7 @@ async def complete_kitti(
     out: list[tuple[dict, CompletionResult | None]] = []
     for i, (obj, box, pts) in enumerate(objects):
         result = next(results) if len(pts) >= min_points else None
-        label_index = next(j for j, o in enumerate(labels) if o is obj)
+        label_index = index[id(obj)]
         entry = {"id": i, "label_index": label_index, "type": obj.type,
                  "box": {"center": box.center.tolist(), "size": box.size.tolist(), "yaw": box.yaw},
                  "input_points": len(pts), "num_points": 0 if result is None else len(result.points),
