@@ -55,3 +55,28 @@ def check_writable_folder(path: str | os.PathLike[str], name: str) -> Path:
     if not os.access(probe, os.W_OK | os.X_OK):
         raise ValueError(f"{name}: {out}: cannot write in {probe} (permission denied)")
     return out
+
+
+def write_atomic(path: str | os.PathLike[str], text: str) -> None:
+    """``text`` into ``path`` by way of a temporary file beside it, renamed into place: an interrupted run leaves
+    the old file or the new one, never a truncated one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_report(out: str | os.PathLike[str], result: Any, markdown: str | None = None, **json_args: Any) -> None:
+    """An evaluation's ``out.json`` (``json.dumps(result, **json_args)``) and, given ``markdown``, ``out.md``:
+    both rendered before either is written, each written atomically, the folder created."""
+    import json
+
+    out = Path(out)
+    text = json.dumps(result, **json_args)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(out.with_suffix(".json"), text)
+    if markdown is not None:
+        write_atomic(out.with_suffix(".md"), markdown)

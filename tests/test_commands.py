@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from model_core.cli import check_writable_folder, one_line_errors
+from model_core.cli import check_writable_folder, one_line_errors, write_report
 
 
 def _fails(capsys, main, argv: list[str], code: int, *words: str) -> str:
@@ -71,3 +71,34 @@ def test_train_export_evaluate_synth_and_data_commands_name_what_is_wrong(tmp_pa
     _fails(capsys, synth_main, ["gallery", "--out", under_a_file], 2, "--out: ", "is a file")
     _fails(capsys, data_main, ["cars", "--count", "1", "--out", under_a_file], 2, "--out: ", "is a file")
     assert not (tmp_path / "run").exists()
+
+
+def test_an_interrupted_report_write_keeps_the_previous_report(tmp_path, monkeypatch):
+    """A run killed or out of disk while writing its results leaves the last complete report, not half of one."""
+    import json
+    from pathlib import Path
+
+    out = tmp_path / "results" / "completion"
+    write_report(out, {"cd_l1": 10.5}, "# old\n", indent=1)
+    assert json.loads(out.with_suffix(".json").read_text()) == {"cd_l1": 10.5}
+
+    real_write = Path.write_text
+
+    def disk_full(self, text, *args, **kwargs):
+        real_write(self, text[:3], *args, **kwargs)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", disk_full)
+    with pytest.raises(OSError, match="No space"):
+        write_report(out, {"cd_l1": 9.9}, "# new\n", indent=1)
+    monkeypatch.undo()
+    assert json.loads(out.with_suffix(".json").read_text()) == {"cd_l1": 10.5}
+    assert out.with_suffix(".md").read_text() == "# old\n"
+    assert sorted(p.name for p in out.parent.iterdir()) == ["completion.json", "completion.md"]
+
+    with pytest.raises(TypeError):  # not JSON: nothing is written, the old pair stays consistent
+        write_report(out, {"cd_l1": object()}, "# newer\n")
+    assert out.with_suffix(".md").read_text() == "# old\n"
+    write_report(out, {"cd_l1": 9.9}, "# new\n", indent=1)
+    assert (json.loads(out.with_suffix(".json").read_text()), out.with_suffix(".md").read_text()) == \
+        ({"cd_l1": 9.9}, "# new\n")

@@ -10,7 +10,7 @@ import argparse
 import os
 from pathlib import Path
 
-from model_core.cli import check_writable_folder, one_line_errors
+from model_core.cli import check_writable_folder, one_line_errors, write_atomic, write_report
 
 DEFAULT_REAL = Path(__file__).resolve().parents[2].parent / "shared" / "real-data"
 PARTS = ("synthetic", "real", "registration", "figures")
@@ -217,33 +217,25 @@ def _scene_ap(args) -> None:
                   f"{r[a50 + '_mean']:.3f} ({r[a50 + '_std']:.3f}) |")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(results, indent=1))
+        write_atomic(args.out, json.dumps(results, indent=1))
 
 
 def _scene_served(args) -> None:
-    import json
 
     from model_core.evaluate.scene_served import markdown_served, served_variants
 
     result = served_variants(args.models_dir, args.data, args.split, args.scenes, tuple(args.seeds))
     print(markdown_served(result))
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.with_suffix(".json").write_text(json.dumps(result, indent=1))
-        out.with_suffix(".md").write_text(markdown_served(result))
+        write_report(args.out, result, markdown_served(result), indent=1)
 
 
 def _scene_real(args) -> None:
-    import json
 
     from model_core.evaluate.scene_real import markdown_real, run_real, synthetic_figures
 
     result = run_real(args.models_dir, args.real, args.figures_dir)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=1, default=float))
-    out.with_suffix(".md").write_text(markdown_real(result))
+    write_report(args.out, result, markdown_real(result), indent=1, default=float)
     print(markdown_real(result))
     if args.data:
         print("figures:", *map(str, synthetic_figures(args.models_dir, args.data, args.figures_dir)))

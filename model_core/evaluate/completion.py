@@ -13,13 +13,13 @@ The trivial baseline `input` is the partial itself resampled to 16384 points.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from model_core.cli import write_report
 from model_core.geometry.boxes import Box3D, box_from_corners
 from model_core.geometry.frames import from_canonical, to_canonical
 from model_core.geometry.metrics import chamfer_l1, chamfer_l2, emd_exact, fidelity, fscore, uniformity_pugan
@@ -422,10 +422,7 @@ def run(
         reg_names = [n for n in names if n != "input"]
         result["registration"] = {noise: evaluate_registration(pipe, reg_names, RegistrationConfig(pairs=pairs),
                                                                noise=noise) for noise in BOX_NOISE}
-    out_path = Path(out)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.with_suffix(".json").write_text(json.dumps(result, indent=2))
-    out_path.with_suffix(".md").write_text(markdown_report(result))
+    write_report(out, result, markdown_report(result), indent=2)
     return result
 
 

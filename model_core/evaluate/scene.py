@@ -26,7 +26,6 @@ Shapes: N points, K boxes, P detections, V vertices, F faces.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from model_core.cli import write_report
 from model_core.geometry.boxes import Box3D, box_iou_3d, points_in_box
 from model_core.geometry.validation import as_points, as_rng, check_count
 
@@ -434,10 +434,7 @@ def run(
         "weak": {name: str(path) for name, path in weak.items()},
         "rows": rows,
     }
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=1, default=float))
-    out.with_suffix(".md").write_text(markdown_report(result))
+    write_report(out, result, markdown_report(result), indent=1, default=float)
     return result
 
 
