@@ -184,7 +184,11 @@ def parse_box_query(text: str) -> Box3D:
 
 
 def parse_box_json(text: str | bytes) -> Box3D:
-    """A ``box`` form field: the JSON object of the JSON body."""
+    """A ``box`` form field: the JSON object of the JSON body. An empty field is an error, as ``?box=`` is: a
+    client whose box came out empty must not get the canonical frame back without a word."""
+    if not text.strip():
+        raise InvalidInput('box: the form field is empty; expected the box JSON {"center": [x, y, z], "size": '
+                           '[l, w, h], "yaw": rad}, or no box field for the canonical frame')
     try:
         return box_from_model(BoxIn.model_validate_json(text))
     except ValidationError as e:

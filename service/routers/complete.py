@@ -89,7 +89,7 @@ async def _job_from_request(request: Request, kind: str, max_points: int, box: s
         raw = form.get("box")
         if raw is not None and not isinstance(raw, str):
             raise InvalidInput("box: expected a text field holding the box JSON, got a file")
-        form_box = codecs.parse_box_json(raw) if raw else None
+        form_box = codecs.parse_box_json(raw) if raw is not None else None
     query_box = codecs.parse_box_query(box) if box is not None else None
     return Job(points, _pick("box", form_box, query_box), model, num_points or 16384)
 

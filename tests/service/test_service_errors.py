@@ -394,6 +394,11 @@ def test_query_options_conflicts_are_422(client):
     _error(client.post("/complete", files={"other": ("s.ply", pts)}), 422, "invalid_input")
     _error(_post(client, np.zeros((3, 3), np.float32).tobytes(), OCTET, params={"num_points": "many"}), 422,
            "invalid_input")
+    # An empty box field is an error, as ?box= is, not a silent fall-back to the canonical frame.
+    for empty in ("", "  "):
+        r = client.post("/complete", files={"file": ("s.ply", pts)}, data={"box": empty})
+        assert "box: the form field is empty" in _error(r, 422, "invalid_input")
+    _error(client.post("/complete", files={"file": ("s.ply", pts)}, params={"box": ""}), 422, "invalid_input")
 
 
 # ------------------------------------------------------------------------------------------------------ 503/504
