@@ -12,7 +12,7 @@ Layout of a dataset folder (version `cars-v1`):
         partial_ptr (Q + 1,) int64          partial q is partial_xyz[ptr[q]:ptr[q + 1]]
         partial_car (Q,) int64              index (within the shard) of the car each partial belongs to
         partial_src (Q,) int8               0 = LiDAR (HDL-64E), 1 = depth camera
-        partial_range (Q,) float32          sensor-to-box-centre range in metres (LiDAR; 0 for depth views)
+        partial_range (Q,) float32          horizontal sensor-to-box-centre distance, m (LiDAR; 0 for depth)
 
 Splits use disjoint seed ranges (train / val / test never share a car), fixed by `SPLIT_SEED_BASE`.
 Shapes: C cars, Q partials, T partial points in total.

@@ -66,13 +66,16 @@ def apply_rigid(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def invert_rigid(T: np.ndarray) -> np.ndarray:
-    """Inverse of ``T (4, 4)``: ``[R^-1, -R^-1 t]``. Uses the transpose when ``R`` is orthonormal.
+    """Inverse of ``T (4, 4)``: ``[R^-1, -R^-1 t]``. Uses the transpose when ``R`` is orthonormal (``|R R^T - I|``
+    at most 1e-12 in every entry, with no relative slack: a scale of 1 + 4e-6 is not orthonormal).
 
     A singular (or numerically singular) ``R`` raises ``ValueError``.
     """
     T = _as_transform(T)
     R, t = T[:3, :3], T[:3, 3]
-    if np.allclose(R @ R.T, np.eye(3), atol=1e-12):
+    # rtol=0: np.allclose's default rtol (1e-5) let the diagonal of R R^T be 1 +- 1e-5, so a near-unit scale
+    # (e.g. canonical_transform of a box 1.000004 long) was "inverted" by its transpose, wrong by ~1e-5
+    if np.allclose(R @ R.T, np.eye(3), rtol=0.0, atol=1e-12):
         R_inv = R.T
     else:
         check_invertible(R, "T")

@@ -19,7 +19,9 @@ ShapeNet cannot be downloaded here, so the completion network trains on these ca
 Frame: the box frame of ``docs/conventions.md``: origin at the geometric centre of the mesh's *tight* bounding
 box, x forward (the nose is at ``+x``), y left, z up, metres. The tight box includes the mirrors and the wheels
 (the wheels touch ``z = -height / 2``), and ``mesh.bounds == [-size / 2, size / 2]`` holds to 1e-9 after a final
-per-axis rescale (the scale factors differ from 1 by well under 1 %). The body itself is therefore
+per-axis rescale (the scale factors differ from 1 by under 0.2 %, except for the ~3 % of wagons, SUVs and vans
+whose roof is too short for the rails they drew: the height kept for the rails stays empty and z is stretched by
+2-5 %, wheels included; docs/data.md, Limits). The body itself is therefore
 ``width - 2 * mirror_protrusion`` wide; KITTI labels usually exclude mirrors, so a labelled KITTI car of the same
 width is about 0.15 m wider in the body than the synthetic one.
 

@@ -73,3 +73,28 @@ def test_transform_errors():
         rotation_error_deg(np.eye(2), np.eye(3))
     with pytest.raises(ValueError, match=r"t_gt: expected a \(3,\) array"):
         translation_error(np.zeros(3), np.zeros(2))
+
+
+@pytest.mark.parametrize("scale", [1.0 + 4e-6, 1.0 - 4e-6, 1.0 + 1e-9])
+def test_invert_near_unit_scale_is_an_exact_inverse(scale):
+    """A matrix within np.allclose's default rtol of orthonormal (R R^T = scale^2 I) was inverted by its transpose,
+    which is off by scale^2 - 1 (about 8e-6 here): invert_rigid(T) @ T must give the identity back. (The scale is
+    along z, the rotation's axis, so R R^T = diag(1, 1, scale^2) has exact zeros off the diagonal.)"""
+    T = rigid(rotation_z(0.7) @ np.diag([1.0, 1.0, scale]), [1.0, -2.0, 3.0])
+    np.testing.assert_allclose(invert_rigid(T) @ T, np.eye(4), rtol=0, atol=1e-12)
+    pts = np.random.default_rng(0).standard_normal((20, 3))
+    np.testing.assert_allclose(apply_rigid(invert_rigid(T), apply_rigid(T, pts)), pts, rtol=0, atol=1e-12)
+
+
+def test_invert_canonical_transform_of_a_near_unit_box_gives_from_canonical():
+    """canonical_transform scales by 1 / l; for l close to 1 its inverse by invert_rigid must still be
+    from_canonical (it was from_canonical / l^2, off by 4e-6 for l = 1.000002)."""
+    from model_core.geometry.boxes import Box3D
+    from model_core.geometry.frames import canonical_transform, from_canonical, to_canonical
+
+    box = Box3D(center=np.array([3.0, -1.0, 0.5]), size=np.array([1.000002, 0.4, 0.4]), yaw=0.4)
+    pts = np.random.default_rng(1).uniform(-0.5, 0.5, (30, 3)) + box.center
+    canon = to_canonical(pts, box)
+    back = apply_rigid(invert_rigid(canonical_transform(box)), canon)
+    np.testing.assert_allclose(back, from_canonical(canon, box), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(back, pts, rtol=0, atol=1e-12)
