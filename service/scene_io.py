@@ -13,7 +13,7 @@ points 413.
 
 from __future__ import annotations
 
-import io
+import math
 from typing import Any
 
 import numpy as np
@@ -78,10 +78,16 @@ def decode_scene_json(body: bytes, max_points: int) -> tuple[np.ndarray, SceneOp
 # ------------------------------------------------------------------------------------------------ answers
 
 
+_HEADING_LIMIT = math.floor(math.pi * 1e6) / 1e6  # the largest 6-decimal number below pi
+
+
 def _box_json(box: np.ndarray) -> dict[str, Any]:
+    """Centre, size and heading to 6 decimals; the heading wrapped to [-pi, pi) and kept there after rounding
+    (round(-pi, 6) = -3.141593 is below -pi, and a decoded heading can be pi itself, by float rounding)."""
     b = np.asarray(box, dtype=np.float64)
+    heading = round(float(np.mod(b[6] + math.pi, 2 * math.pi) - math.pi), 6)
     return {"center": np.round(b[:3], 6).tolist(), "size": np.round(b[3:6], 6).tolist(),
-            "heading": round(float(b[6]), 6)}
+            "heading": min(max(heading, -_HEADING_LIMIT), _HEADING_LIMIT)}
 
 
 def scene_json(result: SceneResult, extra_timing: dict[str, float] | None = None) -> dict[str, Any]:
@@ -126,33 +132,36 @@ def _empty_glb(extras: dict[str, Any]) -> bytes:
     return struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(doc)) + struct.pack("<I4s", len(doc), b"JSON") + doc
 
 
+_PLY_VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("object_id", "<i4"), ("label", "u1")])
+_PLY_FACE = np.dtype([("count", "u1"), ("vertex_indices", "<i4", (3,))])  # packed: a PLY list of 3 ints a row
+
+
 def scene_ply(result: SceneResult, class_names: list[str]) -> bytes:
     """All meshes in one binary PLY: vertices with ``object_id`` and ``label`` (class id), and their faces.
 
-    The header comment lists ``label`` ids with their class names.
+    The header comment lists ``label`` ids with their class names. Written with numpy in one pass (plyfile writes
+    list properties row by row, and the face rows went through Python lists: ~30 s and ~1.3 GB for the largest
+    answer, 128 objects at 64^3, after the request's queue slot and deadline were over).
     """
-    from plyfile import PlyData, PlyElement
-
-    verts, faces, offset = [], [], 0
-    for i, o in enumerate(result.objects):
-        v = np.asarray(o.mesh.vertices, dtype=np.float32)
-        rows = np.empty(len(v), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("object_id", "<i4"),
-                                       ("label", "u1")])
+    meshes = [(np.asarray(o.mesh.vertices), np.asarray(o.mesh.faces)) for o in result.objects]
+    vertex = np.empty(sum(len(v) for v, _ in meshes), dtype=_PLY_VERTEX)
+    face = np.empty(sum(len(f) for _, f in meshes), dtype=_PLY_FACE)
+    face["count"] = 3
+    nv = nf = 0
+    for i, (o, (v, f)) in enumerate(zip(result.objects, meshes, strict=True)):
+        rows = vertex[nv : nv + len(v)]
         rows["x"], rows["y"], rows["z"] = v[:, 0], v[:, 1], v[:, 2]
         rows["object_id"], rows["label"] = i, o.label_id
-        verts.append(rows)
-        faces.extend((np.asarray(o.mesh.faces, dtype=np.int32) + offset).tolist())
-        offset += len(v)
-    vertex = np.concatenate(verts) if verts else np.empty(0, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                                                    ("object_id", "<i4"), ("label", "u1")])
-    face = np.empty(len(faces), dtype=[("vertex_indices", "i4", (3,))])
-    if faces:
-        face["vertex_indices"] = np.asarray(faces, dtype=np.int32)
-    comments = ["labels: " + " ".join(f"{k}={c}" for k, c in enumerate(class_names))]
-    buf = io.BytesIO()
-    PlyData([PlyElement.describe(vertex, "vertex"), PlyElement.describe(face, "face")], text=False,
-            comments=comments).write(buf)
-    return buf.getvalue()
+        face["vertex_indices"][nf : nf + len(f)] = f + nv
+        nv, nf = nv + len(v), nf + len(f)
+    labels = " ".join(f"{k}={c}" for k, c in enumerate(class_names))
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"comment labels: {labels}\n"
+              f"element vertex {len(vertex)}\n"
+              "property float x\nproperty float y\nproperty float z\nproperty int object_id\nproperty uchar label\n"
+              f"element face {len(face)}\n"
+              "property list uchar int vertex_indices\nend_header\n")
+    return b"".join([header.encode("ascii"), vertex.view(np.uint8), face.view(np.uint8)])  # one copy of the rows
 
 
 def encode_scene(result: SceneResult, kind: str, class_names: list[str],

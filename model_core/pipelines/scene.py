@@ -48,6 +48,9 @@ from model_core.pipelines.scene_decode import (
 from model_core.pipelines.scene_objects import box_mesh, coarse_to_fine_values, group_object_points, mesh_from_grid
 
 TASKS = ("scene-detector", "scene-encoder", "scene-decoder")
+# what the pipeline reads of the detector graph (``export.scene.DETECTOR_OUTPUTS`` has these and the votes)
+DETECTOR_OUTPUTS = ("center", "heading_scores", "heading_residuals", "size_scores", "size_residuals", "sem_scores",
+                    "objectness", "features")
 MAX_MESH_RESOLUTION = 64  # 64^3 = 262,144 decoder queries per object
 MIN_MESH_RESOLUTION = 8
 MAX_OBJECTS = 128
@@ -88,6 +91,7 @@ class _Session:
         self.entry = entry
         self.version = str(entry.get("version", "0"))
         self.inputs = [i.name for i in self.session.get_inputs()]
+        self.outputs = [o.name for o in self.session.get_outputs()]  # the graph's order, whatever the manifest's
 
     def run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         out = self.session.run(None, feeds)
@@ -136,6 +140,10 @@ class ScenePipeline:
         if missing:
             raise ModelLoadError(f"models: no {', '.join(missing)} entry in {models_dir / MANIFEST}")
         self.detector, self.encoder, self.decoder = (_Session(*found[t], models_dir, threads) for t in TASKS)
+        lacking = [k for k in DETECTOR_OUTPUTS if k not in self.detector.outputs]
+        if lacking:
+            raise ModelLoadError(f"model {self.detector.name!r}: the graph has no output {', '.join(lacking)} "
+                                 f"(it has {', '.join(self.detector.outputs)})")
         det = self.detector.entry["config"]
         self.classes: list[str] = list(det["classes"])
         self.mean_sizes = np.asarray(det["mean_sizes"], dtype=np.float64)
@@ -148,6 +156,11 @@ class ScenePipeline:
         self.uses_features = "features" in self.encoder.inputs
         dec = self.decoder.entry["config"]
         self.class_means = np.asarray(dec["class_means"], dtype=np.float32)  # (NC, C)
+        # a detector label indexes the class means: both must list the same classes, in the same order
+        if list(dec.get("classes", self.classes)) != self.classes or len(self.class_means) != len(self.classes):
+            raise ModelLoadError(f"models: the {self.decoder.name!r} class means are for {dec.get('classes')} "
+                                 f"({len(self.class_means)} rows), the {self.detector.name!r} detector's classes "
+                                 f"are {self.classes}; expected the same classes in the same order")
         self.extent = float(dec.get("extent", 0.55))
 
     @property
@@ -171,7 +184,9 @@ class ScenePipeline:
         if self.use_color and rgb is None:
             rgb = np.full((len(xyz), 3), 127.5)
         model_in, fps_idx = detector_input(xyz, rgb, self.fps_points)
-        out = dict(zip(self.detector.entry["outputs"], self.detector.run(
+        # by the graph's own output names: JSON objects are unordered, and the manifest's "outputs" may come back
+        # in another order (sorted keys) from any tool that rewrites it
+        out = dict(zip(self.detector.outputs, self.detector.run(
             {"points": model_in[None].astype(np.float32), "fps_idx": fps_idx[None]}), strict=True))
         o = {k: v[0] for k, v in out.items()}
         dec = decode_boxes(o["center"], o["heading_scores"], o["heading_residuals"], o["size_scores"],

@@ -78,3 +78,50 @@ def test_non_finite_network_output_is_a_runtime_error_not_a_fallback_mesh(pipe, 
     monkeypatch.setattr(session, "session", _NaNSession(session.session))
     with pytest.raises(RuntimeError, match="non-finite output"):
         pipe.reconstruct(_room(), score_threshold=0.0, max_objects=1, mesh_resolution=8)
+
+
+def _scene_models(tmp_path: Path, edit) -> Path:
+    """A models folder with the scene models and a manifest of their entries after ``edit(entries)``."""
+    import json
+    import shutil
+
+    entries = {k: e for k, e in json.loads((MODELS / "manifest.json").read_text())["models"].items()
+               if e["task"].startswith("scene-")}
+    for e in entries.values():
+        shutil.copy(MODELS / e["file"], tmp_path / e["file"])
+    edit(entries)
+    (tmp_path / "manifest.json").write_text(json.dumps({"models": entries}, indent=2))
+    return tmp_path
+
+
+def test_detector_outputs_are_read_by_the_graphs_names_not_the_manifests_order(pipe, tmp_path):
+    """JSON objects are unordered: a manifest rewritten with sorted keys (``jq -S``, ``json.dump(sort_keys=True)``)
+    must give the same detections. The outputs were zipped with the manifest's "outputs" keys in their order."""
+    def sort_outputs(entries):
+        for e in entries.values():
+            e["outputs"] = dict(sorted(e["outputs"].items()))
+
+    other = ScenePipeline(_scene_models(tmp_path, sort_outputs), threads=1)
+    want = pipe.detect(_room(), score_threshold=0.0, max_objects=16)
+    got = other.detect(_room(), score_threshold=0.0, max_objects=16)
+    assert len(want["boxes"]) > 0
+    for k in ("boxes", "labels", "scores", "features"):
+        np.testing.assert_array_equal(got[k], want[k])
+
+
+@pytest.mark.parametrize("edit", ["reorder", "drop"])
+def test_decoder_class_means_must_follow_the_detectors_classes(tmp_path, edit):
+    """A detector label indexes the decoder's class means (the fallback shape): another class order, or fewer
+    rows, gave chairs a table's mean shape (or an IndexError mid-request); it is refused at load."""
+    from model_core.pipelines.completion import ModelLoadError
+
+    def change(entries):
+        dec = next(e for e in entries.values() if e["task"] == "scene-decoder")["config"]
+        if edit == "reorder":
+            dec["classes"] = dec["classes"][::-1]
+            dec["class_means"] = dec["class_means"][::-1]
+        else:
+            dec["classes"], dec["class_means"] = dec["classes"][:-1], dec["class_means"][:-1]
+
+    with pytest.raises(ModelLoadError, match="same classes in the same order"):
+        ScenePipeline(_scene_models(tmp_path, change), threads=1)

@@ -13,6 +13,7 @@ import trimesh
 
 from model_core.data.ply import ply_bytes
 from model_core.pipelines.scene_objects import to_unit_box
+from service import scene_io
 from tests.service.test_service_errors import _error
 
 GLB = "model/gltf-binary"
@@ -244,3 +245,69 @@ def test_timed_out_scene_stops_between_objects_and_frees_its_slot(make_client, r
         assert queue.admitted == 0 and queue.running == 0
         queue.timeout_s = 30.0  # the slot is free: the next request must get it, not race the 0.5 s limit
         assert c.post("/complete", json={"points": [[0.1, 0.0, 0.0]], "num_points": 8}).status_code == 200
+
+
+def _result_of(meshes: list[trimesh.Trimesh], labels: list[int]):
+    from model_core.pipelines.scene import SceneObject, SceneResult
+
+    box = np.array([0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 0.0])
+    objects = [SceneObject(f"class{k}", k, 0.9, 0.95, box, m, "encoder") for m, k in zip(meshes, labels, strict=True)]
+    return SceneResult(objects, 100, 100, {"scene-detector": "votenet:1"})
+
+
+def test_ply_answer_round_trips_exactly():
+    """Vertices, faces (offset per object), object ids and labels read back as written, by plyfile and trimesh."""
+    from plyfile import PlyData
+
+    rng = np.random.default_rng(0)
+    meshes = [trimesh.creation.icosphere(subdivisions=s) for s in (1, 2, 0)]
+    for m in meshes:
+        m.vertices = m.vertices * rng.uniform(0.2, 2.0) + rng.uniform(-3, 3, 3)
+    body = scene_io.scene_ply(_result_of(meshes, [3, 0, 7]), [f"c{k}" for k in range(8)])
+    ply = PlyData.read(io.BytesIO(body))
+    v, f = ply["vertex"], np.stack(ply["face"]["vertex_indices"])
+    offsets = np.cumsum([0] + [len(m.vertices) for m in meshes])
+    np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], 1),
+                                  np.concatenate([m.vertices for m in meshes]).astype(np.float32))
+    np.testing.assert_array_equal(f, np.concatenate([m.faces + o for m, o in zip(meshes, offsets, strict=False)]))
+    np.testing.assert_array_equal(v["object_id"], np.repeat([0, 1, 2], np.diff(offsets)))
+    np.testing.assert_array_equal(v["label"], np.repeat([3, 0, 7], np.diff(offsets)))
+    assert ply.comments == ["labels: " + " ".join(f"{k}=c{k}" for k in range(8))]
+    back = trimesh.load(io.BytesIO(body), file_type="ply", process=False)
+    assert back.faces.shape == (sum(len(m.faces) for m in meshes), 3) and abs(back.volume - sum(
+        m.volume for m in meshes)) < 1e-3
+
+
+def test_ply_answer_is_written_without_per_face_python_objects():
+    """The PLY of a large answer costs about its own size in memory. It was written through a Python list per face
+    and plyfile's row-by-row list writer: ~30 s and ~1.3 GB for the largest answer (128 objects at 64^3), after
+    the request's queue slot and deadline were over."""
+    import tracemalloc
+
+    meshes = [trimesh.creation.icosphere(subdivisions=5) for _ in range(10)]  # 204,800 faces in all
+    result = _result_of(meshes, [1] * 10)
+    tracemalloc.start()
+    try:
+        body = scene_io.scene_ply(result, ["a"] * 8)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2.5 * len(body), (peak, len(body))  # the rows and the answer; it was > 6x
+
+
+@pytest.mark.parametrize("heading", [-np.pi, -np.pi + 3e-7, np.pi - 3e-7, np.pi, 0.25, -2.0])
+def test_answered_heading_stays_in_minus_pi_to_pi_after_rounding(heading):
+    """The decoder's headings lie in [-pi, pi] (pi itself by float rounding of the wrap); the JSON and the GLB
+    extras give them to 6 decimals, in [-pi, pi) and within 1e-6 of the same angle. round(-pi, 6) = -3.141593
+    was answered, below -pi."""
+    box = np.array([1.0, 2.0, 0.5, 0.8, 0.6, 0.9, heading])
+    import dataclasses
+
+    result = _result_of([trimesh.creation.box()], [1])
+    result.objects[0] = dataclasses.replace(result.objects[0], box=box)
+    glb = scene_io.scene_glb(result)
+    n = struct.unpack_from("<I", glb, 12)[0]
+    extras = [nd["extras"] for nd in json.loads(glb[20 : 20 + n])["nodes"] if "mesh" in nd]
+    for got in (scene_io.scene_json(result)["objects"][0]["box"]["heading"], extras[0]["box"]["heading"]):
+        assert -np.pi <= got < np.pi
+        assert abs(np.angle(np.exp(1j * (got - heading)))) <= 1e-6
