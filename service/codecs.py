@@ -291,8 +291,9 @@ def decode_octet(body: bytes, max_points: int) -> np.ndarray:
     return check_points(np.frombuffer(body, dtype="<f4").reshape(-1, 3), max_points)
 
 
-def decode_npy(body: bytes, max_points: int, name: str = "body") -> np.ndarray:
-    """A ``.npy`` file holding an (N, 3) numeric array (no pickles) -> (N, 3)."""
+def decode_npy(body: bytes, max_points: int, name: str = "body", columns: tuple[int, ...] = (3,)) -> np.ndarray:
+    """A ``.npy`` file holding an (N, C) numeric array (no pickles), C one of ``columns`` -> its (N, 3) x y z
+    (a scene's ``columns=(3, 6)`` also takes x y z r g b rows, as its JSON body does)."""
     check_declared_size(body, "npy", name, max_points)
     try:
         arr = read_npy(body, name)
@@ -300,7 +301,8 @@ def decode_npy(body: bytes, max_points: int, name: str = "body") -> np.ndarray:
         raise MalformedInput(str(e)) from e
     if arr.dtype.kind not in "fiu":
         raise InvalidInput(f"{name}: expected a numeric (N, 3) array, got dtype {arr.dtype}")
-    return check_points(arr, max_points)
+    shape = "an (N, 3) array" if columns == (3,) else " or ".join(f"(N, {c})" for c in columns) + " array"
+    return check_points(arr, max_points, columns=columns, shape=shape)[:, :3]
 
 
 # Lines a text table may have besides its points' (a header, comments, blank lines)
@@ -350,13 +352,14 @@ def decode_ply(body: bytes, max_points: int, name: str = "body") -> np.ndarray:
     return check_points(cloud.points, max_points)
 
 
-def decode_file(data: bytes, filename: str, max_points: int) -> np.ndarray:
-    """An uploaded point-cloud file; its extension picks the reader (ply, npy, pcd, bin, xyz, txt, csv)."""
+def decode_file(data: bytes, filename: str, max_points: int, npy_columns: tuple[int, ...] = (3,)) -> np.ndarray:
+    """An uploaded point-cloud file; its extension picks the reader (ply, npy, pcd, bin, xyz, txt, csv);
+    ``npy_columns`` as ``decode_npy``'s ``columns``."""
     suffix = PurePath(filename.lower()).suffix.lstrip(".")
     if suffix == "ply":
         return decode_ply(data, max_points, filename)
     if suffix == "npy":
-        return decode_npy(data, max_points, filename)
+        return decode_npy(data, max_points, filename, npy_columns)
     if suffix not in FORMATS:
         raise UnsupportedMediaType(f"file: cannot read {brief(filename)}; expected one of .{', .'.join(FORMATS)}")
     check_declared_size(data, suffix, filename, max_points)
@@ -404,10 +407,11 @@ def form_file(form, field: str) -> UploadFile:
 
 
 async def read_points_body(request: Request, kind: str, max_points: int, form_fields: tuple[str, ...] = ("file",),
-                           hint: str = "the options go in the query string") -> tuple[np.ndarray, Any]:
+                           hint: str = "the options go in the query string",
+                           npy_columns: tuple[int, ...] = (3,)) -> tuple[np.ndarray, Any]:
     """The points of a non-JSON body of media type ``kind`` (octet-stream, npy, PLY, or a multipart form's
     ``file`` part) and the parsed form (None unless multipart), decoding in a worker thread. A form may hold only
-    ``form_fields`` (``hint`` says where the rest go)."""
+    ``form_fields`` (``hint`` says where the rest go); a .npy may have ``npy_columns`` columns."""
     from starlette.concurrency import run_in_threadpool
 
     if kind == MULTIPART:
@@ -418,9 +422,12 @@ async def read_points_body(request: Request, kind: str, max_points: int, form_fi
             data, filename = await upload.read(), upload.filename or "upload"
         finally:  # uploads over 1 MB are spooled to temporary files: free them now, not at garbage collection
             await form.close()
-        return await run_in_threadpool(decode_file, data, filename, max_points), form
-    decoders = {OCTET: decode_octet, NPY: decode_npy, PLY: decode_ply}
-    return await run_in_threadpool(decoders[kind], await request.body(), max_points), None
+        return await run_in_threadpool(decode_file, data, filename, max_points, npy_columns), form
+    body = await request.body()
+    if kind == NPY:
+        return await run_in_threadpool(decode_npy, body, max_points, "body", npy_columns), None
+    decoders = {OCTET: decode_octet, PLY: decode_ply}
+    return await run_in_threadpool(decoders[kind], body, max_points), None
 
 
 BINARY_SCHEMA = {"schema": {"type": "string", "format": "binary"}}

@@ -11,7 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from starlette.responses import JSONResponse, Response
 
 from service import codecs, scene_io
-from service.codecs import JSON, MULTIPART, PLY
+from service.codecs import JSON, MULTIPART, NPY, PLY
 from service.deps import ApiKey, KnownQuery, RuntimeDep, SettingsDep, accepting
 from service.errors import BODY_ROUTE_ERRORS, InvalidInput, UnsupportedMediaType, responses
 from service.scene_io import GLB, SCENE_ANSWER_TYPES, SceneOptions
@@ -27,6 +27,8 @@ _BODY = {
         "content": {
             JSON: {"schema": {"$ref": "#/components/schemas/SceneRequest"}},
             **codecs.BINARY_BODY_DOCS,
+            NPY: {**_BINARY, "description": "a .npy file of an (N, 3) or (N, 6) x y z r g b array (no pickles; "
+                  "colours are ignored)"},
             PLY: {**_BINARY, "description": "a PLY file, ascii or binary (vertices; colours are ignored)"},
             MULTIPART: {"schema": {"type": "object", "required": ["file"], "properties": {
                 "file": {"type": "string", "format": "binary", "description": "the scan; the extension picks the "
@@ -49,7 +51,7 @@ async def _read(request: Request, kind: str, max_points: int, query: dict) -> tu
                                "the options in the body, not the query string")
         return await run_in_threadpool(scene_io.decode_scene_json, await request.body(), max_points)
     options = scene_io.options_from({k: v for k, v in query.items() if v is not None}, "query")
-    points, _ = await codecs.read_points_body(request, kind, max_points)
+    points, _ = await codecs.read_points_body(request, kind, max_points, npy_columns=(3, 6))  # as the JSON body
     return points, options
 
 

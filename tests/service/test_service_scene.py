@@ -134,6 +134,30 @@ def test_binary_bodies_match_json(client, room, reference, kind):
     assert [o["box"] for o in r.json()["objects"]] == [o["box"] for o in ref["objects"]]
 
 
+@pytest.mark.parametrize("as_file", [False, True])
+def test_npy_scene_with_colour_columns_is_read_like_the_json_body(client, room, reference, as_file):
+    """(N, 6) x y z r g b is a scene body in .npy as in JSON (colours ignored); /complete's .npy stays (N, 3)."""
+    rows = np.concatenate([np.round(room[:, :3], 4), room[:, 3:]], axis=1).astype(np.float32)
+    buf = io.BytesIO()
+    np.save(buf, rows)
+    params = {"mesh_resolution": 16, "score_threshold": 0.05}
+    if as_file:
+        r = client.post("/reconstruct-scene", params=params, files={"file": ("room.npy", buf.getvalue())})
+    else:
+        r = client.post("/reconstruct-scene", params=params, content=buf.getvalue(),
+                        headers={"Content-Type": "application/x-npy"})
+    assert r.status_code == 200, r.text
+    assert [o["box"] for o in r.json()["objects"]] == [o["box"] for o in reference["xyz"]["objects"]]
+    buf = io.BytesIO()
+    np.save(buf, rows[:5, :4])
+    r = client.post("/reconstruct-scene", content=buf.getvalue(), headers={"Content-Type": "application/x-npy"})
+    assert "(N, 3) or (N, 6) array, got shape (5, 4)" in _error(r, 422, "invalid_input")
+    buf = io.BytesIO()
+    np.save(buf, rows[:5])
+    r = client.post("/complete", content=buf.getvalue(), headers={"Content-Type": "application/x-npy"})
+    assert "expected an (N, 3) array, got shape (5, 6)" in _error(r, 422, "invalid_input")
+
+
 @pytest.mark.parametrize(
     ("body", "status", "needle"),
     [
