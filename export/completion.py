@@ -140,10 +140,14 @@ def check_target(models_dir: Path, name: str, file: str, task: str, arch: str | 
 
 
 def update_manifest(models_dir: Path, name: str, entry: dict[str, Any]) -> Path:
+    """Set entry ``name`` of ``models_dir``'s manifest.json, written beside it and renamed into place: a write that
+    fails (a full disk) or is interrupted leaves the old manifest, whose other entries the service still loads."""
+    from model_core.cli import write_atomic
+
     path = models_dir / MANIFEST
     manifest = json.loads(path.read_text()) if path.exists() else {"models": {}}
     manifest.setdefault("models", {})[name] = entry
-    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    write_atomic(path, json.dumps(manifest, indent=2) + "\n")
     return path
 
 

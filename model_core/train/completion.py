@@ -8,7 +8,8 @@ points stand for (`expanded_region`); the coarse EMD uses a random subset of the
 The subset is either one random set for the batch or, per sample, a ball of neighbouring coarse points
 (`ball_subset`); with `fine_fps` the Chamfer term scores only the expanded points the pipeline's final farthest
 point sampling would keep (`fps_kept`; docs/completion_experiments.md, stage 11).
-Checkpoints hold the model config, the weights, the optimiser and the step, and are resumed automatically.
+Checkpoints hold the model config, the weights, the optimiser, the step and every rank's random state, and are
+resumed automatically: a resumed run continues exactly as an uninterrupted one.
 
 Shapes: B batch, N input points, P coarse points, M fine points, G ground-truth points.
 """
@@ -253,14 +254,45 @@ def expanded_region(gt: torch.Tensor, coarse: torch.Tensor, subset: torch.Tensor
     return torch.from_numpy(np.stack(out)).to(gt.device)
 
 
-def resume(ckpt_path: Path, model: nn.Module, opt: torch.optim.Optimizer, device: torch.device) -> int:
-    """Load model and optimiser state from ``ckpt_path`` when it exists; the step to continue from (0 without)."""
+def rng_states(rng: np.random.Generator, device: torch.device, world: int) -> list[dict[str, Any]]:
+    """Every rank's random state, in rank order: its numpy generator (data order, subsets), torch's CPU generator
+    and, on CUDA, its device's generator. With ``world > 1`` this is a collective: every rank calls it at the same
+    step (at each checkpoint), rank 0 saves the list."""
+    own: dict[str, Any] = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}
+    if device.type == "cuda":
+        own["cuda"] = torch.cuda.get_rng_state(device)
+    if world == 1:
+        return [own]
+    states: list[Any] = [None] * world
+    torch.distributed.all_gather_object(states, own)
+    return states
+
+
+def resume(ckpt_path: Path, model: nn.Module, opt: torch.optim.Optimizer, device: torch.device, rank: int = 0,
+           world: int = 1, seed: int | None = None) -> tuple[int, np.random.Generator | None]:
+    """Load model and optimiser state from ``ckpt_path`` when it exists: (the step to continue from (0 without),
+    this rank's numpy generator as the checkpoint left it, or None).
+
+    When the checkpoint holds the random states of as many ranks as are running now (``rng_states``), torch's
+    generators are set back too, so the resumed run draws exactly what an uninterrupted one would have drawn; with
+    None (an older checkpoint, another number of processes, or a ``seed`` other than the checkpoint's config's: a
+    continuation asked for a new data order) the caller reseeds from the step."""
     if not ckpt_path.exists():
-        return 0
+        return 0, None
     ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
     model.load_state_dict(ckpt["model"])
     opt.load_state_dict(ckpt["optimizer"])
-    return int(ckpt["step"])
+    states = ckpt.get("rng")
+    same_seed = seed is None or (ckpt.get("train_config") or {}).get("seed") == seed
+    if not same_seed or not isinstance(states, list) or len(states) != world:
+        return int(ckpt["step"]), None
+    own = states[rank]
+    rng = np.random.default_rng()
+    rng.bit_generator.state = own["numpy"]
+    torch.set_rng_state(own["torch"].cpu())
+    if device.type == "cuda" and "cuda" in own:
+        torch.cuda.set_rng_state(own["cuda"].cpu(), device)
+    return int(ckpt["step"]), rng
 
 
 def warm_start(path: str | Path, model: nn.Module) -> list[str]:
@@ -394,11 +426,12 @@ def save_atomic(path: Path, state: dict) -> None:
 
 
 def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, cfg: TrainConfig,
-                     data_manifest: dict) -> None:
+                     data_manifest: dict, rng: list[dict[str, Any]] | None = None) -> None:
     save_atomic(path, {
         "model": model.state_dict(),
         "optimizer": opt.state_dict(),
         "step": step,
+        "rng": rng,
         "model_config": model.config_dict(),
         "train_config": asdict(cfg),
         "data": data_manifest,
@@ -441,8 +474,10 @@ def train(
               + (f"; [train] changed: {'; '.join(changed)}" if changed else ""))
     data = CarShards(data_dir, split="train")
     out.mkdir(parents=True, exist_ok=True)
-    step = resume(ckpt_path, model, opt, device)
-    if step:
+    step, restored = resume(ckpt_path, model, opt, device, rank, world, cfg.seed)
+    if restored is not None:  # the random state the checkpoint left: the run goes on as if never stopped
+        rng = restored
+    elif step:  # a checkpoint without it (older, another number of processes, or a new seed)
         rng = np.random.default_rng([cfg.seed, rank, step])
         torch.manual_seed(cfg.seed + rank + step)
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
@@ -472,8 +507,10 @@ def train(
             log_file.flush()
             bar.set_postfix(emd=f"{terms['emd_coarse'].item():.4f}", cd=f"{terms['cd_fine'].item():.4f}")
             t_last = now
-        if rank == 0 and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
-            _save_checkpoint(ckpt_path, model, opt, step, cfg, data.manifest)
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            states = rng_states(rng, device, world)  # every rank's, gathered (a collective)
+            if rank == 0:
+                _save_checkpoint(ckpt_path, model, opt, step, cfg, data.manifest, states)
     bar.close()
     log_file.close()
     if rank == 0:

@@ -35,6 +35,7 @@ import csv
 import json
 import math
 import os
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
@@ -61,7 +62,7 @@ from model_core.pipelines.scene_decode import (
 from model_core.pipelines.scene_objects import group_object_points
 from model_core.synth.furniture import CLASSES
 from model_core.train import checks
-from model_core.train.completion import _dist_setup, resume, save_atomic
+from model_core.train.completion import _dist_setup, resume, rng_states, save_atomic
 
 # ----------------------------------------------------------------------------------------------------------
 # configs
@@ -107,7 +108,7 @@ class ShapePriorTrainConfig:
     lr_schedule: tuple[tuple[int, float], ...] = ()  # piecewise constant: (from step, lr) pairs override lr
     classes: tuple[str, ...] = CLASSES
     shapes_per_class: int = 48  # training shapes: make_furniture(cls, shape_seed_base + i)
-    shape_seed_base: int = 20_000_000  # away from the seeds the scene generator draws
+    shape_seed_base: int = 20_000_000  # the rooms draw furniture seeds from [0, 2**31): a clash is ~1e-5
     n_surface: int = 2048  # surface samples per shape and step in the pool (x pool_factor cached)
     encoder_points: int = 0  # encoder input per shape and step, drawn from the surface pool (0 = n_surface)
     n_near: int = 1024  # queries per step: surface + N(0, 0.05^2)
@@ -270,21 +271,27 @@ def _loop(
 
     opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=getattr(cfg, "weight_decay", 0.0))
     ckpt_path = out / "last.pt"
-    step = resume(ckpt_path, model, opt, device)
-    rng = np.random.default_rng([cfg.seed, rank, step] if step else [cfg.seed, rank])
-    torch.manual_seed(cfg.seed + 1000 * rank + step)
+    step, restored = resume(ckpt_path, model, opt, device, rank, world, cfg.seed)
+    if restored is not None:  # the random state the checkpoint left: the run goes on as if never stopped
+        rng = restored
+    else:
+        rng = np.random.default_rng([cfg.seed, rank, step] if step else [cfg.seed, rank])
+        torch.manual_seed(cfg.seed + 1000 * rank + step)
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
-    new_log = not (out / "train_log.csv").exists()
-    log_file = (out / "train_log.csv").open("a", newline="")
-    log = csv.writer(log_file)
-    header_done = not new_log
+    log_path = out / "train_log.csv"
+    # rank 0 alone opens the log; a header is written unless the file already has one (a file left empty by a run
+    # stopped before its first row gets one too)
+    header_done = log_path.exists() and log_path.stat().st_size > 0
+    log_file = log_path.open("a", newline="") if rank == 0 else None
+    log = csv.writer(log_file) if log_file is not None else None
     t_start = t_last = time.time()
 
-    def save() -> None:
+    def save(states: list[dict[str, Any]] | None) -> None:
         state = {
             "model": model.state_dict(),
             "optimizer": opt.state_dict(),
             "step": step,
+            "rng": states,
             "model_config": model_config,
             "train_config": asdict(cfg),
             **extra_state,
@@ -301,7 +308,7 @@ def _loop(
         opt.step()
         step += 1
         bar.update(1)
-        if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps):
+        if log is not None and (step % cfg.log_every == 0 or step == cfg.steps):
             now = time.time()
             if not header_done:
                 log.writerow(["step", "lr", *scalars, "sec_per_step", "wall_s"])
@@ -312,19 +319,25 @@ def _loop(
             log_file.flush()
             bar.set_postfix(loss=f"{scalars['loss']:.4f}")
             t_last = now
-        if rank == 0 and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
-            save()
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            states = rng_states(rng, device, world)  # every rank's, gathered (a collective)
+            if rank == 0:
+                save(states)
     bar.close()
-    log_file.close()
+    if log_file is not None:
+        log_file.close()
     if rank == 0 and not ckpt_path.exists():  # steps reached before any step ran in this call
-        save()
+        save(rng_states(rng, device, 1) if world == 1 else None)
     return step, time.time() - t_start
 
 
 def _setup(cfg: Any) -> tuple[int, int, torch.device]:
+    """(rank, world size, device), with torch seeded from ``cfg.seed`` (the same on every rank): the networks the
+    trainers build next start from an initialisation the config fixes, as the completion trainer's do."""
     rank, world, device = _dist_setup()
     if cfg.threads and device.type == "cpu":
         torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
     return rank, world, device
 
 
@@ -446,8 +459,15 @@ def _shape_pool(cls: str, seed: int, cfg: ShapePriorTrainConfig, cache: Path) ->
         "uniform": s.points[q:],
         "uniform_signs": s.signs[q:],
     }
-    np.savez(path.with_suffix(".tmp.npz"), **pool)
-    os.replace(path.with_suffix(".tmp.npz"), path)
+    # a temporary name of this call's own: under torchrun every rank builds the same pools at once, and a shared
+    # temporary file would be written by two processes and renamed away under the other's feet
+    fd, tmp = tempfile.mkstemp(dir=cache, prefix=f".{path.stem}.", suffix=".tmp.npz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **pool)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
     return pool
 
 

@@ -153,3 +153,25 @@ def test_scene_export_refuses_a_weak_encoder_of_another_prior(tmp_path):
     assert not out.exists() or not any(out.iterdir())
     with pytest.raises(ValueError, match="metrics: expected the JSON written by"):
         metrics_for({"a": 1}, None)
+
+
+def test_a_manifest_write_that_fails_leaves_the_old_manifest(ckpts, models, monkeypatch):
+    """A manifest write that fails part way (a full disk) leaves the manifest as it was, every entry readable,
+    never a truncated file that would stop the service loading any model."""
+    from pathlib import Path
+
+    from export.completion import update_manifest
+
+    before = (models / "manifest.json").read_text()
+    real = Path.write_text
+
+    def full_disk(self, text, *args, **kwargs):
+        real(self, text[: len(text) // 2], *args, **kwargs)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", full_disk)
+    with pytest.raises(OSError, match="No space"):
+        update_manifest(models, "pcn", {"task": "completion", "file": "pcn.onnx"})
+    monkeypatch.undo()
+    assert (models / "manifest.json").read_text() == before
+    assert [p.name for p in models.iterdir() if p.name.endswith(".tmp")] == []

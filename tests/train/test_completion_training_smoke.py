@@ -248,3 +248,76 @@ def test_a_log_from_before_the_repulsion_column_keeps_its_columns(tmp_path):
     f.close()
     assert columns == LOG_COLUMNS[:-1]
     assert path.read_text().splitlines() == [",".join(LOG_COLUMNS[:-1]), "0,1,2,3,4,5,6,7"]
+
+
+def test_a_resumed_run_continues_exactly_as_an_uninterrupted_one(cars, tmp_path):
+    """Stopped at a checkpoint and resumed, a run ends with the weights, optimiser state and logged losses of the
+    same run never stopped: the checkpoint carries the random state (data order, subsets), not only the step."""
+    cfg = tmp_path / "c.toml"
+    text = TOML.replace("checkpoint_every = 1", "checkpoint_every = 2")
+    cfg.write_text(text.format(steps=4))
+    train("s2unet", cars, tmp_path / "straight", cfg)
+    cfg.write_text(text.format(steps=2))
+    train("s2unet", cars, tmp_path / "resumed", cfg)
+    cfg.write_text(text.format(steps=4))
+    train("s2unet", cars, tmp_path / "resumed", cfg)  # picks up the step-2 checkpoint
+    a, b = (torch.load(tmp_path / d / "last.pt", weights_only=False) for d in ("straight", "resumed"))
+    assert a["step"] == b["step"] == 4
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    for k, st in a["optimizer"]["state"].items():
+        for name, v in st.items():
+            assert torch.equal(v, b["optimizer"]["state"][k][name]), (k, name)
+    rows = [list(csv.DictReader((tmp_path / d / "train_log.csv").open())) for d in ("straight", "resumed")]
+    assert [r["step"] for r in rows[1]] == ["1", "2", "3", "4"]
+    assert [(r["loss"], r["cd_fine"]) for r in rows[0]] == [(r["loss"], r["cd_fine"]) for r in rows[1]]
+    load_checkpoint(tmp_path / "resumed" / "last.pt")  # the random state does not stop a weights-only load
+
+    # A continuation with another seed asks for a new data order: the saved state is not put back
+    import shutil
+
+    shutil.copytree(tmp_path / "straight", tmp_path / "reseeded")
+    (tmp_path / "reseeded" / "last.pt").unlink()
+    cfg.write_text(text.format(steps=2))
+    train("s2unet", cars, tmp_path / "reseeded", cfg)
+    (tmp_path / "reseeded" / "train_log.csv").unlink()
+    cfg.write_text(text.format(steps=4).replace("[train]", "[train]\nseed = 5"))
+    train("s2unet", cars, tmp_path / "reseeded", cfg)
+    c = torch.load(tmp_path / "reseeded" / "last.pt", weights_only=False)
+    assert c["step"] == 4 and c["train_config"]["seed"] == 5
+    assert any(not torch.equal(v, c["model"][k]) for k, v in a["model"].items())
+    reseeded = list(csv.DictReader((tmp_path / "reseeded" / "train_log.csv").open()))
+    assert [r["step"] for r in reseeded] == ["3", "4"]
+    assert [r["cd_fine"] for r in reseeded] != [r["cd_fine"] for r in rows[0][2:]]
+
+
+@pytest.mark.slow
+def test_a_two_process_run_resumes_exactly(cars, tmp_path):
+    """DDP (gloo, 2 CPU processes): rank 0's checkpoint carries both ranks' random states, so two processes
+    resuming it end where two processes never stopped end."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    text = TOML.replace("checkpoint_every = 1", "checkpoint_every = 2")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+    def run(out, steps):
+        cfg = tmp_path / f"c{steps}.toml"
+        cfg.write_text(text.format(steps=steps))
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+               "-m", "model_core.train", "completion", "--model", "s2unet", "--data", str(cars), "--out", str(out),
+               "--config", str(cfg)]
+        done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+
+    run(tmp_path / "straight", 4)
+    run(tmp_path / "resumed", 2)
+    run(tmp_path / "resumed", 4)
+    a, b = (torch.load(tmp_path / d / "last.pt", weights_only=False) for d in ("straight", "resumed"))
+    assert a["step"] == b["step"] == 4
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    assert len(a["rng"]) == 2  # one state per rank

@@ -3,6 +3,7 @@ that reloads (tiny configs, CPU, one thread)."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 
@@ -309,3 +310,74 @@ def test_served_variants_count_boxes_and_matches_consistently(detector_run, prio
             assert rows[(score, iou, 0.0)]["boxes_per_room"] >= rows[(score, iou, 0.3)]["boxes_per_room"]
             assert rows[(score, iou, 0.0)]["boxes_per_room"] > 0
     assert markdown_served(res).count("\n| objectness") == 8
+
+
+def _weights(path):
+    return torch.load(path, map_location="cpu", weights_only=False)["model"]
+
+
+def test_detector_initialisation_follows_the_config_seed(scenes, tmp_path):
+    """Two runs of the same config start from the same weights whatever torch's global state was before them
+    (the config's seed fixes the initialisation)."""
+    (tmp_path / "c.toml").write_text(DETECTOR_TOML.replace("steps = 2", "steps = 1"))
+    runs = []
+    for k, before in enumerate((1, 2)):
+        torch.manual_seed(before)  # e.g. whatever an earlier run in the same process left
+        runs.append(_weights(train_detector(scenes, tmp_path / f"run{k}", tmp_path / "c.toml")))
+    for name, v in runs[0].items():
+        assert torch.equal(v, runs[1][name]), name
+
+
+def test_detector_resumed_run_continues_exactly(scenes, tmp_path):
+    """Stopped at its step-1 checkpoint and resumed, the detector run ends with the weights of the same run never
+    stopped (the checkpoint carries the random state: the scenes and augmentations drawn next)."""
+    (tmp_path / "c2.toml").write_text(DETECTOR_TOML)
+    (tmp_path / "c1.toml").write_text(DETECTOR_TOML.replace("steps = 2", "steps = 1"))
+    torch.manual_seed(0)
+    straight = _weights(train_detector(scenes, tmp_path / "straight", tmp_path / "c2.toml"))
+    torch.manual_seed(0)
+    train_detector(scenes, tmp_path / "resumed", tmp_path / "c1.toml")
+    resumed = _weights(train_detector(scenes, tmp_path / "resumed", tmp_path / "c2.toml"))
+    for name, v in straight.items():
+        assert torch.equal(v, resumed[name]), name
+
+
+def test_a_log_left_empty_gets_its_header(scenes, tmp_path):
+    """A train_log.csv that exists but is empty (a run stopped before its first row, or opened by another rank
+    first) gets the header before the first row."""
+    (tmp_path / "c.toml").write_text(DETECTOR_TOML)
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "train_log.csv").write_text("")
+    train_detector(scenes, out, tmp_path / "c.toml")
+    rows = list(csv.DictReader((out / "train_log.csv").open()))
+    assert [int(r["step"]) for r in rows] == [1, 2] and all(float(r["loss"]) > 0 for r in rows)
+
+
+def test_two_processes_building_the_same_sdf_pool_do_not_collide(tmp_path, monkeypatch):
+    """Under torchrun every rank builds the same pool cache at once: two writers of one pool (made to write at the
+    same time) each finish, and the cached file is whole."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from model_core.train import scene
+    from model_core.train.scene import ShapePriorTrainConfig
+
+    cfg = ShapePriorTrainConfig(n_surface=64, n_near=32, n_uniform=32, pool_factor=1)
+    both = threading.Barrier(2, timeout=60)
+    real = np.savez
+
+    def savez(*args, **kwargs):
+        both.wait()  # the two writers write together ...
+        real(*args, **kwargs)
+        both.wait()  # ... and both have written before either renames its file into place
+
+    monkeypatch.setattr(scene.np, "savez", savez)
+    with ThreadPoolExecutor(2) as pool:
+        runs = [pool.submit(scene._shape_pool, "chair", 5, cfg, tmp_path) for _ in range(2)]
+        pools = [r.result() for r in runs]
+    monkeypatch.undo()
+    (cached,) = tmp_path.iterdir()  # one file, no temporary left behind
+    with np.load(cached) as z:
+        for k, v in pools[0].items():
+            np.testing.assert_array_equal(z[k], v)
