@@ -127,7 +127,10 @@ def check_target(models_dir: Path, name: str, file: str, task: str, arch: str | 
     from model_core.train.checks import read_json
 
     manifest = read_json(path, "manifest")
-    entries = manifest.get("models", {}) if isinstance(manifest, dict) else {}
+    entries = manifest.get("models", {}) if isinstance(manifest, dict) else None
+    if not isinstance(entries, dict):
+        raise ValueError(f"models: {path} is not a manifest (expected a JSON object whose \"models\" is an object of "
+                         "entries); fix or move it before exporting into that folder")
     owners = sorted(k for k, e in entries.items() if k != name and isinstance(e, dict) and e.get("file") == file)
     if owners:
         raise ValueError(f"out: {models_dir / file} is the file of manifest entry {owners[0]!r}; expected a file of "

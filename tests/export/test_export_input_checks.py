@@ -175,3 +175,18 @@ def test_a_manifest_write_that_fails_leaves_the_old_manifest(ckpts, models, monk
     monkeypatch.undo()
     assert (models / "manifest.json").read_text() == before
     assert [p.name for p in models.iterdir() if p.name.endswith(".tmp")] == []
+
+
+@pytest.mark.parametrize("text", ['{"models": []}', '[1, 2]', '{"models": {"a": 1}, "x": 0}'])
+def test_a_folder_whose_manifest_is_not_one_is_refused_before_anything_is_written(ckpts, tmp_path, text):
+    out = tmp_path / "m"
+    out.mkdir()
+    (out / "manifest.json").write_text(text)
+    if text.startswith('{"models": {'):  # entries that are not objects are someone else's business, not an error
+        export_completion(ckpts["pcn"], out / "pcn.onnx")
+        assert set(json.loads((out / "manifest.json").read_text())["models"]) == {"a", "pcn"}
+        return
+    with pytest.raises(ValueError, match='models: .*manifest.json is not a manifest'):
+        export_completion(ckpts["pcn"], out / "pcn.onnx")
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]
+    assert (out / "manifest.json").read_text() == text
