@@ -464,8 +464,14 @@ def test_synth_bench_times_each_step_once_per_seed(capsys):
     from bench.synth import main, time_each
 
     seen = []
-    ms = time_each(seen.append, [3, 1, 2])
-    assert seen == [3, 1, 2] and len(ms) == 3 and all(t >= 0 for t in ms)
+
+    def nap(seed: int) -> None:  # seed milliseconds long: each time is at least that (no upper bound: a busy machine)
+        seen.append(seed)
+        time.sleep(seed / 1e3)
+
+    ms = time_each(nap, [30, 10, 20])
+    assert seen == [30, 10, 20] and len(ms) == 3
+    assert all(t >= 0.99 * s for t, s in zip(ms, seen, strict=True)), ms  # milliseconds of each call, in order
     with pytest.raises(SystemExit) as e:
         main(["--cars", "0"])
     assert e.value.code == 2 and "--cars" in capsys.readouterr().err

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import onnx
 import onnxruntime as ort
+import pytest
 import torch
 
 from bench.ort_profile import profile
@@ -26,4 +27,12 @@ def test_profile_counts_the_graphs_ops(tmp_path):
     assert set(by_node) <= {n.name for n in nodes}, "a profiled node that is not in the graph"
     assert len(by_node) >= 0.9 * len(nodes)  # nearly every node runs a kernel (a few are folded into others)
     assert set(by_op) <= {n.op_type for n in nodes} and {"Conv", "MatMul"} <= set(by_op)
-    assert all(ms >= 0 for ms in by_op.values())
+    # each node's time is counted under its own op type: an op's total is the sum over that op's nodes
+    op_of = {n.name: n.op_type for n in nodes}
+    summed: dict[str, float] = {}
+    for name, ms in by_node.items():
+        summed[op_of[name]] = summed.get(op_of[name], 0.0) + ms
+    assert set(summed) == set(by_op)
+    for op, ms in by_op.items():
+        assert ms == pytest.approx(summed[op], rel=1e-9, abs=1e-12), op
+    assert sum(by_op.values()) > 0  # kernels took time: the profile's events were read

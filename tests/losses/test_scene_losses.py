@@ -99,6 +99,38 @@ def test_perfect_prediction_costs_nothing():
     assert parts.total.item() < 1e-3
 
 
+def test_each_term_grows_when_its_own_output_is_wrong():
+    """The other side of the perfect prediction: moving one output away from its target raises that term (by the
+    known amount where it is a plain distance) and leaves the other regression terms at ~0."""
+    xyz, ins, boxes = _room(1)
+    targets = collate_targets([scene_targets(xyz, ins, boxes, TINY)])
+    seed_idx = torch.from_numpy(farthest_point_sampling(xyz, 32))[None]
+    seed_xyz = torch.tensor(xyz, dtype=torch.float32)[None][:, seed_idx[0]]
+    perfect = _perfect_output(targets, seed_xyz, seed_idx, TINY)
+    shift = torch.tensor([0.1, 0.0, 0.0])
+    wrong_class = (perfect.sem_scores.argmax(-1) + 1) % TINY.num_classes
+    cases = {
+        "vote": perfect._replace(vote_xyz=perfect.vote_xyz + shift),  # L1 of a 0.1 shift on every object seed
+        "center": perfect._replace(center=perfect.center + shift),  # 0.1^2 each way (proposal -> GT, GT -> proposal)
+        "heading_reg": perfect._replace(heading_residuals=perfect.heading_residuals + 0.2),
+        "size_reg": perfect._replace(size_residuals=perfect.size_residuals + 0.2),
+        "sem": perfect._replace(sem_scores=torch.nn.functional.one_hot(wrong_class, TINY.num_classes).float() * 20),
+    }
+    known = {"vote": 0.1, "center": 2 * 0.1**2}
+    regression = ("vote", "center", "heading_reg", "size_reg")
+    base = votenet_loss(perfect, targets, seed_idx, TINY)
+    for name, out in cases.items():
+        parts = votenet_loss(out, targets, seed_idx, TINY)
+        got = getattr(parts, name).item()
+        if name in known:
+            assert got == pytest.approx(known[name], rel=1e-4), name
+        assert got > 1e-3, (name, got)
+        assert parts.total.item() > base.total.item() + 1e-4, name
+        for other in regression:
+            if other != name:
+                assert getattr(parts, other).item() < 1e-5, (name, other)
+
+
 def test_loss_backpropagates_through_votenet():
     torch.manual_seed(0)
     net = VoteNet(TINY).train()

@@ -176,8 +176,10 @@ def test_missing_model_fails_start_up(tmp_path, make_settings):
 def test_bad_settings_are_refused(make_settings):
     for bad in ({"max_concurrency": 0}, {"request_timeout_s": 0}, {"port": 70000}, {"log_level": "LOUD"},
                 {"queue_size": -1}):
-        with pytest.raises(ValueError):
+        (name,) = bad
+        with pytest.raises(ValueError, match=name):  # refused for that setting, not for another reason
             make_settings(**bad)
+        make_settings(**{name: make_settings().model_dump()[name]})  # its default is fine
 
 
 def test_settings_come_from_the_environment(monkeypatch):

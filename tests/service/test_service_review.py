@@ -49,7 +49,16 @@ def test_coordinates_must_be_json_numbers(client, points, kind):
 
 
 def test_integers_are_numbers(client):
-    assert client.post("/complete", json={"points": [[1, 0, 0], [0, 1, 0]], "num_points": 8}).status_code == 200
+    """JSON integers are read as the numbers they are: the answer is the one for the same points written as floats
+    (and not the one for other points), with the input's two points counted."""
+    r = client.post("/complete", json={"points": [[1, 0, 0], [0, 1, 0]], "num_points": 8})
+    assert r.status_code == 200, r.text
+    answer = r.json()
+    as_floats = client.post("/complete", json={"points": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], "num_points": 8}).json()
+    other = client.post("/complete", json={"points": [[1.0, 0.0, 0.0], [0.0, 0.5, 0.0]], "num_points": 8}).json()
+    assert answer["num_points"] == len(answer["points"]) == 8 and answer["quality"]["input_points"] == 2
+    assert answer["points"] == as_floats["points"]
+    assert answer["points"] != other["points"]
 
 
 @pytest.mark.parametrize("body", [

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from model_core.geometry.sampling import farthest_point_sampling_naive
 from model_core.nets.pcn import select_points
 from model_core.train.completion import ball_subset, expanded_region, fps_kept
 
@@ -44,6 +45,11 @@ def test_fps_kept_keeps_the_pipelines_share_with_gradient_on_the_kept_points_onl
     for b in range(2):  # every kept point is one of the sample's own, none twice
         rows = {tuple(p) for p in kept[b].detach().numpy().round(6)}
         assert len(rows) == 72 and rows <= {tuple(p) for p in fine[b].detach().numpy().round(6)}
+        # and they are what farthest point sampling keeps, in its order: an exact FPS of the sample's own points
+        # from the first kept one (not any 72 of them, nor another sample's choice)
+        own = fine[b].detach().numpy().astype(np.float64)
+        start = int(np.flatnonzero((own == kept[b, 0].detach().numpy()).all(axis=1))[0])
+        np.testing.assert_array_equal(kept[b].detach().numpy(), own[farthest_point_sampling_naive(own, 72, start)])
     kept.sum().backward()
     assert int((fine.grad.abs().sum(dim=2) > 0).sum()) == 2 * 72
     assert fps_kept(fine, 1.0) is fine
