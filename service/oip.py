@@ -92,7 +92,8 @@ def split_body(body: bytes, header_length: str | None) -> tuple[bytes, bytes]:
     if header_length is None:
         return body, b""
     text = header_length.strip()
-    if not text.isdigit() or int(text) > len(body):
+    # ASCII digits only: str.isdigit() is also true of '²' (a latin-1 header byte), which int() then refuses
+    if not (text.isascii() and text.isdigit()) or int(text) > len(body):
         raise MalformedInput(f"{HEADER_LENGTH}: expected the JSON part's length in bytes, an integer from 0 to the "
                              f"body's {len(body)}, got {brief(header_length)}")
     n = int(text)
@@ -125,7 +126,10 @@ def _tensor_values(t: TensorIn, binary: bytes, offset: int) -> tuple[np.ndarray,
         if t.data is None:
             raise InvalidInput(f"inputs.{t.name}: expected its values in 'data' or, in binary, a "
                                f"'binary_data_size' parameter; got neither")
-        values = _flat_numbers(t.data, f"inputs.{t.name}")
+        # the tensor holds values of its datatype, as its binary form does: JSON numbers are rounded to it (an FP16
+        # tensor's 0.1 is float16's 0.0999755859375 either way; beyond FP16's range is Inf, refused later)
+        with np.errstate(over="ignore"):
+            values = _flat_numbers(t.data, f"inputs.{t.name}").astype(dtype).astype(np.float64)
     else:
         if t.data is not None:
             raise InvalidInput(f"inputs.{t.name}: has both 'data' and 'binary_data_size'; give one")
@@ -175,7 +179,7 @@ def _flag(value: Any, name: str) -> bool:
 def _outputs(req: InferRequest) -> dict[str, bool]:
     params = req.parameters
     default = _flag(params.get("binary_data_output", False), "parameters.binary_data_output")
-    if req.outputs is None:
+    if not req.outputs:  # absent or empty: every output, as Triton and KServe answer an empty "outputs" list
         return dict.fromkeys(OUTPUTS, default)
     chosen: dict[str, bool] = {}
     for out in req.outputs:

@@ -306,3 +306,58 @@ def test_decode_reads_every_encoding_of_the_same_tensor_alike(n, dtype, layout, 
         np.testing.assert_allclose(got.job.box.to_array(), box.astype(np.float64), rtol=0, atol=0)
     else:
         assert got.job.box is None
+
+
+def test_json_data_holds_values_of_its_datatype_as_binary_data_does():
+    """A tensor's JSON numbers are values of its datatype: FP16 0.1 is float16's 0.0999755859375, as the same
+    tensor sent in binary is (it was completed as float32's 0.1, so JSON and binary FP16 gave different clouds),
+    and an FP16 number beyond float16's range is refused like an FP32 one beyond float32's."""
+    from service.errors import InvalidInput
+    from service.oip import decode_infer
+
+    values = [0.1, -0.2, 0.3, 1.7, 0.333, -2.05]
+    box = [1.1, -2.3, 0.57, 4.13, 1.81, 1.49, 0.3]
+    for datatype, dtype in (("FP16", np.float16), ("FP32", np.float32), ("FP64", np.float64)):
+        request = {"inputs": [_points(values, datatype=datatype),
+                              {"name": "box", "datatype": datatype, "shape": [7], "data": box}]}
+        got = decode_infer(json.dumps(request).encode(), None, max_points=10, model="s2unet")
+        tensor = np.array(values, dtype).reshape(-1, 3)
+        body, headers = _binary_request([("points", tensor, datatype), ("box", np.array(box, dtype), datatype)])
+        binary = decode_infer(body, headers[HEADER_LENGTH], max_points=10, model="s2unet")
+        np.testing.assert_array_equal(got.job.points, tensor.astype(np.float32))
+        np.testing.assert_array_equal(got.job.points, binary.job.points)
+        np.testing.assert_array_equal(got.job.box.to_array(), binary.job.box.to_array())
+    with pytest.raises(InvalidInput, match="Inf"):
+        decode_infer(json.dumps({"inputs": [_points([1e5, 0.0, 0.0], datatype="FP16")]}).encode(), None,
+                     max_points=10, model="s2unet")
+
+
+def test_an_empty_outputs_list_asks_for_every_output(client):
+    """``"outputs": []`` names no output, like no ``outputs`` at all: Triton and KServe answer every output then
+    (the answer was an empty ``outputs`` list: no points)."""
+    points = _cloud(40)
+    want, _ = _complete_octet(client, points, "s2unet", 256)
+    for parameters, binary in (({"num_points": 256}, False), ({"num_points": 256, "binary_data_output": True}, True)):
+        r = client.post(INFER.format("s2unet"), json={"inputs": [_tensor("points", points)], "outputs": [],
+                                                      "parameters": parameters})
+        assert r.status_code == 200, r.text
+        if binary:
+            head, got = _binary_points(r)
+        else:
+            (out,) = r.json()["outputs"]
+            assert out["name"] == "points" and out["shape"] == [256, 3]
+            got = np.array(out["data"], np.float32).reshape(out["shape"])
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("header", ["\u00b2", "\u00b9\u00b2", "\u00b3"])
+def test_a_header_length_of_non_ascii_digits_is_malformed(header):
+    """``Inference-Header-Content-Length`` arrives latin-1 decoded, so a byte 0xB2 is '²', which str.isdigit()
+    takes for a digit and int() refuses: it was a 422 saying "invalid literal for int()", not the 400 for a bad
+    header."""
+    from service.errors import MalformedInput
+    from service.oip import decode_infer
+
+    body = json.dumps({"inputs": [_points(P)]}).encode()
+    with pytest.raises(MalformedInput, match=HEADER_LENGTH):
+        decode_infer(body, header, max_points=10, model="s2unet")
