@@ -37,7 +37,7 @@ weakly-supervised shape prior) over ONNX Runtime.
 Send the points of one vehicle (JSON, float32 octet-stream, .npy, PLY or a multipart upload), with its box in the
 sensor frame (x forward, y left, z up, metres) or already in the canonical object frame; get back a dense completion
 in the same frame. Errors are `{"error": {"code": ..., "message": ...}}`; the Open Inference Protocol routes
-(`/v2/models/{name}/infer`, `/ready`) answer the protocol's `{"error": "...", "code": ...}`.
+(`/v2/models/{name}`, `/infer`, `/ready`) answer the protocol's `{"error": "...", "code": ...}`.
 """
 
 

@@ -124,10 +124,11 @@ class ProtocolErrorResponse(BaseModel):
     code: str
 
 
-# The Open Inference Protocol's own routes (``service.routers.infer``) answer errors in its shape,
+# The Open Inference Protocol's own per-model routes (infer, ready, model metadata) answer errors in its shape,
 # ``{"error": "<message>"}``, which Triton and KServe clients read (tritonclient fails on an object there), with the
-# same ``code`` beside it; every other route, ``/v2/health`` and ``/v2/models`` included, answers the service's shape.
-_OIP_ROUTE = re.compile(r"/v2/models/[^/]+(/versions/[^/]+)?/(infer|ready)$")  # after any root_path prefix
+# same ``code`` beside it; every other route, ``/v2/health`` and the ``/v2/models`` list included, answers the
+# service's shape.
+_OIP_ROUTE = re.compile(r"/v2/models/[^/]+(/versions/[^/]+)?(/infer|/ready)?$")  # after any root_path prefix
 
 
 def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None,

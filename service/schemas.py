@@ -122,17 +122,32 @@ class KittiResponse(BaseModel):
     timing_ms: dict[str, float]
 
 
+class TensorMetadata(BaseModel):
+    """``$metadata_tensor`` of the Open Inference Protocol; -1 marks a dimension of any size."""
+
+    name: str
+    datatype: str
+    shape: list[int]
+
+
 class ModelInfo(BaseModel):
+    """``GET /v2/models/{name}``: the Open Inference Protocol's model metadata (name, versions, platform, inputs,
+    outputs), then the service's own fields from the manifest. For a completion model ``inputs`` / ``outputs`` are
+    the tensors of ``POST /v2/models/{name}/infer`` (``box`` optional); ``graph`` has the ONNX file's own."""
+
     model_config = ConfigDict(protected_namespaces=())
 
     name: str
+    versions: list[str]
+    platform: str = "onnxruntime_onnx"
+    inputs: list[TensorMetadata]
+    outputs: list[TensorMetadata]
     version: str
     task: str
     arch: str | None = None
     file: str
     sha256: str
-    inputs: dict[str, Any]
-    outputs: dict[str, Any]
+    graph: dict[str, Any] = Field(description="the ONNX graph's inputs and outputs, as in models/manifest.json")
     frame: str | None = None
     max_input_points: int | None = None
     default_output_points: int | None = None

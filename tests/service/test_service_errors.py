@@ -98,7 +98,8 @@ def test_unknown_model_lists_only_completion_models(client):
 
 
 def test_unknown_model_and_route(client):
-    _error(client.get("/v2/models/nope"), 404, "not_found")
+    r = client.get("/v2/models/nope")  # the protocol's model metadata route: the protocol's error shape
+    assert r.status_code == 404 and r.json()["code"] == "not_found"
     _error(client.get("/no/such/route"), 404)
     _error(client.get("/complete"), 405)
 

@@ -228,8 +228,12 @@ def test_bad_framing_media_type_model_and_query(client):
     assert r.status_code == 404 and r.json()["code"] == "not_found"
     r = client.post(INFER.format("s2unet") + "?num_points=5", content=body, headers=headers)
     assert r.status_code == 422 and "num_points" in r.json()["error"]
-    # the rest of the service keeps its own error shape
+    # so does the model metadata route; the rest of the service keeps its own error shape
     r = client.get("/v2/models/nope")
+    assert r.status_code == 404 and r.json()["code"] == "not_found" and "no model named" in r.json()["error"]
+    r = client.get("/v2/models/s2unet/versions/999")
+    assert r.status_code == 404 and "no version '999'" in r.json()["error"]
+    r = client.get("/v2/health/nope")
     assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
 
 
@@ -262,6 +266,15 @@ def test_a_triton_client_completes_clouds_through_a_real_server(tmp_path):
         assert client.is_server_live() and client.is_server_ready()
         assert client.is_model_ready("s2unet") and not client.is_model_ready("nope")
         assert "binary_tensor_data" in client.get_server_metadata()["extensions"]
+        meta = client.get_model_metadata("s2unet")
+        assert meta["name"] == "s2unet" and meta["platform"] == "onnxruntime_onnx"
+        assert [(t["name"], t["datatype"], t["shape"]) for t in meta["inputs"]] == [("points", "FP32", [-1, 3]),
+                                                                                    ("box", "FP32", [7])]
+        assert [(t["name"], t["datatype"]) for t in meta["outputs"]] == [("points", "FP32")]
+        assert client.get_model_metadata("s2unet", model_version=meta["versions"][0])["name"] == "s2unet"
+        with pytest.raises(InferenceServerException) as err:
+            client.get_model_metadata("nope")
+        assert err.value.status() == "404" and "no model named 'nope'" in str(err.value)
         answers = []
         for binary in (True, False):
             tensor = th.InferInput("points", list(points.shape), "FP32")

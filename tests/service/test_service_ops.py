@@ -60,8 +60,17 @@ def test_models(client):
     one = client.get("/v2/models/s2unet").json()
     entry = manifest["s2unet"]
     assert one["sha256"] == entry["sha256"] and one["version"] == entry["version"]
-    assert one["inputs"] == entry["inputs"] and one["outputs"] == entry["outputs"]
+    assert one["versions"] == [one["version"]]
+    assert one["graph"] == {"inputs": entry["inputs"], "outputs": entry["outputs"]}
     assert one["frame"] == entry["frame"] and one["metrics"] == entry["metrics"]
+    # the protocol's metadata: a completion model's tensors are those its infer route takes and gives
+    assert [t["name"] for t in one["inputs"]] == ["points", "box"] and [t["name"] for t in one["outputs"]] == ["points"]
+    # a scene model's are its graph's, a named dimension -1
+    det = client.get("/v2/models/votenet").json()
+    assert [t["name"] for t in det["inputs"]] == list(manifest["votenet"]["inputs"])
+    points = next(t for t in det["inputs"] if t["name"] == "points")
+    shape = manifest["votenet"]["inputs"]["points"]["shape"]
+    assert points["datatype"] == "FP32" and points["shape"] == [-1 if isinstance(d, str) else d for d in shape]
 
 
 def test_metrics_count_requests_by_route_and_status(client):
