@@ -134,3 +134,128 @@ def test_unit_box_round_trip_and_meshes():
     unit = mesh_from_grid(sphere)
     assert unit.volume == pytest.approx(4 / 3 * math.pi * 0.4**3, rel=0.05)
     assert mesh.volume == pytest.approx(unit.volume * np.prod(box[3:6]), rel=1e-3)
+
+
+def _exact_intersection_volume(a, b) -> float:
+    """Volume of the intersection of two oriented boxes as a convex polytope: the 12 half-spaces of their faces
+    intersected by scipy (Qhull), independent of the BEV clipping in ``box_iou_3d``."""
+    from scipy.optimize import linprog
+    from scipy.spatial import ConvexHull, HalfspaceIntersection
+
+    rows = []
+    for box in (a, b):
+        for axis in range(3):
+            n = box.rotation[:, axis]
+            c, h = float(box.center @ n), float(box.size[axis]) / 2
+            rows += [[*n, -(c + h)], [*(-n), c - h]]  # n.x <= c + h and -n.x <= -(c - h)
+    hs = np.array(rows)
+    norm = np.linalg.norm(hs[:, :3], axis=1)
+    # Chebyshev centre: a strictly interior point, or none when the intersection has no volume
+    lp = linprog([0, 0, 0, -1], A_ub=np.hstack([hs[:, :3], norm[:, None]]), b_ub=-hs[:, 3],
+                 bounds=[(None, None)] * 3 + [(0, None)])
+    if not lp.success or lp.x[3] < 1e-9:
+        return 0.0
+    return float(ConvexHull(HalfspaceIntersection(hs, lp.x[:3]).intersections).volume)
+
+
+def test_box_iou_3d_matches_exact_polytope_intersection():
+    """Oriented 3D IoU against the exact volume of the two boxes' intersection polytope on random pairs: far
+    apart, overlapping, turned by multiples of 90 degrees, nested, and far from the origin."""
+    from model_core.geometry.boxes import Box3D, box_iou_3d
+
+    rng = np.random.default_rng(0)
+    for t in range(240):
+        offset = rng.uniform(-1, 1, 3) * (1e4 if t % 6 == 5 else 1.0)
+        a = Box3D(offset + rng.uniform(-1, 1, 3), rng.uniform(0.1, 2, 3), rng.uniform(-7, 7))
+        kind = t % 4
+        if kind == 0:
+            b = Box3D(offset + rng.uniform(-1, 1, 3), rng.uniform(0.1, 2, 3), rng.uniform(-7, 7))
+        elif kind == 1:
+            b = Box3D(a.center + rng.normal(0, 0.05, 3), a.size * rng.uniform(0.8, 1.2, 3), a.yaw + rng.normal(0, 0.1))
+        elif kind == 2:
+            b = Box3D(a.center + rng.normal(0, 0.3, 3), rng.uniform(0.1, 2, 3), a.yaw + math.pi / 2 * rng.integers(4))
+        else:
+            b = Box3D(a.center, a.size * 0.5, a.yaw + rng.uniform(-3, 3))
+        inter = _exact_intersection_volume(a, b)
+        expect = inter / (np.prod(a.size) + np.prod(b.size) - inter)
+        assert box_iou_3d(a, b) == pytest.approx(expect, abs=1e-7)
+
+
+def _votenet_eval_det_cls(pred, gt, c: int, thr: float) -> float:
+    """VoteNet's ``eval_det_cls`` + ``voc_ap`` (all points), transcribed loop by loop: detections of class ``c``
+    by descending score; each takes the GT box of its scene with the highest IoU (used or not); a TP when that IoU
+    > thr and the box is still free, else a FP."""
+    from model_core.geometry.boxes import Box3D, box_iou_3d
+
+    recs = [{"bbox": [b for b, lab in zip(*g, strict=True) if lab == c]} for g in gt]
+    npos = sum(len(r["bbox"]) for r in recs)
+    for r in recs:
+        r["det"] = [False] * len(r["bbox"])
+    dets = [(s, b, sc) for s, (bs, ls, ss) in enumerate(pred) for b, lab, sc in zip(bs, ls, ss, strict=True)
+            if lab == c]
+    order = np.argsort(-np.array([d[2] for d in dets]), kind="stable")
+    tp, fp = np.zeros(len(dets)), np.zeros(len(dets))
+    for d, j in enumerate(order):
+        s, bb, _ = dets[j]
+        ovmax, jmax = -np.inf, -1
+        for k, g in enumerate(recs[s]["bbox"]):
+            iou = box_iou_3d(Box3D.from_array(bb), Box3D.from_array(g))
+            if iou > ovmax:
+                ovmax, jmax = iou, k
+        if ovmax > thr and not recs[s]["det"][jmax]:
+            tp[d], recs[s]["det"][jmax] = 1.0, True
+        else:
+            fp[d] = 1.0
+    tp, fp = np.cumsum(tp), np.cumsum(fp)
+    rec, prec = tp / npos, tp / np.maximum(tp + fp, np.finfo(np.float64).eps)
+    mrec, mpre = np.concatenate(([0.0], rec, [1.0])), np.concatenate(([0.0], prec, [0.0]))
+    for i in range(len(mpre) - 1, 0, -1):
+        mpre[i - 1] = max(mpre[i - 1], mpre[i])
+    i = np.flatnonzero(mrec[1:] != mrec[:-1])
+    return float(((mrec[i + 1] - mrec[i]) * mpre[i + 1]).sum())
+
+
+def test_detection_ap_matches_votenet_eval_det_on_random_scenes():
+    """Per-class AP and mAP against the transcription of VoteNet's evaluation, on random scenes with noisy copies
+    of the GT (duplicates included), false positives, tied scores, scenes without GT of a class and a class
+    without any GT (NaN, left out of the mean)."""
+    rng = np.random.default_rng(1)
+    nc = 4
+    for trial in range(60):
+        pred, gt = [], []
+        spread = 3.0 if trial % 2 else 1.0  # crowded rooms: a detection's best GT box is often taken already
+        for _ in range(rng.integers(1, 4)):
+            k = int(rng.integers(0, 5))
+            g = np.column_stack([rng.uniform(0, spread, (k, 2)), rng.uniform(0.3, 0.6, k),
+                                 rng.uniform(0.4, 1.2, (k, 3)), rng.uniform(-3, 3, k)])
+            gl = rng.integers(0, nc - 1, k)  # class nc - 1 never has GT
+            p = [row + np.r_[rng.normal(0, 0.15, 3), rng.normal(0, 0.1, 3), rng.normal(0, 0.2)]
+                 for row in g for _ in range(rng.integers(0, 3))]
+            p += [np.r_[rng.uniform(0, 3, 2), 0.5, rng.uniform(0.4, 1.2, 3), 0.0] for _ in range(rng.integers(0, 3))]
+            p = np.array(p).reshape(-1, 7)
+            p[:, 3:6] = np.abs(p[:, 3:6]) + 0.05
+            pred.append((p, rng.integers(0, nc, len(p)), np.round(rng.uniform(0, 1, len(p)), 1)))
+            gt.append((g, gl))
+        for thr in (0.25, 0.5):
+            res = detection_ap(pred, gt, thr, nc)
+            expect = [_votenet_eval_det_cls(pred, gt, c, thr) if res["num_gt"][c] else math.nan for c in range(nc)]
+            np.testing.assert_allclose(res["ap"], expect, atol=1e-12)
+            valid = [e for e in expect if not math.isnan(e)]
+            assert math.isnan(res["ap"][nc - 1])
+            if valid:
+                assert res["mAP"] == pytest.approx(float(np.mean(valid)), abs=1e-12)
+
+
+def test_detection_ap_a_duplicate_whose_best_gt_is_taken_is_a_false_positive():
+    """VoteNet's rule: a detection is matched to the GT box it overlaps most; if that box is taken it is a false
+    positive, even when it also overlaps another, free GT box above the threshold."""
+    from model_core.geometry.boxes import Box3D, box_iou_3d
+
+    gt = np.array([[0.0, 0, 0.4, 0.6, 0.6, 0.8, 0], [0.5, 0, 0.4, 0.6, 0.6, 0.8, 0]])
+    dup = np.array([[0.2, 0, 0.4, 0.6, 0.6, 0.8, 0]])  # closer to GT 0 than to GT 1, above 0.25 with both
+    i0, i1 = (box_iou_3d(Box3D.from_array(dup[0]), Box3D.from_array(g)) for g in gt)
+    assert i0 > i1 > 0.25
+    pred = [(np.concatenate([gt[:1], dup]), np.zeros(2, int), np.array([0.9, 0.8]))]
+    res = detection_ap(pred, [(gt, np.zeros(2, int))], 0.25, num_classes=1)
+    assert res["ap"][0] == pytest.approx(_votenet_eval_det_cls(pred, [(gt, np.zeros(2, int))], 0, 0.25))
+    assert res["ap"][0] == pytest.approx(0.5)  # recall 1/2 at precision 1, never more
