@@ -20,6 +20,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.responses import Response
 
+from model_core.geometry.transforms import wrap_angle
 from model_core.pipelines.scene import MAX_MESH_RESOLUTION, MAX_OBJECTS, MIN_MESH_RESOLUTION, SceneResult
 from service.codecs import JSON, PLY, FastJSONResponse, check_json_values, check_points, load_json, rounded
 from service.errors import InvalidInput, validation_message
@@ -85,7 +86,7 @@ def _box_json(box: np.ndarray) -> dict[str, Any]:
     """Centre, size and heading to 6 decimals; the heading wrapped to [-pi, pi) and kept there after rounding
     (round(-pi, 6) = -3.141593 is below -pi, and a decoded heading can be pi itself, by float rounding)."""
     b = np.asarray(box, dtype=np.float64)
-    heading = round(float(np.mod(b[6] + math.pi, 2 * math.pi) - math.pi), 6)
+    heading = round(wrap_angle(b[6]), 6)
     return {"center": np.round(b[:3], 6).tolist(), "size": np.round(b[3:6], 6).tolist(),
             "heading": min(max(heading, -_HEADING_LIMIT), _HEADING_LIMIT)}
 

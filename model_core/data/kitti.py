@@ -96,8 +96,8 @@ def _floats(tokens: list[str], label: str, where: str) -> np.ndarray:
 def read_kitti_labels(path_or_bytes: Source, *, name: str | None = None) -> list[KittiObject]:
     """Read a KITTI ``label_2`` file (15 values a line, 16 with a detection score); blank lines are skipped.
 
-    Returns one KittiObject per line in file order (the line index is the ``label_index`` of the PCN car
-    crops), DontCare entries included.
+    Returns one KittiObject per non-blank line in file order (its index in this list is the ``label_index`` of
+    the PCN car crops and of ``/complete/kitti``'s answer), DontCare entries included.
     """
     text, label = _text(path_or_bytes, name)
     objects = []

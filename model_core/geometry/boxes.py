@@ -131,6 +131,9 @@ def _box_from_corners(c: np.ndarray, name: str, rtol: float = _CORNERS_RTOL) -> 
     return box
 
 
+ROTATION_TOLERANCE = 1e-3  # real KITTI calibrations are rotations to ~1e-7 (the 16 frames in ../shared/real-data)
+
+
 @dataclass(frozen=True, eq=False)
 class KittiCalib:
     """KITTI object calibration: ``R0_rect (3, 3)`` and ``Tr_velo_to_cam (3, 4)`` (velodyne -> camera 0)."""
@@ -143,6 +146,12 @@ class KittiCalib:
         tr = as_matrix(self.Tr_velo_to_cam, "Tr_velo_to_cam", (3, 4)).copy()
         check_invertible(r0, "R0_rect")
         check_invertible(tr[:, :3], "Tr_velo_to_cam")  # cam_to_velo inverts both
+        for name, R in (("R0_rect", r0), ("Tr_velo_to_cam", tr[:, :3])):
+            # both are rigid: a scaled matrix is invertible but would place the car 1e300 m away
+            err, det = float(np.abs(R @ R.T - np.eye(3)).max()), float(np.linalg.det(R))
+            if err > ROTATION_TOLERANCE or det < 0:
+                raise ValueError(f"{name}: expected a rotation (R R^T = I to {ROTATION_TOLERANCE:g}, det +1), got "
+                                 f"|R R^T - I| up to {err:.3g} and det {det:.3g}")
         object.__setattr__(self, "R0_rect", r0)
         object.__setattr__(self, "Tr_velo_to_cam", tr)
 

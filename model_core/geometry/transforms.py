@@ -31,6 +31,15 @@ __all__ = [
 ]
 
 
+def wrap_angle(angle: float) -> float:
+    """``angle`` (radians) wrapped into [-pi, pi); an angle already there comes back unchanged."""
+    angle = float(angle)
+    if -math.pi <= angle < math.pi:
+        return angle
+    wrapped = math.fmod(angle + math.pi, 2 * math.pi)
+    return (wrapped + 2 * math.pi if wrapped < 0 else wrapped) - math.pi
+
+
 def rotation_z(yaw: float) -> np.ndarray:
     """``(3, 3)`` rotation by ``yaw`` radians about +z (counter-clockwise seen from above)."""
     yaw = check_finite(yaw, "yaw")

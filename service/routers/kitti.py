@@ -12,6 +12,7 @@ from starlette.responses import JSONResponse, Response
 
 from model_core.data.cloud import count_lines
 from model_core.data.kitti import kitti_frame_objects, read_kitti_calib, read_kitti_labels, read_velodyne_bin
+from model_core.geometry.transforms import wrap_angle
 from model_core.pipelines.completion import CompletionResult
 from service import codecs
 from service.codecs import JSON, MULTIPART, PLY, Job
@@ -101,7 +102,7 @@ async def complete_kitti(
                                                    settings.max_batch_items)
         kept = [(obj, box, pts) for obj, box, pts in objects if len(pts) >= min_points]
         jobs = [Job(np.ascontiguousarray(pts, dtype=np.float32), box, model, num_points) for _, box, pts in kept]
-        index = {id(obj): j for j, obj in enumerate(labels)}  # each object's line in the label file (label_index)
+        index = {id(obj): j for j, obj in enumerate(labels)}  # each object's entry in the label file (label_index)
         await run_in_threadpool(runtime.check_jobs, jobs,
                                 lambda i: f"label: object {index[id(kept[i][0])]} ({kept[i][0].type}): ")
         t0 = time.perf_counter()
@@ -112,7 +113,7 @@ async def complete_kitti(
         result = next(results) if len(pts) >= min_points else None
         label_index = index[id(obj)]
         entry = {"id": i, "label_index": label_index, "type": obj.type,
-                 "box": {"center": box.center.tolist(), "size": box.size.tolist(), "yaw": box.yaw},
+                 "box": {"center": box.center.tolist(), "size": box.size.tolist(), "yaw": wrap_angle(box.yaw)},
                  "input_points": len(pts), "num_points": 0 if result is None else len(result.points),
                  "fidelity": None if result is None else result.fidelity, "points": None,
                  "skipped": None if result is not None else f"{len(pts)} points in the box, fewer than {min_points}"}

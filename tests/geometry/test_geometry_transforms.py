@@ -98,3 +98,14 @@ def test_invert_canonical_transform_of_a_near_unit_box_gives_from_canonical():
     back = apply_rigid(invert_rigid(canonical_transform(box)), canon)
     np.testing.assert_allclose(back, from_canonical(canon, box), rtol=0, atol=1e-12)
     np.testing.assert_allclose(back, pts, rtol=0, atol=1e-12)
+
+
+def test_wrap_angle_is_the_same_angle_in_minus_pi_to_pi():
+    from model_core.geometry.transforms import wrap_angle
+
+    angles = np.concatenate([np.random.default_rng(0).uniform(-50, 50, 1000), [np.pi, -np.pi, 0.0, 3 * np.pi]])
+    wrapped = np.array([wrap_angle(a) for a in angles])
+    assert ((wrapped >= -np.pi) & (wrapped < np.pi)).all()
+    np.testing.assert_allclose(np.cos(wrapped), np.cos(angles), atol=1e-9)
+    np.testing.assert_allclose(np.sin(wrapped), np.sin(angles), atol=1e-9)
+    assert wrap_angle(np.pi) == -np.pi and wrap_angle(0.3) == 0.3

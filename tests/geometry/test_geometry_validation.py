@@ -191,6 +191,18 @@ def test_singular_calib_and_transform(m):
         invert_rigid(rigid(m, np.ones(3)))
 
 
+@pytest.mark.parametrize("scale", [1e-300, 0.5, 1.01, -1.0])
+def test_calib_matrices_must_be_rotations(scale):
+    """A scaled (or reflected) R0_rect or Tr_velo_to_cam is invertible and well-conditioned, but not rigid: it would
+    put a car anywhere from a metre to 1e300 m away, so it is refused by name."""
+    tr = np.array([[0.0, -1, 0, 0], [0, 0, -1, -0.08], [1, 0, 0, -0.27]])
+    with pytest.raises(ValueError, match=r"R0_rect: expected a rotation"):
+        KittiCalib(np.eye(3) * scale, tr)
+    with pytest.raises(ValueError, match=r"Tr_velo_to_cam: expected a rotation"):
+        KittiCalib(np.eye(3), np.concatenate([tr[:, :3] * scale, tr[:, 3:]], axis=1))
+    KittiCalib(np.eye(3) * (1 + 1e-5), tr)  # a calibration written with a few digits is still one
+
+
 def test_calib_from_file_errors_name_the_file(tmp_path):
     r0 = "R0_rect: 1 0 0 0 1 0 0 0 1\n"
     tr = "Tr_velo_to_cam: 0 -1 0 0 0 0 -1 0 1 0 0 0\n"

@@ -10,7 +10,8 @@ import pytest
 
 from model_core.data.kitti import kitti_frame_objects, read_kitti_calib, read_kitti_labels, read_velodyne_bin
 from model_core.data.ply import read_ply
-from model_core.geometry.boxes import Box3D, KittiCalib, box_to_kitti_label
+from model_core.geometry.boxes import Box3D, KittiCalib, box_to_kitti_label, points_in_box
+from model_core.geometry.transforms import wrap_angle
 from tests.service.test_service_errors import _error
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -92,6 +93,31 @@ def test_cars_are_completed_in_the_velodyne_frame(client, frame):
     assert empty["input_points"] == 0 and empty["points"] is None and "fewer than 1" in empty["skipped"]
 
 
+@pytest.mark.parametrize("yaw", [3.0, -3.0, 0.3])
+def test_a_car_facing_any_way_comes_back_in_its_box_with_its_heading(client, yaw):
+    """The answer's yaw is the car's, in [-pi, pi) (KITTI's rotation_y makes -rotation_y - pi/2 fall below -pi for
+    cars facing backwards), and its completed points lie in the car's box enlarged by 10%: a heading or axis error
+    would rotate the car out of an elongated box."""
+    box = Box3D(np.array([15.0, -2.0, -0.95]), np.array([4.2, 1.7, 1.5]), yaw)
+    rng = np.random.default_rng(7)
+    local = rng.uniform(-0.45, 0.45, size=(300, 3)) * box.size
+    xyz = local @ box.rotation.T + box.center
+    velodyne = np.concatenate([xyz, rng.uniform(0, 1, (300, 1))], axis=1).astype(np.float32)
+    lab = box_to_kitti_label(box, CALIB)
+    (h, w, l), (x, y, z) = lab.dims_hwl, lab.location
+    label = (f"Car 0.00 0 0.0 100.0 100.0 200.0 200.0 {h:.4f} {w:.4f} {l:.4f} {x:.4f} {y:.4f} {z:.4f} "
+             f"{wrap_angle(lab.rotation_y):.6f}\n")  # in [-pi, pi), as KITTI writes it
+    files = {"velodyne": ("1.bin", velodyne.tobytes()), "label": ("1.txt", label.encode()),
+             "calib": ("1.txt", _calib_text(CALIB).encode())}
+    r = client.post("/complete/kitti", files=files, params={"num_points": 512})
+    assert r.status_code == 200, r.text
+    (car,) = r.json()["objects"]
+    assert -np.pi <= car["box"]["yaw"] < np.pi
+    assert abs(np.angle(np.exp(1j * (car["box"]["yaw"] - yaw)))) < 1e-3
+    inside = points_in_box(np.asarray(car["points"]), box, scale=1.1)
+    assert inside.mean() > 0.95, inside.mean()
+
+
 def test_vans_on_request_and_ply_answer(client, frame):
     r = client.post("/complete/kitti", files=frame, params={"num_points": 64, "include_van": True},
                     headers={"Accept": PLY})
@@ -119,6 +145,10 @@ def test_kitti_errors(client, frame):
     singular = "\n".join("R0_rect: " + " ".join(["0"] * 9) if line.startswith("R0_rect") else line for line in lines)
     message = error(400, "malformed_input", files=dict(frame, calib=("calib.txt", singular.encode())))
     assert "calib" in message and "R0_rect" in message and "invertible" in message
+    tiny = "\n".join(line.split(":")[0] + ": " + " ".join(f"{float(v) * 1e-300:.6e}" for v in line.split()[1:])
+                     if line.startswith("Tr_velo_to_cam") else line for line in lines)
+    message = error(400, "malformed_input", files=dict(frame, calib=("calib.txt", tiny.encode())))
+    assert "Tr_velo_to_cam: expected a rotation" in message
     missing = {k: v for k, v in frame.items() if k != "calib"}
     assert "calib" in error(422, "invalid_input", files=missing)
     assert "'extra'" in error(422, "invalid_input", files=frame, data={"extra": "1"})
