@@ -6,7 +6,8 @@ PyTorch eager on the same S2U-Net, and the full CompletionPipeline), computes th
 that one run and writes `docs/results/bench.json` and `docs/performance.md`.
 
 Modules: `stats` (percentiles, summaries), `targets` (ratios and met/missed), `report` (machine description and
-markdown), `clouds` (the synthetic input), `server` (the uvicorn subprocess), `load` (HTTP clients), `model`
+markdown), `clouds` (the synthetic input), `server` (the uvicorn subprocess, serving a socket
+bound before it starts: `_server_process`), `load` (HTTP clients), `model`
 (model-only timings), `__main__` (the command line). Further commands: `python -m bench.scene` (POST /reconstruct-scene
 latency and memory), `python -m bench.soak` (bad input under load and the server's memory), `python -m
 bench.decode` (request-body decoding alone, by format), `python -m bench.isolated` (ONNX Runtime vs eager, each in a

@@ -57,6 +57,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')}: expected >= 1, got {getattr(a, name)}")
     if a.queue_size < 0:
         p.error(f"--queue-size: expected >= 0, got {a.queue_size}")
+    if not (a.models / "manifest.json").is_file():  # before minutes of model-only timing, not in the server's log
+        p.error(f"--models: no manifest.json in {a.models} (expected the shipped models: manifest.json + .onnx)")
     return a
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -14,6 +15,7 @@ from pathlib import Path
 import httpx
 
 READY = "/v2/health/ready"
+_EXCEPTION_LINE = re.compile(r"[A-Za-z_][\w.]*(?:Error|Exception): .+")
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -21,6 +23,19 @@ def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def listen(host: str = "127.0.0.1", port: int = 0) -> socket.socket:
+    """A TCP socket listening on `host`:`port` (0: a free port the OS picks); a clear error when it is taken."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        sock.bind((host, port))
+        sock.listen(2048)  # uvicorn's default backlog
+    except OSError as e:
+        sock.close()
+        raise RuntimeError(f"server: cannot listen on {host}:{port}: {e.strerror or e} (is another server "
+                           "running there? pass another port, or none to let the OS pick a free one)") from e
+    return sock
 
 
 def server_env(settings: dict[str, str], base: dict[str, str] | None = None) -> dict[str, str]:
@@ -33,40 +48,65 @@ def server_env(settings: dict[str, str], base: dict[str, str] | None = None) -> 
     return env
 
 
+def failure_reason(log: str) -> str | None:
+    """The last exception line of a server log (`package.SomeError: why`), or None."""
+    lines = [ln.strip() for ln in log.splitlines() if _EXCEPTION_LINE.fullmatch(ln.strip())]
+    return lines[-1] if lines else None
+
+
 class Server:
-    """`with Server(settings) as srv:` starts uvicorn on `srv.url`, waits for readiness, and always stops it."""
+    """`with Server(settings) as srv:` starts uvicorn on `srv.url`, waits for readiness, and always stops it.
+
+    The listening socket is bound here, before the server process starts, and handed to it (bench._server_process):
+    the port is this server's from the start, so the readiness probe cannot reach another process that took it
+    meanwhile, and a taken `port` fails at once. On Linux the server also stops when the thread that started it
+    dies, however it dies (start it from the thread that outlives it, as the bench commands do).
+    """
 
     def __init__(self, settings: dict[str, str], cwd: str | Path, host: str = "127.0.0.1",
-                 ready_timeout_s: float = 180.0) -> None:
+                 ready_timeout_s: float = 180.0, port: int | None = None) -> None:
         self.settings = dict(settings)
         self.cwd = Path(cwd)
         self.host = host
-        self.port = free_port(host)
+        self.port = port or 0  # the real one once started
         self.url = f"http://{host}:{self.port}"
         self.ready_timeout_s = ready_timeout_s
         self.proc: subprocess.Popen[bytes] | None = None
+        self._fd: int | None = None
         self._log = tempfile.NamedTemporaryFile(prefix="bench-server-", suffix=".log", delete=False)  # noqa: SIM115
         self.startup_s: float | None = None
 
     @property
     def command(self) -> list[str]:
-        return [sys.executable, "-m", "uvicorn", "service.app:app", "--host", self.host, "--port", str(self.port),
-                "--no-access-log", "--log-level", "warning"]
+        return [sys.executable, "-m", "bench._server_process", "service.app:app", "--fd", str(self._fd),
+                "--parent", str(os.getpid()), "--log-level", "warning"]
 
     def log_tail(self, chars: int = 4000) -> str:
         self._log.flush()
         return Path(self._log.name).read_text(errors="replace")[-chars:]
 
+    def _not_ready(self, why: str) -> RuntimeError:
+        log = self.log_tail()
+        reason = failure_reason(log)
+        return RuntimeError(f"server: {why}" + (f": {reason}" if reason else "") + f"; log:\n{log}")
+
     def start(self) -> None:
         t0 = time.perf_counter()
-        self.proc = subprocess.Popen(self.command, cwd=self.cwd, env=server_env(self.settings),
-                                     stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        sock = listen(self.host, self.port)
+        try:
+            self.port = int(sock.getsockname()[1])
+            self.url = f"http://{self.host}:{self.port}"
+            self._fd = sock.fileno()
+            self.proc = subprocess.Popen(self.command, cwd=self.cwd, env=server_env(self.settings),
+                                         stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                         pass_fds=(self._fd,))
+        finally:
+            sock.close()  # the server holds the only copy now: the port is free when it exits
         deadline = t0 + self.ready_timeout_s
         with httpx.Client(timeout=2.0) as client:
             while time.perf_counter() < deadline:
                 if self.proc.poll() is not None:
-                    raise RuntimeError(f"server: exited with {self.proc.returncode} before it was ready; "
-                                       f"log:\n{self.log_tail()}")
+                    raise self._not_ready(f"exited with {self.proc.returncode} before it was ready")
                 try:
                     if client.get(self.url + READY).status_code == 200:
                         self.startup_s = time.perf_counter() - t0
@@ -75,7 +115,7 @@ class Server:
                     pass
                 time.sleep(0.2)
         self.stop()
-        raise RuntimeError(f"server: not ready after {self.ready_timeout_s:g} s; log:\n{self.log_tail()}")
+        raise self._not_ready(f"not ready after {self.ready_timeout_s:g} s")
 
     def stop(self) -> None:
         """SIGTERM (graceful lifespan shutdown), then SIGKILL after 10 s; only this server's own process."""
