@@ -165,8 +165,20 @@ def run_cell(url: str, body: bytes, headers: dict[str, str], clients: int, reque
 def overhead_in_turn(url: str, bodies: dict[str, tuple[bytes, dict[str, str]]], pipeline_fn, runs: int) -> dict:
     """The end-to-end overhead's two sides timed in turn: one in-process pipeline call, then one request per
     format (`bodies`: format -> (body, headers)), `runs` rounds, one client, so that a drift in the machine's load
-    hits both sides of the ratio alike. Returns {"runs", "pipeline_ms", "<format>_ms", ...} summaries (ms)."""
+    hits both sides of the ratio alike. Returns {"runs", "pipeline_ms", "<format>_ms", ...} summaries (ms), and,
+    when `pipeline_fn` returns a CompletionResult, "network_ms": of each of those pipeline calls, the ONNX forward
+    pass plus the FPS to the output size (its timing_ms "inference" + "sampling"), S2U-Net as the paper defines it,
+    and "forward_ms", the ONNX forward pass alone ("inference")."""
     clients = {fmt: httpx.Client(timeout=120.0, limits=httpx.Limits(max_connections=1)) for fmt in bodies}
+    network: list[float] = []
+    forward: list[float] = []
+
+    def pipeline() -> None:
+        result = pipeline_fn()
+        timing = getattr(result, "timing_ms", None)
+        if timing:
+            network.append(timing["inference"] + timing["sampling"])
+            forward.append(timing["inference"])
 
     def request(fmt: str) -> None:
         body, headers = bodies[fmt]
@@ -175,9 +187,13 @@ def overhead_in_turn(url: str, bodies: dict[str, tuple[bytes, dict[str, str]]], 
             raise RuntimeError(f"{fmt} request: expected 200, got {r.status_code}: {r.text[:200]}")
 
     try:
-        fns = {"pipeline_ms": pipeline_fn, **{f"{fmt}_ms": (lambda f=fmt: request(f)) for fmt in bodies}}
+        fns = {"pipeline_ms": pipeline, **{f"{fmt}_ms": (lambda f=fmt: request(f)) for fmt in bodies}}
         times = time_interleaved(fns, runs)
     finally:
         for c in clients.values():
             c.close()
-    return {"runs": runs, **{k: summarize(v) for k, v in times.items()}}
+    out = {"runs": runs, **{k: summarize(v) for k, v in times.items()}}
+    if network:  # the timed rounds' calls only (time_interleaved's warm-up calls come first)
+        out["network_ms"] = summarize(network[-len(times["pipeline_ms"]):])
+        out["forward_ms"] = summarize(forward[-len(times["pipeline_ms"]):])
+    return out

@@ -120,16 +120,25 @@ def render_markdown(results: dict) -> str:
         L.append(f"| {n} | {fmt_num(s['p50'])} | {fmt_num(s['p95'])} | {fmt_num(s['p99'])} |")
     it = results.get("overhead_in_turn") or {}
     if it.get("pipeline_ms"):
+        refs = [(k, label) for k, label in (("forward_ms", "forward"), ("network_ms", "model"),
+                                            ("pipeline_ms", "pipeline")) if it.get(k)]
         L += ["", f"End-to-end overhead at {meta['ref_points']} points (the overhead targets): the pipeline alone, one "
               "binary request and one JSON request to the idle server, timed in turn, one call each per round and each "
-              f"round starting one further along, {it['runs']} rounds after 2 warm-up rounds:", "",
-              "| timed | p50 ms | p95 ms | p50 / pipeline p50 |", "|---|---|---|---|"]
-        for label, key in (("pipeline alone", "pipeline_ms"), ("POST /complete, binary", "binary_ms"),
+              f"round starting one further along, {it['runs']} rounds after 2 warm-up rounds. Of the same pipeline "
+              "calls, *forward* is the ONNX forward pass alone and *model* the forward pass plus the FPS to "
+              f"{meta['num_points']} points, S2U-Net as the paper defines it (FPS is its last stage, run outside the "
+              "graph): the model-only median the overhead targets divide by. *pipeline* adds the input checks, the "
+              "frame change and the fidelity:", "",
+              "| timed | p50 ms | p95 ms | " + " | ".join(f"p50 / {label} p50" for _, label in refs) + " |",
+              "|---|---|---|" + "---|" * len(refs)]
+        for label, key in (("ONNX forward alone (in the pipeline calls)", "forward_ms"),
+                           ("model: forward + FPS (in the pipeline calls)", "network_ms"),
+                           ("pipeline alone", "pipeline_ms"), ("POST /complete, binary", "binary_ms"),
                            ("POST /complete, JSON", "json_ms")):
             if key in it:
                 s = it[key]
                 L.append(f"| {label} | {fmt_num(s['p50'])} | {fmt_num(s['p95'])} | "
-                         f"{fmt_num(s['p50'] / it['pipeline_ms']['p50'], 2)} |")
+                         + " | ".join(fmt_num(s['p50'] / it[k]['p50'], 2) for k, _ in refs) + " |")
     for fmt, title in (("binary", "binary (`application/octet-stream` float32 in and out)"),
                        ("json", "JSON in and out")):
         L += ["", f"## POST /complete, {title}", "",
@@ -169,6 +178,7 @@ def render_markdown(results: dict) -> str:
           "alone runs in the benchmark process (same thread count as the server) right before the HTTP cells of the "
           "same input size, while the server idles; the cells' `e2e p50 / pipeline p50` column divides by it. The "
           "overhead targets use the in-turn measurement above instead, where pipeline calls and requests alternate, "
-          "so that a drift in the machine's load between two measurements cannot make the ratio.",
+          "so that a drift in the machine's load between two measurements cannot make the ratio; they divide by the "
+          "model (forward + FPS) timed inside those pipeline calls.",
           ""]
     return "\n".join(L)

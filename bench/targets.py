@@ -44,15 +44,23 @@ def compute_ratios(model_only: dict, in_turn: dict, cells: list[dict],
                    ref_points: int = REF_POINTS) -> dict[str, float | None]:
     """The targets' ratios at `ref_points` input points (None where a measurement is missing).
 
-    in_turn: `bench.load.overhead_in_turn` at `ref_points` ({"pipeline_ms", "binary_ms", "json_ms"} summaries).
+    in_turn: `bench.load.overhead_in_turn` at `ref_points` ({"pipeline_ms", "network_ms", "binary_ms", "json_ms"}
+    summaries). The overhead targets divide by the network (ONNX forward + FPS to the output size: S2U-Net as the
+    paper defines it, FPS being its last stage); the ratios to the whole pipeline and to the forward pass alone are
+    there to read beside them.
     """
     pipe = (in_turn.get("pipeline_ms") or {}).get("p50")
+    net = (in_turn.get("network_ms") or {}).get("p50")
+    fwd = (in_turn.get("forward_ms") or {}).get("p50")
     out = {
         "ort_speedup": ratio(model_only["eager_ms"]["p50"], model_only["ort_ms"]["p50"]),
         "ort_int8_speedup": ratio(model_only["eager_ms"]["p50"], (model_only.get("ort_int8_ms") or {}).get("p50")),
-        "binary_e2e_over_pipeline": ratio((in_turn.get("binary_ms") or {}).get("p50"), pipe),
-        "json_e2e_over_pipeline": ratio((in_turn.get("json_ms") or {}).get("p50"), pipe),
     }
+    for fmt in ("binary", "json"):
+        e2e = (in_turn.get(f"{fmt}_ms") or {}).get("p50")
+        out[f"{fmt}_e2e_over_network"] = ratio(e2e, net)
+        out[f"{fmt}_e2e_over_pipeline"] = ratio(e2e, pipe)
+        out[f"{fmt}_e2e_over_forward"] = ratio(e2e, fwd)
     for fmt in ("binary", "json"):
         out[f"{fmt}_scaling_4_over_1"] = ratio(_rps(find_cell(cells, fmt, ref_points, 4)),
                                                _rps(find_cell(cells, fmt, ref_points, 1)))
@@ -106,10 +114,10 @@ def evaluate_targets(ratios: dict[str, float | None], overload: dict) -> list[di
                 ratios["ort_speedup"], ">=", ORT_SPEEDUP_MIN),
         _target("ort_int8_speedup", "ONNX Runtime vs PyTorch eager speed-up, the same S2U-Net weights quantised "
                 "to int8 (export/quantize.py)", ratios.get("ort_int8_speedup"), ">=", ORT_SPEEDUP_MIN),
-        _target("binary_overhead", "binary end-to-end median / pipeline-only median (1 client, timed in turn)",
-                ratios["binary_e2e_over_pipeline"], "<=", BINARY_OVERHEAD_MAX),
-        _target("json_overhead", "JSON end-to-end median / pipeline-only median (1 client, timed in turn)",
-                ratios["json_e2e_over_pipeline"], "<=", JSON_OVERHEAD_MAX),
+        _target("binary_overhead", "binary end-to-end median / model-only median (S2U-Net: ONNX forward + FPS to "
+                "16384; 1 client, timed in turn)", ratios.get("binary_e2e_over_network"), "<=", BINARY_OVERHEAD_MAX),
+        _target("json_overhead", "JSON end-to-end median / model-only median (S2U-Net: ONNX forward + FPS to "
+                "16384; 1 client, timed in turn)", ratios.get("json_e2e_over_network"), "<=", JSON_OVERHEAD_MAX),
         _target("scaling", "4-client / 1-client throughput (binary)",
                 ratios["binary_scaling_4_over_1"], ">=", SCALING_MIN),
     ]

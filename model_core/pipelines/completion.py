@@ -219,6 +219,7 @@ class CompletionPipeline:
         t2 = time.perf_counter()
         if num_points < len(dense):
             dense = dense[farthest_point_sampling_bucket(dense, num_points, height=OUTPUT_FPS_HEIGHT)]
+        t_fps = time.perf_counter()
         fid = fidelity(canonical, dense)
         t3 = time.perf_counter()
         if box is not None:
@@ -227,7 +228,8 @@ class CompletionPipeline:
         timing = {
             "preprocess": (t1 - t0) * 1e3,
             "inference": (t2 - t1) * 1e3,
-            "sampling": (t3 - t2) * 1e3,
+            "sampling": (t_fps - t2) * 1e3,  # the network's last stage: FPS to num_points
+            "fidelity": (t3 - t_fps) * 1e3,
             "postprocess": (t4 - t3) * 1e3,
             "total": (t4 - t0) * 1e3,
         }

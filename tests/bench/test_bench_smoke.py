@@ -80,7 +80,8 @@ def _run(**over):
         _cell("json", 2048, 16, 600.0, 12.0, {"200": 40, "503": 9}, p99=1000.0),
     ]
     model_only = {"ort_ms": {"p50": 50.0}, "ort_int8_ms": {"p50": 40.0}, "eager_ms": {"p50": 200.0}}
-    in_turn = {"runs": 20, "pipeline_ms": {"p50": 100.0, "p95": 101.0}, "binary_ms": {"p50": 108.0, "p95": 112.0},
+    in_turn = {"runs": 20, "pipeline_ms": {"p50": 104.0, "p95": 105.0}, "network_ms": {"p50": 100.0, "p95": 101.0},
+               "forward_ms": {"p50": 60.0, "p95": 61.0}, "binary_ms": {"p50": 108.0, "p95": 112.0},
                "json_ms": {"p50": 130.0, "p95": 150.0}}  # not the cells' 1-client p50s: the ratios come from here
     for k, v in over.items():
         if k == "model_only":
@@ -94,8 +95,10 @@ def test_ratios_and_targets_met():
     model_only, in_turn, cells = _run()
     r = compute_ratios(model_only, in_turn, cells)
     assert r["ort_speedup"] == pytest.approx(4.0) and r["ort_int8_speedup"] == pytest.approx(5.0)
-    assert r["binary_e2e_over_pipeline"] == pytest.approx(1.08)
-    assert r["json_e2e_over_pipeline"] == pytest.approx(1.30)
+    # the overhead targets divide by the model (forward + FPS); the pipeline and forward ratios are for reading
+    assert r["binary_e2e_over_network"] == pytest.approx(1.08) and r["json_e2e_over_network"] == pytest.approx(1.30)
+    assert r["binary_e2e_over_pipeline"] == pytest.approx(108 / 104)
+    assert r["json_e2e_over_forward"] == pytest.approx(130 / 60)
     assert r["binary_scaling_4_over_1"] == pytest.approx(1.8)
     ov = overload_facts(cells, capacity=10, max_concurrency=2)
     assert ov["count_503"] == 21 and ov["expect_503"]
@@ -105,6 +108,8 @@ def test_ratios_and_targets_met():
     assert {t["id"] for t in rows} == {"ort_speedup", "ort_int8_speedup", "binary_overhead", "json_overhead", "scaling",
                                        "overload_503", "no_other_5xx", "bounded_latency"}
     assert all(t["met"] is True for t in rows), rows
+    by_id = {t["id"]: t for t in rows}
+    assert by_id["binary_overhead"]["value"] == pytest.approx(1.08) and by_id["json_overhead"]["value"] == 1.3
 
 
 def test_targets_missed_and_not_measured():
@@ -207,7 +212,8 @@ def test_render_markdown_has_every_section_and_is_deterministic():
     assert md.count("| met |") == len(res["targets"])
     # one row per cell in the HTTP tables
     assert md.count("| 2048 | 16 |") == 2
-    assert "| POST /complete, binary | 108.0 | 112.0 | 1.08 |" in md and "timed in turn" in md
+    # e2e over forward, model (forward + FPS: the targets' reference) and pipeline
+    assert "| POST /complete, binary | 108.0 | 112.0 | 1.80 | 1.08 | 1.04 |" in md and "timed in turn" in md
     assert render_markdown(res) == md
 
 
@@ -374,6 +380,14 @@ def test_overhead_in_turn_alternates_pipeline_and_requests():
         assert out["binary_ms"]["p50"] > 0
         with pytest.raises(RuntimeError, match="binary request: expected 200, got 500"):
             overhead_in_turn(url, {"binary": (b"fail", {})}, lambda: None, runs=1)
+        # a pipeline returning its timings: the model (forward + FPS) and the forward pass of the timed calls only
+        from types import SimpleNamespace
+
+        timings = iter([{"inference": 1000.0, "sampling": 1000.0}] * 2  # the warm-up calls, left out
+                       + [{"inference": 50.0 + i, "sampling": 20.0, "fidelity": 3.0} for i in range(3)])
+        out = overhead_in_turn(url, {"binary": (b"binary", {})}, lambda: SimpleNamespace(timing_ms=next(timings)),
+                               runs=3)
+        assert out["network_ms"]["p50"] == 71.0 and out["forward_ms"]["p50"] == 51.0
     finally:
         srv.shutdown()
         srv.server_close()
