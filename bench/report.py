@@ -12,12 +12,16 @@ PACKAGES = ("numpy", "onnxruntime", "torch", "fastapi", "uvicorn", "httpx")
 
 
 def cpu_model(cpuinfo: str) -> str:
-    """The first `model name` of a /proc/cpuinfo text, or 'unknown'."""
+    """The first `model name` of a /proc/cpuinfo text, or 'unknown'; with the first processor's `cpu family`,
+    `model` and `stepping` when given (a hypervisor may name every AMD host "AMD EPYC": family 23 model 49 is a Zen 2
+    Rome, family 25 a Zen 3 or 4, and int8 timings differ between them)."""
+    fields: dict[str, str] = {}
     for line in cpuinfo.splitlines():
         key, _, value = line.partition(":")
-        if key.strip() == "model name" and value.strip():
-            return value.strip()
-    return "unknown"
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name") or "unknown"
+    ids = [f"{k} {fields[k]}" for k in ("cpu family", "model", "stepping") if fields.get(k)]
+    return f"{name} ({', '.join(ids)})" if ids and name != "unknown" else name
 
 
 INT8_FLAGS = ("avx2", "avx512_vnni", "avx_vnni", "amx_int8")  # the int8 GEMM paths of ONNX Runtime's MLAS

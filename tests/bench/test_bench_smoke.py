@@ -169,6 +169,9 @@ def test_cpu_model():
     text = "processor\t: 0\nvendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) CPU @ 2.20GHz\n"
     assert cpu_model(text) == "Intel(R) Xeon(R) CPU @ 2.20GHz"
     assert cpu_model("processor : 0\n") == "unknown"
+    amd = ("processor\t: 0\ncpu family\t: 23\nmodel\t\t: 49\nmodel name\t: AMD EPYC\nstepping\t: 0\n"
+           "processor\t: 1\nmodel\t: 1\n")
+    assert cpu_model(amd) == "AMD EPYC (cpu family 23, model 49, stepping 0)"  # the first processor's ids
     flags = "flags\t\t: fpu sse avx2 avx512f amx_int8 amx_tile\nflags : avx512_vnni\n"
     assert cpu_flags(flags) == ["avx2", "amx_int8"]  # the first flags line, in the order asked for
     assert cpu_flags("processor : 0\n") == []
