@@ -8,9 +8,9 @@ dataset (never the validation or test split). Every op ONNX Runtime can run in i
 (1024 x 18 copies x 64 channels) tensors stay in int8 from one layer to the next, except the nodes that compute
 output coordinates (`coordinate_nodes`): a uint8 coordinate would put the points on a ~4 mm lattice, which PU-GAN
 uniformity at 0.4 % sees at once; and the nodes whose int8 kernels are slower than fp32 ones (`float_for_speed`:
-broadcasting adds onto the dense tensor, the group attention's small batched products). It runs 1.8x (AVX2 only)
-to 2x (AVX-512 VNNI / AMX) faster than the fp32 graph (docs/performance.md); its held-out quality is in
-docs/completion.md.
+broadcasting adds onto the dense tensor, the group attention's small batched products). It runs about 2x faster
+than the fp32 graph with AVX-512 VNNI / AMX, 1.6-1.8x on AVX2-only AMD EPYC hosts and only ~1.2x on a Zen 2 one
+(README, docs/performance.md); its held-out quality is in docs/completion.md.
 """
 
 from __future__ import annotations

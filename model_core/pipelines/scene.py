@@ -246,10 +246,11 @@ class ScenePipeline:
     ) -> SceneResult:
         """Detect and mesh every object of one scan: points (N, 3) xyz or (N, 6) xyz rgb (0-255), z up, metres.
 
-        score_threshold in [0, 1]; max_objects 1..``MAX_OBJECTS``; mesh_resolution ``MIN``..``MAX_MESH_RESOLUTION``;
-        seed: an integer >= 0 (the detector's subset and the objects' resampling). stop: None or a callable, polled
-        before the shape codes and before each object's mesh; when it returns True the work ends with
-        ``TimeoutError`` (a server's deadline: the largest request, 128 objects at 64^3, takes over a minute).
+        score_threshold in [0, 1]; max_objects 1..``MAX_OBJECTS``; mesh_resolution
+        ``MIN_MESH_RESOLUTION``..``MAX_MESH_RESOLUTION``; seed: an integer >= 0 (the detector's subset and the
+        objects' resampling). stop: None or a callable, polled before the shape codes and before each object's
+        mesh; when it returns True the work ends with ``TimeoutError`` (a server's deadline: the largest request,
+        128 objects at 64^3, takes over a minute).
         Every argument is checked (``ValueError``) before any work.
         """
         t0 = time.perf_counter()

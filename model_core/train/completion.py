@@ -63,7 +63,6 @@ class TrainConfig:
         0.02,
         0.03,
     )  # yaw (rad), centre (canonical units), log-scale
-    min_input_points: int = 1
     repulsion: float = 0.0  # weight of PU-Net's repulsion loss on the expanded points (0 = off, the paper's loss)
     repulsion_h: float = 0.014  # its length scale: sqrt(2) x the wanted spacing (~0.01 for 18k points on a car)
     repulsion_k: int = 4  # neighbours per point
@@ -79,7 +78,7 @@ class TrainConfig:
         checks.check_ranges(
             self, "train",
             positive=("steps", "batch_size", "decay_every", "input_points", "gt_points", "coarse_subset",
-                      "emd_subset", "min_input_points", "repulsion_k", "checkpoint_every", "log_every"),
+                      "emd_subset", "repulsion_k", "checkpoint_every", "log_every"),
             non_negative=("seed", "threads"), positive_float=("lr", "repulsion_h"),
             non_negative_float=("lr_min", "repulsion"))
         checks.above("train", "lr_decay", self.lr_decay, 0.0, 1.0)
