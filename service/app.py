@@ -27,7 +27,7 @@ from service.routers import complete, health, infer, kitti, metrics, models, sce
 from service.runtime import Runtime
 from service.scene_io import SceneRequest
 from service.schemas import BatchRequest, CompleteRequest
-from service.settings import Settings
+from service.settings import Settings, from_env
 
 log = logging.getLogger("service.app")
 
@@ -64,7 +64,7 @@ def create_app(settings: Settings | None = None,
     """An app for ``settings`` (default: from the environment). ``pipeline_factory`` builds the completion
     pipeline (default: ``CompletionPipeline(settings.model_dir, settings.threads)``), ``scene_factory`` the scene
     pipeline (default: a ``ScenePipeline`` when the manifest has scene models, else None)."""
-    settings = settings or Settings()
+    settings = settings or from_env()  # SettingsError naming each bad PCS_* variable
     logs.configure(settings.log_level)
     app_metrics = Metrics()
 
@@ -76,6 +76,10 @@ def create_app(settings: Settings | None = None,
         except ModelLoadError as e:
             log.critical("start-up failed: %s", e, extra={"model_dir": str(settings.model_dir)})
             raise
+        except Exception as e:  # a warm-up that fails, a pipeline that cannot be built: the same one clear line
+            log.critical("start-up failed: %s: %s", type(e).__name__, e, exc_info=e,
+                         extra={"model_dir": str(settings.model_dir)})
+            raise
         app.state.runtime = runtime
         runtime.ready = True
         app_metrics.ready.set(1)
@@ -84,8 +88,12 @@ def create_app(settings: Settings | None = None,
         try:
             yield
         finally:
+            runtime.ready = False
             app_metrics.ready.set(0)
-            runtime.close()
+            log.info("stopping: waiting for running inferences")
+            # off the event loop: a timed-out inference's thread may run for a minute yet, and the loop must go on
+            # answering meanwhile (the probes, with 503; requests still on their way out)
+            await run_in_threadpool(runtime.close)
             log.info("stopped")
 
     app = FastAPI(title="Point-cloud completion service", version="0.1.0", description=DESCRIPTION,

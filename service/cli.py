@@ -29,7 +29,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from service.errors import ServiceError
-from service.settings import Settings
+from service.settings import Settings, SettingsError, from_env
 
 OUTPUTS = (".ply", ".pcd", ".npy", ".xyz", ".txt")
 INPUTS = (".ply", ".pcd", ".npy", ".bin", ".xyz", ".txt", ".csv")
@@ -119,16 +119,10 @@ def _join_negative_box(argv: list[str]) -> list[str]:
 
 
 def _settings() -> Settings:
-    from pydantic import ValidationError
-
     try:
-        return Settings()
-    except ValidationError as e:
-        parts = []
-        for err in e.errors():
-            name = "PCS_" + "_".join(str(x) for x in err.get("loc", ())).upper()
-            parts.append(f"{name}={os.environ.get(name, err.get('input'))!r}: {err.get('msg')}")
-        raise CliError("bad settings in the environment: " + "; ".join(parts)) from e
+        return from_env()
+    except SettingsError as e:  # names each variable, never the API key's value
+        raise CliError(str(e)) from None
 
 
 # ------------------------------------------------------------------------------------------------- models

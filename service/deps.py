@@ -11,7 +11,7 @@ from fastapi import Depends, Header, Query, Request
 from fastapi.dependencies.utils import get_flat_dependant
 
 from service.codecs import ANSWER_TYPES, JSON, PLY, negotiate
-from service.errors import InvalidInput, Unauthorized
+from service.errors import InvalidInput, NotReady, Unauthorized
 from service.runtime import Runtime
 from service.settings import Settings
 
@@ -22,10 +22,9 @@ async def get_settings(request: Request) -> Settings:
 
 async def get_runtime(request: Request) -> Runtime:
     runtime: Runtime | None = getattr(request.app.state, "runtime", None)
-    if runtime is None:
-        from service.errors import NotReady
-
-        raise NotReady("models are not loaded yet", headers={"Retry-After": "1"})
+    if runtime is None:  # the Retry-After of PCS_RETRY_AFTER_S, as once loaded (it said 1 whatever the setting)
+        retry = str(request.app.state.settings.retry_after_s)
+        raise NotReady("models are not loaded yet", headers={"Retry-After": retry})
     runtime.check_ready()
     return runtime
 

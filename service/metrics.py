@@ -25,8 +25,10 @@ class Metrics:
         self.in_flight = Gauge("pcs_inference_in_flight", "inferences running now", registry=r)
         self.http_in_flight = Gauge("pcs_http_requests_in_flight", "HTTP requests being served now", registry=r)
         self.rejected = Counter("pcs_rejected_total", "requests refused by the queue", ["reason"], registry=r)
-        self.points_in = Histogram("pcs_input_points", "points per input cloud",
-                                   buckets=(1, 16, 64, 256, 1024, 2048, 4096, 10_000, 50_000, 200_000), registry=r)
+        # up to PCS_MAX_SCENE_POINTS' default: every scene over 200,000 points fell in +Inf alone
+        self.points_in = Histogram("pcs_input_points", "points per input cloud or scene",
+                                   buckets=(1, 16, 64, 256, 1024, 2048, 4096, 10_000, 50_000, 200_000, 500_000),
+                                   registry=r)
         self.model_info = Gauge("pcs_model_info", "loaded models (value 1)", ["name", "version", "sha256"],
                                 registry=r)
         self.ready = Gauge("pcs_ready", "1 when the models are loaded and warmed up", registry=r)

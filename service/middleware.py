@@ -24,7 +24,7 @@ from service.logs import request_id
 from service.metrics import Metrics
 
 log = logging.getLogger("service.access")
-_VALID_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
+_VALID_ID = re.compile(r"[A-Za-z0-9._:\-]{1,128}")
 
 
 class BodyLimitMiddleware:
@@ -93,7 +93,9 @@ class RequestContextMiddleware:
             await self.app(scope, receive, send)
             return
         incoming = dict(scope.get("headers") or []).get(b"x-request-id", b"").decode("latin-1")
-        rid = incoming if _VALID_ID.match(incoming) else uuid.uuid4().hex
+        # fullmatch: ``$`` of ``match`` also matches before a final newline, so ``abc\n`` was taken and echoed,
+        # a line break, into the answer's header
+        rid = incoming if _VALID_ID.fullmatch(incoming) else uuid.uuid4().hex
         token = request_id.set(rid)
         status = 500
         t0 = time.perf_counter()

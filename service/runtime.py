@@ -73,13 +73,16 @@ class InferenceQueue:
         self.running = 0
         self._slots = asyncio.Semaphore(max_concurrency)
         self._executor = ThreadPoolExecutor(max_workers=max_concurrency, thread_name_prefix="pcs-infer")
+        self.closed = False
 
     def _gauges(self) -> None:
         self.metrics.in_flight.set(self.running)
         self.metrics.queue_depth.set(self.admitted - self.running)
 
     def admit(self) -> Ticket:
-        """A place in the queue, or Overloaded (never waits)."""
+        """A place in the queue, or Overloaded (never waits); NotReady once ``close`` has begun."""
+        if self.closed:
+            raise NotReady("the server is shutting down", headers={"Retry-After": str(self.retry_after_s)})
         if self.admitted >= self.capacity:
             self.metrics.rejected.labels("queue_full").inc()
             raise Overloaded(f"server busy: {self.admitted} requests admitted (capacity {self.capacity}); retry later",
@@ -106,11 +109,16 @@ class InferenceQueue:
         except TimeoutError:
             raise self._timeout() from None
         ticket.wait_ms = (time.perf_counter() - queued_at) * 1e3
+        ctx = contextvars.copy_context()  # keeps the request id in log records written by the thread
+        try:
+            future = loop.run_in_executor(self._executor, ctx.run, fn)
+        except RuntimeError:  # the pool is shut down (the server is stopping): the slot back, and 503, not 500
+            self._slots.release()
+            raise NotReady("the server is shutting down", headers={"Retry-After": str(self.retry_after_s)}) from None
+        # from here the thread owns the slot and the ticket, and gives both back when it ends (not before)
         ticket._handed_over = True
         self.running += 1
         self._gauges()
-        ctx = contextvars.copy_context()  # keeps the request id in log records written by the thread
-        future = loop.run_in_executor(self._executor, ctx.run, fn)
 
         def done(f: asyncio.Future[Any]) -> None:
             self.running -= 1
@@ -125,8 +133,13 @@ class InferenceQueue:
                 return await asyncio.shield(future)
         except TimeoutError:
             raise self._timeout() from None
+        except InferenceTimeout:  # the work saw its deadline pass (``Ticket.expired``) before the loop's timer ran
+            self.metrics.rejected.labels("timeout").inc()
+            raise
 
     def close(self) -> None:
+        """Refuse new work and wait for the running work's threads (blocking: call it off the event loop)."""
+        self.closed = True
         self._executor.shutdown(wait=True, cancel_futures=True)
 
 

@@ -9,10 +9,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MIB = 1024 * 1024
+SECRETS = frozenset({"api_key"})  # never echoed, in an error message or anywhere else
 
 
 def _cpu_count() -> int:
@@ -25,7 +26,10 @@ def _cpu_count() -> int:
 class Settings(BaseSettings):
     """Every knob of the service; ``PCS_<NAME>`` in the environment (e.g. ``PCS_MAX_POINTS=50000``)."""
 
-    model_config = SettingsConfigDict(env_prefix="PCS_", env_file=None, extra="ignore", frozen=True)
+    # hide_input_in_errors: a ValidationError's text (a traceback, a log line) never shows a value, the API key's
+    # included; ``describe`` shows those that are not secret
+    model_config = SettingsConfigDict(env_prefix="PCS_", env_file=None, extra="ignore", frozen=True,
+                                      hide_input_in_errors=True)
 
     model_dir: Path = Field(Path("models"), description="folder holding manifest.json and the .onnx files")
     threads: int = Field(1, ge=1, le=256, description="ONNX Runtime intra-op threads per inference")
@@ -49,3 +53,57 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=1, le=65535, description="port of `pcserve serve`")
     log_level: str = Field("INFO", pattern="^(DEBUG|INFO|WARNING|ERROR|CRITICAL)$", description="log level")
     warmup: bool = Field(True, description="run every model once before readiness turns true")
+
+    @field_validator("host")
+    @classmethod
+    def _a_bind_address(cls, value: str) -> str:
+        # empty: asyncio's create_server (uvicorn) binds every interface for host ''
+        if not value.strip():
+            raise ValueError("expected a bind address (e.g. 127.0.0.1 or 0.0.0.0), got an empty one")
+        return value.strip()
+
+    @field_validator("api_key")
+    @classmethod
+    def _a_usable_key(cls, value: SecretStr | None) -> SecretStr | None:
+        # An empty key let in any request that sent an empty X-API-Key; one with a trailing newline (read from a
+        # secret file) or other characters an HTTP header cannot carry as they are could never be matched.
+        if value is None:
+            return None
+        key = value.get_secret_value()
+        if not key:
+            raise ValueError("is empty; unset it to serve without a key")
+        if key != key.strip():
+            raise ValueError("starts or ends with whitespace (a trailing newline from a secret file?); "
+                             "remove it")
+        if not (key.isascii() and key.isprintable()):
+            raise ValueError("expected printable ASCII characters (it travels in an HTTP header)")
+        return value
+
+
+class SettingsError(ValueError):
+    """Bad ``PCS_*`` variables; the message names each one, and shows its value unless it is a secret."""
+
+
+def describe(error: ValidationError) -> str:
+    """``'PCS_MAX_CONCURRENCY='0': Input should be ...; ...'`` for ``error`` of ``Settings()`` from the environment
+    (the API key's value never shown)."""
+    parts = []
+    for err in error.errors():
+        field = str(err["loc"][0]) if err.get("loc") else ""
+        name = "PCS_" + field.upper()
+        msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        if field in SECRETS:
+            parts.append(f"{name} (value not shown): {msg}")
+            continue
+        value = repr(os.environ.get(name, err.get("input")))
+        value = value if len(value) <= 80 else f"{value[:80]}... ({len(value)} characters)"
+        parts.append(f"{name}={value}: {msg}")
+    return "; ".join(parts)
+
+
+def from_env() -> Settings:
+    """The settings of the environment; SettingsError naming every bad ``PCS_*`` variable."""
+    try:
+        return Settings()
+    except ValidationError as e:
+        raise SettingsError(f"bad settings in the environment: {describe(e)}") from None

@@ -1,0 +1,291 @@
+"""The service's core under stress: start-up failures, shutdown, the queue's accounting under cancellation and
+after close, timeouts in the metrics, request ids, and the settings (the API key never shown)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import re
+import threading
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.cli import main as cli_main
+from service.errors import InferenceTimeout, NotReady
+from service.metrics import Metrics
+from service.runtime import InferenceQueue
+from service.settings import Settings
+from tests.service.test_service_errors import SMALL, Gated, _error
+from tests.service.test_service_ops import MODELS
+
+BODY = b'{"points": [[0.1, 0.0, 0.0], [0.0, 0.1, 0.0]], "num_points": 16}'
+
+
+class _Records(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+
+def _scope(path: str, method: str = "POST", body: bytes = BODY) -> dict:
+    return {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method, "scheme": "http",
+            "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+            "client": ("127.0.0.1", 1), "server": ("testserver", 80),
+            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]}
+
+
+async def _call(app, path: str = "/complete", method: str = "POST", body: bytes = BODY) -> list[dict]:
+    """One request straight through the ASGI app; the client stays connected until the task ends."""
+    messages = [{"type": "http.request", "body": body, "more_body": False}]
+    sent: list[dict] = []
+    forever = asyncio.Event()
+
+    async def receive() -> dict:
+        if messages:
+            return messages.pop(0)
+        await forever.wait()
+        return {"type": "http.disconnect"}
+
+    async def send(message: dict) -> None:
+        sent.append(message)
+
+    await app(_scope(path, method, body), receive, send)
+    return sent
+
+
+async def _until(condition, what: str, seconds: float = 20.0) -> None:
+    for _ in range(int(seconds / 0.01)):
+        if condition():
+            return
+        await asyncio.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _requests(text: str, status: str) -> float:
+    m = re.search(rf'pcs_requests_total\{{method="POST",route="/complete",status="{status}"\}} (\S+)', text)
+    return float(m.group(1)) if m else 0.0
+
+
+# ------------------------------------------------------------------------------------------- the queue
+
+
+def test_cancelled_requests_free_their_place_exactly_once(make_client):
+    """A request cancelled while it waits for a slot (as uvicorn cancels what is left when its graceful-shutdown
+    time runs out) gives its place back at once; one cancelled while its inference runs keeps the slot until the
+    thread ends, then frees it; neither is counted as a success, and the in-flight gauges come back to rest."""
+    holder = {}
+
+    def wrap(p):
+        holder["gated"] = Gated(p)
+        return holder["gated"]
+
+    with make_client(wrap=wrap, max_concurrency=1, queue_size=2) as c:
+        queue = c.app.state.runtime.queue
+        before = c.get("/metrics").text
+
+        async def scenario() -> None:
+            running = asyncio.create_task(_call(c.app))
+            await _until(lambda: queue.running == 1, "the first inference to start")
+            waiting = asyncio.create_task(_call(c.app))
+            await _until(lambda: len(queue._slots._waiters or ()) == 1, "the second request to wait for a slot")
+            assert queue.admitted == 2
+            waiting.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await waiting
+            assert queue.admitted == 1 and queue.running == 1  # its place back, once
+            running.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await running
+            assert queue.admitted == 1 and queue.running == 1  # the thread still runs: it keeps its slot
+            holder["gated"].gate.set()
+            await _until(lambda: queue.admitted == 0, "the thread to give its slot back")
+            assert queue.running == 0 and queue._slots._value == 1
+
+        c.portal.call(scenario)
+        assert c.post("/complete", json=SMALL).status_code == 200  # the slot is free for the next caller
+        assert queue.admitted == 0 and queue._slots._value == 1
+        after = c.get("/metrics").text
+        assert _requests(after, "200") == _requests(before, "200") + 1  # the last one only
+        assert "pcs_queue_depth 0.0" in after and "pcs_inference_in_flight 0.0" in after
+        assert "pcs_http_requests_in_flight 1.0" in after  # this /metrics request alone
+
+
+def test_a_timeout_the_work_notices_first_is_counted():
+    """A batch (or a scene) that sees its deadline pass between clouds raises the 504 itself, sometimes before the
+    loop's own timer fires (on a busy machine): that 504 was missing from pcs_rejected_total{reason="timeout"}."""
+    metrics = Metrics()
+    queue = InferenceQueue(1, 0, 30.0, 1, metrics)
+
+    def work() -> None:
+        raise InferenceTimeout("deadline passed after 3 of 40 clouds")
+
+    async def one() -> None:
+        async with queue.admit() as ticket:
+            await ticket.run(work)
+
+    with pytest.raises(InferenceTimeout):
+        asyncio.run(one())
+    assert metrics.registry.get_sample_value("pcs_rejected_total", {"reason": "timeout"}) == 1
+    assert queue.admitted == 0 and queue.running == 0
+    queue.close()
+
+
+def test_work_after_close_is_503_and_gives_its_place_back():
+    """A request admitted before the queue closed and run after: it took a slot, then the shut-down pool refused
+    the work with RuntimeError (a 500) and slot and place stayed taken for good."""
+    queue = InferenceQueue(1, 1, 30.0, 4, Metrics())
+
+    async def late() -> None:
+        async with queue.admit() as ticket:
+            queue.close()
+            await ticket.run(lambda: None)
+
+    with pytest.raises(NotReady) as e:
+        asyncio.run(late())
+    assert e.value.headers["Retry-After"] == "4"
+    assert queue.admitted == 0 and queue.running == 0 and queue._slots._value == 1
+    with pytest.raises(NotReady, match="shutting down"):
+        queue.admit()  # nothing new once closed
+
+
+# ------------------------------------------------------------------------------------------- lifespan
+
+
+def test_shutdown_is_not_ready_and_waits_for_running_work_without_blocking_the_loop(pipeline, make_settings):
+    """At shutdown readiness is 503 at once and the running inference finishes (drained, not cut off); the wait
+    for it ran on the event loop and blocked it: nothing else was served meanwhile."""
+    app = create_app(make_settings(max_concurrency=1, queue_size=0), pipeline_factory=lambda _: pipeline,
+                     scene_factory=lambda _: None)
+    gate = threading.Event()
+    finished: list[bool] = []
+    probes: list[int] = []
+
+    def work() -> None:
+        finished.append(gate.wait(20))  # False: nobody opened the gate, the loop was blocked
+
+    async def main() -> None:
+        async with app.router.lifespan_context(app):
+            runtime = app.state.runtime
+            ready = await _call(app, "/v2/health/ready", "GET", b"")
+            assert ready[0]["status"] == 200
+            ticket = runtime.queue.admit()
+            inference = asyncio.create_task(ticket.run(work))
+            await _until(lambda: runtime.queue.running == 1, "the inference to start")
+
+            async def meanwhile() -> None:  # runs only if the loop is free while the shutdown waits
+                await _until(lambda: not runtime.ready, "the shutdown to begin")
+                probes.append((await _call(app, "/v2/health/ready", "GET", b""))[0]["status"])
+                gate.set()
+
+            helper = asyncio.create_task(meanwhile())
+        await helper
+        await inference
+        assert runtime.queue.running == 0 and runtime.queue.admitted == 0
+
+    asyncio.run(main())
+    assert finished == [True]  # the inference ran to its end before the lifespan was over
+    assert probes == [503]
+
+
+def test_a_start_up_failure_of_any_kind_is_logged_as_one_line(pipeline, make_settings):
+    """A warm-up or scene pipeline that fails with something other than ModelLoadError stopped start-up with no
+    line in the service's JSON log (only ModelLoadError was logged)."""
+
+    def broken(_):
+        raise RuntimeError("onnxruntime: invalid graph")
+
+    app = create_app(make_settings(), pipeline_factory=lambda _: pipeline, scene_factory=broken)
+    handler = _Records()
+    logger = logging.getLogger("service.app")
+    logger.addHandler(handler)
+    try:
+        with pytest.raises(RuntimeError, match="invalid graph"), TestClient(app):
+            pass
+    finally:
+        logger.removeHandler(handler)
+    critical = [r for r in handler.records if r.levelno == logging.CRITICAL]
+    assert len(critical) == 1
+    assert critical[0].getMessage() == "start-up failed: RuntimeError: onnxruntime: invalid graph"
+    assert app.state.metrics.registry.get_sample_value("pcs_ready") == 0
+
+
+def test_not_ready_before_start_up_sends_the_configured_retry_after(make_settings):
+    c = TestClient(create_app(make_settings(retry_after_s=7)))  # no `with`: no lifespan, no models
+    r = c.post("/complete", json=SMALL)
+    _error(r, 503, "not_ready")
+    assert r.headers["retry-after"] == "7"  # was 1 whatever PCS_RETRY_AFTER_S said
+
+
+# ------------------------------------------------------------------------------------------- request ids
+
+
+def test_a_request_id_ending_in_a_newline_is_not_echoed(client):
+    """``re.match`` with ``$`` let ``abc\\n`` through; it came back, line break and all, in X-Request-ID."""
+    for bad in ("abc\n", "abc\r", "a" * 129, "", "a b", "a\x00"):
+        rid = client.get("/v2/health/live", headers={"X-Request-ID": bad}).headers["x-request-id"]
+        assert re.fullmatch(r"[0-9a-f]{32}", rid), (bad, rid)
+    ok = "A-z.0:9_" + "x" * 120
+    assert client.get("/v2/health/live", headers={"X-Request-ID": ok}).headers["x-request-id"] == ok
+
+
+# ------------------------------------------------------------------------------------------- settings
+
+
+@pytest.mark.parametrize("key", ["", "s3cret-key\n", " s3cret-key", "s3cret\x01key", "s3cret-ключ"])
+def test_an_unusable_api_key_is_refused_without_showing_it(key, make_settings):
+    """An empty PCS_API_KEY let in every request that sent an empty X-API-Key (and refused the rest); a key with a
+    trailing newline (from a secret file), a control or a non-ASCII character could never be matched."""
+    with pytest.raises(ValueError, match="api_key") as e:
+        make_settings(api_key=key)
+    if key:
+        assert key not in str(e.value) and "s3cret" not in str(e.value)
+    make_settings(api_key="s3cret key-1")  # a space inside is fine
+
+
+def test_an_empty_api_key_no_longer_lets_an_empty_header_in(make_client):
+    with pytest.raises(ValueError, match="api_key"), make_client(api_key=""):
+        pass
+
+
+def test_environment_errors_name_the_variable_and_never_the_key(monkeypatch, capsys):
+    monkeypatch.setenv("PCS_MAX_CONCURRENCY", "0")
+    monkeypatch.setenv("PCS_API_KEY", "hunter2-secret\n")
+    with pytest.raises(ValueError) as e:
+        create_app()  # as `uvicorn service.app:app` builds it: the message said max_concurrency, not the variable
+    text = str(e.value)
+    assert "PCS_MAX_CONCURRENCY='0'" in text and "PCS_API_KEY" in text and "hunter2" not in text
+    assert "hunter2" not in repr(e.value.__cause__) and e.value.__suppress_context__
+    assert cli_main(["models", "--models-dir", str(MODELS)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("pcserve models: bad settings") and "PCS_API_KEY" in err and "hunter2" not in err
+    monkeypatch.delenv("PCS_MAX_CONCURRENCY")
+    monkeypatch.setenv("PCS_API_KEY", "hunter2-secret")
+    assert Settings().api_key.get_secret_value() == "hunter2-secret"
+
+
+def test_an_empty_bind_address_is_refused_by_its_name(monkeypatch, capsys):
+    """PCS_HOST='' was taken (asyncio binds every interface for ''); `pcserve serve` then blamed --host."""
+    with pytest.raises(ValueError, match="host"):
+        Settings(host=" ")
+    assert Settings(host=" 0.0.0.0 ").host == "0.0.0.0"
+    monkeypatch.setenv("PCS_HOST", "")
+    monkeypatch.setenv("PCS_MODEL_DIR", str(MODELS))
+    assert cli_main(["serve"]) == 1
+    err = capsys.readouterr().err
+    assert "PCS_HOST=''" in err and "bind address" in err and "--host" not in err
+
+
+def test_the_input_points_histogram_resolves_scenes_up_to_their_limit(make_settings):
+    metrics = Metrics()
+    limit = make_settings().max_scene_points
+    metrics.points_in.observe(300_000)
+    metrics.points_in.observe(limit)
+    top = max(b for b in metrics.points_in._upper_bounds if b != float("inf"))
+    assert top >= limit  # the largest scene allowed is in a bucket of its own, not only in +Inf
+    assert metrics.registry.get_sample_value("pcs_input_points_bucket", {"le": "200000.0"}) == 0
+    assert metrics.registry.get_sample_value("pcs_input_points_bucket", {"le": f"{top:.1f}"}) == 2
