@@ -2,22 +2,25 @@
 PY      ?= python3.11
 VENV    ?= .venv
 BIN     := $(VENV)/bin
-HOST    ?= 127.0.0.1
-PORT    ?= 8000
+# `make serve` binds PCS_HOST / PCS_PORT when they are set (as `pcserve serve` does); HOST= / PORT= override both
+HOST    ?= $(or $(PCS_HOST),127.0.0.1)
+PORT    ?= $(or $(PCS_PORT),8000)
+# the installers themselves, pinned like everything else (a fresh clone gets the same ones every time)
+BOOTSTRAP := pip==26.3.1 setuptools==84.2.1 wheel==0.48.0
 
-.PHONY: serve test lint venv-serve venv-dev clean data gallery
+.PHONY: serve test lint venv-serve venv-dev clean gallery
 
 # Runtime only (no torch): what the service needs.
 $(BIN)/.serve-installed: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip setuptools wheel
+	$(BIN)/pip install -q $(BOOTSTRAP)
 	$(BIN)/pip install -q -e '.[serve]'
 	touch $@
 
 # Everything the tests need: serve + train (torch 2.13.0 CPU) + dev tools.
 $(BIN)/.dev-installed: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip setuptools wheel
+	$(BIN)/pip install -q $(BOOTSTRAP)
 	$(BIN)/pip install -q -e '.[serve,train,dev]'
 	touch $(BIN)/.serve-installed $@
 
