@@ -22,5 +22,6 @@ def live() -> Health:
 def ready(request: Request) -> Health:
     runtime = getattr(request.app.state, "runtime", None)
     if runtime is None or not runtime.ready:
-        raise NotReady("models are not loaded yet (or the server is shutting down)", headers={"Retry-After": "1"})
+        retry = str(request.app.state.settings.retry_after_s)  # PCS_RETRY_AFTER_S, as every other 503 says
+        raise NotReady("models are not loaded yet (or the server is shutting down)", headers={"Retry-After": retry})
     return Health(status="ready", ready=True)

@@ -219,6 +219,9 @@ def test_not_ready_before_start_up_sends_the_configured_retry_after(make_setting
     r = c.post("/complete", json=SMALL)
     _error(r, 503, "not_ready")
     assert r.headers["retry-after"] == "7"  # was 1 whatever PCS_RETRY_AFTER_S said
+    for probe in ("/v2/health/ready", "/readyz"):  # the readiness probe's 503 too
+        r = c.get(probe)
+        assert r.status_code == 503 and r.headers["retry-after"] == "7"
 
 
 # ------------------------------------------------------------------------------------------- request ids
