@@ -125,6 +125,7 @@ def check_points(values: Any, max_points: int, name: str = "points", columns: tu
     InvalidInput (422) or TooManyPoints (413) otherwise."""
     if isinstance(values, list):  # parsed JSON, where numpy would also take "1.5" and true as numbers
         _check_json_numbers(values, name, shape)
+        _check_rows(values, name, shape)
     try:
         with np.errstate(all="ignore"):  # what does not convert to a finite value is reported below
             arr = np.asarray(values, dtype=np.float64)
@@ -143,6 +144,20 @@ def check_points(values: Any, max_points: int, name: str = "points", columns: tu
         raise InvalidInput(f"{name}: {int((~finite).sum())} point(s) with NaN or Inf or beyond float32's range "
                            f"(first at index {int(np.flatnonzero(~finite)[0])})")
     return arr
+
+
+def _check_rows(rows: list, name: str, shape: str) -> None:
+    """InvalidInput naming the row when a JSON point list mixes rows and numbers or rows of different lengths
+    (numpy's own message for both speaks of an 'inhomogeneous shape')."""
+    nested = [isinstance(row, list) for row in rows]
+    if any(nested) and not all(nested):
+        i = nested.index(not nested[0])
+        raise InvalidInput(f"{name}: expected {shape}; row {i} is {'a list' if nested[i] else 'a number'} where row 0 "
+                           f"is {'a list' if nested[0] else 'a number'}")
+    if all(nested) and len({len(row) for row in rows}) > 1:
+        i = next(i for i, row in enumerate(rows) if len(row) != len(rows[0]))
+        raise InvalidInput(f"{name}: expected {shape}, every row of one length; row 0 has {len(rows[0])} values, "
+                           f"row {i} has {len(rows[i])}")
 
 
 def _check_json_numbers(rows: list, name: str, shape: str) -> None:

@@ -127,9 +127,16 @@ def _tensor_values(t: TensorIn, binary: bytes, offset: int) -> tuple[np.ndarray,
             raise InvalidInput(f"inputs.{t.name}: expected its values in 'data' or, in binary, a "
                                f"'binary_data_size' parameter; got neither")
         # the tensor holds values of its datatype, as its binary form does: JSON numbers are rounded to it (an FP16
-        # tensor's 0.1 is float16's 0.0999755859375 either way; beyond FP16's range is Inf, refused later)
+        # tensor's 0.1 is float16's 0.0999755859375 either way); a finite number beyond its datatype's range is
+        # refused here, by that datatype's name
+        numbers = _flat_numbers(t.data, f"inputs.{t.name}")
         with np.errstate(over="ignore"):
-            values = _flat_numbers(t.data, f"inputs.{t.name}").astype(dtype).astype(np.float64)
+            values = numbers.astype(dtype).astype(np.float64)
+        beyond = np.isfinite(numbers) & ~np.isfinite(values)
+        if beyond.any():
+            i = int(np.flatnonzero(beyond)[0])
+            raise InvalidInput(f"inputs.{t.name}.data: {numbers[i]:g} (value {i}) is beyond {t.datatype}'s range "
+                               f"(+-{float(np.finfo(dtype).max):g})")
     else:
         if t.data is not None:
             raise InvalidInput(f"inputs.{t.name}: has both 'data' and 'binary_data_size'; give one")

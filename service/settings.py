@@ -48,7 +48,8 @@ class Settings(BaseSettings):
     max_scene_points: int = Field(500_000, ge=1, description="most points in one /reconstruct-scene scan")
     max_batch_items: int = Field(64, ge=1, le=10_000,
                                  description="most clouds in one /complete/batch request or cars in one KITTI frame")
-    api_key: SecretStr | None = Field(None, description="when set, /complete* and /v2/models* need it")
+    api_key: SecretStr | None = Field(None,
+                                      description="when set, /complete*, /reconstruct-scene and /v2/models* need it")
     host: str = Field("127.0.0.1", description="bind address of `pcserve serve`")
     port: int = Field(8000, ge=1, le=65535, description="port of `pcserve serve`")
     log_level: str = Field("INFO", pattern="^(DEBUG|INFO|WARNING|ERROR|CRITICAL)$", description="log level")

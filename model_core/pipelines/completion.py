@@ -121,7 +121,8 @@ def open_session(name: str, entry: dict[str, Any], models_dir: str | Path, threa
         raise ModelLoadError(f"model {name!r}: onnxruntime cannot load {path}: {e}") from e
 
 
-def _check_box(box: Any) -> None:
+def check_box(box: Any) -> None:
+    """ValueError unless ``box`` is a Box3D of a vehicle's size within reach of the sensor (what ``complete`` takes)."""
     if not isinstance(box, Box3D):
         raise ValueError(f"box: expected a Box3D, got {type(box).__name__}")
     if np.abs(box.center).max() > SENSOR_LIMIT_M:
@@ -187,7 +188,7 @@ class CompletionPipeline:
         net = self.models[name]
         pts = as_points(points, "points", min_points=1)
         if box is not None:
-            _check_box(box)
+            check_box(box)
         if isinstance(num_points, bool) or not isinstance(num_points, int | np.integer) or not (
             1 <= num_points <= net.num_dense
         ):

@@ -13,7 +13,7 @@ from starlette.responses import JSONResponse, Response
 from model_core.data.cloud import count_lines
 from model_core.data.kitti import kitti_frame_objects, read_kitti_calib, read_kitti_labels, read_velodyne_bin
 from model_core.geometry.transforms import wrap_angle
-from model_core.pipelines.completion import CompletionResult
+from model_core.pipelines.completion import CompletionResult, check_box
 from service import codecs
 from service.codecs import JSON, MULTIPART, PLY, Job
 from service.deps import ApiKey, JsonOrPly, KnownQuery, ModelQuery, RuntimeDep, SettingsDep
@@ -103,6 +103,12 @@ async def complete_kitti(
         kept = [(obj, box, pts) for obj, box, pts in objects if len(pts) >= min_points]
         jobs = [Job(np.ascontiguousarray(pts, dtype=np.float32), box, model, num_points) for _, box, pts in kept]
         index = {id(obj): j for j, obj in enumerate(labels)}  # each object's entry in the label file (label_index)
+        for obj, box, pts in objects:  # a skipped object's box is answered too: it must be a box /complete takes
+            if len(pts) < min_points:
+                try:
+                    check_box(box)
+                except ValueError as e:
+                    raise InvalidInput(f"label: object {index[id(obj)]} ({obj.type}): {e}") from e
         await run_in_threadpool(runtime.check_jobs, jobs,
                                 lambda i: f"label: object {index[id(kept[i][0])]} ({kept[i][0].type}): ")
         t0 = time.perf_counter()

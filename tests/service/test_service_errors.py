@@ -316,7 +316,8 @@ def test_unsupported_upload_extension(client):
 @pytest.mark.parametrize("payload,needle", [
     ({"points": []}, "points"),
     ({"points": [[1, 2]]}, "shape"),
-    ({"points": [[1, 2, 3], [4, 5]]}, "points"),
+    ({"points": [[1, 2, 3], [4, 5]]}, "every row of one length; row 0 has 3 values, row 1 has 2"),
+    ({"points": [1.0, [1, 2], [1, 2, 3]]}, "row 1 is a list where row 0 is a number"),
     ({"points": [[1, 2, 3, 4]]}, "shape"),
     ({"points": [["a", 2, 3]]}, "points"),
     ({"points": "nope"}, "points"),

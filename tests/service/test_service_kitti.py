@@ -118,6 +118,21 @@ def test_a_car_facing_any_way_comes_back_in_its_box_with_its_heading(client, yaw
     assert inside.mean() > 0.95, inside.mean()
 
 
+@pytest.mark.parametrize(("center", "size", "message"), [
+    ([40.0, 10.0, -1.0], [4.2, 0.005, 1.5], "box: expected a vehicle's size"),
+    ([3.3e7, 10.0, -1.0], [4.2, 1.8, 1.5], "box: expected a centre within"),
+])
+def test_a_skipped_objects_box_is_checked_like_any_other(client, frame, center, size, message):
+    """An object with no points in its box comes back skipped, with its box: that box must be one /complete would
+    take (an impossible one was echoed with a 200)."""
+    lab = box_to_kitti_label(Box3D(np.array(center), np.array(size), 1.0), CALIB)
+    (h, w, l), (x, y, z) = lab.dims_hwl, lab.location
+    label = (_label_text() + f"Car 0.00 0 0.0 100.0 100.0 200.0 200.0 {h:.4f} {w:.4f} {l:.4f} {x:.4f} {y:.4f} "
+             f"{z:.4f} {lab.rotation_y:.6f}\n")
+    r = client.post("/complete/kitti", files=dict(frame, label=("000000.txt", label.encode())))
+    assert f"label: object 5 (Car): {message}" in _error(r, 422, "invalid_input")
+
+
 def test_vans_on_request_and_ply_answer(client, frame):
     r = client.post("/complete/kitti", files=frame, params={"num_points": 64, "include_van": True},
                     headers={"Accept": PLY})

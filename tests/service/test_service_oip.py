@@ -340,9 +340,9 @@ def test_json_data_holds_values_of_its_datatype_as_binary_data_does():
         np.testing.assert_array_equal(got.job.points, tensor.astype(np.float32))
         np.testing.assert_array_equal(got.job.points, binary.job.points)
         np.testing.assert_array_equal(got.job.box.to_array(), binary.job.box.to_array())
-    with pytest.raises(InvalidInput, match="Inf"):
+    with pytest.raises(InvalidInput, match=r"inputs.points.data: 100000 \(value 0\) is beyond FP16's range"):
         decode_infer(json.dumps({"inputs": [_points([1e5, 0.0, 0.0], datatype="FP16")]}).encode(), None,
-                     max_points=10, model="s2unet")
+                     max_points=10, model="s2unet")  # named by its own datatype, not blamed on float32
 
 
 def test_an_empty_outputs_list_asks_for_every_output(client):

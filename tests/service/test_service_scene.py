@@ -162,6 +162,7 @@ def test_npy_scene_with_colour_columns_is_read_like_the_json_body(client, room, 
     ("body", "status", "needle"),
     [
         ({"points": [[0, 0, 0, 1]]}, 422, "(N, 3) x y z or (N, 6)"),
+        ({"points": [[0.1, 0.2, 0.0], [0.5, 0.1, 0.4, 200, 180, 150]]}, 422, "row 0 has 3 values, row 1 has 6"),
         ({"points": []}, 422, "at least one point"),
         ({}, 422, "points: field required"),
         ({"points": [[0, 0, 0]], "mesh_resolution": 65}, 422, "mesh_resolution"),
