@@ -28,6 +28,9 @@ def free_port(host: str = "127.0.0.1") -> int:
 def listen(host: str = "127.0.0.1", port: int = 0) -> socket.socket:
     """A TCP socket listening on `host`:`port` (0: a free port the OS picks); a clear error when it is taken."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    if sys.platform != "win32":  # as uvicorn binds: a port left in TIME_WAIT by a finished server is free again
+        # (on POSIX a port another socket listens on still fails, which the message below is for)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))
         sock.listen(2048)  # uvicorn's default backlog

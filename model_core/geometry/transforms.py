@@ -37,7 +37,8 @@ def wrap_angle(angle: float) -> float:
     if -math.pi <= angle < math.pi:
         return angle
     wrapped = math.fmod(angle + math.pi, 2 * math.pi)
-    return (wrapped + 2 * math.pi if wrapped < 0 else wrapped) - math.pi
+    out = (wrapped + 2 * math.pi if wrapped < 0 else wrapped) - math.pi
+    return -math.pi if out >= math.pi else out  # a hair below -pi rounds up to pi itself
 
 
 def rotation_z(yaw: float) -> np.ndarray:

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Request
 
 from service import oip
 from service.deps import ApiKey, RuntimeDep
-from service.errors import NotFound, brief, responses
+from service.errors import NotFound, ProtocolErrorResponse, brief, responses
 from service.schemas import ModelInfo, ModelList, TensorMetadata
 
 router = APIRouter(tags=["models"], dependencies=[ApiKey])
@@ -49,10 +49,14 @@ def list_models(runtime: RuntimeDep) -> ModelList:
     return ModelList(models=[_info(n, runtime.model_entry(n)) for n in runtime.model_names()])
 
 
-@router.get("/v2/models/{name}", response_model=ModelInfo, responses=responses(401, 404, 503),
+# its errors come in the protocol's shape (service.errors._OIP_ROUTE), as the ready and infer routes' do
+_ERRORS = responses(401, 404, 503, model=ProtocolErrorResponse)
+
+
+@router.get("/v2/models/{name}", response_model=ModelInfo, responses=_ERRORS,
             summary="One model: the protocol's metadata, then version, sha256, graph, frame, metrics")
 @router.get("/v2/models/{name}/versions/{version}", response_model=ModelInfo, include_in_schema=False,
-            responses=responses(401, 404, 503))
+            responses=_ERRORS)
 def get_model(name: str, request: Request, runtime: RuntimeDep) -> ModelInfo:
     info = _info(name, runtime.model_entry(name))
     version = request.path_params.get("version")

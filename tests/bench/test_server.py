@@ -93,6 +93,20 @@ def test_a_taken_port_fails_at_once_with_a_clear_message(other_server):
     assert srv.proc is None and asked == []  # no server started, nothing else probed
 
 
+def test_a_port_a_finished_server_used_can_be_listened_on_again():
+    """A port whose last server closed its connections first (TIME_WAIT, for a minute on Linux) is free to listen
+    on, as uvicorn's own --port binds it (SO_REUSEADDR): a rerun on the same port must not fail as 'in use'."""
+    first = bench.server.listen("127.0.0.1", 0)
+    port = first.getsockname()[1]
+    client = socket.create_connection(("127.0.0.1", port))
+    accepted, _ = first.accept()
+    accepted.close()  # the server's side closes first: the port's connection waits in TIME_WAIT
+    client.recv(1)
+    client.close()
+    first.close()
+    bench.server.listen("127.0.0.1", port).close()
+
+
 def test_missing_models_say_so_in_the_first_line(tmp_path):
     with pytest.raises(RuntimeError) as err, Server({**SETTINGS, "PCS_MODEL_DIR": str(tmp_path)}, cwd=ROOT):
         pass

@@ -109,3 +109,5 @@ def test_wrap_angle_is_the_same_angle_in_minus_pi_to_pi():
     np.testing.assert_allclose(np.cos(wrapped), np.cos(angles), atol=1e-9)
     np.testing.assert_allclose(np.sin(wrapped), np.sin(angles), atol=1e-9)
     assert wrap_angle(np.pi) == -np.pi and wrap_angle(0.3) == 0.3
+    below = np.nextafter(-np.pi, -4.0)  # a hair below -pi: (below + pi) mod 2 pi rounds to 2 pi
+    assert -np.pi <= wrap_angle(below) < np.pi and abs(abs(wrap_angle(below)) - np.pi) < 1e-12

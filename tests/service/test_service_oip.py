@@ -146,6 +146,20 @@ def test_openapi_documents_the_protocol_and_its_examples_work(client):
         assert r.json()["outputs"][0]["shape"] == [example["value"]["parameters"]["num_points"], 3]
 
 
+def test_openapi_documents_the_model_metadata_errors_in_the_shape_they_come_in(client):
+    """GET /v2/models/{name} answers its errors in the protocol's shape: its OpenAPI must say so (a client generated
+    from the spec reads ``error`` as a string there), as it does for the ready and infer routes."""
+    spec = client.get("/openapi.json").json()
+    for status in ("401", "404", "503"):
+        ref = spec["paths"]["/v2/models/{name}"]["get"]["responses"][status]["content"]["application/json"]["schema"]
+        assert ref["$ref"].endswith("/ProtocolErrorResponse"), (status, ref)
+    r = client.get("/v2/models/nope")
+    assert r.status_code == 404 and isinstance(r.json()["error"], str)
+    # the list route keeps the service's shape, and says so
+    ref = spec["paths"]["/v2/models"]["get"]["responses"]["401"]["content"]["application/json"]["schema"]
+    assert ref["$ref"].endswith("/ErrorResponse")
+
+
 def _points(data, shape=None, datatype="FP32", **extra) -> dict:
     shape = shape if shape is not None else [len(data) // 3, 3]
     return {"name": "points", "datatype": datatype, "shape": shape, "data": data, **extra}
