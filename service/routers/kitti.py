@@ -67,9 +67,16 @@ def _decode_frame(velodyne: bytes, label: bytes, calib: bytes, max_points: int, 
         raise InvalidInput(f"label: {wanted} {' or '.join(classes)} objects, at most {max_objects} are completed "
                            "in one request")
     try:
-        return labels, kitti_frame_objects(scan, labels, calibration, classes)
+        objects = kitti_frame_objects(scan, labels, calibration, classes)
     except ValueError as e:  # a label box the geometry refuses (non-positive size)
         raise InvalidInput(f"label: {e}") from e
+    index = {id(obj): j for j, obj in enumerate(labels)}  # each object's entry in the label file (label_index)
+    for obj, box, _ in objects:  # every box the answer holds, skipped objects' too, is one /complete takes
+        try:
+            check_box(box)
+        except ValueError as e:
+            raise InvalidInput(f"label: object {index[id(obj)]} ({obj.type}): {e}") from e
+    return index, objects
 
 
 @router.post("/complete/kitti", summary="Complete every car of a KITTI frame", openapi_extra=_BODY,
@@ -98,17 +105,10 @@ async def complete_kitti(
             velodyne, label, calib = [await codecs.form_file(form, f).read() for f in ("velodyne", "label", "calib")]
         finally:  # free the spooled uploads now
             await form.close()
-        labels, objects = await run_in_threadpool(_decode_frame, velodyne, label, calib, settings.max_points, classes,
-                                                   settings.max_batch_items)
+        index, objects = await run_in_threadpool(_decode_frame, velodyne, label, calib, settings.max_points, classes,
+                                                  settings.max_batch_items)
         kept = [(obj, box, pts) for obj, box, pts in objects if len(pts) >= min_points]
         jobs = [Job(np.ascontiguousarray(pts, dtype=np.float32), box, model, num_points) for _, box, pts in kept]
-        index = {id(obj): j for j, obj in enumerate(labels)}  # each object's entry in the label file (label_index)
-        for obj, box, pts in objects:  # a skipped object's box is answered too: it must be a box /complete takes
-            if len(pts) < min_points:
-                try:
-                    check_box(box)
-                except ValueError as e:
-                    raise InvalidInput(f"label: object {index[id(obj)]} ({obj.type}): {e}") from e
         await run_in_threadpool(runtime.check_jobs, jobs,
                                 lambda i: f"label: object {index[id(kept[i][0])]} ({kept[i][0].type}): ")
         t0 = time.perf_counter()
