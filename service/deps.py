@@ -24,7 +24,7 @@ async def get_runtime(request: Request) -> Runtime:
     runtime: Runtime | None = getattr(request.app.state, "runtime", None)
     if runtime is None:  # the Retry-After of PCS_RETRY_AFTER_S, as once loaded (it said 1 whatever the setting)
         retry = str(request.app.state.settings.retry_after_s)
-        raise NotReady("models are not loaded yet", headers={"Retry-After": retry})
+        raise NotReady("models are not loaded yet (or the server is shutting down)", headers={"Retry-After": retry})
     runtime.check_ready()
     return runtime
 

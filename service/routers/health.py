@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 
-from service.errors import NotReady, responses
+from service.deps import get_runtime
+from service.errors import responses
 from service.schemas import Health
 
 router = APIRouter(tags=["operations"])
@@ -19,9 +20,6 @@ def live() -> Health:
 @router.get("/v2/health/ready", response_model=Health, responses=responses(503),
             summary="Readiness: models loaded and warmed up")
 @router.get("/readyz", response_model=Health, include_in_schema=False)
-def ready(request: Request) -> Health:
-    runtime = getattr(request.app.state, "runtime", None)
-    if runtime is None or not runtime.ready:
-        retry = str(request.app.state.settings.retry_after_s)  # PCS_RETRY_AFTER_S, as every other 503 says
-        raise NotReady("models are not loaded yet (or the server is shutting down)", headers={"Retry-After": retry})
+async def ready(request: Request) -> Health:
+    await get_runtime(request)  # NotReady (503, PCS_RETRY_AFTER_S) before start-up ends and once shutdown begins
     return Health(status="ready", ready=True)

@@ -8,7 +8,6 @@ from typing import Any
 
 from fastapi import APIRouter, Request
 
-from service import oip
 from service.deps import ApiKey, RuntimeDep
 from service.errors import NotFound, ProtocolErrorResponse, brief, responses
 from service.schemas import ModelInfo, ModelList, TensorMetadata
@@ -21,7 +20,6 @@ DATATYPES = {"float16": "FP16", "float32": "FP32", "float64": "FP64", "int32": "
 INFER_INPUTS = [TensorMetadata(name="points", datatype="FP32", shape=[-1, 3]),
                 TensorMetadata(name="box", datatype="FP32", shape=[7])]
 INFER_OUTPUTS = [TensorMetadata(name="points", datatype="FP32", shape=[-1, 3])]
-assert tuple(t.name for t in INFER_INPUTS) == oip.INPUTS and tuple(t.name for t in INFER_OUTPUTS) == oip.OUTPUTS
 
 
 def graph_tensors(spec: dict[str, Any]) -> list[TensorMetadata]:

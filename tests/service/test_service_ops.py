@@ -65,6 +65,10 @@ def test_models(client):
     assert one["frame"] == entry["frame"] and one["metrics"] == entry["metrics"]
     # the protocol's metadata: a completion model's tensors are those its infer route takes and gives
     assert [t["name"] for t in one["inputs"]] == ["points", "box"] and [t["name"] for t in one["outputs"]] == ["points"]
+    from service import oip
+
+    assert tuple(t["name"] for t in one["inputs"]) == oip.INPUTS  # the infer route's own tensor names
+    assert tuple(t["name"] for t in one["outputs"]) == oip.OUTPUTS
     # a scene model's are its graph's, a named dimension -1
     det = client.get("/v2/models/votenet").json()
     assert [t["name"] for t in det["inputs"]] == list(manifest["votenet"]["inputs"])
