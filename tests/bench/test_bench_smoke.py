@@ -350,30 +350,17 @@ def test_gemm_ceiling_times_the_layer_in_three_runtimes():
 
 
 def test_overhead_in_turn_alternates_pipeline_and_requests():
-    import threading
-    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-
     from bench.load import overhead_in_turn
+    from tests.bench.local_http import local_server
 
     calls: list[str] = []
 
-    class Handler(BaseHTTPRequestHandler):
-        def do_POST(self):  # noqa: N802 (http.server's name)
-            body = self.rfile.read(int(self.headers["Content-Length"]))
-            calls.append(body.decode())
-            code = 500 if body == b"fail" else 200
-            self.send_response(code)
-            self.send_header("Content-Length", "2")
-            self.end_headers()
-            self.wfile.write(b"ok")
+    def answer(method: str, path: str, body: bytes) -> int:  # each request in turn, before its answer goes out
+        calls.append(body.decode())
+        return 500 if body == b"fail" else 200
 
-        def log_message(self, *args):
-            pass
-
-    srv = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    threading.Thread(target=srv.serve_forever, daemon=True).start()
-    url = f"http://127.0.0.1:{srv.server_address[1]}/complete"
-    try:
+    with local_server(answer) as (port, _):
+        url = f"http://127.0.0.1:{port}/complete"
         bodies = {"binary": (b"binary", {}), "json": (b"json", {})}
         out = overhead_in_turn(url, bodies, lambda: calls.append("pipeline"), runs=3)
         # 2 warm-up rounds, then 3 timed ones, each starting one further along
@@ -391,9 +378,6 @@ def test_overhead_in_turn_alternates_pipeline_and_requests():
         out = overhead_in_turn(url, {"binary": (b"binary", {})}, lambda: SimpleNamespace(timing_ms=next(timings)),
                                runs=3)
         assert out["network_ms"]["p50"] == 71.0 and out["forward_ms"]["p50"] == 51.0
-    finally:
-        srv.shutdown()
-        srv.server_close()
 
 
 def test_decode_bench_decodes_every_format_to_the_same_cloud():

@@ -9,9 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import httpx
@@ -20,6 +18,7 @@ import pytest
 import bench.server
 from bench.__main__ import parse_args
 from bench.server import Server
+from tests.bench.local_http import local_server
 
 ROOT = Path(__file__).resolve().parents[2]
 SETTINGS = {"PCS_MODEL_DIR": str(ROOT / "models"), "PCS_THREADS": "1", "PCS_LOG_LEVEL": "WARNING",
@@ -28,27 +27,9 @@ SETTINGS = {"PCS_MODEL_DIR": str(ROOT / "models"), "PCS_THREADS": "1", "PCS_LOG_
 
 @pytest.fixture
 def other_server():
-    """Another HTTP server on 127.0.0.1 that answers 200 to everything and records the paths it was asked."""
-    asked: list[str] = []
-
-    class Handler(BaseHTTPRequestHandler):
-        def do_GET(self):  # noqa: N802 (http.server's name)
-            asked.append(self.path)
-            self.send_response(200)
-            self.send_header("Content-Length", "2")
-            self.end_headers()
-            self.wfile.write(b"ok")
-
-        def log_message(self, *args):
-            pass
-
-    srv = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    threading.Thread(target=srv.serve_forever, daemon=True).start()
-    try:
-        yield srv.server_address[1], asked
-    finally:
-        srv.shutdown()
-        srv.server_close()
+    """Another HTTP server on 127.0.0.1 that answers 200 to everything and records what it was asked."""
+    with local_server() as (port, asked):
+        yield port, asked
 
 
 def _alive(pid: int) -> bool:
