@@ -80,6 +80,10 @@ class InferenceTimeout(ServiceError):
     """The per-request deadline passed."""
 
 
+class ClientGone(ServiceError):
+    """The client closed the connection while its request waited for, or ran on, the queue."""
+
+
 # The mapping: exception class -> (HTTP status, error code). Subclasses are looked up along the MRO.
 STATUS: dict[type[Exception], tuple[int, str]] = {
     MalformedInput: (400, "malformed_input"),
@@ -95,6 +99,7 @@ STATUS: dict[type[Exception], tuple[int, str]] = {
     Overloaded: (503, "overloaded"),
     NotReady: (503, "not_ready"),
     InferenceTimeout: (504, "timeout"),
+    ClientGone: (499, "client_closed_request"),  # nginx's code, as for a body cut off (CLIENT_CLOSED below)
 }
 
 

@@ -24,7 +24,8 @@ class Metrics:
         self.queue_depth = Gauge("pcs_queue_depth", "admitted requests waiting for an inference slot", registry=r)
         self.in_flight = Gauge("pcs_inference_in_flight", "inferences running now", registry=r)
         self.http_in_flight = Gauge("pcs_http_requests_in_flight", "HTTP requests being served now", registry=r)
-        self.rejected = Counter("pcs_rejected_total", "requests refused by the queue", ["reason"], registry=r)
+        self.rejected = Counter("pcs_rejected_total", "requests the queue did not answer: queue_full, timeout, "
+                                "client_gone", ["reason"], registry=r)
         # up to PCS_MAX_SCENE_POINTS' default: every scene over 200,000 points fell in +Inf alone
         self.points_in = Histogram("pcs_input_points", "points per input cloud or scene",
                                    buckets=(1, 16, 64, 256, 1024, 2048, 4096, 10_000, 50_000, 200_000, 500_000),

@@ -4,7 +4,10 @@
 at once, with a Retry-After), runs at most ``max_concurrency`` of them in its own thread pool and gives each a
 deadline from the moment its decoded input is handed over (``InferenceTimeout``; the upload before that has its own
 limit, ``BodyLimitMiddleware``). A slot stays taken until its thread really finishes, even after a timeout, so a
-timed-out request never lets more work onto the CPUs than configured. Nothing here sees an HTTP request.
+timed-out request never lets more work onto the CPUs than configured. A request whose client has hung up
+(``admit``'s ``disconnected``, asked every ``poll_s`` while the request waits) gives its place back without running
+(``ClientGone``), or, once running, stops at its work's next check (``Ticket.expired``). Nothing here sees an HTTP
+request.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ import asyncio
 import contextvars
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
@@ -22,7 +25,7 @@ from model_core.pipelines.completion import CompletionPipeline, CompletionResult
 from model_core.pipelines.scene import TASKS as SCENE_TASKS
 from model_core.pipelines.scene import ScenePipeline, SceneResult
 from service.codecs import Job
-from service.errors import InferenceTimeout, InvalidInput, NotFound, NotReady, Overloaded, brief
+from service.errors import ClientGone, InferenceTimeout, InvalidInput, NotFound, NotReady, Overloaded, brief
 from service.metrics import Metrics
 from service.settings import Settings
 
@@ -33,10 +36,12 @@ log = logging.getLogger("service.runtime")
 class Ticket:
     """One admitted request: holds its place in the queue until released (by ``run``'s thread or on exit)."""
 
-    def __init__(self, queue: InferenceQueue) -> None:
+    def __init__(self, queue: InferenceQueue, disconnected: Callable[[], Awaitable[bool]] | None = None) -> None:
         self._queue = queue
+        self.disconnected = disconnected  # whether the client has hung up (None: never asked)
         self.wait_ms = 0.0  # from ``run`` to a free slot
         self._stop_at = float("inf")  # time.monotonic() of the deadline, once ``run`` has set it
+        self._gone = False  # the client hung up (set on the loop, read by the work's thread)
         self._released = False
         self._handed_over = False
 
@@ -46,8 +51,9 @@ class Ticket:
             self._queue._leave()
 
     def expired(self) -> bool:
-        """Whether the deadline has passed (thread-safe): lets work of several steps stop after a 504."""
-        return time.monotonic() > self._stop_at
+        """Whether the deadline has passed or the client has hung up (thread-safe): lets work of several steps stop
+        once nobody waits for it."""
+        return self._gone or time.monotonic() > self._stop_at
 
     async def run(self, fn: Callable[[], T]) -> T:
         """Run ``fn`` in the queue's thread pool once a slot is free, within ``timeout_s`` of this call."""
@@ -63,8 +69,9 @@ class Ticket:
 
 class InferenceQueue:
     def __init__(self, max_concurrency: int, queue_size: int, timeout_s: float, retry_after_s: int,
-                 metrics: Metrics) -> None:
+                 metrics: Metrics, poll_s: float = 0.1) -> None:
         self.max_concurrency = max_concurrency
+        self.poll_s = poll_s  # how often a waiting request asks whether its client is still there
         self.capacity = max_concurrency + queue_size
         self.timeout_s = timeout_s
         self.retry_after_s = retry_after_s
@@ -79,8 +86,9 @@ class InferenceQueue:
         self.metrics.in_flight.set(self.running)
         self.metrics.queue_depth.set(self.admitted - self.running)
 
-    def admit(self) -> Ticket:
-        """A place in the queue, or Overloaded (never waits); NotReady once ``close`` has begun."""
+    def admit(self, disconnected: Callable[[], Awaitable[bool]] | None = None) -> Ticket:
+        """A place in the queue, or Overloaded (never waits); NotReady once ``close`` has begun. ``disconnected``
+        (Starlette's ``Request.is_disconnected``) tells whether the client has hung up."""
         if self.closed:
             raise NotReady("the server is shutting down", headers={"Retry-After": str(self.retry_after_s)})
         if self.admitted >= self.capacity:
@@ -89,7 +97,7 @@ class InferenceQueue:
                              headers={"Retry-After": str(self.retry_after_s)})
         self.admitted += 1
         self._gauges()
-        return Ticket(self)
+        return Ticket(self, disconnected)
 
     def _leave(self) -> None:
         self.admitted -= 1
@@ -99,15 +107,38 @@ class InferenceQueue:
         self.metrics.rejected.labels("timeout").inc()
         return InferenceTimeout(f"request took longer than the {self.timeout_s:g} s limit")
 
+    async def _await(self, ticket: Ticket, future: asyncio.Future[T], deadline: float) -> T:
+        """``future``'s result, TimeoutError at the loop time ``deadline``, or ClientGone as soon as the ticket's
+        client has hung up (asked every ``poll_s``). Leaves ``future`` running when it gives up."""
+        loop = asyncio.get_running_loop()
+        while True:
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                raise TimeoutError
+            wait = remaining if ticket.disconnected is None else min(remaining, self.poll_s)
+            done, _ = await asyncio.wait({future}, timeout=wait)
+            if done:
+                return future.result()
+            if ticket.disconnected is not None and await ticket.disconnected():
+                ticket._gone = True
+                self.metrics.rejected.labels("client_gone").inc()
+                raise ClientGone("the client closed the connection before its answer was ready")
+
     async def _run(self, ticket: Ticket, fn: Callable[[], T]) -> T:
         loop = asyncio.get_running_loop()
         deadline, queued_at = loop.time() + self.timeout_s, time.perf_counter()
         ticket._stop_at = time.monotonic() + self.timeout_s  # the same instant on the clock threads can read
+        slot = asyncio.ensure_future(self._slots.acquire())
         try:
-            async with asyncio.timeout_at(deadline):
-                await self._slots.acquire()
-        except TimeoutError:
-            raise self._timeout() from None
+            await self._await(ticket, slot, deadline)
+        except BaseException as e:
+            if slot.done() and not slot.cancelled():
+                self._slots.release()  # acquired in the same instant as the timeout or the hang-up
+            else:
+                slot.cancel()
+            if isinstance(e, TimeoutError):
+                raise self._timeout() from None
+            raise
         ticket.wait_ms = (time.perf_counter() - queued_at) * 1e3
         ctx = contextvars.copy_context()  # keeps the request id in log records written by the thread
         try:
@@ -129,8 +160,7 @@ class InferenceQueue:
 
         future.add_done_callback(done)
         try:
-            async with asyncio.timeout_at(deadline):
-                return await asyncio.shield(future)
+            return await self._await(ticket, future, deadline)
         except TimeoutError:
             raise self._timeout() from None
         except InferenceTimeout:  # the work saw its deadline pass (``Ticket.expired``) before the loop's timer ran

@@ -108,7 +108,7 @@ async def complete(request: Request, runtime: RuntimeDep, settings: SettingsDep,
     if kind not in codecs.BODY_TYPES:
         raise UnsupportedMediaType(f"Content-Type: {kind or 'none'} is not read here; "
                                    f"send one of {', '.join(codecs.BODY_TYPES)}")
-    async with runtime.queue.admit() as ticket:
+    async with runtime.queue.admit(request.is_disconnected) as ticket:
         t0 = time.perf_counter()
         job = await _job_from_request(request, kind, settings.max_points, box, model, num_points)
         runtime.validate(job)
@@ -129,7 +129,7 @@ async def complete_batch(request: Request, runtime: RuntimeDep, settings: Settin
     kind = codecs.media_type(request.headers.get("content-type"))
     if kind != JSON:
         raise UnsupportedMediaType(f"Content-Type: {kind or 'none'} is not read here; send {JSON}")
-    async with runtime.queue.admit() as ticket:
+    async with runtime.queue.admit(request.is_disconnected) as ticket:
         jobs = await run_in_threadpool(codecs.decode_batch, await request.body(), settings.max_points,
                                        settings.max_batch_items)
         await run_in_threadpool(runtime.check_jobs, jobs, lambda i: f"items.{i}.")

@@ -85,7 +85,7 @@ async def infer(name: str, request: Request, runtime: RuntimeDep, settings: Sett
     if kind not in ("", JSON, OCTET):
         raise UnsupportedMediaType(f"Content-Type: {kind} is not read here; send {JSON} (or {OCTET} with "
                                    f"{oip.HEADER_LENGTH}), or none")
-    async with runtime.queue.admit() as ticket:
+    async with runtime.queue.admit(request.is_disconnected) as ticket:
         t0 = time.perf_counter()
         body = await request.body()
         req = await run_in_threadpool(oip.decode_infer, body, request.headers.get(oip.HEADER_LENGTH),

@@ -98,7 +98,7 @@ async def complete_kitti(
         raise UnsupportedMediaType(f"Content-Type: {kind or 'none'} is not read here; send {MULTIPART}")
     classes = ("Car", "Van") if include_van else ("Car",)
     name = runtime.check_options(model, num_points)
-    async with runtime.queue.admit() as ticket:
+    async with runtime.queue.admit(request.is_disconnected) as ticket:
         form = await codecs.read_form(request, max_files=3)
         try:
             codecs.check_form_fields(form, ("velodyne", "label", "calib"))

@@ -80,7 +80,7 @@ async def reconstruct_scene(
         raise UnsupportedMediaType(f"Content-Type: {kind or 'none'} is not read here; "
                                    f"send one of {', '.join(codecs.BODY_TYPES)}")
     query = {"score_threshold": score_threshold, "max_objects": max_objects, "mesh_resolution": mesh_resolution}
-    async with runtime.queue.admit() as ticket:
+    async with runtime.queue.admit(request.is_disconnected) as ticket:
         t0 = time.perf_counter()
         points, options = await _read(request, kind, settings.max_scene_points, query)
         decode_ms = (time.perf_counter() - t0) * 1e3

@@ -413,6 +413,7 @@ class Gated:
         self.inner, self.delay = inner, delay
         self.models, self.default = inner.models, inner.default
         self.gate = threading.Event()
+        self.calls = 0  # inferences started
 
     def warmup(self) -> None:
         pass
@@ -421,6 +422,7 @@ class Gated:
         return self.inner.prepare(*args, **kwargs)
 
     def complete(self, *args, **kwargs):
+        self.calls += 1
         self.gate.wait(timeout=20)
         time.sleep(self.delay)
         return self.inner.complete(*args, **kwargs)

@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.cli import main as cli_main
-from service.errors import InferenceTimeout, NotReady
+from service.errors import ClientGone, InferenceTimeout, NotReady
 from service.metrics import Metrics
 from service.runtime import InferenceQueue
 from service.settings import Settings
@@ -39,16 +39,18 @@ def _scope(path: str, method: str = "POST", body: bytes = BODY) -> dict:
             "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]}
 
 
-async def _call(app, path: str = "/complete", method: str = "POST", body: bytes = BODY) -> list[dict]:
-    """One request straight through the ASGI app; the client stays connected until the task ends."""
+async def _call(app, path: str = "/complete", method: str = "POST", body: bytes = BODY,
+                hang_up: asyncio.Event | None = None) -> list[dict]:
+    """One request straight through the ASGI app; the client stays connected until the task ends, or until
+    ``hang_up`` is set."""
     messages = [{"type": "http.request", "body": body, "more_body": False}]
     sent: list[dict] = []
-    forever = asyncio.Event()
+    gone = hang_up or asyncio.Event()
 
     async def receive() -> dict:
         if messages:
             return messages.pop(0)
-        await forever.wait()
+        await gone.wait()
         return {"type": "http.disconnect"}
 
     async def send(message: dict) -> None:
@@ -113,6 +115,75 @@ def test_cancelled_requests_free_their_place_exactly_once(make_client):
         assert _requests(after, "200") == _requests(before, "200") + 1  # the last one only
         assert "pcs_queue_depth 0.0" in after and "pcs_inference_in_flight 0.0" in after
         assert "pcs_http_requests_in_flight 1.0" in after  # this /metrics request alone
+
+
+def test_a_client_that_hangs_up_while_queued_gives_its_place_back_without_running(make_client):
+    """A request whose client closes the connection while it waits for a slot leaves the queue at once (499,
+    counted as pcs_rejected_total{reason="client_gone"}) instead of running an inference nobody reads when its
+    turn comes; the request ahead of it, whose client stays, is answered as usual."""
+    holder = {}
+
+    def wrap(p):
+        holder["gated"] = Gated(p)
+        return holder["gated"]
+
+    with make_client(wrap=wrap, max_concurrency=1, queue_size=2) as c:
+        queue = c.app.state.runtime.queue
+
+        async def scenario() -> tuple[list[dict], list[dict]]:
+            running = asyncio.create_task(_call(c.app))
+            await _until(lambda: queue.running == 1, "the first inference to start")
+            hang_up = asyncio.Event()
+            waiting = asyncio.create_task(_call(c.app, hang_up=hang_up))
+            await _until(lambda: queue.admitted == 2, "the second request to wait for a slot")
+            hang_up.set()
+            gone = await asyncio.wait_for(waiting, 5)
+            assert queue.admitted == 1 and queue.running == 1  # its place back while the first still runs
+            holder["gated"].gate.set()
+            return await asyncio.wait_for(running, 20), gone
+
+        first, gone = c.portal.call(scenario)
+        assert first[0]["status"] == 200 and gone[0]["status"] == 499
+        assert b"client_closed_request" in gone[1]["body"]
+        assert holder["gated"].calls == 1  # the second request never ran
+        assert queue.admitted == 0 and queue._slots._value == 1
+        assert 'pcs_rejected_total{reason="client_gone"} 1.0' in c.get("/metrics").text
+
+
+def test_running_work_stops_at_its_next_check_once_the_client_has_hung_up():
+    """Once a client hangs up, the waiting request is answered at once and the work's own check
+    (``Ticket.expired``, what a batch asks between clouds) turns true, so its thread stops early; the slot stays
+    taken until that thread has ended."""
+    metrics = Metrics()
+    queue = InferenceQueue(1, 0, 30.0, 1, metrics, poll_s=0.01)
+    here = threading.Event()
+    steps = []
+
+    def work(ticket) -> None:
+        here.set()
+        while not ticket.expired():
+            steps.append(1)
+            threading.Event().wait(0.005)
+            assert len(steps) < 2000, "the work was never told to stop"
+
+    async def one() -> None:
+        left = False
+
+        async def disconnected() -> bool:
+            return left
+
+        async with queue.admit(disconnected) as ticket:
+            task = asyncio.create_task(ticket.run(lambda: work(ticket)))
+            await _until(here.is_set, "the work to start")
+            left = True
+            with pytest.raises(ClientGone):
+                await asyncio.wait_for(task, 5)
+        await _until(lambda: queue.running == 0, "the thread to end and give its slot back")
+
+    asyncio.run(one())
+    assert queue.admitted == 0 and queue._slots._value == 1
+    assert metrics.registry.get_sample_value("pcs_rejected_total", {"reason": "client_gone"}) == 1
+    queue.close()
 
 
 def test_a_timeout_the_work_notices_first_is_counted():
