@@ -39,6 +39,9 @@ class S2UNetConfig:
     local_input: int = 0  # width of the observed-points feature of each coarse point (0 = off, the paper's; LocalInput)
     local_input_k: int = 8  # input points it looks at per coarse point
     thickness: float = 0.0  # bound on each patch's learned half-thickness (0 = off, the paper's; PatchThickness)
+    neighbours: int = 0  # neighbouring patches each dense point attends over (0 = off, the paper's; NeighbourAttention)
+    neighbour_dim: int = 16  # width of that attention's queries, keys and values
+    neighbour_scale: float = 0.02  # length unit of its relative positions (about twice the dense points' spacing)
 
     @property
     def num_dense(self) -> int:
@@ -333,6 +336,66 @@ class PatchThickness(nn.Module):
         return (s * patch_normals(dense)).unsqueeze(2) * self.sign
 
 
+class NeighbourAttention(nn.Module):
+    """Every dense point attends over the copies of the k nearest *other* coarse points' patches, where they were
+    placed by the head (pass one), and moves by what it sees: a term added to the head's raw offsets.
+
+    Not in the paper (docs/completion_experiments.md, stage 14). PU-GAN attends over all expanded points; the group
+    attention above only sees a point's own r copies, which share one feature and differ only by their grid code, and
+    the trained network left it unused (gamma ~1e-4). This is REFERENCES.md's other local form: the keys are the
+    k * r copies of neighbouring patches, so a patch can see where its neighbours put their points (the gaps between
+    patches are where S2U-Net trails PCN). Logits are q . key / sqrt(D) minus a learned multiple of the squared
+    distance between the two copies; values are [value (D) | the key copy's position], and the attended position
+    minus the query's own is the direction towards its neighbours' points. [expanded feature | attended] -> hidden ->
+    3, whose last layer starts at zero, so a network grown by this branch computes exactly what it computed before.
+    Positions are taken relative to the query's coarse point and divided by `scale`, which keeps the squared
+    distances well conditioned in float32. Cost: P * r * k * r * (D + 3) per sample for the attention map.
+    """
+
+    def __init__(self, c: int, k: int, dim: int, hidden: int, scale: float) -> None:
+        super().__init__()
+        self.k, self.scale, self.norm = k, scale, 1 / math.sqrt(dim)
+        self.query = nn.Conv1d(c, dim, 1)
+        self.key = nn.Conv1d(c, dim, 1)
+        self.value = nn.Conv1d(c, dim, 1)
+        self.sharpness = nn.Parameter(torch.zeros(1))  # softplus(0) = 0.69 per squared scale unit
+        self.mix = nn.Conv1d(c + dim + 3, hidden, 1)
+        self.out = nn.Conv1d(hidden, 3, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def nearest(self, coarse: torch.Tensor, subset: torch.Tensor | None) -> torch.Tensor:
+        """(B, P', k) indices into `coarse` (B, P, 3) of the k nearest other coarse points of the rows `subset`."""
+        d = torch.cdist(select_points(coarse, subset), coarse)  # (B, P', P)
+        return d.topk(self.k + 1, dim=2, largest=False).indices[:, :, 1:]  # the nearest is the point itself
+
+    def forward(self, h: torch.Tensor, dense: torch.Tensor, seeds: torch.Tensor, key_h: torch.Tensor,
+                key_dense: torch.Tensor, key_index: torch.Tensor) -> torch.Tensor:
+        """Queries: h (B, C, P', r), their positions dense (B, P', r, 3), their coarse points seeds (B, P', 3).
+        Keys: the patches key_h (B, C, Q, r) at key_dense (B, Q, r, 3); key_index (B, P', k) picks each query
+        patch's k of them. -> raw offset term (B, 3, P', r)."""
+        b, _, p, r = h.shape
+        rows = key_index.reshape(b, 1, -1, 1)  # (B, 1, P'k, 1)
+
+        def gather(t: torch.Tensor) -> torch.Tensor:  # (B, X, Q, r) -> (B, P', X, k r)
+            x = torch.gather(t, 2, rows.expand(-1, t.shape[1], -1, r))  # (B, X, P'k, r)
+            return x.reshape(b, t.shape[1], p, -1).transpose(1, 2)
+
+        q = pointwise(self.query, h).permute(0, 2, 3, 1)  # (B, P', r, D)
+        keys = gather(pointwise(self.key, key_h))  # (B, P', D, kr)
+        values = gather(pointwise(self.value, key_h))  # (B, P', D, kr)
+        centre = seeds.unsqueeze(2)  # (B, P', 1, 3)
+        xq = (dense - centre) / self.scale  # (B, P', r, 3)
+        xk = (gather(key_dense.permute(0, 3, 1, 2)) - centre.transpose(2, 3)) / self.scale  # (B, P', 3, kr)
+        d2 = (xq * xq).sum(3, keepdim=True) + (xk * xk).sum(2, keepdim=True) - 2 * (xq @ xk)  # (B, P', r, kr)
+        logits = (q @ keys) * self.norm - F.softplus(self.sharpness) * d2
+        beta = torch.softmax(logits, dim=3)  # (B, P', r, kr)
+        seen = beta @ torch.cat([values, xk], dim=2).transpose(2, 3)  # (B, P', r, D + 3)
+        seen = torch.cat([seen[..., :-3], seen[..., -3:] - xq], dim=3).permute(0, 3, 1, 2)  # (B, D + 3, P', r)
+        x = torch.relu(pointwise(self.mix, torch.cat([h, seen], dim=1)))  # (B, hidden, P', r)
+        return pointwise(self.out, x)  # (B, 3, P', r)
+
+
 class S2UNet(nn.Module):
     """points (B, N, 3) -> (coarse (B, P, 3), dense (B, P*r, 3)), canonical object frame; FPS to 16384 is outside."""
 
@@ -350,14 +413,33 @@ class S2UNet(nn.Module):
         self.fold = FoldHead(c, cfg.latent, cfg.fold_head) if cfg.fold_head else None
         self.local = LocalInput(c, cfg.local_input, cfg.local_input_k, 64) if cfg.local_input else None
         self.thick = PatchThickness(c, cfg.up_ratio, cfg.thickness) if cfg.thickness else None
+        self.neighbours = (NeighbourAttention(c, cfg.neighbours, cfg.neighbour_dim, 64, cfg.neighbour_scale)
+                           if cfg.neighbours else None)
 
     def forward(self, points: torch.Tensor, coarse_subset: torch.Tensor | None = None):
         """`coarse_subset` (P',) or (B, P') int64 expands only those coarse points (training on a budget,
-        `select_points`); None = all."""
+        `select_points`); None = all. With the neighbour attention, training also runs the patches of the subset's
+        neighbours (without gradient), so the subset's output equals the same rows of the full expansion."""
         feature = self.encoder(points)  # (B, latent)
         coarse = self.coarse(feature)  # (B, P, 3)
-        seeds = select_points(coarse, coarse_subset)  # (B, P', 3)
-        feat = self.features(coarse, feature, coarse_subset)  # (B, C, P')
+        seeds, feat, h, raw = self._patches(points, feature, coarse, coarse_subset)
+        if self.neighbours is not None:
+            raw = raw + self._neighbour_term(points, feature, coarse, coarse_subset, seeds, h, raw)
+        dense = self._place(seeds, raw)  # (B, P', r, 3)
+        if self.thick is not None:
+            dense = dense + self.thick(dense, feat)  # (B, P', r, 3)
+        return coarse, dense.reshape(points.shape[0], -1, 3)  # (B, P'*r, 3)
+
+    def _place(self, seeds: torch.Tensor, raw: torch.Tensor) -> torch.Tensor:
+        """Dense points (B, P', r, 3): the raw offsets (B, 3, P', r), tanh-bounded, around their coarse points."""
+        return seeds.unsqueeze(2) + (self.cfg.offset_scale * torch.tanh(raw)).permute(0, 2, 3, 1)
+
+    def _patches(self, points: torch.Tensor, feature: torch.Tensor, coarse: torch.Tensor,
+                 subset: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The patches of the coarse points `subset` (None = all): their (refined) coarse points (B, P', 3),
+        features (B, C, P'), expanded features (B, C, P', r) and the head's raw offsets (B, 3, P', r)."""
+        seeds = select_points(coarse, subset)  # (B, P', 3)
+        feat = self.features(coarse, feature, subset)  # (B, C, P')
         head_local = None
         if self.local is not None:
             feat_local, head_local = self.local(seeds, points)
@@ -373,11 +455,22 @@ class S2UNet(nn.Module):
         raw = self.head[2](self.head[1](hidden))  # (B, 3, P', r)
         if self.fold is not None:
             raw = raw + self.fold(h, seeds, feat, feature)  # (B, 3, P', r)
-        offsets = self.cfg.offset_scale * torch.tanh(raw)  # (B, 3, P', r)
-        dense = seeds.unsqueeze(2) + offsets.permute(0, 2, 3, 1)  # (B, P', r, 3)
-        if self.thick is not None:
-            dense = dense + self.thick(dense, feat)  # (B, P', r, 3)
-        return coarse, dense.reshape(points.shape[0], -1, 3)  # (B, P'*r, 3)
+        return seeds, feat, h, raw
+
+    def _neighbour_term(self, points: torch.Tensor, feature: torch.Tensor, coarse: torch.Tensor,
+                        subset: torch.Tensor | None, seeds: torch.Tensor, h: torch.Tensor,
+                        raw: torch.Tensor) -> torch.Tensor:
+        """NeighbourAttention's term for the raw offsets (B, 3, P', r) of the patches `subset`."""
+        nearest = self.neighbours.nearest(coarse, subset)  # (B, P', k) into the coarse points
+        dense = self._place(seeds, raw)  # (B, P', r, 3), pass one
+        if subset is None:  # every patch is there: the keys are rows of the queries' own tensors
+            return self.neighbours(h, dense, seeds, h, dense, nearest)
+        b, p, k = nearest.shape
+        with torch.no_grad():  # the neighbours' patches, only to be looked at
+            key_seeds, _, key_h, key_raw = self._patches(points, feature, coarse, nearest.reshape(b, p * k))
+            key_dense = self._place(key_seeds, key_raw)  # (B, P'k, r, 3)
+        index = torch.arange(p * k, device=raw.device).view(1, p, k).expand(b, -1, -1)
+        return self.neighbours(h, dense, seeds, key_h, key_dense, index)
 
     def config_dict(self) -> dict:
         return {"arch": "s2unet", **asdict(self.cfg)}
@@ -412,6 +505,8 @@ def widen_state(old: dict[str, torch.Tensor], fresh: dict[str, torch.Tensor], c_
         raise ValueError(f"c_new: expected >= c_old = {c_old} > 0, got {c_new}")
     out: dict[str, torch.Tensor] = {}
     for name, src in old.items():
+        if name.startswith("neighbours."):
+            raise ValueError(f"widen_state: {name}: widening a network with the neighbour attention is not supported")
         if name not in fresh:
             raise ValueError(f"widen_state: {name} of the old network is not in the wide one")
         new = fresh[name]

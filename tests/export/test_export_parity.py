@@ -22,9 +22,12 @@ from model_core.nets.s2unet import S2UNet, S2UNetConfig
                             fold_head=40)),
         S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48,
                             local_input=32, thickness=0.02)),
+        S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48,
+                            neighbours=4)),
         PCN(PCNConfig(num_coarse=128, latent=256, fold_width=64)),
     ],
-    ids=["s2unet", "s2unet-refine", "s2unet-refine-context", "s2unet-fold", "s2unet-local-thickness", "pcn"],
+    ids=["s2unet", "s2unet-refine", "s2unet-refine-context", "s2unet-fold", "s2unet-local-thickness",
+         "s2unet-neighbours", "pcn"],
 )
 def test_onnx_matches_pytorch(net, tmp_path):
     torch.manual_seed(0)
@@ -39,6 +42,8 @@ def test_onnx_matches_pytorch(net, tmp_path):
             torch.nn.init.normal_(layer.weight, std=0.05)
     if getattr(net, "thick", None) is not None:
         torch.nn.init.normal_(net.thick.scale.weight, std=0.5)
+    if getattr(net, "neighbours", None) is not None:
+        torch.nn.init.normal_(net.neighbours.out.weight, std=0.05)
     path = export_onnx(net.eval(), tmp_path / "m.onnx")
     diffs = parity(net, path, PARITY_SIZES)
     assert set(diffs) == set(PARITY_SIZES)
@@ -47,7 +52,7 @@ def test_onnx_matches_pytorch(net, tmp_path):
 
 @pytest.mark.parametrize("net", [
     S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48,
-                        fold_head=40, local_input=32, thickness=0.02)),
+                        fold_head=40, local_input=32, thickness=0.02, neighbours=3)),
     PCN(PCNConfig(num_coarse=128, latent=256, fold_width=64)),
 ], ids=["s2unet", "pcn"])
 def test_parameters_come_back_from_the_onnx_file(net, tmp_path):

@@ -163,6 +163,68 @@ def test_the_thickness_branch_starts_at_zero_and_then_splits_each_patch_along_it
         assert (shift * unit[:, None]).sum(2).abs().max() < 1e-5
 
 
+def test_the_neighbour_attention_starts_at_zero_and_then_moves_copies_by_their_neighbouring_patches():
+    """The neighbour attention (zero last layer) changes nothing at the start. Trained, it moves copies of one
+    patch differently, and expanding a subset (which runs the subset's neighbours without gradient) still gives
+    those points' full outputs, in training mode too."""
+    from dataclasses import replace
+
+    torch.manual_seed(0)
+    cfg = replace(SMALL_S2U, refine=32, head_context=24)
+    base = S2UNet(cfg).eval()
+    grown = S2UNet(replace(cfg, neighbours=3)).eval()
+    missing, unexpected = grown.load_state_dict(base.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("neighbours.") for k in missing)
+    x = torch.randn(1, 40, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(grown(x)[1], base(x)[1], atol=0, rtol=0)
+        torch.nn.init.normal_(grown.neighbours.out.weight, std=0.5)
+        full = grown(x)[1]
+        moved = (full - base(x)[1]).view(32, 16, 3)
+    assert (moved - moved.mean(1, keepdim=True)).abs().max() > 1e-4  # not one shift per patch
+    subset = torch.tensor([[2, 17, 30]])
+    part = grown.train()(x, subset)[1]
+    torch.testing.assert_close(part, full.view(1, 32, 16, 3)[:, subset[0]].reshape(1, -1, 3), atol=1e-5, rtol=0)
+    part.sum().backward()  # the gradient reaches the attention through the queries
+    assert grown.neighbours.out.weight.grad.abs().sum() > 0
+
+
+def test_the_neighbour_attention_sees_only_the_patches_it_is_given(monkeypatch):
+    """A query patch's term depends on the copies of the key patches its index names and on no other patch; and
+    with every key copy at one place, the attended position is exactly that place relative to each query copy."""
+    from model_core.nets import s2unet
+    from model_core.nets.s2unet import NeighbourAttention, pointwise
+
+    torch.manual_seed(0)
+    att = NeighbourAttention(c=8, k=2, dim=4, hidden=16, scale=0.5)
+    torch.nn.init.normal_(att.out.weight, std=0.5)
+    b, p, r = 1, 5, 6
+    h, dense, seeds = torch.randn(b, 8, p, r), torch.randn(b, p, r, 3), torch.randn(b, p, 3)
+    index = torch.tensor([[[1, 2], [0, 2], [3, 4], [0, 1], [2, 3]]])
+    with torch.no_grad():
+        out = att(h, dense, seeds, h, dense, index)
+        moved = dense.clone()
+        moved[:, 4] += 1.0  # as a key, patch 4 is seen by query 2 only (query 4's own copies stay where they were)
+        other = att(h, dense, seeds, h, moved, index)
+    changed = (out - other).abs().amax(dim=(0, 1, 3)) > 1e-6
+    assert changed.tolist() == [False, False, True, False, False]
+
+    seen = {}
+
+    def spy(conv, x):
+        if conv is att.mix:
+            seen["in"] = x
+        return pointwise(conv, x)
+
+    monkeypatch.setattr(s2unet, "pointwise", spy)
+    one_place = torch.zeros(b, p, r, 3) + torch.tensor([0.3, -0.2, 0.1])
+    with torch.no_grad():
+        att(h, dense, seeds, h, one_place, index)
+    position = seen["in"][:, -3:].permute(0, 2, 3, 1)  # (B, P, r, 3), the attended position minus the query's
+    expected = (one_place - dense) / 0.5
+    torch.testing.assert_close(position, expected, atol=1e-5, rtol=0)
+
+
 def test_widening_the_expansion_keeps_what_the_network_computes_and_lets_the_new_channels_learn():
     """widen_state puts a C = 16 network into a C = 24 one (every branch that reads the expansion's features on):
     the wide network's outputs equal the narrow one's, and one backward pass reaches the new channels (the zero
