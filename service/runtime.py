@@ -215,13 +215,15 @@ class Runtime:
         pipeline = factory(settings)
         scene = (scene_factory or default_scene)(settings)
         t1 = time.perf_counter()
+        # the pipelines' own loading time: a factory may hand over pipelines loaded before (``pcserve serve``)
+        load_ms = sum(getattr(p, "load_ms", 0.0) for p in (pipeline, scene) if p is not None)
         if settings.warmup:
             pipeline.warmup()
             if scene is not None:
                 scene.warmup()
         runtime = cls(settings, pipeline, metrics, scene)
         log.info("models loaded", extra={"models": sorted(pipeline.models), "model_dir": str(Path(settings.model_dir)),
-                                          "load_ms": round((t1 - t0) * 1e3, 1),
+                                          "load_ms": round(max(load_ms, (t1 - t0) * 1e3), 1),
                                           "warmup_ms": round((time.perf_counter() - t1) * 1e3, 1)})
         return runtime
 

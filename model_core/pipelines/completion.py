@@ -157,6 +157,7 @@ class CompletionPipeline:
     def __init__(
         self, models_dir: str | Path, threads: int = 2, names: tuple[str, ...] | None = None
     ) -> None:
+        t0 = time.perf_counter()
         manifest = read_manifest(models_dir)
         entries = {k: v for k, v in manifest.get("models", {}).items() if v.get("task") == "completion"}
         if names is not None:
@@ -168,6 +169,7 @@ class CompletionPipeline:
             raise ModelLoadError(f"models: no completion model in {Path(models_dir) / MANIFEST}")
         self.models = {name: CompletionModel(name, e, models_dir, threads) for name, e in entries.items()}
         self.default = "s2unet" if "s2unet" in self.models else sorted(self.models)[0]
+        self.load_ms = (time.perf_counter() - t0) * 1e3  # reading, checking and opening the files
 
     def warmup(self) -> None:
         rng = np.random.default_rng(0)

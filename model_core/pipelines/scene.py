@@ -126,6 +126,7 @@ class ScenePipeline:
     """Detector + shape encoder + decoder of a models folder, loaded once (sha256-checked)."""
 
     def __init__(self, models_dir: str | Path, threads: int = 2, max_input_points: int = 500_000) -> None:
+        t0 = time.perf_counter()
         self.max_input_points = check_count(max_input_points, "max_input_points")
         models_dir = Path(models_dir)
         manifest = read_manifest(models_dir)
@@ -162,6 +163,7 @@ class ScenePipeline:
                                  f"({len(self.class_means)} rows), the {self.detector.name!r} detector's classes "
                                  f"are {self.classes}; expected the same classes in the same order")
         self.extent = float(dec.get("extent", 0.55))
+        self.load_ms = (time.perf_counter() - t0) * 1e3  # reading, checking and opening the files
 
     @property
     def model_versions(self) -> dict[str, str]:

@@ -545,9 +545,18 @@ def test_cli_serve_bad_address(capsys, monkeypatch):
     free = free_port()
     assert cli_main(["serve", "--port", str(free)]) == 0
     assert calls[-1]["port"] == free and calls[-1]["host"] == "127.0.0.1"
-    with TestClient(calls[-1]["app"]) as client:  # the app itself, its models loaded before uvicorn was called
-        assert client.get("/v2/health/ready").status_code == 200
-        assert "s2unet" in {m["name"] for m in client.get("/v2/models").json()["models"]}
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logging.getLogger("service.runtime").addHandler(handler)
+    try:
+        with TestClient(calls[-1]["app"]) as client:  # the app itself, its models loaded before uvicorn was called
+            assert client.get("/v2/health/ready").status_code == 200
+            assert "s2unet" in {m["name"] for m in client.get("/v2/models").json()["models"]}
+    finally:
+        logging.getLogger("service.runtime").removeHandler(handler)
+    loaded = [r for r in records if r.getMessage() == "models loaded"]
+    assert len(loaded) == 1 and loaded[0].load_ms > 1.0  # the loading done before uvicorn, not 0.0
     monkeypatch.setenv("PCS_PORT", str(free))
     assert cli_main(["serve"]) == 0 and calls[-1]["port"] == free
 
