@@ -60,10 +60,15 @@ def check_writable_folder(path: str | os.PathLike[str], name: str) -> Path:
 def write_atomic(path: str | os.PathLike[str], text: str) -> None:
     """``text`` into ``path`` by way of a temporary file beside it, renamed into place: an interrupted run leaves
     the old file or the new one, never a truncated one."""
+    import secrets
+
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
+    # a name of its own per writer (two runs writing one manifest never share a temporary file), created with the
+    # usual permissions (0o666 less the umask; mkstemp's would be 0o600)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
-        tmp.write_text(text)
+        with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), "w") as f:
+            f.write(text)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -76,19 +76,30 @@ def test_train_export_evaluate_synth_and_data_commands_name_what_is_wrong(tmp_pa
 def test_an_interrupted_report_write_keeps_the_previous_report(tmp_path, monkeypatch):
     """A run killed or out of disk while writing its results leaves the last complete report, not half of one."""
     import json
-    from pathlib import Path
 
     out = tmp_path / "results" / "completion"
     write_report(out, {"cd_l1": 10.5}, "# old\n", indent=1)
     assert json.loads(out.with_suffix(".json").read_text()) == {"cd_l1": 10.5}
 
-    real_write = Path.write_text
+    import os
 
-    def disk_full(self, text, *args, **kwargs):
-        real_write(self, text[:3], *args, **kwargs)
-        raise OSError(28, "No space left on device")
+    real_fdopen = os.fdopen
 
-    monkeypatch.setattr(Path, "write_text", disk_full)
+    class DiskFull:
+        def __init__(self, f):
+            self.f = f
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+        def write(self, text):
+            self.f.write(text[:3])
+            raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fdopen", lambda fd, mode: DiskFull(real_fdopen(fd, mode)))
     with pytest.raises(OSError, match="No space"):
         write_report(out, {"cd_l1": 9.9}, "# new\n", indent=1)
     monkeypatch.undo()
@@ -102,3 +113,26 @@ def test_an_interrupted_report_write_keeps_the_previous_report(tmp_path, monkeyp
     write_report(out, {"cd_l1": 9.9}, "# new\n", indent=1)
     assert (json.loads(out.with_suffix(".json").read_text()), out.with_suffix(".md").read_text()) == \
         ({"cd_l1": 9.9}, "# new\n")
+
+
+def test_each_atomic_write_has_a_temporary_file_of_its_own_with_the_usual_permissions(tmp_path, monkeypatch):
+    """Two runs writing one file at once must not write into one temporary file (it was always `.name.tmp`, so one
+    run could rename the other's half-written file into place); the result has the permissions any new file gets
+    (0o666 less the umask), not a private temporary file's 0o600."""
+    import os
+
+    from model_core.cli import write_atomic
+
+    renamed = []
+    real_replace = os.replace
+    monkeypatch.setattr(os, "replace", lambda src, dst: renamed.append(str(src)) or real_replace(src, dst))
+    old_mask = os.umask(0o022)
+    try:
+        write_atomic(tmp_path / "manifest.json", "{}")
+        write_atomic(tmp_path / "manifest.json", "{}\n")
+    finally:
+        os.umask(old_mask)
+    assert len(set(renamed)) == 2 and all(os.path.dirname(r) == str(tmp_path) for r in renamed)
+    assert (tmp_path / "manifest.json").read_text() == "{}\n"
+    assert (tmp_path / "manifest.json").stat().st_mode & 0o777 == 0o644
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.json"]

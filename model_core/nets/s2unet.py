@@ -354,7 +354,7 @@ class NeighbourAttention(nn.Module):
 
     def __init__(self, c: int, k: int, dim: int, hidden: int, scale: float) -> None:
         super().__init__()
-        self.k, self.scale, self.norm = k, scale, 1 / math.sqrt(dim)
+        self.k, self.scale, self.dim, self.norm = k, scale, dim, 1 / math.sqrt(dim)
         self.query = nn.Conv1d(c, dim, 1)
         self.key = nn.Conv1d(c, dim, 1)
         self.value = nn.Conv1d(c, dim, 1)
@@ -375,22 +375,25 @@ class NeighbourAttention(nn.Module):
         Keys: the patches key_h (B, C, Q, r) at key_dense (B, Q, r, 3); key_index (B, P', k) picks each query
         patch's k of them. -> raw offset term (B, 3, P', r)."""
         b, _, p, r = h.shape
-        rows = key_index.reshape(b, 1, -1, 1)  # (B, 1, P'k, 1)
-
-        def gather(t: torch.Tensor) -> torch.Tensor:  # (B, X, Q, r) -> (B, P', X, k r)
-            x = torch.gather(t, 2, rows.expand(-1, t.shape[1], -1, r))  # (B, X, P'k, r)
-            return x.reshape(b, t.shape[1], p, -1).transpose(1, 2)
-
+        d = self.dim
+        # keys, values and positions of every key copy as rows (B Q, r (2D + 3)), and one row gather for all three
+        # (ONNX Gather, where an element-wise torch.gather exports to the slower GatherElements)
+        table = torch.cat([pointwise(self.key, key_h), pointwise(self.value, key_h),
+                           key_dense.permute(0, 3, 1, 2)], dim=1)  # (B, 2D + 3, Q, r)
+        q_rows = table.shape[2]
+        table = table.permute(0, 2, 3, 1).reshape(b * q_rows, -1)  # (B Q, r (2D + 3))
+        offsets = (torch.arange(b, device=h.device) * q_rows).view(b, 1, 1)
+        picked = table.index_select(0, (key_index + offsets).reshape(-1)).view(b, p, -1, 2 * d + 3)  # (B,P',kr,.)
+        keys, values, key_xyz = picked.split([d, d, 3], dim=3)  # (B, P', kr, D | D | 3)
         q = pointwise(self.query, h).permute(0, 2, 3, 1)  # (B, P', r, D)
-        keys = gather(pointwise(self.key, key_h))  # (B, P', D, kr)
-        values = gather(pointwise(self.value, key_h))  # (B, P', D, kr)
         centre = seeds.unsqueeze(2)  # (B, P', 1, 3)
         xq = (dense - centre) / self.scale  # (B, P', r, 3)
-        xk = (gather(key_dense.permute(0, 3, 1, 2)) - centre.transpose(2, 3)) / self.scale  # (B, P', 3, kr)
-        d2 = (xq * xq).sum(3, keepdim=True) + (xk * xk).sum(2, keepdim=True) - 2 * (xq @ xk)  # (B, P', r, kr)
-        logits = (q @ keys) * self.norm - F.softplus(self.sharpness) * d2
+        xk = (key_xyz - centre) / self.scale  # (B, P', kr, 3)
+        d2 = ((xq * xq).sum(3, keepdim=True) + (xk * xk).sum(3).unsqueeze(2)
+              - 2 * (xq @ xk.transpose(2, 3)))  # (B, P', r, kr)
+        logits = (q @ keys.transpose(2, 3)) * self.norm - F.softplus(self.sharpness) * d2
         beta = torch.softmax(logits, dim=3)  # (B, P', r, kr)
-        seen = beta @ torch.cat([values, xk], dim=2).transpose(2, 3)  # (B, P', r, D + 3)
+        seen = beta @ torch.cat([values, xk], dim=3)  # (B, P', r, D + 3)
         seen = torch.cat([seen[..., :-3], seen[..., -3:] - xq], dim=3).permute(0, 3, 1, 2)  # (B, D + 3, P', r)
         x = torch.relu(pointwise(self.mix, torch.cat([h, seen], dim=1)))  # (B, hidden, P', r)
         return pointwise(self.out, x)  # (B, 3, P', r)
