@@ -105,6 +105,9 @@ def load_config(path: str | Path | None, model: str) -> tuple[TrainConfig, S2UNe
     checks.check_model_ranges(model_cfg)
     if model == "s2unet" and model_cfg.knn > model_cfg.num_coarse:
         raise ValueError(f"config: [model] knn: expected <= num_coarse = {model_cfg.num_coarse}, got {model_cfg.knn}")
+    if model == "s2unet" and model_cfg.neighbours >= model_cfg.num_coarse:
+        raise ValueError(f"config: [model] neighbours: expected < num_coarse = {model_cfg.num_coarse} (other coarse "
+                         f"points), got {model_cfg.neighbours}")
     if train_cfg.coarse_subset > model_cfg.num_coarse:
         raise ValueError(f"config: [train] coarse_subset: expected <= [model] num_coarse = {model_cfg.num_coarse}, "
                          f"got {train_cfg.coarse_subset}")

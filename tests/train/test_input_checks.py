@@ -92,6 +92,9 @@ def test_config_rejects_out_of_range_train_values(tmp_path, line, match):
     ("channels = -8\n", r"\[model\] channels: expected an integer >= 1"),
     ("refine = -1\n", r"\[model\] refine: expected an integer >= 0"),
     ("knn = 64\n", r"\[model\] knn: expected <= num_coarse"),
+    ("neighbours = 32\n", r"\[model\] neighbours: expected < num_coarse"),
+    ("neighbours = -1\n", r"\[model\] neighbours: expected an integer >= 0"),
+    ("neighbour_scale = 0.0\n", r"\[model\] neighbour_scale: expected a number > 0"),
     ("num_coarse = 6\n", r"coarse_subset: expected <= \[model\] num_coarse = 6"),
 ])
 def test_config_rejects_out_of_range_model_values(tmp_path, model, match):
