@@ -475,6 +475,8 @@ def train(
         print(f"resuming {ckpt_path} at step {previous['step']}"
               + (f"; [train] changed: {'; '.join(changed)}" if changed else ""))
     data = CarShards(data_dir, split="train")
+    if rank == 0:  # a data folder made for evaluation (a handful of training cars) is easy to train on by mistake
+        print(f"training on {len(data.car_seed)} cars of {data_dir}")
     out.mkdir(parents=True, exist_ok=True)
     step, restored = resume(ckpt_path, model, opt, device, rank, world, cfg.seed)
     if restored is not None:  # the random state the checkpoint left: the run goes on as if never stopped
