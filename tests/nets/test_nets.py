@@ -80,8 +80,9 @@ def test_refine_branch_starts_as_the_network_without_it():
 @pytest.mark.parametrize(
     ("before", "branch", "name", "subset"),
     [({"refine": 32}, {"head_context": 24}, "context", [1, 9]),
-     ({"refine": 32, "head_context": 24}, {"fold_head": 40}, "fold", [3, 30])],
-    ids=["head-context", "fold-head"],
+     ({"refine": 32, "head_context": 24}, {"fold_head": 40}, "fold", [3, 30]),
+     ({"refine": 32, "head_context": 24}, {"neighbours": 3}, "neighbours", [2, 17, 30])],
+    ids=["head-context", "fold-head", "neighbour-attention"],
 )
 def test_a_patch_shaping_branch_starts_as_the_network_without_it_and_then_reshapes_patches(before, branch, name,
                                                                                           subset):
@@ -163,30 +164,23 @@ def test_the_thickness_branch_starts_at_zero_and_then_splits_each_patch_along_it
         assert (shift * unit[:, None]).sum(2).abs().max() < 1e-5
 
 
-def test_the_neighbour_attention_starts_at_zero_and_then_moves_copies_by_their_neighbouring_patches():
-    """The neighbour attention (zero last layer) changes nothing at the start. Trained, it moves copies of one
-    patch differently, and expanding a subset (which runs the subset's neighbours without gradient) still gives
-    those points' full outputs, in training mode too."""
+def test_the_neighbour_attention_trains_on_a_subset_as_it_serves_all_points():
+    """In training a subset's neighbours run without gradient: the subset's output still equals the same rows of
+    the full expansion (per-sample subsets, train mode), and the gradient reaches the attention through the queries."""
     from dataclasses import replace
 
     torch.manual_seed(0)
-    cfg = replace(SMALL_S2U, refine=32, head_context=24)
-    base = S2UNet(cfg).eval()
-    grown = S2UNet(replace(cfg, neighbours=3)).eval()
-    missing, unexpected = grown.load_state_dict(base.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith("neighbours.") for k in missing)
-    x = torch.randn(1, 40, 3)
+    net = S2UNet(replace(SMALL_S2U, refine=32, neighbours=3))
+    torch.nn.init.normal_(net.neighbours.out.weight, std=0.5)
+    x = torch.randn(2, 40, 3)
     with torch.no_grad():
-        torch.testing.assert_close(grown(x)[1], base(x)[1], atol=0, rtol=0)
-        torch.nn.init.normal_(grown.neighbours.out.weight, std=0.5)
-        full = grown(x)[1]
-        moved = (full - base(x)[1]).view(32, 16, 3)
-    assert (moved - moved.mean(1, keepdim=True)).abs().max() > 1e-4  # not one shift per patch
-    subset = torch.tensor([[2, 17, 30]])
-    part = grown.train()(x, subset)[1]
-    torch.testing.assert_close(part, full.view(1, 32, 16, 3)[:, subset[0]].reshape(1, -1, 3), atol=1e-5, rtol=0)
-    part.sum().backward()  # the gradient reaches the attention through the queries
-    assert grown.neighbours.out.weight.grad.abs().sum() > 0
+        full = net.eval()(x)[1].view(2, 32, 16, 3)
+    subset = torch.tensor([[2, 17, 30], [5, 6, 31]])
+    part = net.train()(x, subset)[1]
+    expected = torch.stack([full[i, subset[i]] for i in range(2)]).reshape(2, -1, 3)
+    torch.testing.assert_close(part, expected, atol=1e-5, rtol=0)
+    part.sum().backward()
+    assert net.neighbours.out.weight.grad.abs().sum() > 0 and net.neighbours.query.weight.grad.abs().sum() > 0
 
 
 def test_the_neighbour_attention_sees_only_the_patches_it_is_given(monkeypatch):

@@ -7,6 +7,7 @@ import asyncio
 import logging
 import re
 import threading
+from contextlib import contextmanager
 
 import pytest
 from fastapi.testclient import TestClient
@@ -68,6 +69,20 @@ async def _until(condition, what: str, seconds: float = 20.0) -> None:
     raise AssertionError(f"timed out waiting for {what}")
 
 
+@contextmanager
+def _gated(make_client, **settings):
+    """``with _gated(make_client, max_concurrency=1) as (client, gated):`` an app whose inferences wait behind
+    ``gated.gate`` (``Gated``)."""
+    holder = {}
+
+    def wrap(p):
+        holder["gated"] = Gated(p)
+        return holder["gated"]
+
+    with make_client(wrap=wrap, **settings) as c:
+        yield c, holder["gated"]
+
+
 def _requests(text: str, status: str) -> float:
     m = re.search(rf'pcs_requests_total\{{method="POST",route="/complete",status="{status}"\}} (\S+)', text)
     return float(m.group(1)) if m else 0.0
@@ -80,13 +95,7 @@ def test_cancelled_requests_free_their_place_exactly_once(make_client):
     """A request cancelled while it waits for a slot (as uvicorn cancels what is left when its graceful-shutdown
     time runs out) gives its place back at once; one cancelled while its inference runs keeps the slot until the
     thread ends, then frees it; neither is counted as a success, and the in-flight gauges come back to rest."""
-    holder = {}
-
-    def wrap(p):
-        holder["gated"] = Gated(p)
-        return holder["gated"]
-
-    with make_client(wrap=wrap, max_concurrency=1, queue_size=2) as c:
+    with _gated(make_client, max_concurrency=1, queue_size=2) as (c, gated):
         queue = c.app.state.runtime.queue
         before = c.get("/metrics").text
 
@@ -104,7 +113,7 @@ def test_cancelled_requests_free_their_place_exactly_once(make_client):
             with pytest.raises(asyncio.CancelledError):
                 await running
             assert queue.admitted == 1 and queue.running == 1  # the thread still runs: it keeps its slot
-            holder["gated"].gate.set()
+            gated.gate.set()
             await _until(lambda: queue.admitted == 0, "the thread to give its slot back")
             assert queue.running == 0 and queue._slots._value == 1
 
@@ -121,13 +130,7 @@ def test_a_client_that_hangs_up_while_queued_gives_its_place_back_without_runnin
     """A request whose client closes the connection while it waits for a slot leaves the queue at once (499,
     counted as pcs_rejected_total{reason="client_gone"}) instead of running an inference nobody reads when its
     turn comes; the request ahead of it, whose client stays, is answered as usual."""
-    holder = {}
-
-    def wrap(p):
-        holder["gated"] = Gated(p)
-        return holder["gated"]
-
-    with make_client(wrap=wrap, max_concurrency=1, queue_size=2) as c:
+    with _gated(make_client, max_concurrency=1, queue_size=2) as (c, gated):
         queue = c.app.state.runtime.queue
 
         async def scenario() -> tuple[list[dict], list[dict]]:
@@ -139,13 +142,13 @@ def test_a_client_that_hangs_up_while_queued_gives_its_place_back_without_runnin
             hang_up.set()
             gone = await asyncio.wait_for(waiting, 5)
             assert queue.admitted == 1 and queue.running == 1  # its place back while the first still runs
-            holder["gated"].gate.set()
+            gated.gate.set()
             return await asyncio.wait_for(running, 20), gone
 
         first, gone = c.portal.call(scenario)
         assert first[0]["status"] == 200 and gone[0]["status"] == 499
         assert b"client_closed_request" in gone[1]["body"]
-        assert holder["gated"].calls == 1  # the second request never ran
+        assert gated.calls == 1  # the second request never ran
         assert queue.admitted == 0 and queue._slots._value == 1
         assert 'pcs_rejected_total{reason="client_gone"} 1.0' in c.get("/metrics").text
 
