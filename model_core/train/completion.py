@@ -66,6 +66,8 @@ class TrainConfig:
     repulsion: float = 0.0  # weight of PU-Net's repulsion loss on the expanded points (0 = off, the paper's loss)
     repulsion_h: float = 0.014  # its length scale: sqrt(2) x the wanted spacing (~0.01 for 18k points on a car)
     repulsion_k: int = 4  # neighbours per point
+    fine_emd: float = 0.0  # weight of an EMD term between the expanded points and their GT region (0 = off, the
+    # paper's loss; PU-GAN's reconstruction loss for its dense output; docs/completion_experiments.md, stage 15)
     init_from: str = ""  # warm start: a checkpoint whose matching weights start a new run (see warm_start)
     checkpoint_every: int = 200
     log_every: int = 10
@@ -80,7 +82,7 @@ class TrainConfig:
             positive=("steps", "batch_size", "decay_every", "input_points", "gt_points", "coarse_subset",
                       "emd_subset", "repulsion_k", "checkpoint_every", "log_every"),
             non_negative=("seed", "threads"), positive_float=("lr", "repulsion_h"),
-            non_negative_float=("lr_min", "repulsion"))
+            non_negative_float=("lr_min", "repulsion", "fine_emd"))
         checks.above("train", "lr_decay", self.lr_decay, 0.0, 1.0)
         ramp = self.gamma_ramp
         if not ramp or not all(isinstance(p, tuple) and len(p) == 2 and checks._number(p[0]) and p[0] >= 0
@@ -382,9 +384,9 @@ def _check_run(arch: str, data_dir: str | Path, out: Path, cfg: TrainConfig,
 
 def step_losses(net: nn.Module, model: S2UNet | PCN, inputs: torch.Tensor, gt: torch.Tensor, cfg: TrainConfig,
                 gamma: float, fps_keep: float, rng: np.random.Generator) -> dict[str, torch.Tensor]:
-    """One training step's loss and its terms, {loss, emd_coarse, cd_fine, repulsion}: the expanded coarse points
-    (a random set or a ball, `coarse_subset` of them), EMD(coarse, GT subset) + gamma * CD-L1(fine, the GT region
-    they stand for) (+ repulsion). ``net`` is ``model`` or its DDP wrapper."""
+    """One training step's loss and its terms, {loss, emd_coarse, cd_fine, repulsion, emd_fine}: the expanded coarse
+    points (a random set or a ball, `coarse_subset` of them), EMD(coarse, GT subset) + gamma * CD-L1(fine, the GT
+    region they stand for) (+ repulsion) (+ EMD(fine, that region)). ``net`` is ``model`` or its DDP wrapper."""
     if cfg.coarse_region == "ball":  # placed on this step's coarse cloud (one more encoder pass, no gradient)
         with torch.no_grad():
             subset = ball_subset(model.coarse(model.encoder(inputs)), cfg.coarse_subset, rng)
@@ -394,21 +396,27 @@ def step_losses(net: nn.Module, model: S2UNet | PCN, inputs: torch.Tensor, gt: t
     gt_sub = gt[:, torch.from_numpy(rng.choice(gt.shape[1], cfg.gt_points, replace=False)).to(inputs.device)]
     emd = emd_subset(coarse, gt_sub, cfg.emd_subset).mean()
     scored = fps_kept(fine, fps_keep) if cfg.fine_fps else fine
-    cd = chamfer(scored, expanded_region(gt, coarse, subset, cfg.gt_points, rng)).mean()
+    region = expanded_region(gt, coarse, subset, cfg.gt_points, rng)
+    cd = chamfer(scored, region).mean()
     loss = emd + gamma * cd
     rep = torch.zeros((), device=inputs.device)
     if cfg.repulsion:
         rep = repulsion(fine, cfg.repulsion_h, cfg.repulsion_k).mean()
         loss = loss + cfg.repulsion * rep
-    return {"loss": loss, "emd_coarse": emd, "cd_fine": cd, "repulsion": rep}
+    emd_fine = torch.zeros((), device=inputs.device)
+    if cfg.fine_emd:
+        emd_fine = emd_subset(scored, region, cfg.emd_subset).mean()
+        loss = loss + cfg.fine_emd * emd_fine
+    return {"loss": loss, "emd_coarse": emd, "cd_fine": cd, "repulsion": rep, "emd_fine": emd_fine}
 
 
-LOG_COLUMNS = ["step", "lr", "gamma", "loss", "emd_coarse", "cd_fine", "sec_per_step", "wall_s", "repulsion"]
+LOG_COLUMNS = ["step", "lr", "gamma", "loss", "emd_coarse", "cd_fine", "sec_per_step", "wall_s", "repulsion",
+               "emd_fine"]
 
 
 def _open_log(path: Path, write_header: bool) -> tuple[Any, Any, list[str]]:
-    """(file, csv writer, columns) of the run's train_log.csv, appended to; a log from before the repulsion
-    column keeps its columns."""
+    """(file, csv writer, columns) of the run's train_log.csv, appended to; a log from before a column was added
+    (repulsion, emd_fine) keeps its columns."""
     columns = LOG_COLUMNS
     if path.exists() and path.stat().st_size:
         columns = path.read_text().splitlines()[0].split(",")

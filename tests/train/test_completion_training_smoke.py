@@ -242,12 +242,13 @@ def test_a_log_from_before_the_repulsion_column_keeps_its_columns(tmp_path):
     f, writer, columns = _open_log(path, write_header=True)
     f.close()
     assert columns == LOG_COLUMNS and path.read_text().strip() == ",".join(LOG_COLUMNS)
-    path.write_text(",".join(LOG_COLUMNS[:-1]) + "\n")
+    before = LOG_COLUMNS[:LOG_COLUMNS.index("repulsion")]  # the 8 columns of the first runs' logs
+    path.write_text(",".join(before) + "\n")
     f, writer, columns = _open_log(path, write_header=True)
     writer.writerow(range(len(columns)))
     f.close()
-    assert columns == LOG_COLUMNS[:-1]
-    assert path.read_text().splitlines() == [",".join(LOG_COLUMNS[:-1]), "0,1,2,3,4,5,6,7"]
+    assert columns == before
+    assert path.read_text().splitlines() == [",".join(before), "0,1,2,3,4,5,6,7"]
 
 
 def test_a_resumed_run_continues_exactly_as_an_uninterrupted_one(cars, tmp_path):
@@ -321,3 +322,27 @@ def test_a_two_process_run_resumes_exactly(cars, tmp_path):
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
     assert len(a["rng"]) == 2  # one state per rank
+
+
+def test_the_fine_emd_term_adds_its_weight_times_the_emd_of_the_expanded_points():
+    """With `fine_emd` the loss gains exactly weight x EMD(expanded points, their GT region), every other term the
+    same for the same random state, and the term's gradient reaches the expansion."""
+    import numpy as np
+
+    from model_core.nets.s2unet import S2UNet, S2UNetConfig
+    from model_core.train.completion import TrainConfig, step_losses
+
+    net = S2UNet(S2UNetConfig(num_coarse=32, up_ratio=4, latent=64, channels=8, knn=4))
+    inputs, gt = torch.randn(2, 40, 3) * 0.2, torch.randn(2, 256, 3) * 0.2
+    terms = {}
+    for weight in (0.0, 0.5):
+        cfg = TrainConfig(gt_points=64, coarse_subset=8, emd_subset=32, fine_emd=weight)
+        torch.manual_seed(0)
+        terms[weight] = step_losses(net, net, inputs, gt, cfg, 1.0, 1.0, np.random.default_rng(0))
+    off, on = terms[0.0], terms[0.5]
+    assert off["emd_fine"] == 0 and on["emd_fine"] > 0
+    for k in ("emd_coarse", "cd_fine", "repulsion"):
+        assert torch.equal(on[k], off[k]), k
+    torch.testing.assert_close(on["loss"], off["loss"] + 0.5 * on["emd_fine"])
+    on["emd_fine"].backward()
+    assert net.head[2].weight.grad.abs().sum() > 0
