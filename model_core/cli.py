@@ -59,7 +59,7 @@ def check_writable_folder(path: str | os.PathLike[str], name: str) -> Path:
 
 def write_atomic(path: str | os.PathLike[str], text: str) -> None:
     """``text`` into ``path`` by way of a temporary file beside it, renamed into place: an interrupted run leaves
-    the old file or the new one, never a truncated one."""
+    the old file or the new one, never a truncated one (a killed one also leaves its ``.name.<pid>.<hex>.tmp``)."""
     import secrets
 
     path = Path(path)

@@ -56,7 +56,9 @@ class Ticket:
         return self._gone or time.monotonic() > self._stop_at
 
     async def run(self, fn: Callable[[], T]) -> T:
-        """Run ``fn`` in the queue's thread pool once a slot is free, within ``timeout_s`` of this call."""
+        """Run ``fn`` in the queue's thread pool once a slot is free, within ``timeout_s`` of this call. Call it
+        once the request's body has been read: asking whether the client is still there takes the next ASGI
+        message, which would be a part of an unread body."""
         return await self._queue._run(self, fn)
 
     async def __aenter__(self) -> Ticket:
@@ -161,6 +163,9 @@ class InferenceQueue:
         future.add_done_callback(done)
         try:
             return await self._await(ticket, future, deadline)
+        except asyncio.CancelledError:  # uvicorn gave up on the request (its graceful-shutdown time ran out)
+            ticket._gone = True  # so that the work stops at its next check: nobody waits for the rest
+            raise
         except TimeoutError:
             raise self._timeout() from None
         except InferenceTimeout:  # the work saw its deadline pass (``Ticket.expired``) before the loop's timer ran

@@ -153,23 +153,24 @@ def test_a_client_that_hangs_up_while_queued_gives_its_place_back_without_runnin
         assert 'pcs_rejected_total{reason="client_gone"} 1.0' in c.get("/metrics").text
 
 
-def test_running_work_stops_at_its_next_check_once_the_client_has_hung_up():
-    """Once a client hangs up, the waiting request is answered at once and the work's own check
-    (``Ticket.expired``, what a batch asks between clouds) turns true, so its thread stops early; the slot stays
-    taken until that thread has ended."""
+@pytest.mark.parametrize("how", ["hang-up", "cancel"])
+def test_running_work_stops_at_its_next_check_once_nobody_waits_for_it(how):
+    """Once the client hangs up (the request is answered 499 at once) or uvicorn cancels the request (its
+    graceful-shutdown time ran out), the work's own check (``Ticket.expired``, what a batch asks between clouds)
+    turns true and its thread stops within a few checks; the slot stays taken until that thread has ended."""
     metrics = Metrics()
     queue = InferenceQueue(1, 0, 30.0, 1, metrics, poll_s=0.01)
-    here = threading.Event()
-    steps = []
+    started, stopped = threading.Event(), threading.Event()
+    checks = []
 
     def work(ticket) -> None:
-        here.set()
-        while not ticket.expired():
-            steps.append(1)
+        started.set()
+        while not ticket.expired() and len(checks) < 2000:  # 2000 x 5 ms: ends in 10 s even if never told
+            checks.append(1)
             threading.Event().wait(0.005)
-            assert len(steps) < 2000, "the work was never told to stop"
+        stopped.set()
 
-    async def one() -> None:
+    async def one() -> int:
         left = False
 
         async def disconnected() -> bool:
@@ -177,15 +178,48 @@ def test_running_work_stops_at_its_next_check_once_the_client_has_hung_up():
 
         async with queue.admit(disconnected) as ticket:
             task = asyncio.create_task(ticket.run(lambda: work(ticket)))
-            await _until(here.is_set, "the work to start")
-            left = True
-            with pytest.raises(ClientGone):
-                await asyncio.wait_for(task, 5)
-        await _until(lambda: queue.running == 0, "the thread to end and give its slot back")
+            await _until(started.is_set, "the work to start")
+            before = len(checks)
+            if how == "hang-up":
+                left = True
+                with pytest.raises(ClientGone):
+                    await asyncio.wait_for(task, 5)
+            else:
+                task.cancel()
+                with pytest.raises(asyncio.CancelledError):
+                    await task
+            assert queue.running == 1  # the thread still holds its slot
+        await _until(stopped.is_set, "the work to stop", seconds=2.0)
+        await _until(lambda: queue.running == 0, "the thread to give its slot back")
+        return len(checks) - before
 
-    asyncio.run(one())
+    more = asyncio.run(one())
+    assert more < 100, f"the work went on for {more} more checks"
     assert queue.admitted == 0 and queue._slots._value == 1
-    assert metrics.registry.get_sample_value("pcs_rejected_total", {"reason": "client_gone"}) == 1
+    gone = metrics.registry.get_sample_value("pcs_rejected_total", {"reason": "client_gone"})
+    assert gone == (1 if how == "hang-up" else None)
+    queue.close()
+
+
+def test_a_slot_granted_in_the_instant_its_request_is_cancelled_goes_back():
+    """The slot's semaphore can grant a waiting request its slot in the same loop step as the request is cancelled;
+    the slot must come back (it leaked: the next caller would wait for ever)."""
+    queue = InferenceQueue(1, 1, 30.0, 1, Metrics())
+
+    async def scenario() -> None:
+        await queue._slots.acquire()  # someone else holds the only slot
+        ticket = queue.admit()
+        task = asyncio.create_task(ticket.run(lambda: None))
+        await _until(lambda: len(queue._slots._waiters or ()) == 1, "the request to wait for the slot")
+        queue._slots.release()  # granted...
+        await asyncio.sleep(0)
+        task.cancel()  # ...and cancelled before the request saw it
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        ticket.release()
+
+    asyncio.run(scenario())
+    assert queue._slots._value == 1 and queue.admitted == 0
     queue.close()
 
 
