@@ -45,3 +45,29 @@ def tiny_models_dir(tmp_path_factory) -> Path:
         diffs = parity(net, path, sizes=(1, 37))
         update_manifest(out, name, manifest_entry(name, net, path, {"step": 0}, "test", None, diffs))
     return out
+
+
+@pytest.fixture
+def full_disk(monkeypatch):
+    """Every file opened through ``os.fdopen`` (``model_core.cli.write_atomic``'s temporary files) takes half of
+    what is written to it, then raises ENOSPC, as a full disk does; ``full_disk.undo()`` ends it."""
+    import os
+
+    real_fdopen = os.fdopen
+
+    class HalfWritten:
+        def __init__(self, f):
+            self.f = f
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+        def write(self, text):
+            self.f.write(text[: len(text) // 2])
+            raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fdopen", lambda fd, *args, **kwargs: HalfWritten(real_fdopen(fd, *args, **kwargs)))
+    return monkeypatch

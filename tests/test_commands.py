@@ -73,7 +73,7 @@ def test_train_export_evaluate_synth_and_data_commands_name_what_is_wrong(tmp_pa
     assert not (tmp_path / "run").exists()
 
 
-def test_an_interrupted_report_write_keeps_the_previous_report(tmp_path, monkeypatch):
+def test_an_interrupted_report_write_keeps_the_previous_report(tmp_path, request):
     """A run killed or out of disk while writing its results leaves the last complete report, not half of one."""
     import json
 
@@ -81,28 +81,10 @@ def test_an_interrupted_report_write_keeps_the_previous_report(tmp_path, monkeyp
     write_report(out, {"cd_l1": 10.5}, "# old\n", indent=1)
     assert json.loads(out.with_suffix(".json").read_text()) == {"cd_l1": 10.5}
 
-    import os
-
-    real_fdopen = os.fdopen
-
-    class DiskFull:
-        def __init__(self, f):
-            self.f = f
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            self.f.close()
-
-        def write(self, text):
-            self.f.write(text[:3])
-            raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(os, "fdopen", lambda fd, mode: DiskFull(real_fdopen(fd, mode)))
+    full_disk = request.getfixturevalue("full_disk")
     with pytest.raises(OSError, match="No space"):
         write_report(out, {"cd_l1": 9.9}, "# new\n", indent=1)
-    monkeypatch.undo()
+    full_disk.undo()
     assert json.loads(out.with_suffix(".json").read_text()) == {"cd_l1": 10.5}
     assert out.with_suffix(".md").read_text() == "# old\n"
     assert sorted(p.name for p in out.parent.iterdir()) == ["completion.json", "completion.md"]

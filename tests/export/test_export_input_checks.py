@@ -155,24 +155,16 @@ def test_scene_export_refuses_a_weak_encoder_of_another_prior(tmp_path):
         metrics_for({"a": 1}, None)
 
 
-def test_a_manifest_write_that_fails_leaves_the_old_manifest(ckpts, models, monkeypatch):
+def test_a_manifest_write_that_fails_leaves_the_old_manifest(ckpts, models, request):
     """A manifest write that fails part way (a full disk) leaves the manifest as it was, every entry readable,
     never a truncated file that would stop the service loading any model."""
-    from pathlib import Path
-
     from export.completion import update_manifest
 
     before = (models / "manifest.json").read_text()
-    real = Path.write_text
-
-    def full_disk(self, text, *args, **kwargs):
-        real(self, text[: len(text) // 2], *args, **kwargs)
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(Path, "write_text", full_disk)
+    full_disk = request.getfixturevalue("full_disk")
     with pytest.raises(OSError, match="No space"):
         update_manifest(models, "pcn", {"task": "completion", "file": "pcn.onnx"})
-    monkeypatch.undo()
+    full_disk.undo()
     assert (models / "manifest.json").read_text() == before
     assert [p.name for p in models.iterdir() if p.name.endswith(".tmp")] == []
 
