@@ -5,8 +5,11 @@ once: nine in ten are malformed or invalid bodies of every kind the service read
 real 2048-point completion. After each round it reads the server's resident memory (VmRSS, Linux /proc). A healthy
 server answers every bad body with its 4xx, never a 5xx or a dropped connection, stays ready, and its memory levels
 off after the first round (allocator and ONNX Runtime arenas warm up there) instead of growing round after round.
-Last, as many clients as the queue has places start an upload and stop sending mid-body (`stalled_uploads`):
+Then as many clients as the queue has places start an upload and stop sending mid-body (`stalled_uploads`):
 while they stall others get 503; after the server's body timeout each stalled one gets 408 and the places are free.
+Last, as many clients send a real completion each and hang up at once (`hung_up_requests`): those still waiting
+for a slot leave the queue without an inference (`pcs_rejected_total{reason="client_gone"}`), and the queue is
+empty again.
 
 Prints one markdown row per round; exit status 2 on a 5xx, a transport error, an unexpected status, or more than
 `--max-growth-mb` growth from the end of the first round to the end of the last.
@@ -129,6 +132,42 @@ def stalled_uploads(url: str, capacity: int, body_timeout_s: float) -> dict:
             "status_after": after}
 
 
+def _metric(url: str, name: str) -> float:
+    """The sum of the samples of `name` (with any labels, or the exact ones `name` gives) in /metrics; 0 if none."""
+    lines = httpx.get(url + "/metrics", timeout=30).text.splitlines()
+    return sum(float(line.rsplit(" ", 1)[1]) for line in lines
+               if line.startswith(name + " ") or line.startswith(name + "{"))
+
+
+def hung_up_requests(url: str, capacity: int, wait_s: float = 0.3) -> dict:
+    """`capacity` raw connections that each send a whole 2048-point completion and close `wait_s` later, without
+    reading the answer: how many of them ran an inference and how many left the queue unanswered, and the queue
+    afterwards (depth and in-flight back to 0, a normal request answered 200)."""
+    host, port = url.removeprefix("http://").split(":")
+    body = json.dumps({"points": partial_cloud(2048, seed=7).tolist()}).encode()
+    head = (f"POST /complete HTTP/1.1\r\nHost: {host}\r\nContent-Type: {JSON}\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n").encode()
+    ok = 'pcs_requests_total{method="POST",route="/complete",status="200"}'
+    ran_before, ok_before = _metric(url, "pcs_inference_duration_seconds_count"), _metric(url, ok)
+    gone_before = _metric(url, 'pcs_rejected_total{reason="client_gone"}')
+    socks = [socket.create_connection((host, int(port)), timeout=30) for _ in range(capacity)]
+    for s in socks:
+        s.sendall(head + body)
+    time.sleep(wait_s)
+    for s in socks:
+        s.close()
+    end = time.monotonic() + 30
+    while time.monotonic() < end and (_metric(url, "pcs_queue_depth") or _metric(url, "pcs_inference_in_flight")):
+        time.sleep(0.1)
+    after = httpx.post(url + "/complete", json={"points": [[0.1, 0.0, 0.0], [0.0, 0.1, 0.0]], "num_points": 16},
+                       timeout=30).status_code
+    # the normal request after them is one inference and one 200
+    return {"requests": capacity, "ran": int(_metric(url, "pcs_inference_duration_seconds_count") - ran_before) - 1,
+            "answered": int(_metric(url, ok) - ok_before) - 1,
+            "left_unanswered": int(_metric(url, 'pcs_rejected_total{reason="client_gone"}') - gone_before),
+            "queue_depth": _metric(url, "pcs_queue_depth"), "status_after": after}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.soak", description=__doc__.split("\n\n")[0])
     p.add_argument("--rounds", type=int, default=5)
@@ -149,8 +188,13 @@ def main(argv: list[str] | None = None) -> int:
         start_mb = _rss_mb(srv.proc.pid)
         res = soak(srv.url, srv.proc.pid, a.rounds, a.requests, a.clients)
         res["stalled"] = stalled_uploads(srv.url, 2 + 8, STALL_TIMEOUT_S)
+        res["hung_up"] = hang = hung_up_requests(srv.url, 2 + 8)
     stall_ok = res["stalled"] == {"uploads": 10, "status_while_stalled": 503,
                                   "answers": {"HTTP/1.1 408 Request Timeout": 10}, "status_after": 200}
+    # every request was answered before its client left or left unanswered (those running then ran to the end);
+    # most never ran (2 slots, 0.3 s, ~0.15 s an inference)
+    hang_ok = (hang["answered"] + hang["left_unanswered"] == hang["requests"] and hang["requests"] - hang["ran"] >= 5
+               and hang["queue_depth"] == 0 and hang["status_after"] == 200)
     res.update({"rss_ready_mb": start_mb, "requests": a.requests, "clients": a.clients, "started": started,
                 "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())})
     print(f"{started} - {res['date']}, {machine_info()['cpu']}\n")
@@ -160,11 +204,12 @@ def main(argv: list[str] | None = None) -> int:
     for r in res["rounds"]:
         print(f"| {r['round']} | {r['seconds']:.1f} | {r['rss_mb']:.0f} | {r['statuses']} | {r['ready']} |")
     bad = (res["surprise_count"] or not all(r["ready"] for r in res["rounds"]) or res["growth_mb"] > a.max_growth_mb
-           or not stall_ok)
+           or not stall_ok or not hang_ok)
     print(f"\ngrowth from round 1 to {a.rounds}: {res['growth_mb']:+.1f} MB (limit {a.max_growth_mb:g}); "
           f"surprises: {res['surprise_count']} {res['surprises'][:3]}")
     verdict = "as expected" if stall_ok else "NOT as expected"
     print(f"stalled uploads (body timeout {STALL_TIMEOUT_S:g} s): {res['stalled']} -> {verdict}")
+    print(f"clients that hang up at once: {hang} -> {'as expected' if hang_ok else 'NOT as expected'}")
     if a.out is not None:
         a.out.write_text(json.dumps(res, indent=2) + "\n")
     return 2 if bad else 0
