@@ -132,11 +132,13 @@ def stalled_uploads(url: str, capacity: int, body_timeout_s: float) -> dict:
             "status_after": after}
 
 
-def _metric(url: str, name: str) -> float:
-    """The sum of the samples of `name` (with any labels, or the exact ones `name` gives) in /metrics; 0 if none."""
-    lines = httpx.get(url + "/metrics", timeout=30).text.splitlines()
-    return sum(float(line.rsplit(" ", 1)[1]) for line in lines
-               if line.startswith(name + " ") or line.startswith(name + "{"))
+def _metric(url: str, name: str, **labels: str) -> float:
+    """The sum of the server's /metrics samples called `name` whose labels include `labels`; 0 if none."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    text = httpx.get(url + "/metrics", timeout=30).text
+    return sum(s.value for family in text_string_to_metric_families(text) for s in family.samples
+               if s.name == name and all(s.labels.get(k) == v for k, v in labels.items()))
 
 
 def hung_up_requests(url: str, capacity: int, wait_s: float = 0.3) -> dict:
@@ -147,9 +149,10 @@ def hung_up_requests(url: str, capacity: int, wait_s: float = 0.3) -> dict:
     body = json.dumps({"points": partial_cloud(2048, seed=7).tolist()}).encode()
     head = (f"POST /complete HTTP/1.1\r\nHost: {host}\r\nContent-Type: {JSON}\r\n"
             f"Content-Length: {len(body)}\r\n\r\n").encode()
-    ok = 'pcs_requests_total{method="POST",route="/complete",status="200"}'
-    ran_before, ok_before = _metric(url, "pcs_inference_duration_seconds_count"), _metric(url, ok)
-    gone_before = _metric(url, 'pcs_rejected_total{reason="client_gone"}')
+    ok = {"method": "POST", "route": "/complete", "status": "200"}
+    ran_before = _metric(url, "pcs_inference_duration_seconds_count")
+    ok_before = _metric(url, "pcs_requests_total", **ok)
+    gone_before = _metric(url, "pcs_rejected_total", reason="client_gone")
     socks = [socket.create_connection((host, int(port)), timeout=30) for _ in range(capacity)]
     for s in socks:
         s.sendall(head + body)
@@ -163,8 +166,8 @@ def hung_up_requests(url: str, capacity: int, wait_s: float = 0.3) -> dict:
                        timeout=30).status_code
     # the normal request after them is one inference and one 200
     return {"requests": capacity, "ran": int(_metric(url, "pcs_inference_duration_seconds_count") - ran_before) - 1,
-            "answered": int(_metric(url, ok) - ok_before) - 1,
-            "left_unanswered": int(_metric(url, 'pcs_rejected_total{reason="client_gone"}') - gone_before),
+            "answered": int(_metric(url, "pcs_requests_total", **ok) - ok_before) - 1,
+            "left_unanswered": int(_metric(url, "pcs_rejected_total", reason="client_gone") - gone_before),
             "queue_depth": _metric(url, "pcs_queue_depth"), "status_after": after}
 
 
