@@ -38,6 +38,7 @@ from model_core.data.ply import ply_bytes
 ROOT = Path(__file__).resolve().parents[1]
 OCTET, NPY, PLY, JSON = "application/octet-stream", "application/x-npy", "application/x-ply", "application/json"
 STALL_TIMEOUT_S = 3.0  # the soak server's PCS_BODY_TIMEOUT_S, short so the stalled-upload phase is short
+SOAK_CONCURRENCY = 2  # the soak server's PCS_MAX_CONCURRENCY (one inference per core on the 2-core machine)
 
 
 def bad_bodies(seed: int = 0) -> list[tuple[str, bytes, str, int]]:
@@ -184,19 +185,23 @@ def main(argv: list[str] | None = None) -> int:
     if min(a.rounds, a.requests, a.clients) < 1:
         p.error("--rounds, --requests, --clients: expected >= 1")
     env = {"PCS_MODEL_DIR": str(a.models), "PCS_THREADS": "1", "PCS_LOG_LEVEL": "WARNING", "OMP_NUM_THREADS": "1",
-           "PCS_MAX_CONCURRENCY": "2", "PCS_QUEUE_SIZE": "8", "PCS_BODY_TIMEOUT_S": str(STALL_TIMEOUT_S)}
+           "PCS_MAX_CONCURRENCY": str(SOAK_CONCURRENCY), "PCS_QUEUE_SIZE": "8",
+           "PCS_BODY_TIMEOUT_S": str(STALL_TIMEOUT_S)}
     started = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     with Server(env, cwd=ROOT) as srv:
         assert srv.proc is not None
         start_mb = _rss_mb(srv.proc.pid)
         res = soak(srv.url, srv.proc.pid, a.rounds, a.requests, a.clients)
-        res["stalled"] = stalled_uploads(srv.url, 2 + 8, STALL_TIMEOUT_S)
-        res["hung_up"] = hang = hung_up_requests(srv.url, 2 + 8)
+        res["stalled"] = stalled_uploads(srv.url, SOAK_CONCURRENCY + 8, STALL_TIMEOUT_S)
+        res["hung_up"] = hang = hung_up_requests(srv.url, SOAK_CONCURRENCY + 8)
     stall_ok = res["stalled"] == {"uploads": 10, "status_while_stalled": 503,
                                   "answers": {"HTTP/1.1 408 Request Timeout": 10}, "status_after": 200}
-    # every request was answered before its client left or left unanswered (those running then ran to the end);
-    # most never ran (2 slots, 0.3 s, ~0.15 s an inference)
-    hang_ok = (hang["answered"] + hang["left_unanswered"] == hang["requests"] and hang["requests"] - hang["ran"] >= 5
+    # every request was answered before its client left or left unanswered; of those left unanswered, only the ones
+    # running at the hang-up (at most the 2 slots) ran an inference: a slot that comes later is not used for nobody.
+    # (How many were answered first depends on the machine's speed; the old check, at least 5 of 10 never ran,
+    # assumed ~0.15 s an inference.)
+    hang_ok = (hang["answered"] + hang["left_unanswered"] == hang["requests"]
+               and hang["ran"] - hang["answered"] <= SOAK_CONCURRENCY
                and hang["queue_depth"] == 0 and hang["status_after"] == 200)
     res.update({"rss_ready_mb": start_mb, "requests": a.requests, "clients": a.clients, "started": started,
                 "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())})

@@ -5,7 +5,8 @@ at once, with a Retry-After), runs at most ``max_concurrency`` of them in its ow
 deadline from the moment its decoded input is handed over (``InferenceTimeout``; the upload before that has its own
 limit, ``BodyLimitMiddleware``). A slot stays taken until its thread really finishes, even after a timeout, so a
 timed-out request never lets more work onto the CPUs than configured. A request whose client has hung up
-(``admit``'s ``disconnected``, asked every ``poll_s`` while the request waits) gives its place back without running
+(``admit``'s ``disconnected``, asked every ``poll_s`` while the request waits, and once more when its slot comes)
+gives its place back without running
 (``ClientGone``), or, once running, stops at its work's next check (``Ticket.expired``). Nothing here sees an HTTP
 request.
 """
@@ -121,10 +122,17 @@ class InferenceQueue:
             done, _ = await asyncio.wait({future}, timeout=wait)
             if done:
                 return future.result()
-            if ticket.disconnected is not None and await ticket.disconnected():
-                ticket._gone = True
-                self.metrics.rejected.labels("client_gone").inc()
+            if await self._client_gone(ticket):
                 raise ClientGone("the client closed the connection before its answer was ready")
+
+    async def _client_gone(self, ticket: Ticket) -> bool:
+        """Whether the ticket's client has hung up; if so the ticket is marked gone (the work stops at its next
+        check) and counted as pcs_rejected_total{reason="client_gone"}."""
+        if ticket.disconnected is None or not await ticket.disconnected():
+            return False
+        ticket._gone = True
+        self.metrics.rejected.labels("client_gone").inc()
+        return True
 
     async def _run(self, ticket: Ticket, fn: Callable[[], T]) -> T:
         loop = asyncio.get_running_loop()
@@ -133,6 +141,9 @@ class InferenceQueue:
         slot = asyncio.ensure_future(self._slots.acquire())
         try:
             await self._await(ticket, slot, deadline)
+            # asked once more with the slot in hand: a client that left since the last poll costs no inference
+            if await self._client_gone(ticket):
+                raise ClientGone("the client closed the connection before its request's turn came")
         except BaseException as e:
             if slot.done() and not slot.cancelled():
                 self._slots.release()  # acquired in the same instant as the timeout or the hang-up

@@ -153,6 +153,35 @@ def test_a_client_that_hangs_up_while_queued_gives_its_place_back_without_runnin
         assert 'pcs_rejected_total{reason="client_gone"} 1.0' in c.get("/metrics").text
 
 
+def test_a_client_gone_between_two_polls_costs_no_inference():
+    """The queue asks whether the client is still there once more when a slot comes: a request whose client left
+    after the last poll (here polls are a minute apart) gives the slot straight back instead of running."""
+    metrics = Metrics()
+    queue = InferenceQueue(1, 1, 30.0, 1, metrics, poll_s=60.0)
+    ran = []
+
+    async def scenario() -> None:
+        left = False
+
+        async def disconnected() -> bool:
+            return left
+
+        await queue._slots.acquire()  # someone else holds the only slot
+        async with queue.admit(disconnected) as ticket:
+            task = asyncio.create_task(ticket.run(lambda: ran.append(1)))
+            await _until(lambda: len(queue._slots._waiters or ()) == 1, "the request to wait for the slot")
+            left = True  # the client leaves; the next poll would be a minute away
+            queue._slots.release()
+            with pytest.raises(ClientGone):
+                await asyncio.wait_for(task, 5)
+        assert queue._slots._value == 1 and queue.admitted == 0 and queue.running == 0
+
+    asyncio.run(scenario())
+    assert ran == []  # no inference for nobody
+    assert metrics.registry.get_sample_value("pcs_rejected_total", {"reason": "client_gone"}) == 1
+    queue.close()
+
+
 @pytest.mark.parametrize("how", ["hang-up", "cancel"])
 def test_running_work_stops_at_its_next_check_once_nobody_waits_for_it(how):
     """Once the client hangs up (the request is answered 499 at once) or uvicorn cancels the request (its
