@@ -174,10 +174,16 @@ class InferenceQueue:
         future.add_done_callback(done)
         try:
             return await self._await(ticket, future, deadline)
-        except asyncio.CancelledError:  # uvicorn gave up on the request (its graceful-shutdown time ran out)
+        except asyncio.CancelledError:
+            if future.cancelled():  # ``close`` dropped the work before a thread took it: the server is stopping
+                raise NotReady("the server is shutting down",
+                               headers={"Retry-After": str(self.retry_after_s)}) from None
+            # uvicorn gave up on the request (its graceful-shutdown time ran out)
             ticket._gone = True  # so that the work stops at its next check: nobody waits for the rest
             raise
         except TimeoutError:
+            if loop.time() < deadline:  # the work's own TimeoutError (a bug there, a 500), not the queue's deadline
+                raise
             raise self._timeout() from None
         except InferenceTimeout:  # the work saw its deadline pass (``Ticket.expired``) before the loop's timer ran
             self.metrics.rejected.labels("timeout").inc()
@@ -268,7 +274,7 @@ class Runtime:
         return name
 
     def validate(self, job: Job) -> None:
-        """Refuse a job the pipeline would refuse, before it takes a place in the queue."""
+        """Refuse a job the pipeline would refuse, before it waits for a slot (its place in the queue is taken)."""
         self.check_options(job.model, job.num_points)
 
     def check_jobs(self, jobs: list[Job], where: Callable[[int], str]) -> None:

@@ -272,6 +272,49 @@ def test_a_timeout_the_work_notices_first_is_counted():
     queue.close()
 
 
+def test_work_that_close_drops_before_it_started_is_503_and_frees_everything():
+    """``close`` cancels work still waiting for a pool thread (``cancel_futures``): that request is told the server
+    is stopping (503), not treated as one uvicorn gave up on (a bare CancelledError), and its slot comes back."""
+    queue = InferenceQueue(1, 1, 30.0, 1, Metrics())
+    busy, ran = threading.Event(), []
+
+    async def scenario() -> None:
+        queue._executor.submit(busy.wait)  # the pool's only thread is taken outside the queue
+        async with queue.admit() as ticket:
+            task = asyncio.create_task(ticket.run(lambda: ran.append(1)))
+            await _until(lambda: queue.running == 1, "the work to be handed to the pool")
+            closing = asyncio.get_running_loop().run_in_executor(None, queue.close)  # blocks until busy ends
+            await _until(lambda: queue._executor._shutdown, "close to begin")
+            busy.set()
+            with pytest.raises(NotReady):
+                await asyncio.wait_for(task, 5)
+            await closing
+        assert queue.running == 0 and queue.admitted == 0 and queue._slots._value == 1
+
+    asyncio.run(scenario())
+    assert ran == []
+
+
+def test_a_timeout_error_of_the_work_itself_is_not_the_queues_504():
+    """Only the queue's own deadline is a 504: a TimeoutError that the work raises (a bug there) goes up as it is,
+    and is not counted as pcs_rejected_total{reason="timeout"}."""
+    metrics = Metrics()
+    queue = InferenceQueue(1, 0, 30.0, 1, metrics)
+
+    def work() -> None:
+        raise TimeoutError("a socket inside the work timed out")
+
+    async def one() -> None:
+        async with queue.admit() as ticket:
+            await ticket.run(work)
+
+    with pytest.raises(TimeoutError, match="socket inside"):
+        asyncio.run(one())
+    assert metrics.registry.get_sample_value("pcs_rejected_total", {"reason": "timeout"}) is None
+    assert queue.admitted == 0 and queue.running == 0
+    queue.close()
+
+
 def test_work_after_close_is_503_and_gives_its_place_back():
     """A request admitted before the queue closed and run after: it took a slot, then the shut-down pool refused
     the work with RuntimeError (a 500) and slot and place stayed taken for good."""
