@@ -81,12 +81,36 @@ def test_shipped_models_match_their_manifest():
         path = models / entry["file"]
         assert path.exists(), name
         assert sha256_file(path) == entry["sha256"], name
+        # what the export recorded (the completion models' parity and the int8 one's are also measured below;
+        # the scene models' in tests/export/test_export_scene.py, on models exported there)
         if "quantized_from" in entry:  # int8: close to its fp32 source on car partials (export/quantize.py)
             cars = [d for k, d in entry["parity_vs_fp32"].items() if k.startswith("validation partial")]
             assert cars and max(d["mean_abs"] for d in cars) <= 2e-3, name
-        elif entry.get("task") != "completion":  # the completion models' parity is measured below, not read
+        elif entry.get("task") != "completion":
             assert max(entry["parity_max_abs_diff"].values()) <= 1e-4, name
     assert json.loads((models / "manifest.json").read_text())["models"]
+
+
+def test_shipped_int8_model_stays_close_to_its_fp32_source():
+    """Measured, not read from the manifest: on car-sized partial clouds (bench/clouds.py) the shipped int8 graph's
+    dense output is within 2e-3 on average (canonical units; ~4-7e-4 seen) and 1e-2 at worst of its fp32 source's."""
+    import numpy as np
+    import onnxruntime as ort
+
+    from bench.clouds import partial_cloud
+    from model_core.pipelines.completion import read_manifest
+    from tests.conftest import ROOT
+
+    entries = {k: e for k, e in read_manifest(ROOT / "models")["models"].items() if "quantized_from" in e}
+    assert entries, "no int8 model shipped"
+    for entry in entries.values():
+        pair = [ort.InferenceSession(str(ROOT / "models" / f), providers=["CPUExecutionProvider"])
+                for f in (entry["quantized_from"]["file"], entry["file"])]
+        for n in (37, 2048):
+            x = partial_cloud(n, seed=n)[None].astype(np.float32)
+            fp32, int8 = (sess.run(["dense"], {"points": x})[0] for sess in pair)
+            diff = np.abs(int8 - fp32)
+            assert diff.mean() <= 2e-3 and diff.max() <= 1e-2, (n, float(diff.mean()), float(diff.max()))
 
 
 @pytest.mark.parametrize("name", ["s2unet", "pcn"])

@@ -106,7 +106,9 @@ def test_float_for_speed_keeps_attention_products_and_broadcast_adds(models_dir,
 
 def test_wrong_source_is_a_value_error(models_dir):
     with pytest.raises(ValueError, match="source: expected a completion model"):
-        quantize_completion(models_dir, [np.zeros((3, 3))], source="votenet")
+        quantize_completion(models_dir, [np.zeros((3, 3))], source="votenet")  # not in the folder
+    with pytest.raises(ValueError, match="is already quantised"):  # in the folder, but int8 already
+        quantize_completion(models_dir, [np.zeros((3, 3))], source="s2unet_int8")
     with pytest.raises(ValueError, match="calibration"):
         quantize_completion(models_dir, [], source="s2unet")
 

@@ -32,3 +32,13 @@ def test_votenet_forward_with_features_matches_forward():
     for a, b in zip(out, net(pts, idx), strict=True):
         torch.testing.assert_close(a, b)
     assert feat.shape == (1, TINY.agg_mlp[-1], TINY.num_proposals)
+    # the features are the ones the box head reads: the head applied to them gives the network's own scores
+    # (forward is forward_with_features minus the features, so the loop above alone proves nothing about them)
+    raw = net.proposal.head(feat).transpose(1, 2)  # (B, P, D)
+    torch.testing.assert_close(raw[..., :2], out.objectness)
+    torch.testing.assert_close(raw[..., -TINY.num_classes:], out.sem_scores)
+    hooked = []
+    handle = net.proposal.head.register_forward_hook(lambda _m, args, _out: hooked.append(args[0]))
+    net(pts, idx)
+    handle.remove()
+    torch.testing.assert_close(hooked[0], feat)

@@ -31,7 +31,9 @@ def test_sensor_frame_answer_is_the_canonical_answer_mapped_back(pipe):
     canonical = pipe.complete(to_canonical(pts, BOX), None, num_points=512)
     assert sensor.frame == "sensor" and canonical.frame == "canonical"
     np.testing.assert_allclose(to_canonical(sensor.points, BOX), canonical.points, atol=1e-5)
-    assert sensor.fidelity == pytest.approx(canonical.fidelity, rel=1e-4)
+    np.testing.assert_allclose(to_canonical(sensor.coarse, BOX), canonical.coarse, atol=1e-5)  # both clouds mapped
+    assert not np.allclose(sensor.coarse, canonical.coarse, atol=1e-2)  # and really moved to the sensor frame
+    assert sensor.fidelity == pytest.approx(canonical.fidelity, rel=1e-4)  # fidelity is a canonical-frame number
 
 
 @pytest.mark.parametrize("n", [1, 2, 37, 5000])
@@ -47,9 +49,12 @@ def test_any_input_size_gives_the_requested_output(pipe, n, model):
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"points": np.zeros((0, 3))}, "points"),
-        ({"points": np.full((4, 3), np.nan)}, "points"),
-        ({"points": np.zeros((4, 2))}, "points"),
+        # num_points within the tiny models' range, and anchored patterns: "points" alone also matches the
+        # num_points message, which the default 16384 would raise with these models
+        ({"points": np.zeros((0, 3)), "num_points": 64}, r"^points: expected an \(N, 3\) array with N >= 1"),
+        ({"points": np.full((4, 3), np.nan), "num_points": 64}, r"^points: expected finite values"),
+        ({"points": np.zeros((4, 2)), "num_points": 64}, r"^points: expected an \(N, 3\) array"),
+        ({"points": np.zeros((0, 3))}, r"^points: expected an \(N, 3\)"),  # checked before num_points
         ({"points": [[0, 0, 0]], "num_points": 0}, "num_points"),
         ({"points": [[0, 0, 0]], "num_points": 10**6}, "num_points"),
         ({"points": [[0, 0, 0]], "num_points": True}, "num_points"),  # not read as 1

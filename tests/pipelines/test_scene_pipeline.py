@@ -48,11 +48,19 @@ def test_reconstruct_checks_every_argument_before_any_work(pipe, monkeypatch, kw
         pipe.reconstruct(args.pop("points"), score_threshold=0.0, max_objects=1, mesh_resolution=8, **args)
 
 
-@pytest.mark.parametrize("threshold", [np.float32(0.5), np.float64(0.5), np.int64(1)])
-def test_numpy_scalars_are_numbers_for_score_threshold(pipe, threshold):
-    # np.float32(0.5) was refused as "expected a number in [0, 1]"
-    objects = pipe.reconstruct(_room(), score_threshold=threshold, max_objects=4, mesh_resolution=8).objects
-    assert all(o.score > threshold for o in objects)
+@pytest.mark.parametrize("kind", [np.float32, np.float64, np.int64])
+def test_numpy_scalars_are_numbers_for_score_threshold(pipe, kind):
+    # np.float32(0.5) was refused as "expected a number in [0, 1]"; the threshold must also take effect: a
+    # threshold between the scan's detection scores keeps some of them and not all, the same as the plain float
+    room = _room()
+    scores = pipe.detect(room, score_threshold=0.0, max_objects=64)["scores"]
+    threshold = kind(np.median(scores)) if kind is not np.int64 else kind(1)
+    want = pipe.detect(room, score_threshold=float(threshold), max_objects=64)["scores"]
+    if kind is not np.int64:
+        assert 0 < len(want) < len(scores)
+    got = pipe.reconstruct(room, score_threshold=threshold, max_objects=64, mesh_resolution=8).objects
+    np.testing.assert_allclose(sorted(o.score for o in got), sorted(want), rtol=1e-6)
+    assert all(o.score > threshold for o in got)
 
 
 @pytest.mark.parametrize("value", [0, -5, 1.5, True, None])
