@@ -57,11 +57,12 @@ def test_sampler_covers_sparse_inputs(dataset):
 
 
 def test_bad_arguments_are_value_errors(dataset, tmp_path):
-    with pytest.raises(ValueError, match="split"):
+    # anchored: the tests run as root, so "root" alone also matches the temp folder /tmp/pytest-of-root/...
+    with pytest.raises(ValueError, match=r"^split: 'val' has no shards"):
         CarShards(dataset, "val")
-    with pytest.raises(ValueError, match="root"):
+    with pytest.raises(ValueError, match=r"^root: no manifest\.json in "):
         CarShards(tmp_path, "train")
-    with pytest.raises(ValueError, match="counts"):
+    with pytest.raises(ValueError, match=r"^counts: unknown split 'holdout'"):
         build_cars(tmp_path, {"holdout": 1}, CFG)
 
 

@@ -14,9 +14,9 @@ from __future__ import annotations
 import contextlib
 import io
 import re
-import resource
 import struct
 import time
+import tracemalloc
 
 import numpy as np
 import plyfile
@@ -37,12 +37,20 @@ NPY = npy_bytes(POINTS)
 
 
 def _refused(read, data: bytes, match: str) -> None:
-    """read(data) raises ValueError matching `match`, within a second and without growing the process by 100 MB."""
-    before, start = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter()
-    with pytest.raises(ValueError, match=match):
-        read(data)
+    """read(data) raises ValueError matching `match`, within a second and without allocating 100 MB on the way.
+
+    The peak is tracemalloc's (Python objects and numpy arrays alike), counted from this call: the process's own
+    peak RSS (ru_maxrss) would not move for a reader that allocates less than what an earlier test already took."""
+    start = time.perf_counter()
+    tracemalloc.start()
+    try:
+        with pytest.raises(ValueError, match=match):
+            read(data)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
     assert time.perf_counter() - start < 1.0
-    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000  # KiB
+    assert peak < 100 * 2**20, f"{peak / 2**20:.0f} MB allocated on the way to the error"
 
 
 # --- .npy ---

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from model_core.evaluate.checkpoints import merge_input, patch_thickness, split_patches
 from model_core.geometry.sampling import farthest_point_sampling_bucket
@@ -13,12 +14,14 @@ from model_core.geometry.transforms import rotation_z
 
 def test_flat_patches_are_thin_and_round_blobs_are_thick():
     rng = np.random.default_rng(0)
+    turns = Rotation.random(8, random_state=1).as_matrix()  # one 3-D rotation per patch: out of every axis plane
     flat = rng.normal(size=(8, 50, 3)) * [0.01, 0.02, 0.0]
-    tilted = flat @ rotation_z(0.7).T + rng.normal(size=(8, 1, 3))  # turned and moved, still flat
-    blob = rng.normal(size=(8, 4000, 3)) * 0.01
+    tilted = np.einsum("pij,pnj->pni", turns, flat) + rng.normal(size=(8, 1, 3))  # turned and moved, still flat
     assert patch_thickness(tilted.reshape(-1, 3), 8) == pytest.approx(0.0, abs=1e-6)
+    assert patch_thickness((flat @ rotation_z(0.7).T).reshape(-1, 3), 8) == pytest.approx(0.0, abs=1e-6)
+    blob = rng.normal(size=(8, 4000, 3)) * 0.01
     assert patch_thickness(blob.reshape(-1, 3), 8) == pytest.approx(1.0, abs=0.1)
-    half = rng.normal(size=(8, 4000, 3)) * [0.02, 0.02, 0.01]
+    half = np.einsum("pij,pnj->pni", turns, rng.normal(size=(8, 4000, 3)) * [0.02, 0.02, 0.01])
     assert patch_thickness(half.reshape(-1, 3), 8) == pytest.approx(0.5, abs=0.05)
 
 

@@ -50,6 +50,12 @@ def test_ap_duplicates_and_misses_are_false_positives():
     pred = [(np.concatenate([shifted, BOXES[:1], BOXES[:1]]), np.zeros(3, int), np.array([0.9, 0.8, 0.7]))]
     res = detection_ap(pred, [(BOXES[:1], LABELS[:1])], 0.25, num_classes=1)
     assert res["ap"][0] == pytest.approx(0.5)  # recall 1 reached at precision 1/2, the duplicate changes nothing
+    # a duplicate ranked before full recall counts: TP(gt 0), its duplicate, TP(gt 1) -> precision 1 at recall
+    # 1/2, then 2/3 at recall 1: AP = 0.5 + 0.5 x 2/3 (a duplicate ignored would give 1.0)
+    two = BOXES[:2]
+    pred = [(np.concatenate([two[:1], two[:1], two[1:]]), np.zeros(3, int), np.array([0.9, 0.8, 0.7]))]
+    res = detection_ap(pred, [(two, np.zeros(2, int))], 0.25, num_classes=1)
+    assert res["ap"][0] == pytest.approx(0.5 + 0.5 * 2 / 3)
 
 
 def _detections(points: np.ndarray) -> tuple:

@@ -314,33 +314,37 @@ def test_unsupported_upload_extension(client):
 
 
 @pytest.mark.parametrize("payload,needle", [
-    ({"points": []}, "points"),
-    ({"points": [[1, 2]]}, "shape"),
+    ({"points": []}, "body.points: expected an (N, 3) array with at least one point (N >= 1), got an empty cloud"),
+    ({"points": [[1, 2]]}, "got shape (1, 2)"),
     ({"points": [[1, 2, 3], [4, 5]]}, "every row of one length; row 0 has 3 values, row 1 has 2"),
     ({"points": [1.0, [1, 2], [1, 2, 3]]}, "row 1 is a list where row 0 is a number"),
-    ({"points": [[1, 2, 3, 4]]}, "shape"),
-    ({"points": [["a", 2, 3]]}, "points"),
-    ({"points": "nope"}, "points"),
-    ({"box": {"center": [0, 0, 0], "size": [1, 1, 1]}}, "points"),
-    ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1, 0, 1], "yaw": 0}}, "size"),
-    ({"points": [[0, 0, 0]], "box": {"center": [0, 0], "size": [1, 1, 1], "yaw": 0}}, "center"),
-    ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1, -2, 1], "yaw": 0}}, "size"),
-    ({"points": [[0, 0, 0]], "model": "pointr"}, "model"),
+    ({"points": [[1, 2, 3, 4]]}, "got shape (1, 4)"),
+    ({"points": [["a", 2, 3]]}, "body.points: expected an (N, 3) array of numbers, got values of JSON type string"),
+    ({"points": "nope"}, "body.points: expected an (N, 3) array of numbers (could not convert"),
+    ({"box": {"center": [0, 0, 0], "size": [1, 1, 1]}}, "body.points: field required"),
+    ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1, 0, 1], "yaw": 0}},
+     "size: expected (l, w, h) > 0, got [1.0, 0.0, 1.0]"),
+    ({"points": [[0, 0, 0]], "box": {"center": [0, 0], "size": [1, 1, 1], "yaw": 0}}, "box.center.2: Field required"),
+    ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1, -2, 1], "yaw": 0}},
+     "size: expected (l, w, h) > 0, got [1.0, -2.0, 1.0]"),
+    ({"points": [[0, 0, 0]], "model": "pointr"}, "model: expected a completion model, one of"),
     ({"points": [[1e30, 2, 3]]}, "canonical object frame"),
-    ({"points": [[0, 0, 0]], "num_points": True}, "num_points"),  # not read as 1
-    ({"points": [[0, 0, 0]], "num_points": "16"}, "num_points"),
-    ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [4, 2, 1.5], "yaw": True}}, "yaw"),
-    ({"points": [[0, 0, 0]], "box": {"center": ["1", 0, 0], "size": [4, 2, 1.5], "yaw": 0}}, "center"),
+    ({"points": [[0, 0, 0]], "num_points": True}, "num_points: Value error, expected a JSON number, got the boolean"),
+    ({"points": [[0, 0, 0]], "num_points": "16"}, "num_points: Value error, expected a JSON number, got the string"),
+    ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [4, 2, 1.5], "yaw": True}},
+     "body.box.yaw: Value error, expected a JSON number, got the boolean"),
+    ({"points": [[0, 0, 0]], "box": {"center": ["1", 0, 0], "size": [4, 2, 1.5], "yaw": 0}},
+     "body.box.center.0: Value error, expected a JSON number, got the string"),
     ({"points": [[0, 0, 0]], "box": {"center": [0, 0, 0], "size": [1e300, 1, 1], "yaw": 0}}, "vehicle's size"),
     ({"points": [[0, 0, 0]], "box": {"center": [1e6, 0, 0], "size": [4, 2, 1.5], "yaw": 0}}, "centre within"),
     ({"points": [[0, 0, 0], [0.5, 0, 0]], "box": {"center": [0, 0, 0], "size": [1e-9, 1e-9, 1e-9], "yaw": 0}},
      "vehicle's size"),  # under a centimetre
     ({"points": [[0, 0, 0], [0.5, 0, 0]], "box": {"center": [0, 0, 0], "size": [0.02, 0.02, 0.02], "yaw": 0}},
      "near its box"),  # 0.5 m from a 2 cm box's centre is 25 box lengths
-    ({"points": [[0, 0, 0]], "num_points": 0}, "num_points"),
-    ({"points": [[0, 0, 0]], "num_points": 10**6}, "num_points"),
-    ({"points": [[0, 0, 0]], "colour": "red"}, "colour"),
-    ([[0, 0, 0]], "object"),
+    ({"points": [[0, 0, 0]], "num_points": 0}, "body.num_points: Input should be greater than or equal to 1"),
+    ({"points": [[0, 0, 0]], "num_points": 10**6}, "num_points: expected an integer in [1, 18432] for model 's2unet'"),
+    ({"points": [[0, 0, 0]], "colour": "red"}, "body.colour: Extra inputs are not permitted"),
+    ([[0, 0, 0]], "body: expected a JSON object with 'points', got list"),
 ])
 def test_invalid_json_content_is_422(client, payload, needle):
     assert needle in _error(client.post("/complete", json=payload), 422, "invalid_input")
@@ -376,7 +380,7 @@ def test_bad_query_box_is_422(client, box):
 @pytest.mark.parametrize("route", ["/complete", "/complete/batch", "/complete/kitti", "/reconstruct-scene"])
 def test_unknown_query_parameter_is_422(client, route):
     message = _error(client.post(route, json=SMALL, params={"num_point": "2048"}), 422, "invalid_input")
-    assert "num_point" in message and "query string" in message
+    assert message.startswith("query string: unknown parameter(s) ['num_point'];"), message  # not num_points
 
 
 def test_declared_query_parameters_are_not_refused(client):

@@ -34,7 +34,12 @@ def test_ball_subset_is_the_k_nearest_coarse_points_of_one_of_them():
         centre = int(idx[b][0])  # topk is sorted: the nearest point of the ball, the centre itself
         radius = torch.linalg.norm(chosen - coarse[b, centre], dim=1).max()
         assert (torch.linalg.norm(coarse[b, rest] - coarse[b, centre], dim=1) >= radius - 1e-6).all()
-    with pytest.raises(ValueError, match="k"):
+        # twelve distinct points: the centre's 12 nearest, by brute force
+        assert len(set(idx[b].tolist())) == 12
+        nearest = torch.linalg.norm(coarse[b] - coarse[b, centre], dim=1).argsort()[:12]
+        assert set(idx[b].tolist()) == set(nearest.tolist())
+    assert len({int(idx[b][0]) for b in range(4)}) > 1  # the centres are drawn, not always the same point
+    with pytest.raises(ValueError, match=r"k: expected 1\.\.50 coarse points, got 51"):
         ball_subset(coarse, 51, np.random.default_rng(0))
 
 

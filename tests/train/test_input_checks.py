@@ -259,21 +259,24 @@ def test_scene_loaders_name_the_argument(tmp_path):
 # evaluation command lines
 
 
-def test_evaluate_completion_checks_its_arguments_before_the_evaluation(cars, tmp_path):
+def test_evaluate_completion_checks_its_arguments_before_the_evaluation(cars, tmp_path, capsys):
     from model_core.evaluate.__main__ import main
 
     out = tmp_path / "report"
-    common = ["completion", "--models", "input", "--out", str(out), "--real", str(tmp_path / "no-real"),
+    (tmp_path / "real").mkdir()  # an existing --real folder, so that each case is refused for its own reason
+    common = ["completion", "--models", "input", "--out", str(out), "--real", str(tmp_path / "real"),
               "--figures-dir", str(tmp_path / "fig")]
-    for extra in (["--parts", "synthtic"],  # a typo would silently leave the part out
-                  ["--parts", "synthetic"],  # without --data, the part would be skipped
-                  ["--parts", "synthetic", "--data", str(tmp_path / "no-data")],
-                  ["--parts", "synthetic", "--data", str(cars)],  # no test split
-                  ["--parts", "registration", "--pairs", "0"],
-                  ["--parts", "figures", "--runs", "s2unet"],  # parsed after the evaluation before
-                  ["--parts", "figures", "--curve-note", "stage 2"]):
-        with pytest.raises(SystemExit):
+    for extra, message in (
+            (["--parts", "synthtic"], "invalid choice: 'synthtic'"),  # a typo would silently leave the part out
+            (["--parts", "synthetic"], "--parts synthetic: expected --data"),  # else the part would be skipped
+            (["--parts", "synthetic", "--data", str(tmp_path / "no-data")], "data: no such folder"),
+            (["--parts", "synthetic", "--data", str(cars)], "data: split 'test' has no shards"),
+            (["--parts", "registration", "--pairs", "0"], "--pairs: expected an integer >= 1, got '0'"),
+            (["--parts", "figures", "--runs", "s2unet"], "--runs: expected NAME=RUN"),  # parsed after the run before
+            (["--parts", "figures", "--curve-note", "stage 2"], "--curve-note: expected STEP:TEXT")):
+        with pytest.raises(SystemExit) as e:
             main(common + extra)
+        assert e.value.code == 2 and message in capsys.readouterr().err, extra
         assert not out.with_suffix(".json").exists(), extra
 
 
