@@ -212,10 +212,13 @@ def kitti_frame_objects(
         raise ValueError(f"classes: expected label type names (a tuple, list or set of str, or a str) or None, got "
                          f"{classes!r}")
     result = []
-    for obj in labels:
+    for index, obj in enumerate(labels):
         if obj.type == "DontCare" or (classes is not None and obj.type not in classes):
             continue
-        box = box_from_kitti_label(obj.location, obj.dims_hwl, obj.rotation_y, calib)
+        try:
+            box = box_from_kitti_label(obj.location, obj.dims_hwl, obj.rotation_y, calib)
+        except ValueError as e:  # which label entry (its label_index) the geometry refused
+            raise ValueError(f"object {index} ({obj.type}): {e}") from e
         inside = points_in_box(xyz, box)
         result.append((obj, box, np.ascontiguousarray(xyz[inside], dtype=np.float32)))
     return result

@@ -224,7 +224,7 @@ def test_a_label_the_pipeline_refuses_is_named_by_its_object(client, frame):
     lines = _label_text().splitlines()
     car = lines[1].split()
     for value, needle in (("400.0", "label: object 1 (Car): box: expected a vehicle's size"),
-                          ("0.0", "label: ")):
+                          ("0.0", "label: object 1 (Car): dims_hwl: expected a positive number")):
         bad = lines[:1] + [" ".join(car[:10] + [value] + car[11:])] + lines[2:]  # the car's length
         r = client.post("/complete/kitti", files=dict(frame, label=("x.txt", ("\n".join(bad) + "\n").encode())),
                         params={"num_points": 16})

@@ -360,15 +360,17 @@ def test_shutdown_is_not_ready_and_waits_for_running_work_without_blocking_the_l
             async def meanwhile() -> None:  # runs only if the loop is free while the shutdown waits
                 await _until(lambda: not runtime.ready, "the shutdown to begin")
                 probes.append((await _call(app, "/v2/health/ready", "GET", b""))[0]["status"])
+                await asyncio.sleep(0.3)  # a shutdown that did not wait for the work would be over by now
                 gate.set()
 
             helper = asyncio.create_task(meanwhile())
+        # the lifespan is over: the inference must have ended by now (drained), not only once awaited below
+        assert finished == [True], finished
         await helper
         await inference
         assert runtime.queue.running == 0 and runtime.queue.admitted == 0
 
     asyncio.run(main())
-    assert finished == [True]  # the inference ran to its end before the lifespan was over
     assert probes == [503]
 
 
