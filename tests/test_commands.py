@@ -63,7 +63,7 @@ def test_train_export_evaluate_synth_and_data_commands_name_what_is_wrong(tmp_pa
     _fails(capsys, export_main, ["completion", "--checkpoint", str(tmp_path / "nope.pt"), "--out",
                                  str(tmp_path / "x.onnx")], 1, "python -m export: error: ", "nope.pt")
     _fails(capsys, evaluate_main, ["completion", "--parts", "registration", "--models-dir", str(tmp_path / "nope")],
-           1, "python -m model_core.evaluate: error: ")
+           1, "python -m model_core.evaluate: error: ", "models: no manifest.json in ", "nope")
     _fails(capsys, evaluate_main, ["completion", "--parts", "registration", "--out", under_a_file + "/r"], 2,
            "--out: ", "is a file")
     _fails(capsys, evaluate_main, ["completion", "--parts", "real", "--real", str(tmp_path / "nope")], 2,

@@ -366,8 +366,10 @@ def _broken_inputs(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     np.save(tmp_path / "flat.npy", np.zeros((5, 2), np.float32))
     (tmp_path / "folder.ply").mkdir()
     expect = {"missing.ply": "no such file", "empty.ply": "not a PLY", "truncated.ply": "truncated",
-              "bad.npy": ".npy", "objects.npy": "pickle", "nan.npy": "finite", "flat.npy": "shape (5, 2)",
-              "bad.pcd": "truncated", "bad.bin": "float32", "bad.xyz": "five", "binary.xyz": "not a text file",
+              "bad.npy": "not a readable .npy array", "objects.npy": "pickle", "nan.npy": "finite",
+              "flat.npy": "shape (5, 2)",
+              "bad.pcd": "the data holds 0", "bad.bin": "not a whole number of float32 rows",
+              "bad.xyz": "could not convert string to float: 'five'", "binary.xyz": "not a text file",
               "scan.foo": "expected one of .ply", "folder.ply": "is a folder"}
     return {name: (tmp_path / name, word) for name, word in expect.items()}
 

@@ -74,6 +74,15 @@ def test_front_faces_plus_x():
     front = mesh.vertices[mesh.vertices[:, 0] > p.size[0] / 2 - 1e-6]
     assert 0 < len(front) < 0.2 * len(mesh.vertices)
 
+    def area_on_plane(x: float) -> float:  # of the faces lying in the plane x = const
+        on = np.all(np.abs(mesh.triangles[:, :, 0] - x) < 1e-6, axis=1)
+        return float(mesh.area_faces[on].sum())
+
+    face = p.size[1] * p.size[2]  # w x h
+    # only the handles' tips reach the front plane; the carcass's flat back fills the rear one (a cabinet turned
+    # round, handles at the back, passes the vertex count above but not this)
+    assert area_on_plane(p.size[0] / 2) < 0.1 * face and area_on_plane(-p.size[0] / 2) > 0.5 * face
+
 
 def test_sdf_signs_for_a_cube():
     cube = trimesh.creation.box(extents=(2.0, 1.0, 0.5))

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
+from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from model_core.geometry.boxes import Box3D
 from model_core.synth.lidar_stats import (
@@ -93,6 +95,7 @@ def test_noisy_lidar_points_within_five_sigma(car):
     pts = _sample(_to_box_frame(scan.points, box), 600)
     d = np.minimum(_mesh_distance(car, pts), np.abs(pts[:, 2] + box.size[2] / 2))
     assert d.max() < 5 * cfg.range_noise
+    assert np.median(d) > 0.15 * cfg.range_noise  # and the noise is there (~0.4 sigma off the surface; 0 without)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -122,8 +125,6 @@ def test_lidar_sector_scan_matches_full_sweep_reference(car):
     placed.apply_transform(
         np.array([[c, -s, 0, box.center[0]], [s, c, 0, box.center[1]], [0, 0, 1, box.center[2]], [0, 0, 0, 1]])
     )
-    from trimesh.ray.ray_pyembree import RayMeshIntersector
-
     loc, ray_idx, _ = RayMeshIntersector(placed).intersects_location(np.zeros_like(dirs), dirs, multiple_hits=False)
     t = np.full(len(dirs), np.inf)
     t[ray_idx] = np.linalg.norm(loc, axis=1)
@@ -133,7 +134,12 @@ def test_lidar_sector_scan_matches_full_sweep_reference(car):
     pts = t[ok, None] * dirs[ok]
     local = _to_box_frame(pts, box)
     inside = np.all(np.abs(local) <= np.asarray(box.size) / 2 + 1e-6, axis=1)
-    assert abs(int(inside.sum()) - len(scan.points)) <= max(3, 0.005 * len(scan.points))  # float32 edge cases
+    edge = max(3, 0.005 * len(scan.points))  # float32 edge cases at the box's faces
+    assert abs(int(inside.sum()) - len(scan.points)) <= edge
+    # the same points, not only as many: each return is the reference's first hit (a scanner that returned the
+    # last hit, the car's far side, gave as many points, 0.57 m away)
+    far = cKDTree(pts[inside]).query(scan.points)[0] > 1e-6
+    assert far.sum() <= edge, f"{far.sum()} of {len(scan.points)} returns are not the reference's first hits"
     assert scan.n_rays < 0.1 * len(dirs)  # the sector restriction is what makes it cheap
 
 
@@ -274,7 +280,9 @@ def test_depth_views_lie_on_mesh_in_mesh_frame(car):
 def test_noisy_depth_views_within_five_sigma(car):
     views = depth_camera_views(car, 4, np.random.default_rng(1), noise=0.002)
     pts = _sample(np.concatenate(views), 800)
-    assert _mesh_distance(car, pts).max() < 5 * 0.002
+    d = _mesh_distance(car, pts)
+    assert d.max() < 5 * 0.002
+    assert np.median(d) > 0.15 * 0.002  # and the noise is there (~0.4 sigma off the surface; 0 without)
 
 
 def test_depth_views_see_from_above_not_below(car):
@@ -343,9 +351,20 @@ def test_room_sweep_labels_match_nearest_mesh():
     own = dist[np.arange(len(idx)), [ids.index(i) for i in lab]]
     assert own.max() < 1e-4
     assert np.all(own <= dist.min(axis=1) + 1e-6)
-    # normals face the camera that saw the point; colours follow the hit mesh
+    # each point is the first surface its camera's ray meets, with every mesh in the way: nothing is seen through a
+    # wall or the floor (cast again with trimesh's embree, independently of the scanner's open3d)
     eye = scan.poses[scan.camera[idx], :3, 3]
+    ray = (pts - eye) / np.linalg.norm(pts - eye, axis=1, keepdims=True)
+    room = trimesh.util.concatenate(meshes)
+    hits, ray_idx, tri = RayMeshIntersector(room).intersects_location(eye, ray, multiple_hits=False)
+    first = np.full(len(idx), np.inf)
+    first[ray_idx] = np.linalg.norm(hits - eye[ray_idx], axis=1)
+    assert np.allclose(first, np.linalg.norm(pts - eye, axis=1), atol=1e-4)
+    # normals are the hit surface's (up to sign), turned to face the camera that saw the point
+    along = np.abs(np.sum(scan.normals[idx][ray_idx] * room.face_normals[tri], axis=1))
+    assert np.mean(along > 0.999) > 0.99  # a few points on an edge may pick the neighbouring face
     assert np.all(np.sum(scan.normals[idx] * (eye - pts), axis=1) > 0)
+    # colours follow the hit mesh
     assert np.all(scan.colors[scan.instance == 10] == [200, 30, 30])
 
 
@@ -360,7 +379,9 @@ def test_room_sweep_cameras_and_noise():
     depth_m = np.linalg.norm(scan.points - eye, axis=1)
     idx = np.random.default_rng(0).choice(len(scan.points), 500, replace=False)
     dist = np.stack([_mesh_distance(m, scan.points[idx]) for m in meshes], axis=1).min(axis=1)
-    assert np.all(dist < 5 * (0.005 + 0.0025 * depth_m[idx]))
+    sigma = 0.005 + 0.0025 * depth_m[idx]
+    assert np.all(dist < 5 * sigma)
+    assert np.median(dist / sigma) > 0.15  # the default noise is on (0 with noise=0, noise_per_m=0)
     again = rgbd_room_sweep(meshes, ids, bounds, n_poses=5, rng=np.random.default_rng(1), width=64, height=48)
     assert np.array_equal(scan.points, again.points) and np.array_equal(scan.instance, again.instance)
 
