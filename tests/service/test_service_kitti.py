@@ -153,9 +153,13 @@ def test_kitti_errors(client, frame):
     def error(status: int, code: str, **kw) -> str:
         return _error(client.post("/complete/kitti", **kw), status, code)
 
-    assert "velodyne" in error(400, "malformed_input", files=dict(frame, velodyne=("x.bin", b"\x00" * 17)))
-    assert "label" in error(400, "malformed_input", files=dict(frame, label=("x.txt", b"Car 1 2 3\n")))
-    assert "calib" in error(400, "malformed_input", files=dict(frame, calib=("x.txt", b"P0: 1 2 3\n")))
+    # each needle names the file and the reason: the file's name alone would match any of its errors
+    assert "velodyne: 17 bytes is not a whole number of float32" in error(
+        400, "malformed_input", files=dict(frame, velodyne=("x.bin", b"\x00" * 17)))
+    assert "label: line 1: expected 15 or 16 values, got 4" in error(
+        400, "malformed_input", files=dict(frame, label=("x.txt", b"Car 1 2 3\n")))
+    assert "calib: P0: expected 12 values, got 3" in error(
+        400, "malformed_input", files=dict(frame, calib=("x.txt", b"P0: 1 2 3\n")))
     lines = _calib_text(KittiCalib(R0_rect=np.eye(3), Tr_velo_to_cam=np.eye(3, 4))).splitlines()
     singular = "\n".join("R0_rect: " + " ".join(["0"] * 9) if line.startswith("R0_rect") else line for line in lines)
     message = error(400, "malformed_input", files=dict(frame, calib=("calib.txt", singular.encode())))
@@ -165,12 +169,13 @@ def test_kitti_errors(client, frame):
     message = error(400, "malformed_input", files=dict(frame, calib=("calib.txt", tiny.encode())))
     assert "Tr_velo_to_cam: expected a rotation" in message
     missing = {k: v for k, v in frame.items() if k != "calib"}
-    assert "calib" in error(422, "invalid_input", files=missing)
+    assert "calib: expected a file part named 'calib'" in error(422, "invalid_input", files=missing)
     assert "'extra'" in error(422, "invalid_input", files=frame, data={"extra": "1"})
-    assert "files" in error(400, "malformed_input", files=dict(frame, extra=("x.txt", b"")))  # a 4th file
+    assert "Maximum number of files is 3" in error(400, "malformed_input",
+                                                   files=dict(frame, extra=("x.txt", b"")))  # a 4th file
     nan = np.full((4, 4), np.nan, np.float32).tobytes()
-    assert "velodyne" in error(422, "invalid_input", files=dict(frame, velodyne=("x.bin", nan)))
-    assert "model" in error(422, "invalid_input", files=frame, params={"model": "nope"})
+    assert "velodyne: 16 non-finite values" in error(422, "invalid_input", files=dict(frame, velodyne=("x.bin", nan)))
+    assert "model: expected a completion model" in error(422, "invalid_input", files=frame, params={"model": "nope"})
     error(406, "not_acceptable", files=frame, headers={"Accept": "application/x-npy"})
     error(415, "unsupported_media_type", content=b"{}", headers={"Content-Type": "application/json"})
 
