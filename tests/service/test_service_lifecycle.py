@@ -252,22 +252,28 @@ def test_a_slot_granted_in_the_instant_its_request_is_cancelled_goes_back():
     queue.close()
 
 
-def test_a_timeout_the_work_notices_first_is_counted():
+@pytest.mark.parametrize(("error", "counted"), [
+    (InferenceTimeout("deadline passed after 3 of 40 clouds"), 1.0),
+    (TimeoutError("a socket inside the work timed out"), None),
+])
+def test_timeouts_the_work_raises(error, counted):
     """A batch (or a scene) that sees its deadline pass between clouds raises the 504 itself, sometimes before the
-    loop's own timer fires (on a busy machine): that 504 was missing from pcs_rejected_total{reason="timeout"}."""
+    loop's own timer fires (on a busy machine): that 504 was missing from pcs_rejected_total{reason="timeout"}.
+    Only the queue's deadline is a 504, though: a TimeoutError of the work's own (a bug there) goes up as it is,
+    not counted."""
     metrics = Metrics()
     queue = InferenceQueue(1, 0, 30.0, 1, metrics)
 
     def work() -> None:
-        raise InferenceTimeout("deadline passed after 3 of 40 clouds")
+        raise error
 
     async def one() -> None:
         async with queue.admit() as ticket:
             await ticket.run(work)
 
-    with pytest.raises(InferenceTimeout):
+    with pytest.raises(type(error), match=str(error)):
         asyncio.run(one())
-    assert metrics.registry.get_sample_value("pcs_rejected_total", {"reason": "timeout"}) == 1
+    assert metrics.registry.get_sample_value("pcs_rejected_total", {"reason": "timeout"}) == counted
     assert queue.admitted == 0 and queue.running == 0
     queue.close()
 
@@ -293,26 +299,6 @@ def test_work_that_close_drops_before_it_started_is_503_and_frees_everything():
 
     asyncio.run(scenario())
     assert ran == []
-
-
-def test_a_timeout_error_of_the_work_itself_is_not_the_queues_504():
-    """Only the queue's own deadline is a 504: a TimeoutError that the work raises (a bug there) goes up as it is,
-    and is not counted as pcs_rejected_total{reason="timeout"}."""
-    metrics = Metrics()
-    queue = InferenceQueue(1, 0, 30.0, 1, metrics)
-
-    def work() -> None:
-        raise TimeoutError("a socket inside the work timed out")
-
-    async def one() -> None:
-        async with queue.admit() as ticket:
-            await ticket.run(work)
-
-    with pytest.raises(TimeoutError, match="socket inside"):
-        asyncio.run(one())
-    assert metrics.registry.get_sample_value("pcs_rejected_total", {"reason": "timeout"}) is None
-    assert queue.admitted == 0 and queue.running == 0
-    queue.close()
 
 
 def test_work_after_close_is_503_and_gives_its_place_back():
