@@ -255,7 +255,11 @@ def _complete(args: argparse.Namespace, settings: Settings) -> int:
     if args.model is not None and args.model not in completion:
         raise CliError(f"--model {args.model!r}: expected one of {', '.join(completion)} (the completion models of "
                        f"{folder}/manifest.json)")
-    name = args.model or ("s2unet" if "s2unet" in completion else completion[0])  # the pipeline's default
+    if args.model is None and settings.default_model is not None and settings.default_model not in completion:
+        raise CliError(f"PCS_DEFAULT_MODEL {settings.default_model!r}: expected one of {', '.join(completion)} (the "
+                       f"completion models of {folder}/manifest.json)")
+    # as the server: --model, else PCS_DEFAULT_MODEL, else the pipeline's default
+    name = args.model or settings.default_model or ("s2unet" if "s2unet" in completion else completion[0])
     try:
         cloud = load_points(source)
     except PermissionError as e:
@@ -355,7 +359,7 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("input", help="partial scan (.ply .pcd .npy .bin .xyz .txt .csv)")
     c.add_argument("-o", "--output", required=True, help=f"output file ({' '.join(OUTPUTS)})")
     c.add_argument("--box", help="cx,cy,cz,l,w,h,yaw: the input is in the sensor frame (else canonical)")
-    c.add_argument("--model", help="s2unet (default), s2unet_int8 or pcn")
+    c.add_argument("--model", help="s2unet (default, or PCS_DEFAULT_MODEL), s2unet_int8 or pcn")
     c.add_argument("--num-points", type=_num_points, default=16384, help="points in the output (default 16384)")
     c.add_argument("--models-dir", help="models folder (default PCS_MODEL_DIR or ./models)")
     c.add_argument("--threads", type=_threads, help=f"ONNX Runtime threads, 1 to {MAX_THREADS} (default PCS_THREADS)")

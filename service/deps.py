@@ -82,7 +82,8 @@ BoxQuery = Annotated[str | None, Query(
     description="for non-JSON bodies: the box as `cx,cy,cz,l,w,h,yaw` (sensor frame, geometric centre)",
     examples=["10.5,3.0,-0.8,4.2,1.8,1.5,0.3"])]
 ModelQuery = Annotated[
-    str | None, Query(description="for non-JSON bodies: 's2unet' (default), 's2unet_int8' or 'pcn'")
+    str | None, Query(description="for non-JSON bodies: 's2unet' (the default unless PCS_DEFAULT_MODEL says "
+                                  "otherwise), 's2unet_int8' or 'pcn'")
 ]
 NumPointsQuery = Annotated[int | None, Query(ge=1, description="for non-JSON bodies: points in the answer "
                                                                "(default 16384)")]

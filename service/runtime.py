@@ -22,7 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
-from model_core.pipelines.completion import CompletionPipeline, CompletionResult, read_manifest
+from model_core.pipelines.completion import CompletionPipeline, CompletionResult, ModelLoadError, read_manifest
 from model_core.pipelines.scene import TASKS as SCENE_TASKS
 from model_core.pipelines.scene import ScenePipeline, SceneResult
 from service.codecs import Job
@@ -210,6 +210,11 @@ class Runtime:
                  scene: ScenePipeline | None = None) -> None:
         self.settings = settings
         self.pipeline = pipeline
+        # what a request that names no model gets (PCS_DEFAULT_MODEL; unset: the pipeline's own, s2unet)
+        self.default_model = settings.default_model or pipeline.default
+        if self.default_model not in pipeline.models:  # fails the start-up, naming the variable
+            raise ModelLoadError(f"PCS_DEFAULT_MODEL: expected one of the loaded completion models "
+                                 f"{sorted(pipeline.models)}, got {self.default_model!r}")
         self.scene = scene
         self.metrics = metrics
         self.manifest = read_manifest(settings.model_dir)
@@ -264,7 +269,7 @@ class Runtime:
 
     def check_options(self, model: str | None, num_points: int) -> str:
         """The model name to use; InvalidInput for an unknown model or a num_points it cannot give."""
-        name = self.pipeline.default if model is None else model
+        name = self.default_model if model is None else model
         if name not in self.pipeline.models:
             have = sorted(self.pipeline.models)
             raise InvalidInput(f"model: expected a completion model, one of {have}, got {brief(name)}")
@@ -283,15 +288,16 @@ class Runtime:
         prefix ``where(i)`` (``"items.3."``, ``"label: object 4 (Car): "``)."""
         for i, job in enumerate(jobs):
             try:
-                self.check_options(job.model, job.num_points)
-                self.pipeline.prepare(job.points, box=job.box, model=job.model, num_points=job.num_points)
+                name = self.check_options(job.model, job.num_points)
+                self.pipeline.prepare(job.points, box=job.box, model=name, num_points=job.num_points)
             except (InvalidInput, ValueError) as e:
                 raise InvalidInput(f"{where(i)}{e}") from e
 
     def complete_one(self, job: Job) -> CompletionResult:
         """Blocking: one job through the pipeline (call it from the queue's thread pool)."""
         t0 = time.perf_counter()
-        result = self.pipeline.complete(job.points, box=job.box, model=job.model, num_points=job.num_points)
+        model = self.default_model if job.model is None else job.model
+        result = self.pipeline.complete(job.points, box=job.box, model=model, num_points=job.num_points)
         self.metrics.inference.labels(result.model).observe(time.perf_counter() - t0)
         self.metrics.points_in.observe(len(job.points))
         return result

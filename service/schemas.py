@@ -44,7 +44,8 @@ class CompleteOptions(BaseModel):
     box: BoxIn | None = Field(None, description="with a box the points (and the answer) are in the sensor frame; "
                                                 "without one they are in the canonical object frame")
     model: str | None = Field(
-        None, description="'s2unet' (default), 's2unet_int8' (the same network quantised to int8, faster) or 'pcn'"
+        None, description="'s2unet' (the default unless the server's PCS_DEFAULT_MODEL says otherwise), "
+                          "'s2unet_int8' (the same network quantised to int8, faster) or 'pcn'"
     )
     num_points: Integer = Field(16384, ge=1, description="points in the answer (at most the model's dense output)")
 

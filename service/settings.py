@@ -54,6 +54,10 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=1, le=65535, description="port of `pcserve serve`")
     log_level: str = Field("INFO", pattern="^(DEBUG|INFO|WARNING|ERROR|CRITICAL)$", description="log level")
     warmup: bool = Field(True, description="run every model once before readiness turns true")
+    default_model: str | None = Field(None, min_length=1, description="completion model for requests that name "
+                                      "none (unset: s2unet); e.g. s2unet_int8 on a CPU with int8 dot products")
+    default_model: str | None = Field(None, min_length=1, description="completion model for requests that name "
+                                      "none (unset: s2unet); e.g. s2unet_int8 on a CPU with int8 dot products")
 
     @field_validator("host")
     @classmethod

@@ -293,6 +293,40 @@ def test_dockerfile_structure():
     assert any("AS builder" in s[0] or " as builder" in s[0].lower() for s in stages[:-1])
 
 
+def test_the_default_model_is_a_setting(make_client, make_settings, pipeline):
+    """PCS_DEFAULT_MODEL picks what a request naming no model gets, on every completion route; a request that
+    names one still gets that one; a name that is not a loaded completion model stops the start-up by its name."""
+    small = {"points": [[0.1, 0.0, 0.0], [0.0, 0.1, 0.0]], "num_points": 64}
+    with make_client() as c:
+        assert c.post("/complete", json=small).json()["model"]["name"] == "s2unet"  # unset: the pipeline's
+    with make_client(default_model="s2unet_int8") as c:
+        assert c.post("/complete", json=small).json()["model"]["name"] == "s2unet_int8"
+        assert c.post("/complete", json={**small, "model": "pcn"}).json()["model"]["name"] == "pcn"
+        items = c.post("/complete/batch", json={"items": [small, {**small, "model": "s2unet"}]}).json()["items"]
+        assert [i["model"]["name"] for i in items] == ["s2unet_int8", "s2unet"]
+        octet = np.asarray(small["points"], np.float32).tobytes()
+        r = c.post("/complete", content=octet, params={"num_points": 16},
+                   headers={"Content-Type": "application/octet-stream", "Accept": "application/json"})
+        assert r.json()["model"]["name"] == "s2unet_int8"
+    for name in ("nope", "votenet"):  # unknown, and a model that is not a completion model
+        app = create_app(make_settings(default_model=name), pipeline_factory=lambda _: pipeline,
+                         scene_factory=lambda _: None)
+        with pytest.raises(ModelLoadError, match=rf"^PCS_DEFAULT_MODEL: expected one of .*, got '{name}'"), \
+                TestClient(app):
+            pass
+
+
+def test_cli_complete_uses_the_default_model_setting(tmp_path, capsys, monkeypatch):
+    scan = _scan(tmp_path)
+    monkeypatch.setenv("PCS_DEFAULT_MODEL", "pcn")
+    argv = ["complete", str(scan), "-o", str(tmp_path / "o.npy"), "--num-points", "64", "--models-dir", str(MODELS)]
+    capsys.readouterr()
+    assert cli_main(argv) == 0 and json.loads(capsys.readouterr().out)["model"] == "pcn"
+    assert cli_main([*argv, "--model", "s2unet"]) == 0 and json.loads(capsys.readouterr().out)["model"] == "s2unet"
+    monkeypatch.setenv("PCS_DEFAULT_MODEL", "nope")
+    _cli_fails(capsys, argv, 1, "PCS_DEFAULT_MODEL 'nope': expected one of")
+
+
 def test_every_setting_is_documented():
     from service.settings import Settings
 
