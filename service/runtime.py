@@ -6,9 +6,8 @@ deadline from the moment its decoded input is handed over (``InferenceTimeout``;
 limit, ``BodyLimitMiddleware``). A slot stays taken until its thread really finishes, even after a timeout, so a
 timed-out request never lets more work onto the CPUs than configured. A request whose client has hung up
 (``admit``'s ``disconnected``, asked every ``poll_s`` while the request waits, and once more when its slot comes)
-gives its place back without running
-(``ClientGone``), or, once running, stops at its work's next check (``Ticket.expired``). Nothing here sees an HTTP
-request.
+gives its place back without running (``ClientGone``), or, once running, stops at its work's next check
+(``Ticket.expired``). Nothing here sees an HTTP request.
 """
 
 from __future__ import annotations
