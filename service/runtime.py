@@ -266,9 +266,13 @@ class Runtime:
             raise NotFound(f"model: no model named {brief(name)}; have {self.model_names()}")
         return self.manifest["models"][name]
 
+    def model_name(self, model: str | None) -> str:
+        """The completion model a request asks for: ``model``, or the default when it names none."""
+        return self.default_model if model is None else model
+
     def check_options(self, model: str | None, num_points: int) -> str:
         """The model name to use; InvalidInput for an unknown model or a num_points it cannot give."""
-        name = self.default_model if model is None else model
+        name = self.model_name(model)
         if name not in self.pipeline.models:
             have = sorted(self.pipeline.models)
             raise InvalidInput(f"model: expected a completion model, one of {have}, got {brief(name)}")
@@ -295,8 +299,8 @@ class Runtime:
     def complete_one(self, job: Job) -> CompletionResult:
         """Blocking: one job through the pipeline (call it from the queue's thread pool)."""
         t0 = time.perf_counter()
-        model = self.default_model if job.model is None else job.model
-        result = self.pipeline.complete(job.points, box=job.box, model=model, num_points=job.num_points)
+        result = self.pipeline.complete(job.points, box=job.box, model=self.model_name(job.model),
+                                        num_points=job.num_points)
         self.metrics.inference.labels(result.model).observe(time.perf_counter() - t0)
         self.metrics.points_in.observe(len(job.points))
         return result

@@ -56,8 +56,6 @@ class Settings(BaseSettings):
     warmup: bool = Field(True, description="run every model once before readiness turns true")
     default_model: str | None = Field(None, min_length=1, description="completion model for requests that name "
                                       "none (unset: s2unet); e.g. s2unet_int8 on a CPU with int8 dot products")
-    default_model: str | None = Field(None, min_length=1, description="completion model for requests that name "
-                                      "none (unset: s2unet); e.g. s2unet_int8 on a CPU with int8 dot products")
 
     @field_validator("host")
     @classmethod
