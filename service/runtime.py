@@ -92,7 +92,7 @@ class InferenceQueue:
         """A place in the queue, or Overloaded (never waits); NotReady once ``close`` has begun. ``disconnected``
         (Starlette's ``Request.is_disconnected``) tells whether the client has hung up."""
         if self.closed:
-            raise NotReady("the server is shutting down", headers={"Retry-After": str(self.retry_after_s)})
+            raise self._stopping()
         if self.admitted >= self.capacity:
             self.metrics.rejected.labels("queue_full").inc()
             raise Overloaded(f"server busy: {self.admitted} requests admitted (capacity {self.capacity}); retry later",
@@ -100,6 +100,9 @@ class InferenceQueue:
         self.admitted += 1
         self._gauges()
         return Ticket(self, disconnected)
+
+    def _stopping(self) -> NotReady:
+        return NotReady("the server is shutting down", headers={"Retry-After": str(self.retry_after_s)})
 
     def _leave(self) -> None:
         self.admitted -= 1
@@ -157,7 +160,7 @@ class InferenceQueue:
             future = loop.run_in_executor(self._executor, ctx.run, fn)
         except RuntimeError:  # the pool is shut down (the server is stopping): the slot back, and 503, not 500
             self._slots.release()
-            raise NotReady("the server is shutting down", headers={"Retry-After": str(self.retry_after_s)}) from None
+            raise self._stopping() from None
         # from here the thread owns the slot and the ticket, and gives both back when it ends (not before)
         ticket._handed_over = True
         self.running += 1
@@ -175,8 +178,7 @@ class InferenceQueue:
             return await self._await(ticket, future, deadline)
         except asyncio.CancelledError:
             if future.cancelled():  # ``close`` dropped the work before a thread took it: the server is stopping
-                raise NotReady("the server is shutting down",
-                               headers={"Retry-After": str(self.retry_after_s)}) from None
+                raise self._stopping() from None
             # uvicorn gave up on the request (its graceful-shutdown time ran out)
             ticket._gone = True  # so that the work stops at its next check: nobody waits for the rest
             raise
