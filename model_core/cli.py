@@ -57,12 +57,35 @@ def check_writable_folder(path: str | os.PathLike[str], name: str) -> Path:
     return out
 
 
+def _process_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists on this machine (one of another user's counts as alive)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Remove the ``.name.<pid>.<hex>.tmp`` files that killed writers of ``path`` left beside it: those whose
+    process is gone. A live writer's file is left alone, so two runs writing one file never delete each other's."""
+    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+        pid = tmp.name[len(path.name) + 2 :].split(".")[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+
+
 def write_atomic(path: str | os.PathLike[str], text: str) -> None:
     """``text`` into ``path`` by way of a temporary file beside it, renamed into place: an interrupted run leaves
-    the old file or the new one, never a truncated one (a killed one also leaves its ``.name.<pid>.<hex>.tmp``)."""
+    the old file or the new one, never a truncated one. A killed run also leaves its ``.name.<pid>.<hex>.tmp``; the
+    next write of ``path`` removes it (and any other whose process is gone)."""
     import secrets
 
     path = Path(path)
+    if path.parent.is_dir():
+        _remove_stale_temporaries(path)
     # a name of its own per writer (two runs writing one manifest never share a temporary file), created with the
     # usual permissions (0o666 less the umask; mkstemp's would be 0o600)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")

@@ -118,3 +118,28 @@ def test_each_atomic_write_has_a_temporary_file_of_its_own_with_the_usual_permis
     assert (tmp_path / "manifest.json").read_text() == "{}\n"
     assert (tmp_path / "manifest.json").stat().st_mode & 0o777 == 0o644
     assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.json"]
+
+
+def test_a_killed_writers_temporary_file_is_removed_by_the_next_write_and_a_live_writers_is_kept(tmp_path):
+    """A run killed inside write_atomic leaves ``.name.<pid>.<hex>.tmp`` behind; the next write of the same file
+    removes it once that process is gone, and leaves alone the file of a writer that is still running."""
+    import subprocess
+    import sys
+
+    from model_core.cli import write_atomic
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(dead.stdout)
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        stale = tmp_path / f".manifest.json.{dead_pid}.0badc0de.tmp"
+        running = tmp_path / f".manifest.json.{live.pid}.0badc0de.tmp"
+        other = tmp_path / f".other.json.{dead_pid}.0badc0de.tmp"  # another file's: not this write's business
+        for p in (stale, running, other):
+            p.write_text("{half")
+        write_atomic(tmp_path / "manifest.json", "{}\n")
+        names = sorted(p.name for p in tmp_path.iterdir())
+        assert names == sorted(["manifest.json", running.name, other.name]), names
+    finally:
+        live.kill()
+        live.wait()
