@@ -54,7 +54,7 @@ def split_patches(dense: np.ndarray, num_coarse: int, half: float) -> np.ndarray
     coarse point p at row p * r + j, laid out like the grid codes."""
     import torch
 
-    from model_core.nets.s2unet import checkerboard, patch_normals
+    from model_core.nets.s2unet_branches import checkerboard, patch_normals
 
     if num_coarse < 1 or len(dense) % num_coarse:
         raise ValueError(f"dense: expected a multiple of num_coarse = {num_coarse} rows, got {len(dense)}")

@@ -34,7 +34,8 @@ from model_core.losses.chamfer import chamfer
 from model_core.losses.emd import emd_subset
 from model_core.losses.repulsion import repulsion
 from model_core.nets.pcn import PCN, PCNConfig
-from model_core.nets.s2unet import S2UNet, S2UNetConfig, widen_state
+from model_core.nets.s2unet import S2UNet, S2UNetConfig
+from model_core.nets.s2unet_branches import widen_state
 from model_core.pipelines.completion import OUTPUT_POINTS
 from model_core.train import checks
 

@@ -186,8 +186,9 @@ def test_the_neighbour_attention_trains_on_a_subset_as_it_serves_all_points():
 def test_the_neighbour_attention_sees_only_the_patches_it_is_given(monkeypatch):
     """A query patch's term depends on the copies of the key patches its index names and on no other patch; and
     with every key copy at one place, the attended position is exactly that place relative to each query copy."""
-    from model_core.nets import s2unet
-    from model_core.nets.s2unet import NeighbourAttention, pointwise
+    from model_core.nets import s2unet_branches
+    from model_core.nets.s2unet import pointwise
+    from model_core.nets.s2unet_branches import NeighbourAttention
 
     torch.manual_seed(0)
     att = NeighbourAttention(c=8, k=2, dim=4, hidden=16, scale=0.5)
@@ -210,7 +211,7 @@ def test_the_neighbour_attention_sees_only_the_patches_it_is_given(monkeypatch):
             seen["in"] = x
         return pointwise(conv, x)
 
-    monkeypatch.setattr(s2unet, "pointwise", spy)
+    monkeypatch.setattr(s2unet_branches, "pointwise", spy)
     one_place = torch.zeros(b, p, r, 3) + torch.tensor([0.3, -0.2, 0.1])
     with torch.no_grad():
         att(h, dense, seeds, h, one_place, index)
@@ -225,7 +226,7 @@ def test_widening_the_expansion_keeps_what_the_network_computes_and_lets_the_new
     weights that read them get a gradient), so training can use them."""
     from dataclasses import replace
 
-    from model_core.nets.s2unet import widen_state
+    from model_core.nets.s2unet_branches import widen_state
 
     torch.manual_seed(0)
     cfg = replace(SMALL_S2U, up_ratio=18, refine=32, head_context=16, fold_head=12, local_input=8, thickness=0.02)
