@@ -6,9 +6,9 @@ Request: JSON ``{"points": [[x, y, z] or [x, y, z, r, g, b], ...], "score_thresh
 so colours are checked and then dropped.
 
 Answers, by ``Accept``: JSON (objects with label, score, box and mesh), ``model/gltf-binary`` (a GLB scene, one node
-``<label>_<i>`` per object with ``extras`` {label, score, box}) or ``application/x-ply`` (all meshes in one, with a
-per-vertex ``object_id`` and ``label`` id). Errors follow ``service.codecs``: undecodable 400, unusable 422, too many
-points 413.
+``<label>_<i>`` per object with ``extras`` {label, score, box, mesh_source}) or ``application/x-ply`` (all meshes in
+one, with a per-vertex ``object_id`` and ``label`` id). Errors follow ``service.codecs``: undecodable 400, unusable
+422, too many points 413.
 """
 
 from __future__ import annotations
@@ -106,7 +106,8 @@ def scene_json(result: SceneResult, extra_timing: dict[str, float] | None = None
 
 
 def scene_glb(result: SceneResult) -> bytes:
-    """A GLB scene: one node ``<label>_<i>`` per object, its mesh in the scan frame, ``extras`` {label, score, box}."""
+    """A GLB scene: one node ``<label>_<i>`` per object, its mesh in the scan frame, ``extras``
+    {label, score, box, mesh_source}."""
     import trimesh
 
     if not result.objects:  # trimesh refuses to export an empty scene; an empty answer is still a valid GLB

@@ -107,7 +107,8 @@ def farthest_point_sampling_bucket(points: np.ndarray, m: int, height: int | Non
     Args:
         points: ``(N, 3)`` cloud.
         m: number of samples; ``m >= N`` returns all ``N`` indices.
-        height: KD-tree height (bucket size ``2**height``); default ``clip(log2(N) - 7, 1, 9)``.
+        height: KD-tree height (``2**height`` buckets of about ``N / 2**height`` points each); default
+            ``clip(log2(N) - 7, 1, 9)``, about 128 points a bucket.
     Returns:
         ``(min(M, N),)`` int64 indices in selection order.
     """

@@ -1,7 +1,7 @@
 """Scene reconstruction pipeline over ONNX Runtime: an indoor scan in, detected objects with boxes and meshes out.
 
 The same object serves ``POST /reconstruct-scene``, the real-scan evaluation and the benchmark. No torch here:
-onnxruntime, numpy, scikit-image and trimesh only.
+onnxruntime, numpy, scipy, fpsample, scikit-image and trimesh only.
 
 Way of a request (REFERENCES.md §2, ``docs/scene.md``):
 

@@ -38,7 +38,8 @@ _BODY = {
 }
 _ANSWERS = {
     200: {"description": "The objects. JSON; `model/gltf-binary`: one node `<label>_<i>` per object with extras "
-                         "{label, score, box}; `application/x-ply`: one mesh with per-vertex object_id and label.",
+                         "{label, score, box, mesh_source}; `application/x-ply`: one mesh with per-vertex object_id "
+                         "and label.",
           "content": {GLB: _BINARY, PLY: _BINARY}},
     **responses(404, *BODY_ROUTE_ERRORS),
 }
@@ -71,8 +72,9 @@ async def reconstruct_scene(
 
     Points are in the scan's frame, z up, metres; boxes and meshes come back in the same frame (box `center`,
     `size` = (forward, left, up), `heading` about +z in radians). Scans of up to `PCS_MAX_SCENE_POINTS`
-    (default 500,000) points are accepted; the detector sees a random subset of the size it was trained at
-    (`detector_points` in the answer), the meshes use every point near each box.
+    (default 500,000) points are accepted; the detector sees a random subset of the size its manifest entry names
+    (32,768 for the shipped detector, 4x the 8,192 it was trained on; `detector_points` in the answer), the meshes
+    use every point near each box.
     """
     scene = runtime.require_scene()
     kind = codecs.media_type(request.headers.get("content-type"))
