@@ -1,4 +1,4 @@
-"""S2U-Net's optional branches: what was added to the paper's network here (stages 3-15), and the
+"""S2U-Net's optional branches: what was added to the paper's network here (stages 3-14), and the
 function-preserving widening used to warm-start wider expansions.
 
 The paper's network is `model_core.nets.s2unet`; it builds a branch from here only when its `S2UNetConfig` field
