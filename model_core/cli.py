@@ -60,11 +60,11 @@ def check_writable_folder(path: str | os.PathLike[str], name: str) -> Path:
 def _process_alive(pid: int) -> bool:
     """Whether a process ``pid`` exists on this machine (one of another user's counts as alive)."""
     try:
-        os.kill(pid, 0)
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True
+        pass
     return True
 
 
@@ -84,8 +84,7 @@ def write_atomic(path: str | os.PathLike[str], text: str) -> None:
     import secrets
 
     path = Path(path)
-    if path.parent.is_dir():
-        _remove_stale_temporaries(path)
+    _remove_stale_temporaries(path)  # (an empty glob when the folder does not exist: open() below says so)
     # a name of its own per writer (two runs writing one manifest never share a temporary file), created with the
     # usual permissions (0o666 less the umask; mkstemp's would be 0o600)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")

@@ -236,7 +236,7 @@ def _write(path: Path, points: np.ndarray) -> None:
 
 def _complete(args: argparse.Namespace, settings: Settings) -> int:
     from model_core.data.formats import load_points
-    from model_core.pipelines.completion import CompletionPipeline
+    from model_core.pipelines.completion import CompletionPipeline, default_model
     from service.codecs import check_points
 
     out = _check_output(args.output)
@@ -259,7 +259,7 @@ def _complete(args: argparse.Namespace, settings: Settings) -> int:
         raise CliError(f"PCS_DEFAULT_MODEL {settings.default_model!r}: expected one of {', '.join(completion)} (the "
                        f"completion models of {folder}/manifest.json)")
     # as the server: --model, else PCS_DEFAULT_MODEL, else the pipeline's default
-    name = args.model or settings.default_model or ("s2unet" if "s2unet" in completion else completion[0])
+    name = args.model or settings.default_model or default_model(completion)
     try:
         cloud = load_points(source)
     except PermissionError as e:

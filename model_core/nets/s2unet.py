@@ -197,7 +197,7 @@ class S2UNet(nn.Module):
         self.expand = UpDownUp(c, cfg.up_ratio, cfg.grid_scale)
         self.head = nn.Sequential(nn.Conv2d(c, 64, 1), nn.ReLU(), nn.Conv2d(64, 3, 1))
         # the branches added here (none in the paper's network; refine and head_context in the shipped one):
-        # s2unet_branches.py
+        # s2unet_branches.py (imported here, not at the top: it imports this module's leaves)
         from model_core.nets import s2unet_branches as b
 
         self.refine = b.CoarseRefine(c, cfg.latent, cfg.refine) if cfg.refine else None

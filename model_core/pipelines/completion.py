@@ -30,6 +30,12 @@ MANIFEST = "manifest.json"
 # h = 5-6 is ~30% faster than the library default's 7 there (docs/completion.md#speed); the FPS is exact either way
 OUTPUT_FPS_HEIGHT = 6
 OUTPUT_POINTS = 16384  # the completion's default size (the paper's)
+
+
+def default_model(names) -> str:
+    """The completion model a request that names none gets, of the model names ``names``: S2U-Net when it is there,
+    else the first by name. (The service's ``PCS_DEFAULT_MODEL`` overrides it.)"""
+    return "s2unet" if "s2unet" in names else sorted(names)[0]
 # Largest |coordinate| accepted in the canonical frame, where the car is about 1 long: 10 car lengths from its centre
 # is far outside any crop, and keeps the network's float32 arithmetic finite (at ~1e30 it overflows to NaN)
 CANONICAL_LIMIT = 10.0
@@ -168,7 +174,7 @@ class CompletionPipeline:
         if not entries:
             raise ModelLoadError(f"models: no completion model in {Path(models_dir) / MANIFEST}")
         self.models = {name: CompletionModel(name, e, models_dir, threads) for name, e in entries.items()}
-        self.default = "s2unet" if "s2unet" in self.models else sorted(self.models)[0]
+        self.default = default_model(self.models)
         self.load_ms = (time.perf_counter() - t0) * 1e3  # reading, checking and opening the files
 
     def warmup(self) -> None:
