@@ -11,26 +11,29 @@ from export.completion import PARITY_SIZES, export_onnx, parity
 from model_core.nets.pcn import PCN, PCNConfig
 from model_core.nets.s2unet import S2UNet, S2UNetConfig
 
+_S2U = dict(num_coarse=128, up_ratio=18, latent=256, channels=32)
+_BRANCHES = dict(refine=64, head_context=48)
+
 
 @pytest.mark.parametrize(
-    "net",
+    "arch, config",
     [
-        S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32)),
-        S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64)),
-        S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48)),
-        S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48,
-                            fold_head=40)),
-        S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48,
-                            local_input=32, thickness=0.02)),
-        S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48,
-                            neighbours=4)),
-        PCN(PCNConfig(num_coarse=128, latent=256, fold_width=64)),
+        ("s2unet", _S2U),
+        ("s2unet", _S2U | {"refine": 64}),
+        ("s2unet", _S2U | _BRANCHES),
+        ("s2unet", _S2U | _BRANCHES | {"fold_head": 40}),
+        ("s2unet", _S2U | _BRANCHES | {"local_input": 32, "thickness": 0.02}),
+        ("s2unet", _S2U | _BRANCHES | {"neighbours": 4}),
+        ("pcn", dict(num_coarse=128, latent=256, fold_width=64)),
     ],
     ids=["s2unet", "s2unet-refine", "s2unet-refine-context", "s2unet-fold", "s2unet-local-thickness",
          "s2unet-neighbours", "pcn"],
 )
-def test_onnx_matches_pytorch(net, tmp_path):
+def test_onnx_matches_pytorch(arch, config, tmp_path):
+    # built here under a fixed seed, not at collection: the weights (and so any near-tie in a kNN's ordering)
+    # must not depend on which other tests were collected first
     torch.manual_seed(0)
+    net = S2UNet(S2UNetConfig(**config)) if arch == "s2unet" else PCN(PCNConfig(**config))
     if getattr(net, "refine", None) is not None:  # a trained branch, not its all-zero start
         torch.nn.init.normal_(net.refine.out.weight, std=0.05)
     if getattr(net, "context", None) is not None:
