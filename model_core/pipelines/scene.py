@@ -180,9 +180,13 @@ class ScenePipeline:
 
     def proposals(self, pts: np.ndarray, seed: int = 0) -> tuple[DecodedBoxes, np.ndarray]:
         """Every decoded proposal of one scan (before NMS or a threshold) and its feature (P, C_f)."""
-        sub = self.detector_points(pts, seed)
+        return self.proposals_of_subset(self.detector_points(pts, seed))
+
+    def proposals_of_subset(self, sub: np.ndarray) -> tuple[DecodedBoxes, np.ndarray]:
+        """`proposals` of points already drawn (``sub`` (M, 3 or 6), what the detector reads, in this order): an
+        evaluation's own draw of a room's points goes through the served graph and decoding unchanged."""
         xyz = sub[:, :3]
-        rgb = sub[:, 3:6] if (self.use_color and pts.shape[1] == 6) else None
+        rgb = sub[:, 3:6] if (self.use_color and sub.shape[1] == 6) else None
         if self.use_color and rgb is None:
             rgb = np.full((len(xyz), 3), 127.5)
         model_in, fps_idx = detector_input(xyz, rgb, self.fps_points)
