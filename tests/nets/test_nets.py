@@ -266,6 +266,29 @@ def test_grid_codes_are_distinct_and_in_range():
     assert folding_grid(4, 0.05).shape == (16, 2)
 
 
+def test_the_grid_scale_is_a_rescaling_of_the_up_operators_code_weights():
+    """The 2-D codes enter only through each up operator's first layer, so a network with the grid k times larger
+    and those weights divided by k computes the same function (why a learned grid scale adds nothing)."""
+    from dataclasses import replace
+
+    torch.manual_seed(0)
+    k = 2.5
+    net = S2UNet(SMALL_S2U).eval()
+    scaled = S2UNet(replace(SMALL_S2U, grid_scale=SMALL_S2U.grid_scale * k)).eval()
+    state = net.state_dict()
+    c = SMALL_S2U.channels
+    for up in ("expand.up0", "expand.up1"):
+        w = state[f"{up}.mix.0.weight"].clone()
+        w[:, c:] /= k  # the two code columns of [feature (C) | code (2)]
+        state[f"{up}.mix.0.weight"] = w
+    scaled.load_state_dict(state)
+    x = torch.randn(1, 40, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(scaled(x)[1], net(x)[1], atol=1e-5, rtol=0)
+        scaled.load_state_dict(net.state_dict())  # the larger grid with the weights left as they were
+        assert not torch.allclose(scaled(x)[1], net(x)[1], atol=1e-5)
+
+
 def test_group_attention_starts_as_identity():
     """gamma is initialised to 0, so a fresh attention block passes its input through (SAGAN)."""
     att = GroupAttention(16)
