@@ -53,17 +53,17 @@ def test_onnx_matches_pytorch(arch, config, tmp_path):
     assert max(diffs.values()) <= 1e-4, diffs
 
 
-@pytest.mark.parametrize("net", [
-    S2UNet(S2UNetConfig(num_coarse=128, up_ratio=18, latent=256, channels=32, refine=64, head_context=48,
-                        fold_head=40, local_input=32, thickness=0.02, neighbours=3)),
-    PCN(PCNConfig(num_coarse=128, latent=256, fold_width=64)),
+@pytest.mark.parametrize("arch, config", [
+    ("s2unet", _S2U | _BRANCHES | {"fold_head": 40, "local_input": 32, "thickness": 0.02, "neighbours": 3}),
+    ("pcn", dict(num_coarse=128, latent=256, fold_width=64)),
 ], ids=["s2unet", "pcn"])
-def test_parameters_come_back_from_the_onnx_file(net, tmp_path):
+def test_parameters_come_back_from_the_onnx_file(arch, config, tmp_path):
     """Every parameter is stored under its state_dict name, unchanged: the module rebuilt from the file alone
     (what `python -m bench` does without the training checkpoint) has the same weights."""
     from model_core.nets.onnx_weights import state_dict_from_onnx
 
     torch.manual_seed(1)
+    net = S2UNet(S2UNetConfig(**config)) if arch == "s2unet" else PCN(PCNConfig(**config))
     for p in net.parameters():  # no zero-initialised branch: every weight distinct
         torch.nn.init.normal_(p, std=0.05)
     path = export_onnx(net.eval(), tmp_path / "m.onnx")

@@ -46,6 +46,28 @@ def test_any_input_size_gives_the_requested_output(pipe, n, model):
     assert len(np.unique(out.points, axis=0)) == 700  # FPS picks distinct points
 
 
+def test_more_points_than_the_model_reads_are_thinned_by_fps_and_still_counted(pipe, monkeypatch):
+    """Above the manifest's max_input_points the network gets an FPS subset of exactly that size, spread over the
+    whole input; the answer still counts, and its fidelity still uses, every point."""
+    net = pipe.models["s2unet"]
+    seen = []
+    run = net.run
+    monkeypatch.setattr(net, "run", lambda x: seen.append(x) or run(x))
+    n = net.max_input_points + 904
+    pts = np.random.default_rng(4).normal(scale=0.2, size=(n, 3))
+    out = pipe.complete(pts, None, model="s2unet", num_points=64)
+    assert [len(x) for x in seen] == [net.max_input_points] and out.input_points == n
+    subset = seen[0].astype(np.float64)
+    assert len(np.unique(subset, axis=0)) == len(subset)  # distinct input points, not repeats
+    # FPS, not the first rows: every input point is near the subset (within its spacing, not the cloud's extent)
+    from scipy.spatial import cKDTree
+
+    assert cKDTree(subset).query(pts)[0].max() < 0.5 * cKDTree(pts[: len(subset)]).query(pts)[0].max()
+    seen.clear()
+    pipe.complete(pts[:100], None, model="s2unet", num_points=64)
+    assert [len(x) for x in seen] == [100]  # under the cap: every point
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [

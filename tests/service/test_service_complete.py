@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 
+from model_core.data.pcd import pcd_bytes
 from model_core.data.ply import ply_bytes, read_ply
 from model_core.geometry.boxes import Box3D
 from model_core.geometry.frames import to_canonical
@@ -44,7 +45,8 @@ def test_json_canonical_answer_shape(client):
     assert body["quality"]["input_points"] == 40
     # fidelity: mean squared distance from each input point to the answer (canonical frame, no box here)
     assert body["quality"]["fidelity"] == pytest.approx(fidelity(pts, np.asarray(body["points"])), rel=1e-4)
-    assert {"inference", "total", "queue", "decode"} <= set(body["timing_ms"])
+    assert set(body["timing_ms"]) == {"decode", "queue", "preprocess", "inference", "sampling", "fidelity",
+                                      "postprocess", "total"}
     assert r.headers["content-type"].startswith("application/json")
 
 
@@ -132,10 +134,21 @@ def test_every_body_format_gives_the_same_answer(client, car_scan):
                                    err_msg=name)
 
 
+def _table(points: np.ndarray, sep: str) -> bytes:
+    return "\n".join(sep.join(f"{v:.7f}" for v in row) for row in points).encode()
+
+
 @pytest.mark.parametrize("filename,maker", [
     ("scan.ply", ply_bytes),
     ("scan.npy", _npy),
-    ("scan.xyz", lambda p: "\n".join(" ".join(f"{v:.7f}" for v in row) for row in p).encode()),
+    ("scan.xyz", lambda p: _table(p, " ")),
+    ("scan.txt", lambda p: _table(p, " ")),
+    ("scan.csv", lambda p: _table(p, ",")),
+    ("scan.pcd", pcd_bytes),
+    # KITTI velodyne: float32 x y z reflectance; the 4th column must be dropped, not read as the next point's x
+    ("scan.bin", lambda p: np.c_[p, np.full(len(p), 0.5)].astype("<f4").tobytes()),
+    # nuScenes: float32 x y z intensity ring
+    ("scan.pcd.bin", lambda p: np.c_[p, np.full(len(p), 7.0), np.zeros(len(p))].astype("<f4").tobytes()),
 ])
 def test_multipart_file_formats(client, car_scan, filename, maker):
     pts, box = car_scan

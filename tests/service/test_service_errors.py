@@ -7,6 +7,7 @@ import gzip
 import io
 import json
 import logging
+import re
 import threading
 import time
 
@@ -87,6 +88,26 @@ def test_api_key(make_client):
         # Probes and metrics stay open for the orchestrator.
         assert c.get("/v2/health/ready").status_code == 200
         assert c.get("/metrics").status_code == 200
+
+
+def test_every_route_but_probes_metrics_and_docs_needs_the_api_key(make_client):
+    """docs/service.md: with PCS_API_KEY set, /complete*, /reconstruct-scene and /v2/models* need it; probes,
+    /metrics and /docs stay open. Checked on every route the app has, so a new route cannot forget the key."""
+    from fastapi.routing import APIRoute
+
+    guarded = ("/complete", "/reconstruct-scene", "/v2/models")
+    with make_client(api_key="s3cret") as c:
+        routes = [(m, r.path) for r in c.app.routes if isinstance(r, APIRoute) for m in sorted(r.methods)]
+        assert {p for _, p in routes} >= {"/complete", "/complete/batch", "/complete/kitti", "/reconstruct-scene",
+                                          "/v2/models/{name}/infer", "/v2/health/ready", "/metrics"}
+        for method, path in routes:
+            url = path.replace("{name}", "s2unet").replace("{version}", "1")
+            status = c.request(method, url, json=SMALL).status_code
+            if path.startswith(guarded):
+                assert status == 401, (method, path, status)
+            else:
+                assert status != 401, (method, path, status)
+        assert c.get("/docs").status_code == 200 and c.get("/openapi.json").status_code == 200
 
 
 # ------------------------------------------------------------------------------------------------------ 404/405/406
@@ -354,12 +375,12 @@ def test_invalid_json_content_is_422(client, payload, needle):
 def test_nan_and_inf_are_422(client, token):
     body = b'{"points": [[0.1, 0.2, 0.3], [0.1, ' + token + b', 0.3]]}'
     assert "NaN or Inf" in _error(_post(client, body, "application/json"), 422, "invalid_input")
-    pts = np.array([[0.1, 0.2, 0.3], [np.nan, 0, 0]], np.float32)
-    _error(_post(client, pts.tobytes(), OCTET), 422, "invalid_input")
+    pts = np.array([[0.1, 0.2, 0.3], [float(token), 0, 0]], np.float32)  # the same value in each binary body
     buf = io.BytesIO()
     np.save(buf, pts)
-    _error(_post(client, buf.getvalue(), NPY), 422, "invalid_input")
-    _error(_post(client, ply_bytes(pts), PLY), 422, "invalid_input")
+    for body, kind in ((pts.tobytes(), OCTET), (buf.getvalue(), NPY), (ply_bytes(pts), PLY)):
+        # the raw bodies' check says "NaN or Inf", the file readers' (PLY here) "non-finite coordinates"
+        assert re.search("NaN or Inf|non-finite", _error(_post(client, body, kind), 422, "invalid_input")), kind
 
 
 def test_binary_shape_and_empty_are_422(client):

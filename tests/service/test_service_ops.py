@@ -108,9 +108,13 @@ def test_request_id_is_echoed_or_made(client):
     assert r.headers["x-request-id"] == "abc-123"
     made = client.get("/v2/health/live").headers["x-request-id"]
     assert re.fullmatch(r"[0-9a-f]{32}", made)
-    # Errors, including those raised before routing, carry it too.
+    # Errors carry it too: one raised in the route (415) and one the middleware raises before routing (413 from
+    # the declared Content-Length alone, the body never read)
     assert client.post("/complete", content=b"x", headers={"Content-Type": "text/plain",
                                                            "X-Request-ID": "e-1"}).headers["x-request-id"] == "e-1"
+    big = client.post("/complete", content=b"{}", headers={"Content-Type": "application/json",
+                                                           "Content-Length": "99999999999", "X-Request-ID": "e-2"})
+    assert big.status_code == 413 and big.headers["x-request-id"] == "e-2"
     assert re.fullmatch(r"[0-9a-f]{32}", client.get("/v2/health/live",
                                                     headers={"X-Request-ID": "bad id\n"}).headers["x-request-id"])
 

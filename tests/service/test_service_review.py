@@ -67,7 +67,7 @@ def test_integers_are_numbers(client):
 ])
 def test_error_messages_do_not_echo_huge_input(client, body):
     r = client.post("/complete", json=body)
-    assert r.status_code in (404, 422) and len(r.content) < 2000
+    assert len(_error(r, 422, "invalid_input")) < 300  # names the field, quotes at most a short prefix of it
 
 
 def test_a_huge_file_name_is_not_echoed(client):
@@ -78,7 +78,7 @@ def test_a_huge_file_name_is_not_echoed(client):
 @pytest.mark.parametrize("accept", ["application/json;q=0, */*", "application/json;q=0, application/*;q=0.5"])
 def test_a_refused_type_is_not_chosen_through_a_wildcard(client, accept):
     r = client.post("/complete", json=SMALL, headers={"Accept": accept})
-    assert r.status_code == 200 and not r.headers["content-type"].startswith("application/json")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("application/octet-stream")  # docs
 
 
 SCENE_ANSWERS = ("application/json", "model/gltf-binary", "application/x-ply")

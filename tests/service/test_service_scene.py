@@ -83,7 +83,7 @@ def test_colour_columns_are_accepted_and_ignored(reference):
     assert _boxes(reference["rgb"]) == _boxes(reference["xyz"])
 
 
-def test_glb_answer_has_one_named_node_per_object(client, room):
+def test_glb_answer_has_one_named_node_per_object_as_in_the_json_answer(client, room, reference):
     r = _post(client, room, accept=GLB)
     assert r.status_code == 200 and r.headers["content-type"] == GLB
     body = r.content
@@ -91,25 +91,37 @@ def test_glb_answer_has_one_named_node_per_object(client, room):
     n = struct.unpack("<I", body[12:16])[0]
     gltf = json.loads(body[20 : 20 + n])
     nodes = [nd for nd in gltf["nodes"] if "mesh" in nd]
-    assert len(nodes) == int(r.headers["X-Num-Objects"]) >= 1
-    for i, nd in enumerate(nodes):
-        assert nd["name"] == f"{nd['extras']['label']}_{i}"
-        assert set(nd["extras"]) >= {"label", "score", "box"}
+    objects = reference["rgb"]["objects"]  # the same request answered in JSON
+    assert len(nodes) == int(r.headers["X-Num-Objects"]) == len(objects) >= 1
+    for i, (nd, obj) in enumerate(zip(nodes, objects, strict=True)):
+        assert nd["name"] == f"{obj['label']}_{i}"
+        assert nd["extras"] == {k: obj[k] for k in ("label", "score", "box", "mesh_source")}
     scene = trimesh.load(io.BytesIO(body), file_type="glb")
     assert len(scene.geometry) == len(nodes)
+    for nd, obj in zip(nodes, objects, strict=True):
+        np.testing.assert_allclose(scene.geometry[nd["name"]].bounds,
+                                   [np.min(obj["mesh"]["vertices"], 0), np.max(obj["mesh"]["vertices"], 0)],
+                                   atol=1e-4)
 
 
-def test_ply_answer_carries_object_ids_and_labels(client, room):
+def test_ply_answer_carries_object_ids_and_labels_as_in_the_json_answer(client, room, reference):
     from plyfile import PlyData
 
     r = _post(client, room, accept="application/x-ply")
     assert r.status_code == 200
     ply = PlyData.read(io.BytesIO(r.content))
     v = ply["vertex"]
-    k = int(r.headers["X-Num-Objects"])
-    assert set(np.unique(v["object_id"])) == set(range(k))
-    assert v["label"].max() < 8 and len(ply["face"]) > 0
-    assert any(c.startswith("labels: 0=table") for c in ply.comments)
+    objects = reference["rgb"]["objects"]  # the same request answered in JSON
+    assert int(r.headers["X-Num-Objects"]) == len(objects) >= 1
+    assert set(np.unique(v["object_id"])) == set(range(len(objects)))
+    (comment,) = [c for c in ply.comments if c.startswith("labels: ")]
+    names = dict(item.split("=") for item in comment.removeprefix("labels: ").split())
+    assert names["0"] == "table" and len(names) == 8
+    for i, obj in enumerate(objects):
+        rows = v["object_id"] == i
+        assert set(v["label"][rows].tolist()) == {int(k) for k, c in names.items() if c == obj["label"]}
+        assert rows.sum() == len(obj["mesh"]["vertices"])
+    assert len(ply["face"]) == sum(len(o["mesh"]["faces"]) for o in objects)
 
 
 @pytest.mark.parametrize("kind", ["octet", "npy", "ply", "multipart"])
