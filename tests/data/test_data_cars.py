@@ -46,7 +46,12 @@ def test_partials_lie_near_their_ground_truth(dataset):
 def test_generation_is_deterministic():
     a, b = generate_car(11, CFG), generate_car(11, CFG)
     np.testing.assert_array_equal(a["gt"], b["gt"])
-    assert [len(p) for p in a["partials"]] == [len(p) for p in b["partials"]]
+    assert len(a["partials"]) == len(b["partials"]) >= 2
+    for p, q in zip(a["partials"], b["partials"], strict=True):  # the points themselves, noise included
+        np.testing.assert_array_equal(p, q)
+    assert a["src"] == b["src"] and a["range"] == b["range"] and a["body_type"] == b["body_type"]
+    c = generate_car(12, CFG)  # and another seed is another car
+    assert not np.array_equal(a["gt"], c["gt"])
 
 
 def test_sampler_covers_sparse_inputs(dataset):

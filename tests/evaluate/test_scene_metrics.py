@@ -108,6 +108,9 @@ def test_fast_distance_matches_naive_reference():
 def test_chamfer_and_iou_of_a_mesh_with_itself_and_a_half():
     cube = trimesh.creation.box(extents=(1, 1, 1))
     assert mesh_chamfer(cube, cube, 2000) == pytest.approx(0.0, abs=1e-5)
+    # a concentric cube of side 1.2: inner -> outer is 0.1 everywhere; outer -> inner is 0.1 on the faces' middle
+    # and grows towards their edges, 0.10490 on average (integrated on a grid): (0.1 + 0.10490) / 2
+    assert mesh_chamfer(cube, trimesh.creation.box(extents=(1.2,) * 3), 20_000) == pytest.approx(0.10245, abs=5e-4)
     assert volumetric_iou(cube, cube, 20_000) == pytest.approx(1.0)
     half = trimesh.creation.box(extents=(0.5, 1, 1))
     half.apply_translation([-0.25, 0, 0])

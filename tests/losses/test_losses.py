@@ -33,10 +33,13 @@ def test_chamfer_of_identical_clouds_is_zero_and_offset_is_known():
 
 
 def test_chamfer_gradient_pulls_points_together():
-    a = torch.zeros(1, 1, 3, requires_grad=True)
+    """One point each, 1 apart along x: CD-L1 = |a - b| (both directions), gradient (a - b) / |a - b| = -x;
+    CD-L2 = 2 |a - b|^2, gradient 4 (a - b)."""
     b = torch.tensor([[[1.0, 0.0, 0.0]]])
-    chamfer(a, b).backward()
-    assert a.grad[0, 0, 0] < 0  # moving a towards +x lowers the loss
+    for squared, expected in ((False, -1.0), (True, -4.0)):
+        a = torch.zeros(1, 1, 3, requires_grad=True)
+        chamfer(a, b, squared=squared).backward()
+        torch.testing.assert_close(a.grad, torch.tensor([[[expected, 0.0, 0.0]]]))
 
 
 def test_emd_subset_is_exact_when_the_subset_is_everything():
@@ -44,6 +47,25 @@ def test_emd_subset_is_exact_when_the_subset_is_everything():
     a, b = rng.normal(size=(128, 3)), rng.normal(size=(128, 3))
     approx = float(emd_subset(torch.tensor(a[None]), torch.tensor(b[None]), subset=128))
     assert approx == pytest.approx(emd_exact(a, b), rel=1e-9)
+
+
+def test_emd_on_subsets_over_estimates_the_full_emd_less_as_the_subset_grows():
+    """What `python -m model_core.losses.emd` measures, as a fact: two samples of one car-like distribution
+    (seeded), the training EMD on random s-point subsets against the exact EMD of the full 512-point clouds. Smaller
+    subsets are sparser, so their matched distances are longer: the estimate is above the exact value and falls
+    towards it as s grows, reaching it at s = N."""
+    rng = np.random.default_rng(3)
+    gen = torch.Generator().manual_seed(3)
+    ratios = {}
+    for s in (128, 256, 512):
+        r = []
+        for _ in range(4):
+            a = rng.normal(size=(512, 3)) * [0.25, 0.1, 0.1]
+            b = rng.normal(size=(512, 3)) * [0.25, 0.1, 0.1] + [0.02, 0, 0]
+            r.append(float(emd_subset(torch.tensor(a[None]), torch.tensor(b[None]), s, gen)) / emd_exact(a, b))
+        ratios[s] = float(np.mean(r))
+    assert ratios[512] == pytest.approx(1.0, rel=1e-9)
+    assert ratios[128] > ratios[256] > 1.1, ratios
 
 
 def test_emd_subset_of_a_permutation_is_zero_and_rejects_bad_shapes():

@@ -14,19 +14,26 @@ SMALL_S2U = S2UNetConfig(num_coarse=32, up_ratio=16, latent=64, channels=16, knn
 SMALL_PCN = PCNConfig(num_coarse=32, grid_size=4, latent=64, fold_width=32)
 
 
-@pytest.mark.parametrize("net", [S2UNet(SMALL_S2U), PCN(SMALL_PCN)], ids=["s2unet", "pcn"])
+def _small(arch: str) -> S2UNet | PCN:
+    """A small network of either kind, its weights fixed by the seed (built in the test, not at collection)."""
+    torch.manual_seed(0)
+    return (S2UNet(SMALL_S2U) if arch == "s2unet" else PCN(SMALL_PCN)).eval()
+
+
+@pytest.mark.parametrize("arch", ["s2unet", "pcn"])
 @pytest.mark.parametrize("n", [1, 5, 300])
-def test_output_shapes_for_any_input_size(net, n):
-    coarse, fine = net.eval()(torch.randn(2, n, 3))
+def test_output_shapes_for_any_input_size(arch, n):
+    net = _small(arch)
+    coarse, fine = net(torch.randn(2, n, 3))
     assert coarse.shape == (2, 32, 3)
     assert fine.shape == (2, 32 * 16, 3)
     assert torch.isfinite(fine).all()
 
 
-@pytest.mark.parametrize("net", [S2UNet(SMALL_S2U), PCN(SMALL_PCN)], ids=["s2unet", "pcn"])
-def test_permutation_and_duplication_invariance(net):
+@pytest.mark.parametrize("arch", ["s2unet", "pcn"])
+def test_permutation_and_duplication_invariance(arch):
     """Max-pooled encoders see a set: order and duplicated points must not change the output."""
-    torch.manual_seed(0)
+    net = _small(arch)
     x = torch.randn(1, 50, 3)
     with torch.no_grad():
         ref = net.eval()(x)[1]
@@ -156,8 +163,14 @@ def test_the_thickness_branch_starts_at_zero_and_then_splits_each_patch_along_it
         before, after = base(x)[1].view(32, 18, 3), grown(x)[1].view(32, 18, 3)
     shift = after - before
     torch.testing.assert_close(shift.norm(dim=2), torch.full((32, 18), 0.02 * math.tanh(1.0)), atol=1e-5, rtol=0)
-    assert torch.equal(grown.thick.sign.flatten().sum(), torch.tensor(0.0))  # 9 copies each way
     a, b = grid_shape(18)
+    sign = grown.thick.sign.view(18)
+    assert torch.equal(sign.sum(), torch.tensor(0.0))  # 9 copies each way
+    board = sign.view(a, b)  # a checkerboard: grid neighbours have opposite signs
+    assert (board[1:] == -board[:-1]).all() and (board[:, 1:] == -board[:, :-1]).all()
+    # and the copies really move by their sign: the same side as copy 0 exactly when they share its sign
+    side = torch.sign((shift * shift[:, :1]).sum(2))  # (32, 18)
+    assert torch.equal(side, (sign * sign[0]).expand(32, 18))
     g = before.view(32, a, b, 3)
     for direction in ((g[:, -1] - g[:, 0]).mean(1), (g[:, :, -1] - g[:, :, 0]).mean(1)):  # (32, 3)
         unit = direction / direction.norm(dim=1, keepdim=True)

@@ -266,7 +266,11 @@ def test_cbn_starts_as_plain_batch_norm():
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_shape_prior_onnx_parity(tmp_path):
     ort = pytest.importorskip("onnxruntime")
+    torch.manual_seed(0)
     prior = ShapePrior(TINY_PRIOR)
+    for cbn in [b for blk in prior.decoder.blocks for b in (blk.bn_0, blk.bn_1)] + [prior.decoder.bn]:
+        torch.nn.init.normal_(cbn.gamma.weight, std=0.3)  # as trained: gamma and beta depend on z (they start at 0,
+        torch.nn.init.normal_(cbn.beta.weight, std=0.3)  # when the decoder's output ignores z)
     _settle_batch_norm(prior, torch.rand(4, 64, 3) - 0.5, torch.rand(4, 64, 3) - 0.5)
     enc_path, dec_path = tmp_path / "encoder.onnx", tmp_path / "decoder.onnx"
     common = {"opset_version": 17, "dynamo": False}
@@ -294,6 +298,7 @@ def test_shape_prior_onnx_parity(tmp_path):
             v_ref = prior.decoder(torch.from_numpy(x), z_ref)
         assert np.abs(z - z_ref.numpy()).max() <= 1e-4
         assert np.abs(v - v_ref.numpy()).max() <= 1e-4
+        assert np.abs(dec.run(None, {"queries": x, "z": z + 1})[0] - v).max() > 1e-2  # the graph reads z
 
 
 def _cube_samples(seed: int, half: float = 0.3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -324,14 +324,21 @@ def test_a_two_process_run_resumes_exactly(cars, tmp_path):
     assert len(a["rng"]) == 2  # one state per rank
 
 
-def test_the_fine_emd_term_adds_its_weight_times_the_emd_of_the_expanded_points():
+def test_the_fine_emd_term_adds_its_weight_times_the_emd_of_the_expanded_points(monkeypatch):
     """With `fine_emd` the loss gains exactly weight x EMD(expanded points, their GT region), every other term the
     same for the same random state, and the term's gradient reaches the expansion."""
     import numpy as np
 
     from model_core.nets.s2unet import S2UNet, S2UNetConfig
+    from model_core.train import completion
     from model_core.train.completion import TrainConfig, step_losses
 
+    regions, emd_calls = [], []
+    region_of, emd_of = completion.expanded_region, completion.emd_subset
+    monkeypatch.setattr(completion, "expanded_region", lambda *a, **k: regions.append(region_of(*a, **k)) or
+                        regions[-1])
+    monkeypatch.setattr(completion, "emd_subset", lambda a, b, n: emd_calls.append((a, b)) or emd_of(a, b, n))
+    torch.manual_seed(0)
     net = S2UNet(S2UNetConfig(num_coarse=32, up_ratio=4, latent=64, channels=8, knn=4))
     inputs, gt = torch.randn(2, 40, 3) * 0.2, torch.randn(2, 256, 3) * 0.2
     terms = {}
@@ -339,6 +346,11 @@ def test_the_fine_emd_term_adds_its_weight_times_the_emd_of_the_expanded_points(
         cfg = TrainConfig(gt_points=64, coarse_subset=8, emd_subset=32, fine_emd=weight)
         torch.manual_seed(0)
         terms[weight] = step_losses(net, net, inputs, gt, cfg, 1.0, 1.0, np.random.default_rng(0))
+    # the term's EMD is between the 8 x 4 expanded points and the GT region the Chamfer term used, not the GT subset
+    assert len(emd_calls) == 3  # the coarse term without the fine one, then the coarse and the fine term
+    fine_a, fine_b = emd_calls[2]
+    assert fine_a.shape == (2, 32, 3) and fine_b is regions[-1]
+    assert emd_calls[1][0].shape == (2, 32, 3) and emd_calls[1][1].shape == (2, 64, 3)  # the coarse term's
     off, on = terms[0.0], terms[0.5]
     assert off["emd_fine"] == 0 and on["emd_fine"] > 0
     for k in ("emd_coarse", "cd_fine", "repulsion"):

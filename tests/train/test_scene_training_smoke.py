@@ -147,10 +147,16 @@ def test_detector_checkpoint_reloads(detector_run):
     assert np.isfinite([float(x) for x in log[-1].split(",")]).all()
 
 
-def test_detector_resumes(scenes, detector_run):
+def test_detector_resumes(scenes, detector_run, tmp_path):
+    """A copy of the 2-step run resumed to 3 steps (a copy: the module's other tests use the 2-step run)."""
+    import shutil
+
     cfg = detector_run.parent.parent / "c.toml"
-    path = train_detector(scenes, detector_run.parent, cfg, steps=3)
+    run = shutil.copytree(detector_run.parent, tmp_path / "run")
+    path = train_detector(scenes, run, cfg, steps=3)
     assert load_detector(path)[1]["step"] == 3
+    assert len((run / "train_log.csv").read_text().splitlines()) == 4  # the header, steps 1-2, then step 3
+    assert load_detector(detector_run)[1]["step"] == 2
 
 
 def test_shape_prior_checkpoint_has_class_means(prior_run):
