@@ -38,14 +38,17 @@ _COLOR_NAMES = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diff
 
 
 _TRIANGLE_LISTS = {"face": {"vertex_indices": 3, "vertex_index": 3}}  # plyfile maps lists of known length
-_HEADER_END = re.compile(rb"end_header\r?\n")
+# header lines end in \n, \r\n or \r (plyfile reads all three); a line starts after any of them
+_LINE_START = rb"(?:^|(?<=\r))"
+_HEADER_END = re.compile(_LINE_START + rb"[ \t]*end_header[ \t]*(?:\r\n|\r|\n)", re.M)
 # an element line and its count, read as plyfile reads header lines (stripped, split on whitespace)
-_ELEMENT = re.compile(rb"^([ \t]*element[ \t]+(\S+)[ \t]+)(\S+)", re.M)
+_ELEMENT = re.compile(_LINE_START + rb"([ \t]*element[ \t]+(\S+)[ \t]+)(\S+)", re.M)
 
 
 def _header_end(data: bytes) -> int | None:
-    """Where the data starts, after the end_header line; None when there is none in the first 64 KiB."""
-    end = _HEADER_END.search(data, 0, 1 << 16)
+    """Where the data starts, after the first end_header line (a header may be any length: comments count);
+    None when there is none."""
+    end = _HEADER_END.search(data)
     return end.end() if end else None
 
 
@@ -148,12 +151,13 @@ def _parse(data: bytes, label: str, vertices_only: bool = False) -> plyfile.PlyD
     if not data.startswith(b"ply"):
         raise ValueError(f"{label}: not a PLY file (it does not start with 'ply')")
     try:
-        header = _layout(data)  # None without an end_header line plyfile may still read (CR line ends)
-        if header is not None:
-            _check_counts(data, *header, label)
-        if b"format ascii" not in data[:256]:
+        header = _layout(data)
+        if header is None:  # never handed to plyfile: its counts could not be checked against the file's size
+            raise ValueError("no end_header line")
+        _check_counts(data, *header, label)
+        if not header[0].text:
             return _read_binary(data)
-        fast = _ascii_vertices(data, *header) if vertices_only and header is not None else None
+        fast = _ascii_vertices(data, *header) if vertices_only else None
         return fast if fast is not None else plyfile.PlyData.read(io.BytesIO(data))
     except (plyfile.PlyParseError, ValueError, TypeError, IndexError, EOFError, OverflowError) as err:
         raise ValueError(f"{label}: malformed PLY: {err}") from err

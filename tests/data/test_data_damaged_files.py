@@ -155,6 +155,36 @@ def test_ply_element_lines_are_read_as_plyfile_reads_them(binary):
     _refused(lambda d: read_ply(d, name="c.ply"), huge, r"c\.ply: the PLY header declares 10000000000 vertex rows")
 
 
+@pytest.mark.parametrize("binary", [True, False])
+@pytest.mark.parametrize("layout", ["cr", "crlf", "long header"])
+def test_ply_size_check_sees_every_header_plyfile_reads(binary, layout):
+    # plyfile reads headers whose lines end in \r alone, and headers of any length; the size check used to look
+    # for "end_header\n" in the first 64 KiB only, so such a header skipped it and a 100-byte file with
+    # "element vertex 1000000000000" made plyfile ask for 11 TiB (and declared_vertices said nothing)
+    data = ply_bytes(POINTS, binary=binary)
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header, body = data[:end], data[end:]
+    if layout == "long header":
+        header = header.replace(b"\nelement", b"\ncomment " + b"x" * 70_000 + b"\nelement", 1)
+    else:
+        header = header.replace(b"\n", b"\r" if layout == "cr" else b"\r\n")
+        if not binary:
+            body = body.replace(b"\n", b"\r" if layout == "cr" else b"\r\n")
+    good = header + body
+    assert declared_vertices(good) == 40
+    np.testing.assert_array_equal(read_ply(good, name="c.ply").points, POINTS)
+    huge = good.replace(b"element vertex 40", b"element vertex 1000000000000")
+    assert declared_vertices(huge) == 10**12
+    _refused(lambda d: read_ply(d, name="c.ply"), huge, r"c\.ply: the PLY header declares 1000000000000 vertex rows")
+
+
+def test_ply_without_an_end_header_line_is_refused():
+    data = ply_bytes(POINTS, binary=False)
+    _refused(lambda d: read_ply(d, name="c.ply"), data.replace(b"end_header", b"end_headr"),
+             r"c\.ply: malformed PLY: no end_header line")
+    assert declared_vertices(data.replace(b"end_header", b"end_headr")) is None
+
+
 @pytest.mark.parametrize("text", [True, False])
 def test_ply_list_typed_xyz_is_a_value_error_naming_the_file(text):
     vertex = np.empty(2, dtype=[("x", "O"), ("y", "<f4"), ("z", "<f4")])
