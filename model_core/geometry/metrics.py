@@ -14,7 +14,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from model_core.geometry.validation import as_points, as_rng, check_count, check_positive
+from model_core.geometry.validation import as_metric_points, as_rng, check_count, check_positive
 
 __all__ = [
     "nearest_distances",
@@ -35,15 +35,15 @@ EMD_MAX_POINTS = 2048
 
 def nearest_distances(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """``(N,)`` distance from every ``src (N, 3)`` point to its nearest ``dst (M, 3)`` point."""
-    s = as_points(src, "src")
-    d = as_points(dst, "dst")
+    s = as_metric_points(src, "src")
+    d = as_metric_points(dst, "dst")
     return cKDTree(d).query(s, k=1)[0]
 
 
 def _two_way(a, b) -> tuple[np.ndarray, np.ndarray]:
     """(distance from each point of a to b, from each point of b to a), unsquared: the two Chamfer directions."""
-    a = as_points(a, "a")
-    b = as_points(b, "b")
+    a = as_metric_points(a, "a")
+    b = as_metric_points(b, "b")
     return cKDTree(b).query(a, k=1)[0], cKDTree(a).query(b, k=1)[0]
 
 
@@ -75,8 +75,8 @@ def fscore(pred: np.ndarray, gt: np.ndarray, threshold: float) -> FScore:
 
     ``pred (M, 3)``, ``gt (N, 3)``. ``f = 0`` when precision and recall are both 0.
     """
-    pred = as_points(pred, "pred")
-    gt = as_points(gt, "gt")
+    pred = as_metric_points(pred, "pred")
+    gt = as_metric_points(gt, "gt")
     threshold = check_positive(threshold, "threshold")
     precision = float((cKDTree(gt).query(pred, k=1)[0] <= threshold).mean())
     recall = float((cKDTree(pred).query(gt, k=1)[0] <= threshold).mean())
@@ -90,8 +90,8 @@ def emd_exact(a: np.ndarray, b: np.ndarray) -> float:
     ``a`` and ``b`` are ``(N, 3)`` with the same ``N <= 2048`` (subsample first; 2048 takes ~0.3 s).
     This is the evaluation EMD; the approx-match EMD used in training overestimates it by 24-37%.
     """
-    a = as_points(a, "a")
-    b = as_points(b, "b")
+    a = as_metric_points(a, "a")
+    b = as_metric_points(b, "b")
     if len(a) != len(b):
         raise ValueError(f"b: expected as many points as a ({len(a)}), got {len(b)}; subsample to equal N")
     if len(a) > EMD_MAX_POINTS:
@@ -102,8 +102,8 @@ def emd_exact(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _disk_members(pred, seeds, area, p) -> tuple[np.ndarray, list[list[int]], float]:
-    pred = as_points(pred, "pred", min_points=2)
-    seeds = as_points(seeds, "seeds")
+    pred = as_metric_points(pred, "pred", min_points=2)
+    seeds = as_metric_points(seeds, "seeds")
     area = check_positive(area, "area")
     p = check_positive(p, "p")
     if p >= 1:
@@ -158,7 +158,7 @@ def uniformity_seeds(
 ) -> np.ndarray:
     """``(S, 3)`` disk centres on the GT: farthest point sampling (``method="fps"``, start drawn from
     ``seed``) or a random subset (``"random"``). ``S = min(n_seeds, N)``."""
-    gt = as_points(gt_points, "gt_points")
+    gt = as_metric_points(gt_points, "gt_points")
     n_seeds = check_count(n_seeds, "n_seeds", 1)
     rng = as_rng(seed)
     if method == "fps":
@@ -174,8 +174,8 @@ def uniformity_seeds(
 def fidelity(inputs: np.ndarray, outputs: np.ndarray) -> float:
     """Fidelity (GRNet / PoinTr on KITTI): mean over ``inputs (N, 3)`` of the squared distance to the nearest
     ``outputs (M, 3)`` point. 0 when the output contains the input."""
-    x = as_points(inputs, "inputs")
-    y = as_points(outputs, "outputs")
+    x = as_metric_points(inputs, "inputs")
+    y = as_metric_points(outputs, "outputs")
     # an unbalanced, non-compact tree: same exact distances, built ~25% faster (the tree is used for one query)
     tree = cKDTree(y, balanced_tree=False, compact_nodes=False)
     return float((tree.query(x, k=1)[0] ** 2).mean())

@@ -9,7 +9,14 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from model_core.geometry.validation import as_array, as_points, as_rng, check_count, check_positive
+from model_core.geometry.validation import (
+    as_array,
+    as_metric_points,
+    as_points,
+    as_rng,
+    check_count,
+    check_positive,
+)
 
 __all__ = [
     "MAX_SAMPLES",
@@ -133,8 +140,8 @@ def knn(query: np.ndarray, ref: np.ndarray, k: int) -> tuple[np.ndarray, np.ndar
         ``dists (Q, K)`` float64 Euclidean distances (ascending) and ``idx (Q, K)`` int64 indices into
         ``ref``.
     """
-    q = as_points(query, "query")
-    r = as_points(ref, "ref")
+    q = as_metric_points(query, "query")
+    r = as_metric_points(ref, "ref")
     k = check_count(k, "k", 1)
     if k > len(r):
         raise ValueError(f"k: expected 1 <= k <= N = {len(r)} (number of ref points), got {k}")
@@ -155,8 +162,8 @@ def ball_query(query: np.ndarray, ref: np.ndarray, radius: float, k: int) -> np.
     Returns:
         ``idx (Q, K)`` int64 indices into ``ref``.
     """
-    q = as_points(query, "query")
-    r = as_points(ref, "ref")
+    q = as_metric_points(query, "query")
+    r = as_metric_points(ref, "ref")
     radius = check_positive(radius, "radius")
     k = check_count(k, "k", 1)
     if len(q) * k > MAX_SAMPLES:

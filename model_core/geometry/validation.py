@@ -15,6 +15,8 @@ import numpy as np
 __all__ = [
     "as_array",
     "as_points",
+    "as_metric_points",
+    "MAX_COORDINATE",
     "as_vector",
     "as_matrix",
     "as_rng",
@@ -37,9 +39,14 @@ def as_array(value: Any, name: str) -> np.ndarray:
         raise ValueError(f"{name}: expected a numeric array, got {type(value).__name__} ({e})") from e
 
 
+# |coordinate| bound of clouds whose distances are computed (as_metric_points): far beyond any scene (float32 ends
+# at 3.4e38), and small enough that squared distances cannot overflow float64
+MAX_COORDINATE = 1e150
+
+
 def _as_numeric(value: Any, name: str, dtype: type) -> np.ndarray:
     arr = as_array(value, name)
-    if not np.issubdtype(arr.dtype, np.number):
+    if not np.issubdtype(arr.dtype, np.number) or arr.dtype.kind in "mM":  # (timedelta64 counts as a number)
         raise ValueError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
     if np.issubdtype(arr.dtype, np.complexfloating):
         raise ValueError(f"{name}: expected a real-valued array, got dtype {arr.dtype}")
@@ -67,6 +74,15 @@ def as_points(
     if arr.shape[0] < min_points:
         raise ValueError(f"{name}: expected {expected}, got shape {arr.shape}")
     _check_finite(arr, name)
+    return arr
+
+
+def as_metric_points(points: Any, name: str = "points", min_points: int = 1) -> np.ndarray:
+    """:func:`as_points` for clouds whose distances are computed (kd-trees, Chamfer, EMD costs): also refuses a
+    coordinate beyond ``MAX_COORDINATE``, where squared distances overflow (a kd-tree then answers index N, out of
+    range, for a nearest neighbour)."""
+    arr = as_points(points, name, min_points)
+    check_within(arr, name, MAX_COORDINATE, "finite coordinates whose squared distances stay finite")
     return arr
 
 
@@ -106,10 +122,13 @@ def as_matrix(value: Any, name: str, shape: tuple[int, int], dtype: type = np.fl
 def _as_float(value: Any, name: str) -> float:
     if isinstance(value, bool):
         raise ValueError(f"{name}: expected a number, got bool")
+    if isinstance(value, str | bytes | np.ndarray):  # a numpy scalar is fine; text and arrays are not
+        shown = f"an array of shape {value.shape}" if isinstance(value, np.ndarray) else repr(value)[:80]
+        raise ValueError(f"{name}: expected a number, got {shown}")
     try:
         out = float(value)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{name}: expected a number, got {value!r}") from e
+    except (TypeError, ValueError, OverflowError) as e:  # OverflowError: an int beyond float's range
+        raise ValueError(f"{name}: expected a finite number, got {str(value)[:80]}") from e
     if not math.isfinite(out):
         raise ValueError(f"{name}: expected a finite number, got {out}")
     return out

@@ -100,6 +100,30 @@ def test_scalar_checks():
         check_nonnegative(-0.1, "r")
     with pytest.raises(ValueError, match="r: expected a number, got bool"):
         check_finite(True, "r")
+    # text that float() would read, an array, an int beyond float's range: refused, not converted or overflowing
+    for bad, match in (("1e-3", "expected a number, got '1e-3'"),
+                       (np.array([2.0]), r"expected a number, got an array of shape \(1,\)"),
+                       (10**400, "expected a finite number")):
+        with pytest.raises(ValueError, match=f"r: {match}"):
+            check_positive(bad, "r")
+    assert check_positive(np.float32(2.5), "r") == 2.5 and check_positive(np.int64(3), "r") == 3.0
+
+
+def test_points_beyond_the_coordinate_bound_are_refused_where_distances_are_taken():
+    """Squared distances of coordinates near 1e155 overflow to inf, and a kd-tree then answers index N (out of
+    range) for a nearest neighbour: the functions that take distances (kNN, ball query, the metrics) refuse such
+    clouds. (FPS stays scale-invariant to 1e300, test_fps_indices_do_not_depend_on_scale_or_offset.)"""
+    from model_core.geometry.metrics import chamfer_l1
+    from model_core.geometry.sampling import knn
+    from model_core.geometry.validation import MAX_COORDINATE
+
+    ref = np.array([[MAX_COORDINATE * 10, 0, 0], [0, 1.0, 0]])
+    for call in (lambda: knn(np.zeros((1, 3)), ref, 1), lambda: chamfer_l1(np.zeros((1, 3)), ref)):
+        with pytest.raises(ValueError, match=r"ref|b: expected finite coordinates .*\(\|coordinate\| <= 1e\+150\)"):
+            call()
+    assert knn(np.zeros((1, 3)), ref / 10, 1)[1].tolist() == [[1]]  # the bound itself is accepted
+    with pytest.raises(ValueError, match="p: expected a numeric array, got dtype timedelta64"):
+        as_points(np.zeros((2, 3), dtype="m8[s]"), "p")
 
 
 def test_check_count():
