@@ -10,6 +10,7 @@ beyond x y z are interpreted by count: 4 = intensity (KITTI), 5 = intensity, rin
 from __future__ import annotations
 
 import io
+import re
 import os
 from pathlib import PurePath
 
@@ -75,17 +76,28 @@ def _read_table(data: bytes, label: str) -> np.ndarray:
 
     numpy's C parser reads well-formed tables (the Python split below took 13 s and 1.3 GB for a 56 MiB file);
     anything it refuses is read again the slow way, which names what is wrong."""
-    try:
-        table = np.loadtxt(io.BytesIO(data.replace(b",", b" ")), comments=("#", "//"), ndmin=2)
-        return table if table.size else np.zeros((0, 3), dtype=np.float64)
-    except ValueError:
-        pass
+    # an empty field before a value ("1,2,,4", ",1,2") would vanish in the whitespace split and shift the next
+    # values into its column: refused (the slow path below names the line); a trailing comma shifts nothing
+    empty_field = re.search(rb"(^|[\r\n])[ \t]*,|,[ \t]*,", data) is not None
+    if not empty_field:
+        try:
+            table = np.loadtxt(io.BytesIO(data.replace(b",", b" ")), comments=("#", "//"), ndmin=2)
+            return table if table.size else np.zeros((0, 3), dtype=np.float64)
+        except ValueError:
+            pass
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as err:
         raise ValueError(f"{label}: not a text file ({err})") from err
-    rows = [line.replace(",", " ").split() for line in text.splitlines()]
-    rows = [r for r in rows if r and not r[0].startswith(("#", "//"))]
+    rows = []
+    for number, line in enumerate(text.splitlines(), 1):
+        if line.lstrip().startswith(("#", "//")):
+            continue
+        if "," in line and any(not field.strip() for field in line.split(",")[:-1]):
+            raise ValueError(f"{label}: line {number}: an empty field between commas ({line.strip()[:80]!r})")
+        row = line.replace(",", " ").split()
+        if row:
+            rows.append(row)
     if not rows:
         return np.zeros((0, 3), dtype=np.float64)
     widths = {len(r) for r in rows}

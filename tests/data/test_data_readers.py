@@ -647,6 +647,16 @@ def test_load_points_drops_nonfinite_bin_rows():
         load_points(values.tobytes(), "a.bin")
 
 
+def test_an_empty_csv_field_is_refused_not_shifted():
+    # "1,2,,4" was read as the point (1, 2, 4): the empty z vanished in the whitespace split and the 4th value
+    # took its place
+    for data, line in ((b"1,2,,4\n", 1), (b"1,2,3\n,4,5\n", 2), (b"1,2,3\n4, ,5,6\n", 2)):
+        with pytest.raises(ValueError, match=rf"t\.csv: line {line}: an empty field between commas"):
+            load_points(data, "t.csv")
+    # a trailing comma shifts nothing, and commas in comments are not fields
+    assert load_points(b"# x,,y\n1,2,3,\n4,5,6,\n", "t.csv").points.tolist() == [[1, 2, 3], [4, 5, 6]]
+
+
 def test_load_points_errors():
     with pytest.raises(ValueError, match=r"filename_or_format: unsupported format 'a\.las'"):
         load_points(b"", "a.las")
