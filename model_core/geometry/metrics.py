@@ -109,6 +109,10 @@ def _disk_members(pred, seeds, area, p) -> tuple[np.ndarray, list[list[int]], fl
     if p >= 1:
         raise ValueError(f"p: expected a fraction in (0, 1), got {p}")
     radius = math.sqrt(area * p / math.pi)
+    n_hat = p * len(pred)  # the expected count per disk, which both metrics divide by
+    if not (radius > 0 and math.isfinite(radius) and n_hat >= 1e-12):
+        raise ValueError(f"area, p: expected a disk of positive radius and expected count, got area {area:g}, "
+                         f"p {p:g} (radius {radius:g}, {n_hat:g} of the {len(pred)} points expected in it)")
     return pred, cKDTree(pred).query_ball_point(seeds, r=radius), radius
 
 

@@ -228,7 +228,7 @@ def resample_indices(n: int, m: int, seed: int | np.random.Generator | None) -> 
     duplicates (with replacement), shuffled, so no point is lost. ``m <= MAX_SAMPLES``.
     Returns ``(M,)`` int64.
     """
-    n = check_count(n, "n", 1)
+    n = check_count(n, "n", 1, maximum=np.iinfo(np.int64).max)
     m = check_count(m, "m", 1, maximum=MAX_SAMPLES)
     rng = as_rng(seed)
     if m <= n:

@@ -74,10 +74,10 @@ def fps_indices(xyz: np.ndarray, m: int) -> np.ndarray:
     of the cloud). A cloud with fewer than ``m`` points is padded by cycling its FPS order, so the graph always
     gets ``m`` centres (duplicated centres give duplicated, harmless groups).
     """
-    from model_core.geometry.sampling import farthest_point_sampling_bucket
+    from model_core.geometry.sampling import MAX_SAMPLES, farthest_point_sampling_bucket
 
     pts = as_points(xyz, "xyz")
-    m = check_count(m, "m", 1)
+    m = check_count(m, "m", 1, maximum=MAX_SAMPLES)
     idx = farthest_point_sampling_bucket(pts, m)
     if len(idx) < m:
         idx = np.resize(idx, m)  # cycles
@@ -85,9 +85,16 @@ def fps_indices(xyz: np.ndarray, m: int) -> np.ndarray:
 
 
 def detector_input(xyz: np.ndarray, rgb: np.ndarray | None, m1: int) -> tuple[np.ndarray, np.ndarray]:
-    """(points (N, 4 or 7) = xyz + height [+ rgb / 255], fps_idx (M1,)) for one scene, as the network reads it."""
+    """(points (N, 4 or 7) = xyz + height [+ rgb / 255], fps_idx (M1,)) for one scene, as the network reads it.
+
+    xyz (N, 3) finite; rgb None or (N, 3) colours in [0, 255]."""
+    xyz = as_points(xyz, "xyz")
     feats = [xyz.astype(np.float32), height_above_floor(xyz)]
     if rgb is not None:
+        rgb = as_points(rgb, "rgb")
+        if len(rgb) != len(xyz) or rgb.min() < 0 or rgb.max() > 255:
+            raise ValueError(f"rgb: expected ({len(xyz)}, 3) colours in [0, 255], got shape {rgb.shape} with values "
+                             f"in [{rgb.min():g}, {rgb.max():g}]")
         feats.append((rgb / 255.0).astype(np.float32))
     return np.concatenate(feats, axis=1), fps_indices(xyz, m1)
 
@@ -96,7 +103,9 @@ def subsample_indices(n: int, m: int, rng: int | np.random.Generator) -> np.ndar
     """(m,) indices into n points: without replacement when n >= m, else all of them plus random repeats.
 
     n, m >= 1; rng: a numpy Generator or an int seed (``as_rng``)."""
-    n, m, rng = check_count(n, "n"), check_count(m, "m"), as_rng(rng, "rng")
+    from model_core.geometry.sampling import MAX_SAMPLES
+
+    n, m, rng = check_count(n, "n"), check_count(m, "m", maximum=MAX_SAMPLES), as_rng(rng, "rng")
     if n >= m:
         return rng.choice(n, m, replace=False)
     return np.concatenate([rng.permutation(n), rng.choice(n, m - n, replace=True)])

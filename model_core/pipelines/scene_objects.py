@@ -22,6 +22,7 @@ from model_core.geometry.transforms import rotation_z
 from model_core.geometry.validation import as_points, as_rng, as_vector, check_count, check_positive
 
 __all__ = [
+    "MAX_RESOLUTION",
     "to_unit_box",
     "from_unit_box",
     "group_object_points",
@@ -30,6 +31,17 @@ __all__ = [
     "mesh_from_grid",
     "box_mesh",
 ]
+
+
+MAX_RESOLUTION = 512  # grid points per axis (512^3 queries, ~1.6 GB of float32 coordinates)
+MAX_EXTENT = 1e6  # half-size of the grid cube, in unit-box units
+
+
+def _extent(extent: float) -> float:
+    out = check_positive(extent, "extent")
+    if out > MAX_EXTENT:
+        raise ValueError(f"extent: expected a half-size <= {MAX_EXTENT:g} (unit-box units), got {out:g}")
+    return out
 
 
 def _box(box: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -65,12 +77,14 @@ def group_object_points(
     inside the box enlarged by that factor; resampled to ``num_points`` (without replacement when there are
     enough, else with). An empty group gives ``num_points`` copies of the box centre (the origin).
     """
+    from model_core.geometry.sampling import MAX_SAMPLES
+
     pts = as_points(xyz, "xyz", min_points=0)
-    num_points = check_count(num_points, "num_points")
+    num_points = check_count(num_points, "num_points", maximum=MAX_SAMPLES)
     radius = check_positive(radius, "radius")
     rng = as_rng(seed)
     c, _, _ = _box(box)
-    near = pts[((pts - c) ** 2).sum(axis=1) <= radius * radius]
+    near = pts[np.linalg.norm(pts - c, axis=1) <= radius]  # (not squared: radius**2 overflows for a huge radius)
     local = to_unit_box(near, box)
     if crop_scale is not None:
         local = local[(np.abs(local) <= 0.5 * check_positive(crop_scale, "crop_scale")).all(axis=1)]
@@ -82,8 +96,9 @@ def group_object_points(
 
 def grid_points(resolution: int = 32, extent: float = 0.55) -> np.ndarray:
     """(R^3, 3) float32 grid over [-extent, extent]^3 in C order (x slowest), for the decoder."""
-    r = check_count(resolution, "resolution", minimum=2)
-    axis = np.linspace(-check_positive(extent, "extent"), extent, r, dtype=np.float32)
+    r = check_count(resolution, "resolution", minimum=2, maximum=MAX_RESOLUTION)
+    extent = _extent(extent)
+    axis = np.linspace(-extent, extent, r, dtype=np.float32)
     return np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
@@ -97,13 +112,14 @@ def mesh_from_grid(values: np.ndarray, box: np.ndarray | None = None, extent: fl
     """
     from skimage.measure import marching_cubes
 
-    v = np.asarray(values, dtype=np.float32)
+    extent = _extent(extent)
+    if box is not None:
+        _box(box)  # checked whether or not the values cross 0
+    v = _values(values, "values")
     r = round(v.size ** (1 / 3))
     if r < 2 or r**3 != v.size:
         raise ValueError(f"values: expected R^3 grid values with R >= 2, got {v.size} values")
     v = v.reshape(r, r, r)
-    if not np.isfinite(v).all():
-        raise ValueError(f"values: expected finite decoder values, got {int((~np.isfinite(v)).sum())} NaN or Inf")
     if not (v.min() < 0.0 < v.max()):
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
     step = 2 * extent / (r - 1)
@@ -140,11 +156,21 @@ def coarse_to_fine_values(
     """
     from scipy.ndimage import binary_dilation, map_coordinates
 
-    r = check_count(resolution, "resolution", minimum=2)
+    if not callable(fn):
+        raise ValueError(f"fn: expected a function of (M, 3) query points, got {type(fn).__name__}")
+    r = check_count(resolution, "resolution", minimum=2, maximum=MAX_RESOLUTION)
+    extent = _extent(extent)
     rc = (r + 1) // 2 if coarse is None else check_count(coarse, "coarse", minimum=2)
+
+    def evaluate(queries: np.ndarray) -> np.ndarray:  # fn's values, checked: one finite number per query
+        out = _values(fn(queries), "fn")
+        if out.size != len(queries):
+            raise ValueError(f"fn: expected {len(queries)} values (one per query point), got {out.size}")
+        return out.reshape(-1)
+
     if rc >= r:
-        return np.asarray(fn(grid_points(r, extent)), dtype=np.float32).reshape(-1), r**3
-    vc = np.asarray(fn(grid_points(rc, extent)), dtype=np.float32).reshape(rc, rc, rc)
+        return evaluate(grid_points(r, extent)), r**3
+    vc = evaluate(grid_points(rc, extent)).reshape(rc, rc, rc)
     mixed = _mixed_cells(vc)  # (rc-1)^3 cells the surface crosses
     if check_count(dilate, "dilate", minimum=0):
         mixed = binary_dilation(mixed, iterations=dilate)  # and their neighbours
@@ -158,7 +184,7 @@ def coarse_to_fine_values(
     todo = fine_cells.reshape(-1)
     while todo.any():
         idx = np.flatnonzero(todo)
-        values[idx] = np.asarray(fn(grid[idx]), dtype=np.float32).reshape(-1)
+        values[idx] = evaluate(grid[idx])
         done[idx] = True
         if not grow:
             break
@@ -171,6 +197,17 @@ def coarse_to_fine_values(
         reached[cell[ii], cell[jj], cell[kk]] = True  # coarse cells holding interpolated corners of the surface
         todo = reached[np.ix_(cell, cell, cell)].reshape(-1) & ~done
     return values, rc**3 + int(done.sum())
+
+
+def _values(values: object, name: str) -> np.ndarray:
+    """Decoder values as a finite float32 array (NaN or Inf from a decoder is refused, never meshed)."""
+    try:
+        v = np.asarray(values, dtype=np.float32)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name}: expected numeric decoder values, got {type(values).__name__}") from err
+    if not np.isfinite(v).all():
+        raise ValueError(f"{name}: expected finite decoder values, got {int((~np.isfinite(v)).sum())} NaN or Inf")
+    return v
 
 
 _CORNERS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]

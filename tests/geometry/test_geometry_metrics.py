@@ -156,6 +156,10 @@ def test_uniformity_errors():
         uniformity_pugan(pred, np.zeros((0, 3)), 1.0, 0.01)
     with pytest.raises(ValueError, match=r"pred: expected an \(N, 3\) array with N >= 2"):
         uniformity_pugan(pred[:1], pred[:5], 1.0, 0.01)
+    # positive but so small that the radius or the expected count underflows: both metrics gave NaN (0 / 0)
+    for fn, area, p in ((uniformity_pugan, 1e-200, 1e-200), (nuc, 1.0, 1e-320)):
+        with pytest.raises(ValueError, match=r"area, p: expected a disk of positive radius and expected count"):
+            fn(pred, pred[:5], area, p)
 
 
 def test_uniformity_seeds():

@@ -16,12 +16,14 @@ from model_core.pipelines.scene_decode import (
     angle_to_class,
     class_to_angle,
     decode_boxes,
+    detector_input,
     fps_indices,
     height_above_floor,
     nms_3d,
     select_detections,
     subsample_indices,
 )
+from model_core.pipelines.scene_objects import coarse_to_fine_values, grid_points, group_object_points, mesh_from_grid
 
 MEAN_SIZES = np.array(
     [[0.726, 1.245, 0.664], [0.579, 0.551, 0.849], [0.338, 1.067, 1.338], [0.894, 1.692, 0.765],
@@ -322,3 +324,32 @@ def test_select_detections_scores_and_class_agnostic_suppression():
 def test_select_detections_rejects_an_unknown_score():
     with pytest.raises(ValueError, match="score: expected one of"):
         select_detections(_proposals(), np.zeros((3, 2)), 0.0, 10, 0.25, score="confidence")
+
+
+@pytest.mark.parametrize(("call", "match"), [
+    # sizes that would ask for terabytes: refused by their bound, not by a MemoryError
+    (lambda: subsample_indices(10, 10**12, 0), r"m: expected an integer >= 1 and <= 10000000"),
+    (lambda: fps_indices(np.random.default_rng(0).random((10, 3)), 10**12), r"m: expected an integer >= 1 and <="),
+    (lambda: group_object_points(np.zeros((5, 3)), [0, 0, 0, 1, 1, 1, 0], 10**11), r"num_points: expected .* <="),
+    (lambda: grid_points(10**4), r"resolution: expected an integer >= 2 and <= 512"),
+    (lambda: grid_points(2, "0.5"), r"extent: expected a number, got '0.5'"),
+    (lambda: grid_points(2, 1e39), r"extent: expected a half-size <= 1e\+06"),
+    # the decoder's values through coarse_to_fine_values: a function, one finite value per query
+    (lambda: coarse_to_fine_values(None, 8), r"fn: expected a function of \(M, 3\) query points, got NoneType"),
+    (lambda: coarse_to_fine_values(lambda q: np.full(len(q), np.nan), 8), r"fn: expected finite decoder values"),
+    (lambda: coarse_to_fine_values(lambda q: np.zeros(3), 8), r"fn: expected 64 values \(one per query point\)"),
+    # mesh_from_grid checks its extent and box whether or not the values cross 0
+    (lambda: mesh_from_grid(np.linspace(-1, 1, 27), None, float("nan")), r"extent: expected a finite number"),
+    (lambda: mesh_from_grid(np.linspace(-1, 1, 27), None, 0.0), r"extent: expected a positive number"),
+    (lambda: mesh_from_grid(np.ones(27), "garbage"), r"box: expected a numeric array"),
+    # the detector's input: xyz validated, rgb (N, 3) colours in [0, 255]
+    (lambda: detector_input([[0, 0, 0]], None, 1)[0].shape == (1, 4) and detector_input([[0, 0]], None, 1),
+     r"xyz: expected an \(N, 3\) array"),
+    (lambda: detector_input(np.zeros((4, 3)), np.zeros((4, 2)), 2), r"rgb: expected an \(N, 3\) array"),
+    (lambda: detector_input(np.zeros((4, 3)), np.full((4, 3), np.nan), 2), r"rgb: expected finite values"),
+    (lambda: detector_input(np.zeros((4, 3)), np.full((3, 3), 9.0), 2), r"rgb: expected \(4, 3\) colours"),
+    (lambda: detector_input(np.zeros((4, 3)), np.full((4, 3), 300.0), 2), r"rgb: expected \(4, 3\) colours in \[0"),
+])
+def test_scene_helpers_refuse_bad_input_with_a_value_error_naming_it(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
