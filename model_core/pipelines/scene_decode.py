@@ -124,9 +124,22 @@ def angle_to_class(angle: np.ndarray, num_bins: int) -> tuple[np.ndarray, np.nda
 
 
 def class_to_angle(cls: np.ndarray, residual: np.ndarray, num_bins: int) -> np.ndarray:
-    """Inverse of :func:`angle_to_class`, wrapped to [-pi, pi); num_bins >= 1."""
+    """Inverse of :func:`angle_to_class`, wrapped to [-pi, pi): bins ``cls`` (integers in [0, num_bins)) and finite
+    residuals of the same shape; num_bins >= 1."""
     num_bins = check_count(num_bins, "num_bins")
-    angle = np.asarray(cls, dtype=np.float64) * (2 * math.pi / num_bins) + np.asarray(residual, dtype=np.float64)
+    c = np.asarray(cls)
+    if c.dtype.kind not in "iu" or (c.size and (c.min() < 0 or c.max() >= num_bins)):
+        raise ValueError(f"cls: expected integer bins in [0, {num_bins}), got dtype {c.dtype}"
+                         + (f" with values in [{c.min()}, {c.max()}]" if c.size and c.dtype.kind in "iu" else ""))
+    res = np.asarray(residual)
+    if res.dtype.kind not in "fiu":
+        raise ValueError(f"residual: expected numeric residuals in radians, got dtype {res.dtype}")
+    res = res.astype(np.float64)
+    if res.shape != c.shape:
+        raise ValueError(f"residual: expected the shape of cls {c.shape}, got {res.shape}")
+    if not np.isfinite(res).all():
+        raise ValueError("residual: expected finite residuals in radians, got NaN or Inf")
+    angle = c * (2 * math.pi / num_bins) + res
     return np.mod(angle + math.pi, 2 * math.pi) - math.pi
 
 
@@ -248,6 +261,8 @@ def nms_3d(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.25, labels: np.
     lab = np.zeros(len(b), dtype=np.int64) if labels is None else np.asarray(labels)
     if lab.shape != (len(b),):
         raise ValueError(f"labels: expected shape ({len(b)},), got {lab.shape}")
+    if lab.size and lab.dtype.kind not in "iu":  # NaN labels never equal each other: overlapping boxes all kept
+        raise ValueError(f"labels: expected integer class ids, got dtype {lab.dtype}")
     if len(b) == 0:
         return np.zeros(0, dtype=np.int64)
     order = np.argsort(-s, kind="stable")

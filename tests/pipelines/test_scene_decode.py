@@ -56,6 +56,19 @@ def test_heading_bins_reject_a_nan_angle():  # was: class INT64_MIN
         angle_to_class(np.array([0.1, np.nan]), 12)
 
 
+@pytest.mark.parametrize(("cls", "residual", "match"), [
+    (np.array([1]), np.array([np.nan]), "residual: expected finite residuals"),  # was: NaN out
+    (None, 0.0, "cls: expected integer bins in"),  # was: NaN out
+    (np.array([1.0]), np.array([0.0]), "cls: expected integer bins in .* got dtype float64"),
+    (np.array([12]), np.array([0.0]), r"cls: expected integer bins in \[0, 12\), .* values in \[12, 12\]"),
+    (np.array([1, 2]), np.array([0.0]), r"residual: expected the shape of cls \(2,\), got \(1,\)"),
+    (np.array([1]), np.array(["a"]), "residual: expected numeric residuals"),
+])
+def test_class_to_angle_rejects_what_angle_to_class_cannot_have_made(cls, residual, match):
+    with pytest.raises(ValueError, match=match):
+        class_to_angle(cls, residual, 12)
+
+
 def _one_hot_logits(idx: np.ndarray, n: int) -> np.ndarray:
     out = np.full((len(idx), n), -10.0)
     out[np.arange(len(idx)), idx] = 10.0
@@ -152,6 +165,14 @@ def test_nms_removes_a_duplicate_and_keeps_a_disjoint_box():
     keep = nms_3d(np.stack([dup, far, a]), np.array([0.8, 0.5, 0.9]), iou=0.25, labels=np.array([1, 0, 0]))
     np.testing.assert_array_equal(keep, [2, 0, 1])
     assert nms_3d(np.zeros((0, 7)), np.zeros(0)).shape == (0,)
+
+
+def test_nms_labels_must_be_class_ids():
+    boxes = np.array([[0, 0, 0, 1, 1, 1, 0], [0.05, 0, 0, 1, 1, 1, 0], [5, 5, 0, 1, 1, 1, 0]], dtype=float)
+    scores = np.array([0.9, 0.8, 0.7])
+    assert nms_3d(boxes, scores, 0.25, labels=np.array([1, 1, 0])).tolist() == [0, 2]
+    with pytest.raises(ValueError, match="labels: expected integer class ids, got dtype float64"):
+        nms_3d(boxes, scores, 0.25, labels=[np.nan, np.nan, 0])  # kept both overlapping boxes
 
 
 def test_nms_rejects_bad_input():
