@@ -101,7 +101,9 @@ def _check_header(lines: list[str], label: str) -> dict[str, list[str]]:
             raise ValueError(
                 f"{label}: PCD header {key} has {len(header[key])} entries for {n_fields} FIELDS"
             )
-    if header["DATA"][:1] and header["DATA"][0].lower() not in _ENCODINGS:
+    if not header["DATA"]:
+        raise ValueError(f"{label}: PCD header DATA line names no encoding, expected one of {_ENCODINGS}")
+    if header["DATA"][0].lower() not in _ENCODINGS:
         raise ValueError(f"{label}: PCD DATA {header['DATA'][0]!r} is not one of {_ENCODINGS}")
     if len(lines) > 10:  # pypcd4 reads at most 10 header lines
         raise ValueError(f"{label}: PCD header has {len(lines)} lines, expected at most 10")
@@ -113,6 +115,14 @@ def _check_header(lines: list[str], label: str) -> dict[str, list[str]]:
             raise ValueError(f"{label}: PCD header {key} {' '.join(header[key])!r}: expected non-negative integers")
     if any(v not in ("1", "2", "4", "8") for v in header["SIZE"]):
         raise ValueError(f"{label}: PCD header SIZE {' '.join(header['SIZE'])!r}: expected sizes of 1, 2, 4 or 8 bytes")
+    for field, kind, size in zip(header["FIELDS"], header["TYPE"], header["SIZE"], strict=True):
+        sizes = _PCD_SIZES.get(kind.lower())
+        if sizes is None or int(size) not in sizes:
+            allowed = ", ".join(f"{t} {'/'.join(map(str, z))}" for t, z in _PCD_SIZES.items()).upper()
+            raise ValueError(f"{label}: PCD field {field!r} has TYPE {kind} with SIZE {size}, expected one of "
+                             f"(TYPE SIZE) {allowed}")
+    if any(v == "0" for v in header.get("COUNT", [])):
+        raise ValueError(f"{label}: PCD header COUNT {' '.join(header['COUNT'])!r}: expected counts >= 1")
     values = sum(int(v) for v in _counts(header))
     if values > MAX_VALUES_PER_POINT:  # pypcd4 builds one named column per value, before reading any data
         raise ValueError(f"{label}: PCD header COUNT gives {values} values per point, at most "
@@ -150,6 +160,14 @@ def _check_data_size(data: bytes, offset: int, header: dict[str, list[str]], lab
     if compressed > len(data) - offset - 8:
         raise ValueError(f"{label}: PCD binary_compressed data says {compressed} compressed bytes, the file holds "
                          f"{len(data) - offset - 8} (truncated?)")
+    # LZF answers None or raises for a damaged block (pypcd4 then failed on len(None)); the sizes above bound this
+    try:
+        unpacked = lzf.decompress(data[offset + 8 : offset + 8 + compressed], uncompressed)
+    except ValueError:
+        unpacked = None
+    if unpacked is None:
+        raise ValueError(f"{label}: PCD binary_compressed data is corrupt (LZF could not decompress its "
+                         f"{compressed} bytes to {uncompressed})")
 
 
 def _decode(data: bytes, label: str) -> PointCloud:

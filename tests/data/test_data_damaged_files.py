@@ -249,3 +249,27 @@ def test_mutated_files_give_a_cloud_or_a_value_error(fmt):
         assert time.perf_counter() - start < 2.0, "a damaged file took seconds to refuse"
 
     check()
+
+
+def _pcd_with(encoding: str, old: bytes, new: bytes) -> bytes:
+    data = pcd_bytes(POINTS, encoding=encoding)
+    assert old in data
+    return data.replace(old, new, 1)
+
+
+@pytest.mark.parametrize(("data", "match"), [
+    # pypcd4's own messages were "('F', 2)", "unpack requires a buffer of 8 bytes" and pydantic's text
+    (lambda: _pcd_with("binary", b"SIZE 4 4 4", b"SIZE 2 4 4"), r"c\.pcd: PCD field 'x' has TYPE F with SIZE 2"),
+    (lambda: _pcd_with("binary", b"TYPE F F F", b"TYPE Q F F"), r"c\.pcd: PCD field 'x' has TYPE Q with SIZE 4"),
+    (lambda: _pcd_with("binary", b"COUNT 1 1 1", b"COUNT 0 1 1"), r"c\.pcd: PCD header COUNT '0 1 1': expected counts"),
+    (lambda: _pcd_with("binary", b"DATA binary", b"DATA"), r"c\.pcd: PCD header DATA line names no encoding"),
+])
+def test_pcd_header_damage_gets_a_message_naming_it(data, match):
+    _refused(lambda d: read_pcd(d, name="c.pcd"), data(), match)
+
+
+def test_pcd_corrupt_compressed_block_is_named_as_such():
+    data = bytearray(pcd_bytes(POINTS, encoding="binary_compressed"))
+    start = data.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n") + 8
+    data[start : start + 32] = b"\xff" * 32  # was: "object of type 'NoneType' has no len()" or LZF's "error in ..."
+    _refused(lambda d: read_pcd(d, name="c.pcd"), bytes(data), r"c\.pcd: PCD binary_compressed data is corrupt")
