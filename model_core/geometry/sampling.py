@@ -198,7 +198,7 @@ def sample_surface(
     Returns:
         ``points (M, 3)`` float64 and ``face_index (M,)`` int64 (the face each point lies on).
     """
-    v = as_points(vertices, "vertices", min_points=3)
+    v = as_metric_points(vertices, "vertices", min_points=3)  # face areas of larger ones overflow to inf
     f = as_array(faces, "faces")
     if f.ndim != 2 or f.shape[1] != 3 or len(f) < 1 or not np.issubdtype(f.dtype, np.integer):
         raise ValueError(f"faces: expected an (F, 3) integer array with F >= 1, got {f.shape} {f.dtype}")

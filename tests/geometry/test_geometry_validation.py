@@ -122,6 +122,12 @@ def test_points_beyond_the_coordinate_bound_are_refused_where_distances_are_take
         with pytest.raises(ValueError, match=r"ref|b: expected finite coordinates .*\(\|coordinate\| <= 1e\+150\)"):
             call()
     assert knn(np.zeros((1, 3)), ref / 10, 1)[1].tolist() == [[1]]  # the bound itself is accepted
+    # a face of area inf drew no sample at all: every one landed on the finite faces
+    from model_core.geometry.sampling import sample_surface
+
+    v = np.array([[0, 0, 0], [1e160, 0, 0], [0, 1e160, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1.0]])
+    with pytest.raises(ValueError, match=r"vertices: expected finite coordinates"):
+        sample_surface(v, np.array([[0, 1, 2], [3, 4, 5]]), 10, 0)
     with pytest.raises(ValueError, match="p: expected a numeric array, got dtype timedelta64"):
         as_points(np.zeros((2, 3), dtype="m8[s]"), "p")
 
