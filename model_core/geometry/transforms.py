@@ -20,6 +20,13 @@ from model_core.geometry.validation import (
     check_invertible,
 )
 
+
+def _finite_result(out: np.ndarray, what: str) -> np.ndarray:
+    """``out`` unless the arithmetic overflowed: finite inputs far beyond any scene (1e200 scales) give inf."""
+    if not np.isfinite(out).all():
+        raise ValueError(f"{what}: expected values whose result stays finite, got an overflow to inf or NaN")
+    return out
+
 __all__ = [
     "rotation_z",
     "rigid",
@@ -72,7 +79,8 @@ def apply_rigid(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply ``T (4, 4)`` to ``points (N, 3)``; returns ``(N, 3)`` float64. ``N = 0`` is allowed."""
     T = _as_transform(T)
     pts = as_points(points, "points", min_points=0)
-    return pts @ T[:3, :3].T + T[:3, 3]
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _finite_result(pts @ T[:3, :3].T + T[:3, 3], "T, points")
 
 
 def invert_rigid(T: np.ndarray) -> np.ndarray:
@@ -92,8 +100,9 @@ def invert_rigid(T: np.ndarray) -> np.ndarray:
         R_inv = np.linalg.inv(R)
     out = np.eye(4)
     out[:3, :3] = R_inv
-    out[:3, 3] = -R_inv @ t
-    return out
+    with np.errstate(over="ignore", invalid="ignore"):
+        out[:3, 3] = -R_inv @ t
+    return _finite_result(out, "T")
 
 
 def random_rotation(rng: int | np.random.Generator | None) -> np.ndarray:
@@ -146,4 +155,5 @@ def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> float:
     b = as_array(t_gt, "t_gt")
     a = _as_transform(a, "t_est")[:3, 3] if a.shape == (4, 4) else as_vector(a, "t_est", 3)
     b = _as_transform(b, "t_gt")[:3, 3] if b.shape == (4, 4) else as_vector(b, "t_gt", 3)
-    return float(np.linalg.norm(a - b))
+    with np.errstate(over="ignore", invalid="ignore"):
+        return float(_finite_result(np.linalg.norm(a - b), "t_est, t_gt"))

@@ -111,3 +111,17 @@ def test_wrap_angle_is_the_same_angle_in_minus_pi_to_pi():
     assert wrap_angle(np.pi) == -np.pi and wrap_angle(0.3) == 0.3
     below = np.nextafter(-np.pi, -4.0)  # a hair below -pi: (below + pi) mod 2 pi rounds to 2 pi
     assert -np.pi <= wrap_angle(below) < np.pi and abs(abs(wrap_angle(below)) - np.pi) < 1e-12
+
+
+def test_finite_inputs_whose_result_overflows_are_value_errors_not_inf():
+    """1e200 scales and translations are finite and accepted, but their products and differences are not: the
+    answer used to be inf."""
+    huge = np.diag([1e200, 1e200, 1e200, 1.0])
+    with pytest.raises(ValueError, match=r"T, points: expected values whose result stays finite"):
+        apply_rigid(huge, [[1e200, 0.0, 0.0]])
+    with pytest.raises(ValueError, match=r"t_est, t_gt: expected values whose result stays finite"):
+        translation_error([1e308, 0, 0], [-1e308, 0, 0])
+    turn = rigid(rotation_z(math.pi / 4), [1.5e308, 1.5e308, 0.0])  # R^T t has x = 1.5e308 * 2 / sqrt(2)
+    with pytest.raises(ValueError, match=r"T: expected values whose result stays finite"):
+        invert_rigid(turn)
+    assert np.isfinite(apply_rigid(huge, [[1.0, 0.0, 0.0]])).all()  # large, not overflowing: still answered
