@@ -56,8 +56,10 @@ def _complete(
 
 
 def pick_test_partials(data, n_cars: int, seed: int = 0) -> list[tuple[int, np.ndarray]]:
-    """One partial per car, cars assigned round-robin to the input-size buckets so each bucket is populated:
-    a LiDAR scan whose size falls in the bucket when the car has one, else a depth view thinned into it."""
+    """One partial per car, cars assigned round-robin to the input-size buckets so each bucket is populated: a
+    random one of the car's partials (LiDAR scans and depth views alike) whose size falls in the bucket, else its
+    largest partial thinned into it. Depth views hold ~1000-4300 points, so they fill most of the "> 1000" bucket
+    and, thinned, most of "< 50" (the mix of the 500 test cars is in docs/completion.md, Results)."""
     rng = np.random.default_rng(seed)
     by_car: dict[int, list[np.ndarray]] = {}
     for car, partial, _src in data.iter_partials():

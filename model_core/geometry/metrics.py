@@ -25,6 +25,7 @@ __all__ = [
     "emd_exact",
     "EMD_MAX_POINTS",
     "uniformity_pugan",
+    "PUGAN_MIN_DISK_POINTS",
     "nuc",
     "uniformity_seeds",
     "fidelity",
@@ -116,7 +117,11 @@ def _disk_members(pred, seeds, area, p) -> tuple[np.ndarray, list[list[int]], fl
     return pred, cKDTree(pred).query_ball_point(seeds, r=radius), radius
 
 
-def uniformity_pugan(pred: np.ndarray, seeds: np.ndarray, area: float, p: float) -> float:
+PUGAN_MIN_DISK_POINTS = 5  # PU-GAN's evaluation code (analyze_uniform) skips disks with fewer points
+
+
+def uniformity_pugan(pred: np.ndarray, seeds: np.ndarray, area: float, p: float,
+                     skip_below: int | None = None) -> float:
     """PU-GAN uniformity (lower is more uniform), with **Euclidean balls** instead of geodesic disks.
 
     ``pred (M, 3)`` the cloud to judge, ``seeds (S, 3)`` disk centres on the GT surface (PU-GAN: S = 1000, see
@@ -129,13 +134,24 @@ def uniformity_pugan(pred: np.ndarray, seeds: np.ndarray, area: float, p: float)
     writes both aggregations as sums; we average (over points and over disks, as REFERENCES.md states) so the
     value does not grow with ``S`` or the disk population. Disks with fewer than 2 points have no
     nearest-neighbour spacing: their clutter is 0, so they contribute nothing (their imbalance still shows in
-    :func:`nuc`).
+    :func:`nuc`), but they count in the mean.
+
+    ``skip_below=k`` is the rule of PU-GAN's own evaluation code instead (``analyze_uniform``, with
+    k = ``PUGAN_MIN_DISK_POINTS`` = 5): disks with fewer than k points are left out, and the mean is over the
+    others (0 when none is left). A disk with 2-4 points, at a hole in the cloud, scores high under the default
+    rule and not at all under PU-GAN's; docs/results/uniformity_rules.md measures what this changes.
     """
     pred, members, radius = _disk_members(pred, seeds, area, p)
+    if skip_below is not None:
+        skip_below = check_count(skip_below, "skip_below", minimum=2)
     n_hat = p * len(pred)
     scores = np.zeros(len(members))
+    kept = np.ones(len(members), dtype=bool)
     for i, idx in enumerate(members):
         n = len(idx)
+        if skip_below is not None and n < skip_below:
+            kept[i] = False
+            continue
         if n < 2:
             continue
         local = pred[idx]
@@ -143,7 +159,7 @@ def uniformity_pugan(pred: np.ndarray, seeds: np.ndarray, area: float, p: float)
         d_hat = math.sqrt(2.0 * math.pi * radius**2 / (math.sqrt(3.0) * n))
         clutter = float(((d_nn - d_hat) ** 2 / d_hat).mean())
         scores[i] = (n - n_hat) ** 2 / n_hat * clutter
-    return float(scores.mean())
+    return float(scores[kept].mean()) if kept.any() else 0.0
 
 
 def nuc(pred: np.ndarray, seeds: np.ndarray, area: float, p: float) -> float:

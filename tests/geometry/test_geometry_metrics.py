@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from model_core.geometry.metrics import (
+    PUGAN_MIN_DISK_POINTS,
     chamfer_l1,
     chamfer_l2,
     emd_exact,
@@ -144,6 +145,26 @@ def test_uniformity_known_structure():
     seeds2 = np.array([[0.05, 0, 0], [50.0, 0, 0]])
     assert uniformity_pugan(pred, seeds2, area, p) == 0.0
     assert nuc(pred, seeds2, area, p) == pytest.approx(0.5)  # counts/n_hat = [1, 0]
+
+
+def test_uniformity_with_pugan_s_small_disk_rule():
+    """PU-GAN's evaluation code leaves out disks with fewer than 5 points and averages over the rest; the default
+    rule counts every disk, an empty one as 0. With one full disk and one empty one the two differ by exactly 2x;
+    a disk of 3 points scores under the default rule and is left out under PU-GAN's."""
+    rng = np.random.default_rng(6)
+    sheet = np.concatenate([rng.uniform(0, 1, (4000, 2)), np.zeros((4000, 1))], axis=1)  # irregular: U > 0
+    full, empty = [0.5, 0.5, 0.0], [9.0, 9.0, 0.0]
+    area, p = 1.0, 0.01
+    u_full = uniformity_pugan(sheet, np.array([full]), area, p)
+    assert u_full > 0
+    both = np.array([full, empty])
+    assert uniformity_pugan(sheet, both, area, p) == pytest.approx(u_full / 2)
+    assert uniformity_pugan(sheet, both, area, p, skip_below=PUGAN_MIN_DISK_POINTS) == pytest.approx(u_full)
+    three = np.concatenate([sheet, [[9.0, 9.0, 0.0], [9.01, 9.0, 0.0], [9.0, 9.013, 0.0]]])
+    u3 = [uniformity_pugan(three, np.array([empty]), area, p, skip) for skip in (None, 5)]
+    assert u3[0] > 0 and u3[1] == 0.0  # scored by default, left out (nothing left: 0) by PU-GAN's rule
+    with pytest.raises(ValueError, match="skip_below: expected an integer >= 2"):
+        uniformity_pugan(sheet, both, area, p, skip_below=1)
 
 
 def test_uniformity_errors():
