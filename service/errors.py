@@ -106,7 +106,10 @@ STATUS: dict[type[Exception], tuple[int, str]] = {
 def brief(value: object, limit: int = 80) -> str:
     """``repr(value)`` cut to ``limit`` characters: what error messages echo of the client's input, so that a
     20 MiB model name or field name does not come back as a 20 MiB error."""
-    text = repr(value)
+    try:
+        text = repr(value)
+    except RecursionError:  # a JSON value nested ~1000 deep (the parser took it; repr cannot)
+        return f"<a {type(value).__name__} nested too deeply to show>"
     return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 

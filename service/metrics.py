@@ -21,7 +21,8 @@ class Metrics:
                                  ["route"], buckets=_LATENCY_BUCKETS, registry=r)
         self.inference = Histogram("pcs_inference_duration_seconds", "time in the completion pipeline by model",
                                    ["model"], buckets=_LATENCY_BUCKETS, registry=r)
-        self.queue_depth = Gauge("pcs_queue_depth", "admitted requests waiting for an inference slot", registry=r)
+        self.queue_depth = Gauge("pcs_queue_depth", "admitted requests not running yet: waiting for an inference "
+                                 "slot or still uploading their body", registry=r)
         self.in_flight = Gauge("pcs_inference_in_flight", "inferences running now", registry=r)
         self.http_in_flight = Gauge("pcs_http_requests_in_flight", "HTTP requests being served now", registry=r)
         self.rejected = Counter("pcs_rejected_total", "requests the queue did not answer: queue_full, timeout, "

@@ -51,7 +51,9 @@ class BodyLimitMiddleware:
             return
         declared = headers.get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > limit:
-            exc = BodyTooLarge(f"body: Content-Length {int(declared)} is over the {limit}-byte limit")
+            # Connection: close, as for the 408: else uvicorn keeps reading (and discarding) the whole upload
+            exc = BodyTooLarge(f"body: Content-Length {int(declared)} is over the {limit}-byte limit",
+                               headers={"Connection": "close"})
             await response_for(exc, scope.get("path", ""))(scope, receive, send)
             return
         received = 0
@@ -74,7 +76,8 @@ class BodyLimitMiddleware:
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > limit:
-                    raise BodyTooLarge(f"body: more than the {limit}-byte limit was sent")
+                    raise BodyTooLarge(f"body: more than the {limit}-byte limit was sent",
+                                       headers={"Connection": "close"})
                 complete = not message.get("more_body", False)
             return message
 

@@ -142,14 +142,14 @@ def _tensor_values(t: TensorIn, binary: bytes, offset: int) -> tuple[np.ndarray,
             raise InvalidInput(f"inputs.{t.name}: has both 'data' and 'binary_data_size'; give one")
         if not isinstance(size, int) or isinstance(size, bool) or size != count * dtype.itemsize:
             raise InvalidInput(f"inputs.{t.name}.parameters.binary_data_size: expected {count * dtype.itemsize} "
-                               f"({count} {t.datatype} values of shape {t.shape}), got {brief(size)}")
+                               f"({count} {t.datatype} values of shape {brief(t.shape)}), got {brief(size)}")
         if offset + size > len(binary):
             raise MalformedInput(f"inputs.{t.name}: {size} bytes of binary data declared, but only "
                                  f"{len(binary) - offset} follow the JSON")
         values = np.frombuffer(binary, dtype=dtype, count=count, offset=offset).astype(np.float64)
         offset += size
     if values.size != count:
-        raise InvalidInput(f"inputs.{t.name}: shape {t.shape} holds {count} values, 'data' has {values.size}")
+        raise InvalidInput(f"inputs.{t.name}: shape {brief(t.shape)} holds {count} values, 'data' has {values.size}")
     return values, offset
 
 
@@ -165,16 +165,16 @@ def _check_tensor(t: TensorIn, max_points: int) -> None:
                            f"only 'binary_data_size' is read")
     shape = t.shape
     if any(d < 0 for d in shape):
-        raise InvalidInput(f"inputs.{t.name}.shape: expected sizes >= 0, got {shape}")
+        raise InvalidInput(f"inputs.{t.name}.shape: expected sizes >= 0, got {brief(shape)}")
     if t.name == "points":
         if not (len(shape) == 2 or (len(shape) == 3 and shape[0] == 1)) or shape[-1] != 3:
-            raise InvalidInput(f"inputs.points.shape: expected [N, 3] or [1, N, 3], got {shape}")
+            raise InvalidInput(f"inputs.points.shape: expected [N, 3] or [1, N, 3], got {brief(shape)}")
         if shape[-2] < 1:
-            raise InvalidInput(f"inputs.points.shape: expected at least one point (N >= 1), got {shape}")
+            raise InvalidInput(f"inputs.points.shape: expected at least one point (N >= 1), got {brief(shape)}")
         if shape[-2] > max_points:
             raise TooManyPoints(f"inputs.points: {shape[-2]} points, at most {max_points} are accepted")
     elif shape not in ([7], [1, 7]):
-        raise InvalidInput(f"inputs.box.shape: expected [7] (cx, cy, cz, l, w, h, yaw) or [1, 7], got {shape}")
+        raise InvalidInput(f"inputs.box.shape: expected [7] (cx, cy, cz, l, w, h, yaw) or [1, 7], got {brief(shape)}")
 
 
 def _flag(value: Any, name: str) -> bool:

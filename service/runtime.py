@@ -284,8 +284,10 @@ class Runtime:
         return name
 
     def validate(self, job: Job) -> None:
-        """Refuse a job the pipeline would refuse, before it waits for a slot (its place in the queue is taken)."""
-        self.check_options(job.model, job.num_points)
+        """Blocking (O(N): call it from the thread pool): refuse a job the pipeline would refuse (options, box, the
+        points' range), before it waits for a slot. Only its place in the queue is taken: a bad cloud sent to a busy
+        server gets its 422 at once, not a 504 when the slot it waited for finally refuses it."""
+        self.check_jobs([job], lambda _i: "")
 
     def check_jobs(self, jobs: list[Job], where: Callable[[int], str]) -> None:
         """Blocking: every job checked as the pipeline will check it (options, box, the points' range) before any

@@ -111,7 +111,7 @@ async def complete(request: Request, runtime: RuntimeDep, settings: SettingsDep,
     async with runtime.queue.admit(request.is_disconnected) as ticket:
         t0 = time.perf_counter()
         job = await _job_from_request(request, kind, settings.max_points, box, model, num_points)
-        runtime.validate(job)
+        await run_in_threadpool(runtime.validate, job)
         decode_ms = (time.perf_counter() - t0) * 1e3
         result = await ticket.run(lambda: runtime.complete_one(job))
     timing = {"decode": decode_ms, "queue": ticket.wait_ms}

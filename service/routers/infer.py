@@ -90,7 +90,7 @@ async def infer(name: str, request: Request, runtime: RuntimeDep, settings: Sett
         body = await request.body()
         req = await run_in_threadpool(oip.decode_infer, body, request.headers.get(oip.HEADER_LENGTH),
                                       settings.max_points, name, int(entry.get("default_output_points", 16384)))
-        runtime.validate(req.job)
+        await run_in_threadpool(runtime.validate, req.job)
         decode_ms = (time.perf_counter() - t0) * 1e3
         result = await ticket.run(lambda: runtime.complete_one(req.job))
     content, headers = await run_in_threadpool(oip.encode_infer, result, req)

@@ -211,6 +211,8 @@ def test_body_too_large_by_content_length(make_client):
     with make_client(max_body_bytes=4096) as c:
         r = c.post("/complete", content=b"\x00" * 12 * 400, headers={"Content-Type": OCTET})
         assert "Content-Length" in _error(r, 413, "body_too_large")
+        # and the connection is closed, as for the 408: else the server goes on reading (and dropping) the upload
+        assert r.headers["connection"] == "close"
         assert c.post("/complete", json=SMALL).status_code == 200
 
 
@@ -224,6 +226,7 @@ def test_body_too_large_chunked_without_content_length(make_client):
         assert "content-length" not in {k.lower() for k in r.request.headers}
         assert r.request.headers.get("transfer-encoding") == "chunked"
         _error(r, 413, "body_too_large")
+        assert r.headers["connection"] == "close"
         assert c.get("/v2/health/ready").status_code == 200
 
 
@@ -493,6 +496,41 @@ def test_full_queue_gives_503_with_retry_after(make_client):
         assert [a.status_code for a in answers] == [200, 200]
         assert queue.admitted == 0 and queue.running == 0
         assert 'pcs_rejected_total{reason="queue_full"} 1.0' in c.get("/metrics").text
+
+
+def test_a_bad_cloud_sent_to_a_busy_server_gets_its_422_at_once_not_a_504(make_client):
+    """Coordinates out of range and bad boxes are refused before the request waits for a slot (they used to wait
+    for it, on a busy server until the 504, and hold a queue place all that time), on every route."""
+    holder = {}
+
+    def wrap(p):
+        holder["gated"] = Gated(p)
+        return holder["gated"]
+
+    with make_client(wrap=wrap, max_concurrency=1, queue_size=4, request_timeout_s=5) as c:
+        queue = c.app.state.runtime.queue
+        first = threading.Thread(target=lambda: c.post("/complete", json=SMALL))
+        first.start()
+        _wait_for(lambda: queue.running == 1)
+        bad = [
+            ("/complete", {"points": [[50.0, 0, 0]], "num_points": 16}, "points: expected"),
+            ("/complete", {"points": [[0.1, 0, 0]], "box": {"center": [0, 0, 0], "size": [200, 2, 2], "yaw": 0},
+                           "num_points": 16}, "box"),
+            ("/v2/models/s2unet/infer", {"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 3],
+                                                     "data": [50, 0, 0]}]}, "points"),
+            ("/reconstruct-scene", {"points": [[20000.0, 0, 0]]}, "room-scale coordinates"),
+        ]
+        try:
+            for path, body, needle in bad:
+                t0 = time.perf_counter()
+                r = c.post(path, json=body)
+                assert time.perf_counter() - t0 < 2.0, path  # not after waiting for the slot
+                assert r.status_code == 422 and needle in r.text, (path, r.status_code, r.text)
+            assert holder["gated"].calls == 1  # none of them ran an inference
+        finally:
+            holder["gated"].gate.set()
+            first.join(20)
+        assert queue.admitted == 0 and queue.running == 0
 
 
 def test_timeout_gives_504_and_frees_the_slot(make_client):

@@ -388,3 +388,16 @@ def test_a_header_length_of_non_ascii_digits_is_malformed(header):
     body = json.dumps({"inputs": [_points(P)]}).encode()
     with pytest.raises(MalformedInput, match=HEADER_LENGTH):
         decode_infer(body, header, max_points=10, model="s2unet")
+
+
+
+def test_deeply_nested_or_huge_client_values_get_short_422s_not_500s(client):
+    """A parameter nested ~1000 deep parsed fine but broke repr() in the error message (RecursionError, a 500);
+    a 100,000-long shape came back whole in the message (300 kB)."""
+    points = {"name": "points", "datatype": "FP32", "shape": [1, 3], "data": [0.1, 0, 0]}
+    d = 1000
+    body = f'{{"inputs":[{json.dumps(points)}],"parameters":{{"num_points":{"[" * d + "]" * d}}}}}'
+    r = client.post("/v2/models/s2unet/infer", content=body, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and "nested too deeply to show" in r.text, (r.status_code, r.text[:200])
+    r = client.post("/v2/models/s2unet/infer", json={"inputs": [{**points, "shape": [1] * 100_000}]})
+    assert r.status_code == 422 and len(r.content) < 1000, (r.status_code, len(r.content))
