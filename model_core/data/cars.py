@@ -274,8 +274,8 @@ class CarShards:
         """A random (partial (N, 3), gt (16384, 3)) for training.
 
         A LiDAR partial is drawn with probability `lidar_share` (the service's inputs are LiDAR crops), else a depth
-        view. With probability `thin` the partial is thinned to a log-uniform 2 .. N points, so that the sparse
-        regime of real crops (many KITTI cars have under 50 points) is well covered.
+        view. With probability `thin` the partial is thinned to a log-uniform 2 .. min(N, 2048) - 1 points, so
+        that the sparse regime of real crops (many KITTI cars have under 50 points) is well covered.
         """
         pool = self._by_source[0] if rng.random() < lidar_share and len(self._by_source[0]) else self._by_source[1]
         if len(pool) == 0:
