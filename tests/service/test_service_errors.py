@@ -10,6 +10,7 @@ import logging
 import re
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -463,13 +464,19 @@ def _wait_for(condition, timeout: float = 10.0) -> None:
         time.sleep(0.01)
 
 
-def test_full_queue_gives_503_with_retry_after(make_client):
-    holder = {}
+def _gating(holder: dict) -> Callable:
+    """A ``wrap`` for make_client that puts a Gated around the pipeline and keeps it in ``holder["gated"]``."""
 
     def wrap(p):
         holder["gated"] = Gated(p)
         return holder["gated"]
 
+    return wrap
+
+
+def test_full_queue_gives_503_with_retry_after(make_client):
+    holder: dict = {}
+    wrap = _gating(holder)
     with make_client(wrap=wrap, max_concurrency=1, queue_size=1, retry_after_s=3) as c:
         queue = c.app.state.runtime.queue
         answers: list = []
@@ -501,12 +508,8 @@ def test_full_queue_gives_503_with_retry_after(make_client):
 def test_a_bad_cloud_sent_to_a_busy_server_gets_its_422_at_once_not_a_504(make_client):
     """Coordinates out of range and bad boxes are refused before the request waits for a slot (they used to wait
     for it, on a busy server until the 504, and hold a queue place all that time), on every route."""
-    holder = {}
-
-    def wrap(p):
-        holder["gated"] = Gated(p)
-        return holder["gated"]
-
+    holder: dict = {}
+    wrap = _gating(holder)
     with make_client(wrap=wrap, max_concurrency=1, queue_size=4, request_timeout_s=5) as c:
         queue = c.app.state.runtime.queue
         first = threading.Thread(target=lambda: c.post("/complete", json=SMALL))
