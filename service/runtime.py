@@ -23,7 +23,7 @@ from typing import Any, TypeVar
 
 from model_core.pipelines.completion import CompletionPipeline, CompletionResult, ModelLoadError, read_manifest
 from model_core.pipelines.scene import TASKS as SCENE_TASKS
-from model_core.pipelines.scene import ScenePipeline, SceneResult
+from model_core.pipelines.scene import ScenePipeline, SceneResult, check_scene_points
 from service.codecs import Job
 from service.errors import ClientGone, InferenceTimeout, InvalidInput, NotFound, NotReady, Overloaded, brief
 from service.metrics import Metrics
@@ -324,6 +324,11 @@ class Runtime:
             raise NotFound("reconstruct-scene: no scene models are loaded (the manifest in "
                            f"{self.settings.model_dir} has no {', '.join(SCENE_TASKS)} entries)")
         return self.scene
+
+    def validate_scene(self, points: Any) -> None:
+        """Blocking (O(N)): refuse a scan the scene pipeline would refuse (its coordinate range) before it waits for
+        a slot, as ``validate`` does for a cloud (ValueError, a 422)."""
+        check_scene_points(points, self.require_scene().max_input_points)
 
     def reconstruct(self, points: Any, options: Any, expired: Callable[[], bool] = lambda: False) -> SceneResult:
         """Blocking: one scan, already checked by ``service.scene_io``, through the scene pipeline (call it from the

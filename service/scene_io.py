@@ -21,15 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.responses import Response
 
 from model_core.geometry.transforms import wrap_angle
-from model_core.geometry.validation import check_within
-from model_core.pipelines.scene import (
-    MAX_MESH_RESOLUTION,
-    MAX_OBJECTS,
-    MIN_MESH_RESOLUTION,
-    SCENE_LIMIT_M,
-    SCENE_RANGE,
-    SceneResult,
-)
+from model_core.pipelines.scene import MAX_MESH_RESOLUTION, MAX_OBJECTS, MIN_MESH_RESOLUTION, SceneResult
 from service.codecs import JSON, PLY, FastJSONResponse, check_json_values, check_points, load_json, rounded
 from service.errors import InvalidInput, validation_message
 from service.schemas import Integer, Number
@@ -64,15 +56,6 @@ def check_scene_points(values: Any, max_points: int, name: str = "points") -> np
     """(N, 3) float32 xyz from an (N, 3) or (N, 6) array; InvalidInput (422) or TooManyPoints (413) otherwise."""
     return check_points(values, max_points, name, columns=(3, 6),
                         shape="(N, 3) x y z or (N, 6) x y z r g b")[:, :3]
-
-
-def check_scene_range(points: np.ndarray) -> None:
-    """InvalidInput (422) for coordinates the scene pipeline refuses (beyond ``SCENE_LIMIT_M``), checked before the
-    request waits for an inference slot: on a busy server it used to wait for one and get a 504."""
-    try:
-        check_within(points[:, :3], "points", SCENE_LIMIT_M, SCENE_RANGE)
-    except ValueError as e:
-        raise InvalidInput(str(e)) from None
 
 
 def options_from(values: dict[str, Any], where: str = "body") -> SceneOptions:

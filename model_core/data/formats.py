@@ -10,8 +10,8 @@ beyond x y z are interpreted by count: 4 = intensity (KITTI), 5 = intensity, rin
 from __future__ import annotations
 
 import io
-import re
 import os
+import re
 from pathlib import PurePath
 
 import numpy as np

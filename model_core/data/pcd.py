@@ -160,14 +160,22 @@ def _check_data_size(data: bytes, offset: int, header: dict[str, list[str]], lab
     if compressed > len(data) - offset - 8:
         raise ValueError(f"{label}: PCD binary_compressed data says {compressed} compressed bytes, the file holds "
                          f"{len(data) - offset - 8} (truncated?)")
-    # LZF answers None or raises for a damaged block (pypcd4 then failed on len(None)); the sizes above bound this
+
+
+def _corrupt_block(data: bytes, offset: int, header: dict[str, list[str]], label: str) -> str | None:
+    """Why pypcd4 failed, when the reason is a damaged binary_compressed block (LZF answers None or raises, and
+    pypcd4 then fails on len(None)); None otherwise. Only run after a failure: a good block is decompressed once."""
+    if (header["DATA"][0].lower() != "binary_compressed") or len(data) < offset + 8:
+        return None
+    compressed, uncompressed = struct.unpack_from("<II", data, offset)  # bounded by _check_data_size
     try:
         unpacked = lzf.decompress(data[offset + 8 : offset + 8 + compressed], uncompressed)
     except ValueError:
         unpacked = None
-    if unpacked is None:
-        raise ValueError(f"{label}: PCD binary_compressed data is corrupt (LZF could not decompress its "
-                         f"{compressed} bytes to {uncompressed})")
+    if unpacked is not None:
+        return None
+    return (f"{label}: PCD binary_compressed data is corrupt (LZF could not decompress its {compressed} bytes to "
+            f"{uncompressed})")
 
 
 def _decode(data: bytes, label: str) -> PointCloud:
@@ -177,7 +185,7 @@ def _decode(data: bytes, label: str) -> PointCloud:
     try:
         cloud = pypcd4.PointCloud.from_fileobj(io.BufferedReader(io.BytesIO(data)))
     except (ValueError, RuntimeError, TypeError, KeyError, IndexError, struct.error) as err:
-        raise ValueError(f"{label}: malformed PCD: {err}") from err
+        raise ValueError(_corrupt_block(data, offset, header, label) or f"{label}: malformed PCD: {err}") from err
     meta = cloud.metadata
     rows = np.atleast_1d(cloud.pc_data)
     if meta.points == 0:

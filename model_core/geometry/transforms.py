@@ -20,13 +20,6 @@ from model_core.geometry.validation import (
     check_invertible,
 )
 
-
-def _finite_result(out: np.ndarray, what: str) -> np.ndarray:
-    """``out`` unless the arithmetic overflowed: finite inputs far beyond any scene (1e200 scales) give inf."""
-    if not np.isfinite(out).all():
-        raise ValueError(f"{what}: expected values whose result stays finite, got an overflow to inf or NaN")
-    return out
-
 __all__ = [
     "rotation_z",
     "rigid",
@@ -73,6 +66,13 @@ def _as_transform(T, name: str = "T") -> np.ndarray:
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
         raise ValueError(f"{name}: expected a (4, 4) matrix with last row [0, 0, 0, 1], got {T[3]}")
     return T
+
+
+def _finite_result(out: np.ndarray, what: str) -> np.ndarray:
+    """``out`` unless the arithmetic overflowed: finite inputs far beyond any scene (1e200 scales) give inf."""
+    if not np.isfinite(out).all():
+        raise ValueError(f"{what}: expected values whose result stays finite, got an overflow to inf or NaN")
+    return out
 
 
 def apply_rigid(T: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -56,7 +56,6 @@ MIN_MESH_RESOLUTION = 8
 MAX_OBJECTS = 128
 # Largest |coordinate| (metres) of a scene point: float32, which the detector computes in, still resolves ~1 mm there
 SCENE_LIMIT_M = 1e4
-SCENE_RANGE = "room-scale coordinates in metres (subtract a local origin from georeferenced scans)"
 # Chosen on 20 validation rooms (docs/scene.md, "Served detections"): with objectness alone and NMS at 0.25 the
 # answer held 21.7 boxes for 10.5 objects a room (precision 0.41, recall 0.84); objectness x class probability with
 # class-agnostic NMS at 0.1 holds 11.8 (precision 0.71, recall 0.80), half the objects to mesh.
@@ -107,7 +106,7 @@ def _check_int(value: Any, name: str, lo: int, hi: int) -> int:
     return int(value)
 
 
-def _check_scene_points(points: Any, max_points: int) -> np.ndarray:
+def check_scene_points(points: Any, max_points: int) -> np.ndarray:
     """(N, 3) or (N, 6) float64 scene points: real numbers, finite (``as_points``), with room-scale coordinates."""
     try:
         arr = np.asarray(points)
@@ -118,7 +117,8 @@ def _check_scene_points(points: Any, max_points: int) -> np.ndarray:
     if not 1 <= len(arr) <= max_points:
         raise ValueError(f"points: expected 1 to {max_points} points, got {len(arr)}")
     pts = as_points(arr, "points", dims=arr.shape[1])
-    check_within(pts[:, :3], "points", SCENE_LIMIT_M, SCENE_RANGE)
+    check_within(pts[:, :3], "points", SCENE_LIMIT_M, "room-scale coordinates in metres (subtract a local "
+                 "origin from georeferenced scans)")
     return pts
 
 
@@ -260,7 +260,7 @@ class ScenePipeline:
         Every argument is checked (``ValueError``) before any work.
         """
         t0 = time.perf_counter()
-        pts = _check_scene_points(points, self.max_input_points)
+        pts = check_scene_points(points, self.max_input_points)
         number = int | float | np.integer | np.floating
         if isinstance(score_threshold, bool) or not isinstance(score_threshold, number) or not (
             0.0 <= score_threshold <= 1.0

@@ -85,7 +85,7 @@ async def reconstruct_scene(
     async with runtime.queue.admit(request.is_disconnected) as ticket:
         t0 = time.perf_counter()
         points, options = await _read(request, kind, settings.max_scene_points, query)
-        scene_io.check_scene_range(points)  # a 422 now, not after waiting for a slot
+        await run_in_threadpool(runtime.validate_scene, points)  # a 422 now, not after waiting for a slot
         decode_ms = (time.perf_counter() - t0) * 1e3
         result = await ticket.run(lambda: runtime.reconstruct(points, options, ticket.expired))
     timing = {"decode": decode_ms, "queue": ticket.wait_ms}
