@@ -116,12 +116,18 @@ class CarDataConfig:
 
 
 def generate_car(seed: int, cfg: CarDataConfig) -> dict:
-    """One car: mesh from `seed`, ground truth and partial scans, all in the canonical frame of its box."""
+    """One car: mesh from `seed`, ground truth and partial scans, all in the canonical frame of its box.
+
+    ``seed``: an int >= 0; ``cfg``: a ``CarDataConfig`` (``ValueError`` naming the argument otherwise)."""
     from model_core.geometry.boxes import Box3D
     from model_core.geometry.frames import to_canonical
+    from model_core.geometry.validation import check_count
     from model_core.synth.scanners import depth_camera_views, random_vehicle_placement, scan_vehicle_lidar
     from model_core.synth.vehicles import make_vehicle, vehicle_ground_truth
 
+    seed = check_count(seed, "seed", minimum=0)  # numpy's own errors named nothing (or were a TypeError)
+    if not isinstance(cfg, CarDataConfig):
+        raise ValueError(f"cfg: expected a CarDataConfig, got {type(cfg).__name__}")
     rng = np.random.default_rng([seed, 1])
     mesh, params = make_vehicle(seed)
     size = np.asarray(mesh.extents, dtype=np.float64)

@@ -54,9 +54,15 @@ class SceneDataConfig:
 def generate_scene(
     seed: int, cfg: SceneDataConfig = SceneDataConfig()  # noqa: B008 - frozen dataclass
 ) -> tuple[ScanData, np.ndarray]:
-    """One scanned room from ``seed``: ``(ScanData, room_size (3,))``, subsampled to ``cfg.max_points``."""
+    """One scanned room from ``seed``: ``(ScanData, room_size (3,))``, subsampled to ``cfg.max_points``.
+
+    ``seed``: an int >= 0; ``cfg``: a ``SceneDataConfig`` (``ValueError`` naming the argument otherwise)."""
+    from model_core.geometry.validation import check_count
     from model_core.synth.scenes import ScanData, make_scene, scan_scene
 
+    seed = check_count(seed, "seed", minimum=0)  # numpy's own error named nothing
+    if not isinstance(cfg, SceneDataConfig):
+        raise ValueError(f"cfg: expected a SceneDataConfig, got {type(cfg).__name__}")
     rng = np.random.default_rng([seed, 11])
     scene = make_scene(seed)
     scan = scan_scene(scene, rng, n_poses=cfg.n_poses)

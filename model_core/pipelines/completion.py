@@ -11,6 +11,7 @@ Shapes: N input points, M output points, P coarse points.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -31,11 +32,6 @@ MANIFEST = "manifest.json"
 OUTPUT_FPS_HEIGHT = 6
 OUTPUT_POINTS = 16384  # the completion's default size (the paper's)
 
-
-def default_model(names) -> str:
-    """The completion model a request that names none gets, of the model names ``names``: S2U-Net when it is there,
-    else the first by name. (The service's ``PCS_DEFAULT_MODEL`` overrides it.)"""
-    return "s2unet" if "s2unet" in names else sorted(names)[0]
 # Largest |coordinate| accepted in the canonical frame, where the car is about 1 long: 10 car lengths from its centre
 # is far outside any crop, and keeps the network's float32 arithmetic finite (at ~1e30 it overflows to NaN)
 CANONICAL_LIMIT = 10.0
@@ -45,6 +41,12 @@ CANONICAL_LIMIT = 10.0
 SENSOR_LIMIT_M = 1e4
 MAX_BOX_SIZE_M = 100.0
 MIN_BOX_SIZE_M = 0.01
+
+
+def default_model(names) -> str:
+    """The completion model a request that names none gets, of the model names ``names``: S2U-Net when it is there,
+    else the first by name. (The service's ``PCS_DEFAULT_MODEL`` overrides it.)"""
+    return "s2unet" if "s2unet" in names else sorted(names)[0]
 
 
 class ModelLoadError(RuntimeError):
@@ -64,8 +66,6 @@ class CompletionResult:
 
 
 def sha256_file(path: str | Path) -> str:
-    import hashlib
-
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):

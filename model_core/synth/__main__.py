@@ -1,6 +1,7 @@
-"""Pictures of the synthetic data engine, for docs/data.md.
+"""Pictures of the synthetic data engine, for docs/data.md, and example inputs for the service.
 
     python -m model_core.synth gallery [--out docs/img] [--sim-cars 400] [--seed 0]
+    python -m model_core.synth examples [--out examples] [--seed 0]
 
 writes five PNGs into ``--out`` and prints the points-per-car table of docs/data.md:
 
@@ -13,6 +14,16 @@ writes five PNGs into ``--out`` and prints the points-per-car table of docs/data
 - ``lidar_examples.png``    simulated HDL-64E scans of three cars at 8, 20 and 40 m beside their meshes.
 
 Everything is deterministic in ``--seed``; the whole run takes about a minute on a 2-core machine.
+
+``examples`` writes requests to try the service with (a few seconds; no torch, so it runs in ``make serve``'s
+environment), from the *test* split's seeds (never trained on):
+
+- ``car_scan.ply``      a simulated HDL-64E crop of one car, sensor frame, metres (float32 x, y, z);
+- ``car_box.json``      its box, ``{"center", "size", "yaw"}``, as ``/complete`` takes it;
+- ``car_request.json``  the two together, a JSON body for ``POST /complete``;
+- ``room.ply``          one scanned synthetic room, z up, metres, with colours (x, y, z, red, green, blue);
+- ``room_labels.json``  its objects' classes and boxes (centre, size = forward, left, up; heading), to compare the
+  answer of ``POST /reconstruct-scene`` with.
 """
 
 from __future__ import annotations
@@ -276,6 +287,81 @@ def lidar_examples(path: Path, seed: int = 0) -> Path:
 
 
 # ----------------------------------------------------------------------------------------------------------
+# example inputs for the service
+
+EXAMPLE_CAR_POINTS = (30, 2000)  # the example crop's point count: sparse, as real KITTI crops often are
+
+
+def _write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:
+    import plyfile
+
+    fields = [("x", "f4"), ("y", "f4"), ("z", "f4")] + ([("red", "u1"), ("green", "u1"), ("blue", "u1")]
+                                                         if rgb is not None else [])
+    vertex = np.empty(len(xyz), dtype=fields)
+    for k, axis in enumerate("xyz"):
+        vertex[axis] = xyz[:, k]
+    if rgb is not None:
+        for k, channel in enumerate(("red", "green", "blue")):
+            vertex[channel] = np.clip(np.round(rgb[:, k]), 0, 255)
+    plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")]).write(str(path))
+
+
+def example_car(seed: int = 0) -> tuple[np.ndarray, dict]:
+    """A LiDAR crop of a held-out car (test split) in the sensor frame, and its box as ``/complete`` takes it.
+
+    The car is placed 8-30 m from the sensor (``random_vehicle_placement``); placements are drawn until the crop
+    has ``EXAMPLE_CAR_POINTS`` points (30 to 1999)."""
+    from model_core.data.cars import SPLIT_SEED_BASE
+    from model_core.synth.scanners import random_vehicle_placement, scan_vehicle_lidar
+    from model_core.synth.vehicles import make_vehicle
+
+    car_seed = SPLIT_SEED_BASE["test"] + seed
+    mesh, _ = make_vehicle(car_seed)
+    rng = np.random.default_rng([car_seed, 7])
+    lo, hi = EXAMPLE_CAR_POINTS
+    for _ in range(100):
+        box = random_vehicle_placement(mesh.extents, rng, range_min=8.0, range_max=30.0)
+        points = scan_vehicle_lidar(mesh, box, rng=rng).points
+        if lo <= len(points) < hi:
+            break
+    else:  # pragma: no cover - every car tried gets there in a few draws
+        raise RuntimeError(f"car seed {car_seed}: no placement gave {lo}-{hi - 1} points in 100 draws")
+    box_json = {"center": [round(float(v), 4) for v in box.center], "size": [round(float(v), 4) for v in box.size],
+                "yaw": round(float(box.yaw), 4)}
+    return np.asarray(points, dtype=np.float32), box_json
+
+
+def examples(out: str | Path = "examples", seed: int = 0) -> dict[str, Path]:
+    """Write the example requests (module docstring) into ``out``; returns name -> path."""
+    import json
+
+    from model_core.data.cars import SPLIT_SEED_BASE
+    from model_core.data.scenes import generate_scene
+    from model_core.synth.furniture import CLASSES
+
+    _check_out_and_seed(out, seed)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    points, box = example_car(seed)
+    written = {name: out / name for name in ("car_scan.ply", "car_box.json", "car_request.json", "room.ply",
+                                             "room_labels.json")}
+    _write_ply(written["car_scan.ply"], points)
+    written["car_box.json"].write_text(json.dumps(box) + "\n")
+    request = {"points": [[round(float(v), 4) for v in p] for p in points], "box": box}
+    written["car_request.json"].write_text(json.dumps(request) + "\n")
+    scan, _ = generate_scene(SPLIT_SEED_BASE["test"] + seed)
+    _write_ply(written["room.ply"], scan.vert[:, :3], scan.vert[:, 3:6])
+    objects = [{"label": CLASSES[int(b[7])], "center": [round(float(v), 4) for v in b[:3]],
+                "size": [round(float(v), 4) for v in b[3:6]], "heading": round(float(b[6]), 4)} for b in scan.boxes]
+    lines = ",\n  ".join(json.dumps(o) for o in objects)  # one object a line
+    written["room_labels.json"].write_text(f'{{"objects": [\n  {lines}\n]}}\n')
+    for path in written.values():
+        print(path)
+    print(f"car: {len(points)} points, box {box}; room: {len(scan.vert)} points, {len(objects)} objects")
+    return written
+
+
+# ----------------------------------------------------------------------------------------------------------
 # command line
 
 
@@ -314,6 +400,10 @@ def gallery(out: str | Path = "docs/img", sim_cars: int = 400, seed: int = 0) ->
 def _check_gallery_args(out: str | Path, sim_cars: int, seed: int) -> None:
     if isinstance(sim_cars, bool) or not isinstance(sim_cars, int) or sim_cars < 1:
         raise ValueError(f"sim_cars: expected an int >= 1, got {sim_cars!r}")
+    _check_out_and_seed(out, seed)
+
+
+def _check_out_and_seed(out: str | Path, seed: int) -> None:
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed: expected an int >= 0, got {seed!r}")
     if Path(out).exists() and not Path(out).is_dir():
@@ -330,13 +420,22 @@ def main(argv: list[str] | None = None) -> None:
     g.add_argument("--out", default="docs/img")
     g.add_argument("--sim-cars", type=int, default=400, help="simulated cars for the points-vs-range plot")
     g.add_argument("--seed", type=int, default=0)
+    e = sub.add_parser("examples", help="write example requests for the service (a car crop, a room)")
+    e.add_argument("--out", default="examples")
+    e.add_argument("--seed", type=int, default=0, help="which test-split car and room")
     args = parser.parse_args(argv)
     try:  # a bad argument is a one-line error before any picture is drawn
-        _check_gallery_args(args.out, args.sim_cars, args.seed)
-    except ValueError as e:
-        msg = str(e)
+        if args.command == "gallery":
+            _check_gallery_args(args.out, args.sim_cars, args.seed)
+        else:
+            _check_out_and_seed(args.out, args.seed)
+    except ValueError as err:
+        msg = str(err)
         parser.error("--sim-cars" + msg[len("sim_cars"):] if msg.startswith("sim_cars") else "--" + msg)
-    gallery(args.out, args.sim_cars, args.seed)
+    if args.command == "gallery":
+        gallery(args.out, args.sim_cars, args.seed)
+    else:
+        examples(args.out, args.seed)
 
 
 if __name__ == "__main__":

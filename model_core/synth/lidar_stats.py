@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from model_core.cli import check_writable_folder, one_line_errors
+from model_core.geometry.validation import check_count
 from model_core.synth.scanners import LidarConfig, random_vehicle_placement, scan_vehicle_lidar
 from model_core.synth.vehicles import make_vehicle
 
@@ -55,7 +57,11 @@ def simulate_points_vs_range(
     range_max: float = 80.0,
     placeholder: bool = False,
 ) -> list[tuple[float, int]]:
-    """(range, n_points) of n_cars simulated cars from ``make_vehicle`` (or box-and-cylinder placeholder cars)."""
+    """(range, n_points) of n_cars simulated cars from ``make_vehicle`` (or box-and-cylinder placeholder cars).
+
+    ``n_cars`` an int >= 1 and ``seed`` an int >= 0 (``ValueError`` naming the argument otherwise)."""
+    n_cars = check_count(n_cars, "n_cars", minimum=1)  # was an empty result (NaN medians) for n_cars <= 0
+    seed = check_count(seed, "seed", minimum=0)  # was numpy's "expected non-negative integer"
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n_cars):
@@ -112,12 +118,30 @@ def real_data_root() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[2].parent / "shared" / "real-data"
 
 
-def main() -> None:  # pragma: no cover - command line
-    parser = argparse.ArgumentParser(description=__doc__)
+def _check_cli_args(out: str, n: int, seed: int) -> None:
+    """The command line's checks, before any car is simulated (``ValueError`` naming the flag)."""
+    if n < 1:
+        raise ValueError(f"--n: expected an int >= 1 (simulated cars), got {n}")
+    if seed < 0:
+        raise ValueError(f"--seed: expected an int >= 0, got {seed}")
+    path = Path(out)
+    if not str(out) or path.is_dir():
+        raise ValueError(f"--out: expected a file name for the PNG, got {str(out)!r}")
+    check_writable_folder(path.parent, "--out")  # was a FileNotFoundError from savefig, after the simulation
+
+
+@one_line_errors("python -m model_core.synth.lidar_stats")
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m model_core.synth.lidar_stats", description=__doc__)
     parser.add_argument("--out", default="/tmp/points_vs_range.png")
     parser.add_argument("--n", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    try:
+        _check_cli_args(args.out, args.n, args.seed)
+    except ValueError as e:
+        parser.error(str(e))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     sim = simulate_points_vs_range(args.n, args.seed)
     index = real_data_root() / "kitti" / "cars" / "index.json"
     real = real_points_vs_range(index) if index.exists() else []

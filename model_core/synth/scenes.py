@@ -12,7 +12,8 @@ rejection sampling:
 
 No two footprints (oriented BEV rectangles, separating-axis test) come closer than a small margin, except a
 display and the table or cabinet it stands on: its bottom lies exactly on the support's top (they touch in z
-only). A zone in front of the door is kept free.
+only). A zone in front of the door is meant to be kept free (on walls 1 and 2 it is mirrored along the wall:
+see the comment in ``make_scene``).
 
 Ground truth per object: class, box (centre, size = (forward, left, up), heading about +z), mesh in the scene
 frame, the furniture parameters and a base colour. ``scan_scene`` turns a scene into VoteNet-style arrays
@@ -444,6 +445,10 @@ def make_scene(seed: int, n_objects: int | None = None) -> Scene:
             p0, nrm, heading, _ = lay.wall_frame(w)
             tan = np.array([-nrm[1], nrm[0]])
             depth = 0.9
+            # Known flaw, kept so that existing seeds give the same rooms (docs/data.md, Limits): the door gap
+            # (``_room_meshes``) sits at ``s`` along +y (walls 0, 1) or +x (walls 2, 3), but ``tan`` points along
+            # -y on wall 1 and -x on wall 2, so on those two walls this keep-out zone is the door's mirror image
+            # and furniture can stand in front of the real door (16 % of the rooms of train seeds 0-299).
             c = p0 + nrm * depth / 2 + tan * s
             lay.rects.append(_rect(c, np.array([depth, dw + 0.2]), heading))  # keep-out in front of the door
         used_bath = False

@@ -73,8 +73,8 @@ async def reconstruct_scene(
     Points are in the scan's frame, z up, metres; boxes and meshes come back in the same frame (box `center`,
     `size` = (forward, left, up), `heading` about +z in radians). Scans of up to `PCS_MAX_SCENE_POINTS`
     (default 500,000) points are accepted; the detector sees a random subset of the size its manifest entry names
-    (32,768 for the shipped detector, 4x the 8,192 it was trained on; `detector_points` in the answer), the meshes
-    use every point near each box.
+    (32,768 for the shipped detector, 4x the 8,192 it was trained on; `detector_points` in the answer), each mesh is
+    fitted to 512 points drawn from the full scan's points within 1 m of its box's centre.
     """
     scene = runtime.require_scene()
     kind = codecs.media_type(request.headers.get("content-type"))

@@ -201,3 +201,64 @@ def test_cli_refuses_an_existing_dataset(dataset, capsys):
     with pytest.raises(SystemExit) as e:
         main(["cars", "--count", "1", "--out", str(dataset)])
     assert e.value.code == 2 and "error: --out: " in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("seed", "cfg", "match"), [
+    (-1, CFG, "seed: expected an integer >= 0"),  # was numpy's "expected non-negative integer", naming nothing
+    (1.5, CFG, "seed: expected an integer >= 0"),  # was a TypeError from default_rng
+    (True, CFG, "seed: expected an integer >= 0"),
+    (0, {"lidar_scans": 1}, "cfg: expected a CarDataConfig"),  # was an AttributeError
+    (0, None, "cfg: expected a CarDataConfig"),
+])
+def test_generate_car_rejects_bad_arguments(seed, cfg, match):
+    with pytest.raises(ValueError, match=match):
+        generate_car(seed, cfg)
+
+
+def test_ground_truth_and_partials_are_in_the_canonical_frame():
+    """docs/conventions.md: x forward (length 1), y up, z left, of the car's true box. The other builder tests
+    compare the partials with the ground truth, so they passed with both stored in a wrong frame (y and z not
+    swapped, say); these compare both with the car's mesh."""
+    from model_core.geometry.boxes import Box3D
+    from model_core.geometry.frames import from_canonical
+    from model_core.synth.scanners import LidarConfig
+    from model_core.synth.vehicles import make_vehicle
+
+    seed = 3
+    car = generate_car(seed, CFG)
+    mesh, _ = make_vehicle(seed)
+    l, w, h = size = np.asarray(mesh.extents)
+    np.testing.assert_allclose(car["size"], size, rtol=1e-6)
+    own = Box3D(center=np.zeros(3), size=size, yaw=0.0)
+    gt = car["gt"].astype(np.float64)
+    # extents: 1 along x, h / l along y (up), w / l along z (left)
+    np.testing.assert_allclose(np.ptp(gt, axis=0), [1.0, h / l, w / l], atol=0.01)
+    # mapped back, the ground truth lies on the mesh (which is in the box frame): wheels down, nose at +x
+    back = from_canonical(gt[::16], own)
+    d = _mesh_distance(mesh, back)
+    assert d.max() < 1e-5
+    src = np.asarray(car["src"])
+    for p, s in zip(car["partials"], src, strict=True):
+        p = p.astype(np.float64)
+        if s == 0:  # LiDAR: cropped by the box, less its bottom crop_floor, which is canonical -y
+            assert np.abs(p[:, 0]).max() <= 0.5 + 1e-6 and np.abs(p[:, 2]).max() <= w / l / 2 + 1e-6
+            assert p[:, 1].min() >= (-h / 2 + LidarConfig().crop_floor) / l - 1e-6
+            assert p[:, 1].max() <= h / l / 2 + 1e-6
+        else:  # depth views: back on the mesh within the 2 mm noise
+            assert np.quantile(_mesh_distance(mesh, from_canonical(p[::40], own)), 0.99) < 5 * 0.002
+    assert set(src.tolist()) == {0, 1}
+
+
+def _mesh_distance(mesh, points: np.ndarray, pad: float = 0.02) -> np.ndarray:
+    """(N,) point-to-surface distance for points within ``pad`` of the surface (inf farther away; no rtree)."""
+    import trimesh
+
+    tri = mesh.triangles
+    lo, hi = tri.min(axis=1) - pad, tri.max(axis=1) + pad
+    out = np.full(len(points), np.inf)
+    for i, q in enumerate(points):
+        cand = np.flatnonzero(np.all((q >= lo) & (q <= hi), axis=1))
+        if len(cand):
+            cp = trimesh.triangles.closest_point(tri[cand], np.repeat(q[None], len(cand), axis=0))
+            out[i] = np.linalg.norm(cp - q, axis=1).min()
+    return out

@@ -118,3 +118,16 @@ def test_cli_bad_arguments_are_one_line_errors(tmp_path, capsys):
         last = capsys.readouterr().err.strip().splitlines()[-1]
         assert e.value.code == 2 and last.startswith(f"python -m model_core.data scenes: error: {message}")
     assert not out.exists()
+
+
+@pytest.mark.parametrize(("seed", "cfg", "match"), [
+    (-1, CFG, "seed: expected an integer >= 0"),  # was numpy's "expected non-negative integer", naming nothing
+    (2.0, CFG, "seed: expected an integer >= 0"),
+    (0, None, "cfg: expected a SceneDataConfig"),  # was an AttributeError
+    (0, {"n_poses": 2}, "cfg: expected a SceneDataConfig"),
+])
+def test_generate_scene_rejects_bad_arguments(seed, cfg, match):
+    from model_core.data.scenes import generate_scene
+
+    with pytest.raises(ValueError, match=match):
+        generate_scene(seed, cfg)

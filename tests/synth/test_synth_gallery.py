@@ -47,3 +47,47 @@ def test_gallery_command_gives_a_one_line_error(tmp_path, capsys):
         main(["gallery", "--out", str(out), "--seed", "-1"])
     assert e.value.code == 2 and "error: --seed: expected an int >= 0, got -1" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_examples_are_valid_requests(tmp_path):
+    """The example files read back as what their docstring says: a sparse crop inside its box (sensor frame), the
+    same points in the JSON request, a coloured room whose labels are scene classes with boxes inside the room."""
+    import json
+
+    from model_core.data.ply import read_ply
+    from model_core.geometry.boxes import Box3D, points_in_box
+    from model_core.synth.__main__ import EXAMPLE_CAR_POINTS, examples
+    from model_core.synth.furniture import CLASSES
+
+    written = examples(tmp_path / "ex", seed=3)
+    car = read_ply(written["car_scan.ply"])
+    lo, hi = EXAMPLE_CAR_POINTS
+    assert lo <= len(car.points) < hi and car.colors is None
+    box_json = json.loads(written["car_box.json"].read_text())
+    box = Box3D(center=np.array(box_json["center"]), size=np.array(box_json["size"]), yaw=box_json["yaw"])
+    assert 8.0 <= np.linalg.norm(box.center[:2]) <= 30.0  # sensor frame: the car stands 8-30 m away
+    assert points_in_box(car.points, box, scale=1.1).mean() > 0.99  # a crop of the car (noise aside)
+    request = json.loads(written["car_request.json"].read_text())
+    assert request["box"] == box_json
+    np.testing.assert_allclose(np.array(request["points"]), car.points, atol=1e-4)
+    room = read_ply(written["room.ply"])
+    assert room.colors is not None and room.colors.shape == room.points.shape and len(room.points) > 10_000
+    objects = json.loads(written["room_labels.json"].read_text())["objects"]
+    assert objects and {o["label"] for o in objects} <= set(CLASSES)
+    centers = np.array([o["center"] for o in objects])
+    lo_xyz, hi_xyz = room.points.min(axis=0), room.points.max(axis=0)
+    assert np.all(centers >= lo_xyz) and np.all(centers <= hi_xyz)
+    assert np.all(centers[:, 2] > 0)  # z up, floor at 0
+
+
+def test_examples_are_deterministic_and_check_their_seed(tmp_path):
+    from model_core.synth.__main__ import example_car, main
+
+    a, box_a = example_car(5)
+    b, box_b = example_car(5)
+    np.testing.assert_array_equal(a, b)
+    assert box_a == box_b and not np.array_equal(example_car(6)[0][:10], a[:10])
+    with pytest.raises(SystemExit) as e:
+        main(["examples", "--out", str(tmp_path / "ex"), "--seed", "-2"])
+    assert e.value.code == 2
+    assert not (tmp_path / "ex").exists()

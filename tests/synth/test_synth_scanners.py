@@ -422,3 +422,39 @@ def test_simulated_counts_resemble_kitti_crops():
     for (_, ms, ns), (_, mr, nr) in zip(binned_medians(sim, edges), binned_medians(real, edges), strict=True):
         assert ns > 5 and nr > 3
         assert 1 / 2.5 < ms / mr < 2.5, (ms, mr)
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"n_cars": 0, "seed": 0}, "n_cars: expected an integer >= 1"),  # was an empty list (NaN medians)
+    ({"n_cars": 2, "seed": -1}, "seed: expected an integer >= 0"),  # was numpy's "expected non-negative integer"
+])
+def test_simulate_points_vs_range_rejects_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        simulate_points_vs_range(**kwargs)
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--n", "0"], "--n: expected an int >= 1"),
+    (["--seed", "-1"], "--seed: expected an int >= 0, got -1"),  # was a traceback from numpy
+    (["--out", "/etc/passwd/p.png"], "--out: "),  # was a FileNotFoundError, after the whole simulation
+])
+def test_lidar_stats_cli_bad_arguments_are_one_line_errors(argv, message, capsys, monkeypatch, tmp_path):
+    import model_core.synth.lidar_stats as ls
+
+    def no_simulation(*a, **k):
+        raise AssertionError("simulated before the arguments were checked")
+
+    monkeypatch.setattr(ls, "simulate_points_vs_range", no_simulation)
+    argv = argv if "--out" in argv else [*argv, "--out", str(tmp_path / "p.png")]
+    with pytest.raises(SystemExit) as e:
+        ls.main(argv)
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert e.value.code == 2 and last.startswith(f"python -m model_core.synth.lidar_stats: error: {message}")
+
+
+def test_lidar_stats_cli_writes_into_a_new_folder(tmp_path, capsys):
+    from model_core.synth.lidar_stats import main
+
+    out = tmp_path / "new" / "p.png"  # savefig raised FileNotFoundError here, after the simulation
+    main(["--n", "2", "--out", str(out)])
+    assert out.stat().st_size > 1000 and "sim_median" in capsys.readouterr().out

@@ -205,3 +205,15 @@ def test_outer_surface_points_reject_a_degenerate_mesh() -> None:
     flat = trimesh.Trimesh(vertices=np.zeros((3, 3)), faces=[[0, 1, 2]], process=False)
     with pytest.raises(ValueError, match="mesh: expected finite vertices and a positive surface area"):
         outer_surface_points(flat, 10, 0)
+
+
+def test_outer_surface_points_are_uniform_by_area() -> None:
+    """Two separate cubes of edge 1 and 2 (areas 6 and 24, 12 triangles each): 1/5 of the samples on the small
+    one. The other tests used equal triangles only, so they passed with faces drawn uniformly, not by area."""
+    small = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    big = trimesh.creation.box(extents=(2.0, 2.0, 2.0), transform=trimesh.transformations.translation_matrix((5, 0, 0)))
+    both = trimesh.util.concatenate([small, big])
+    both.metadata["parts"] = [(0, 12), (12, 24)]
+    pts = outer_surface_points(both, 20000, seed=0)
+    share = float((pts[:, 0] < 2.5).mean())
+    assert share == pytest.approx(0.2, abs=0.01)  # binomial sd 0.003
