@@ -30,11 +30,16 @@ venv-dev: $(BIN)/.dev-installed
 serve: $(BIN)/.serve-installed
 	$(BIN)/uvicorn service.app:app --host $(HOST) --port $(PORT)
 
+# the serving path (what `make serve` runs) is type-checked; training and evaluation code is not (yet)
+TYPED   := service model_core/pipelines model_core/geometry
+
 lint: $(BIN)/.dev-installed
 	$(BIN)/ruff check .
+	$(BIN)/mypy $(TYPED)
 
 test: $(BIN)/.dev-installed
 	$(BIN)/ruff check .
+	$(BIN)/mypy $(TYPED)
 	$(BIN)/python -m pytest
 
 gallery: $(BIN)/.dev-installed

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -145,13 +148,49 @@ def check_target(models_dir: Path, name: str, file: str, task: str, arch: str | 
 def update_manifest(models_dir: Path, name: str, entry: dict[str, Any]) -> Path:
     """Set entry ``name`` of ``models_dir``'s manifest.json, written beside it and renamed into place: a write that
     fails (a full disk) or is interrupted leaves the old manifest, whose other entries the service still loads."""
+    return set_entries(models_dir, {name: entry})
+
+
+def set_entries(models_dir: Path, entries: dict[str, dict[str, Any]]) -> Path:
+    """Set several entries of ``models_dir``'s manifest.json in one atomic write (see :func:`update_manifest`)."""
     from model_core.cli import write_atomic
 
     path = models_dir / MANIFEST
     manifest = json.loads(path.read_text()) if path.exists() else {"models": {}}
-    manifest.setdefault("models", {})[name] = entry
+    manifest.setdefault("models", {}).update(entries)
     write_atomic(path, json.dumps(manifest, indent=2) + "\n")
     return path
+
+
+@contextmanager
+def installing(moves: list[tuple[Path, Path]]) -> Iterator[None]:
+    """Move each staged file ``(source, target)`` onto its target, then run the block (which writes the manifest
+    entries); when a move or the block fails, every target is put back as it was (its previous file, or none), so
+    a models folder's files never disagree with the sha256 of its manifest."""
+    done: list[tuple[Path, Path | None]] = []
+    try:
+        for source, target in moves:
+            backup = None
+            if target.exists():
+                backup = target.with_name(f".{target.name}.{os.getpid()}.bak")
+                try:
+                    os.link(target, backup)  # the previous file, kept under a second name
+                except OSError:  # a filesystem without hard links
+                    shutil.copy2(target, backup)
+            done.append((target, backup))
+            os.replace(source, target)
+        yield
+    except BaseException:
+        for target, backup in reversed(done):
+            if backup is None:
+                target.unlink(missing_ok=True)
+            else:
+                os.replace(backup, target)
+        raise
+    finally:
+        for _, backup in done:
+            if backup is not None:
+                backup.unlink(missing_ok=True)
 
 
 def export_completion(
@@ -187,9 +226,9 @@ def export_completion(
         worst = max(diffs.values())
         if worst > 1e-4:
             raise RuntimeError(f"parity: ONNX Runtime and PyTorch differ by {worst:.2e} (> 1e-4): {diffs}")
-        os.replace(tmp, out)
+        with installing([(tmp, out)]):  # the old file comes back if the manifest cannot be written
+            entry = manifest_entry(name, model, out, ckpt, version, metrics, diffs)
+            update_manifest(out.parent, name, entry)
     finally:
         tmp.unlink(missing_ok=True)
-    entry = manifest_entry(name, model, out, ckpt, version, metrics, diffs)
-    update_manifest(out.parent, name, entry)
     return entry

@@ -15,7 +15,6 @@ than the fp32 graph with AVX-512 VNNI / AMX, 1.6-1.8x on AVX2-only AMD EPYC host
 
 from __future__ import annotations
 
-import os
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ from typing import Any
 import numpy as np
 from onnxruntime.quantization import CalibrationDataReader
 
-from export.completion import check_target, metrics_for, update_manifest
+from export.completion import check_target, installing, metrics_for, update_manifest
 from model_core.pipelines.completion import read_manifest, sha256_file
 
 # ops quantised in QDQ form (ONNX Runtime fuses each DQ -> op -> Q into one int8 kernel, or drops Q/DQ pairs
@@ -212,9 +211,18 @@ def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], s
         tmp_out = out.with_name(f".{out.stem}.tmp.onnx")
         try:
             tmp_out.write_bytes(staged.read_bytes())
-            os.replace(tmp_out, out)
+            with installing([(tmp_out, out)]):  # the old file comes back if the manifest cannot be written
+                entry = _entry(src, source, out, version, calibration, keep_float, parity_int8, metrics)
+                update_manifest(models_dir, name, entry)
         finally:
             tmp_out.unlink(missing_ok=True)
+    return entry
+
+
+def _entry(src: dict[str, Any], source: str, out: Path, version: str | None,
+           calibration: list[np.ndarray], keep_float: list[str], parity_int8: dict[str, dict[str, float]],
+           metrics: dict[str, Any] | None) -> dict[str, Any]:
+    """The manifest entry of the int8 model ``out`` quantised from entry ``source`` (``src``)."""
     entry = {k: v for k, v in src.items() if k not in ("parity_max_abs_diff", "metrics")}
     entry.update({
         "version": version or src.get("version", "1"),
@@ -231,7 +239,6 @@ def quantize_completion(models_dir: str | Path, calibration: list[np.ndarray], s
         "parity_vs_fp32": parity_int8,
         "metrics": metrics or {},
     })
-    update_manifest(models_dir, name, entry)
     return entry
 
 

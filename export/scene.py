@@ -15,7 +15,6 @@ grouping radius, grid extent) is written into the entries' ``config``, so servin
 
 from __future__ import annotations
 
-import os
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -24,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from export.completion import check_target, update_manifest
+from export.completion import check_target, installing, set_entries
 from model_core.geometry.validation import check_count
 from model_core.nets.shape_prior import CBNDecoder
 from model_core.nets.votenet import VoteNet, VoteNetOutput
@@ -155,6 +154,10 @@ def export_scene(detector_ckpt: str | Path, prior_ckpt: str | Path, weak_ckpt: s
         prior = weak_prior
         variant = weak["weak"]["variant"]
         wcfg = weak.get("train_config", {})
+        if float(wcfg.get("crop_scale") or 0.0) > 0:  # the served pipeline groups the ball alone
+            raise ValueError(f"weak: {weak_ckpt} was trained on points cropped to each box (crop_scale = "
+                             f"{wcfg['crop_scale']}); expected an encoder trained on the ball of group_radius "
+                             "(crop_scale = 0), the grouping the served pipeline does")
         enc_points, radius = int(wcfg.get("object_points", 2048)), float(wcfg.get("group_radius", 1.0))
         enc_arch = {"pe": "respointnet-pe", "sp": "skip-propagation"}[variant] + f"-{weak['weak']['target']}"
         enc_training = {"steps": weak.get("step"), "config": wcfg, "weak": weak["weak"]}
@@ -167,10 +170,9 @@ def export_scene(detector_ckpt: str | Path, prior_ckpt: str | Path, weak_ckpt: s
         entries = _export_all(Path(staging), detector, det_ckpt, det_train, train_points, served_points, prior,
                               prior_ck, encoder, variant, enc_points, radius, enc_arch, enc_training, version,
                               metrics, tolerance)
-        for e in entries.values():
-            os.replace(Path(staging) / e["file"], models_dir / e["file"])
-    for name, e in entries.items():
-        update_manifest(models_dir, name, e)
+        # the three graphs and their entries go in together: a failed manifest write puts the old files back
+        with installing([(Path(staging) / e["file"], models_dir / e["file"]) for e in entries.values()]):
+            set_entries(models_dir, entries)
     return entries
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import PurePath
 from typing import Any
@@ -95,8 +96,8 @@ def negotiate(accept: str | None, offered: tuple[str, ...] = ANSWER_TYPES) -> st
         parts = [p.strip() for p in item.split(";")]
         q = 1.0
         for param in parts[1:]:
-            key, _, value = param.partition("=")
-            if key.strip() == "q":
+            name, _, value = param.partition("=")
+            if name.strip() == "q":
                 try:
                     q = float(value)
                 except ValueError:
@@ -164,7 +165,7 @@ def _check_json_numbers(rows: list, name: str, shape: str) -> None:
     """InvalidInput when a JSON point list holds anything but numbers (strings, true / false, null, objects);
     rows that are not lists are left to the shape check. As long as the conversion to an array that follows:
     0.5 ms for 2048 points, 50 ms for 200,000 (2026-12-18, AMD EPYC)."""
-    kinds = set()
+    kinds: set[type] = set()
     for row in rows:
         kinds.update(map(type, row) if isinstance(row, list) else (type(row),))
     bad = kinds - {int, float, list}
@@ -441,7 +442,7 @@ async def read_points_body(request: Request, kind: str, max_points: int, form_fi
     body = await request.body()
     if kind == NPY:
         return await run_in_threadpool(decode_npy, body, max_points, "body", npy_columns), None
-    decoders = {OCTET: decode_octet, PLY: decode_ply}
+    decoders: dict[str, Callable[[bytes, int], np.ndarray]] = {OCTET: decode_octet, PLY: decode_ply}
     return await run_in_threadpool(decoders[kind], body, max_points), None
 
 

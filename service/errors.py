@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import re
+from collections.abc import Mapping, Sequence
 from http import HTTPStatus
 from typing import Any
 
@@ -163,7 +164,7 @@ def response_for(exc: Exception, path: str = "") -> JSONResponse:
     return error_response(status, code, message, headers, path)
 
 
-def validation_message(errors: list[dict[str, Any]], prefix: str = "", limit: int = 3) -> str:
+def validation_message(errors: Sequence[Mapping[str, Any]], prefix: str = "", limit: int = 3) -> str:
     """``'prefix.loc: msg; ...'`` for pydantic's ``errors`` (each location part cut to 80 characters: field names
     come from the client)."""
     parts = []

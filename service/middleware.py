@@ -45,9 +45,9 @@ class BodyLimitMiddleware:
         headers = dict(scope.get("headers") or [])
         coding = headers.get(b"content-encoding", b"identity").decode("latin-1").strip().lower()
         if coding not in ("", "identity"):
-            exc = UnsupportedMediaType(f"Content-Encoding: {coding[:40]} is not decoded here; send the body "
-                                       "uncompressed (identity)")
-            await response_for(exc, scope.get("path", ""))(scope, receive, send)
+            refused = UnsupportedMediaType(f"Content-Encoding: {coding[:40]} is not decoded here; send the body "
+                                           "uncompressed (identity)")
+            await response_for(refused, scope.get("path", ""))(scope, receive, send)
             return
         declared = headers.get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > limit:

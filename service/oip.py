@@ -40,7 +40,7 @@ from service.schemas import Integer
 
 HEADER_LENGTH = "Inference-Header-Content-Length"
 EXTENSIONS = ("binary_tensor_data",)
-DTYPES = {"FP16": np.dtype("<f2"), "FP32": np.dtype("<f4"), "FP64": np.dtype("<f8")}
+DTYPES: dict[str, np.dtype] = {"FP16": np.dtype("<f2"), "FP32": np.dtype("<f4"), "FP64": np.dtype("<f8")}
 INPUTS = ("points", "box")
 OUTPUTS = ("points",)
 REQUEST_PARAMETERS = ("num_points", "binary_data_output")

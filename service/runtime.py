@@ -227,8 +227,8 @@ class Runtime:
         self.queue = InferenceQueue(settings.max_concurrency, settings.queue_size, settings.request_timeout_s,
                                     settings.retry_after_s, metrics)
         self.ready = False
-        for name, model in pipeline.models.items():
-            metrics.model_info.labels(name, model.version, model.entry.get("sha256", "")).set(1)
+        for name, net in pipeline.models.items():
+            metrics.model_info.labels(name, net.version, net.entry.get("sha256", "")).set(1)
 
     @classmethod
     def load(cls, settings: Settings, metrics: Metrics,
@@ -312,7 +312,7 @@ class Runtime:
     def complete_many(self, jobs: list[Job], expired: Callable[[], bool] = lambda: False) -> list[CompletionResult]:
         """Blocking: the jobs in order; stops before the next one once ``expired()`` (the request has had its 504
         and nobody waits for the rest: 400 cars of one KITTI frame used to hold their slot for a minute after it)."""
-        results = []
+        results: list[CompletionResult] = []
         for job in jobs:
             if expired():
                 raise InferenceTimeout(f"deadline passed after {len(results)} of {len(jobs)} clouds")

@@ -163,7 +163,8 @@ def scene_ply(result: SceneResult, class_names: list[str]) -> bytes:
               "property float x\nproperty float y\nproperty float z\nproperty int object_id\nproperty uchar label\n"
               f"element face {len(face)}\n"
               "property list uchar int vertex_indices\nend_header\n")
-    return b"".join([header.encode("ascii"), vertex.view(np.uint8), face.view(np.uint8)])  # one copy of the rows
+    # one copy of the rows
+    return b"".join([header.encode("ascii"), vertex.view(np.uint8).data, face.view(np.uint8).data])
 
 
 def encode_scene(result: SceneResult, kind: str, class_names: list[str],

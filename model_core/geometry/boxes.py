@@ -183,13 +183,13 @@ class KittiCalib:
                 entries[key.strip()] = rest.split()
         matrices = []
         for keys, shape in ((("R0_rect", "R_rect"), (3, 3)), (("Tr_velo_to_cam", "Tr_velo_cam"), (3, 4))):
-            key = next((k for k in keys if k in entries), None)
-            if key is None:
+            found = next((k for k in keys if k in entries), None)
+            if found is None:
                 raise ValueError(f"path: expected R0_rect and Tr_velo_to_cam entries in {path}")
             try:
-                matrices.append(np.array(entries[key], dtype=np.float64).reshape(shape))
+                matrices.append(np.array(entries[found], dtype=np.float64).reshape(shape))
             except ValueError as e:
-                raise ValueError(f"path: expected {key} to be {shape[0] * shape[1]} numbers in {path} ({e})") from e
+                raise ValueError(f"path: expected {found} to be {shape[0] * shape[1]} numbers in {path} ({e})") from e
         try:
             return cls(R0_rect=matrices[0], Tr_velo_to_cam=matrices[1])
         except ValueError as e:

@@ -7,6 +7,7 @@ Conventions: points are row vectors in ``(N, 3)`` arrays; a rigid transform ``T 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -68,7 +69,7 @@ def _as_transform(T, name: str = "T") -> np.ndarray:
     return T
 
 
-def _finite_result(out: np.ndarray, what: str) -> np.ndarray:
+def _finite_result(out: np.ndarray | np.floating, what: str) -> Any:
     """``out`` unless the arithmetic overflowed: finite inputs far beyond any scene (1e200 scales) give inf."""
     if not np.isfinite(out).all():
         raise ValueError(f"{what}: expected values whose result stays finite, got an overflow to inf or NaN")

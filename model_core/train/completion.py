@@ -90,6 +90,11 @@ class TrainConfig:
                                and checks._number(p[1]) and p[1] >= 0 for p in ramp):
             raise ValueError(f"config: [train] gamma_ramp: expected [[step, gamma], ...] with steps and gammas >= 0, "
                              f"got {ramp!r}")
+        # gamma_at takes the last entry whose step is reached: an unordered ramp would be read as another one
+        if any(a[0] >= b[0] for a, b in zip(ramp[:-1], ramp[1:], strict=True)):
+            raise ValueError(f"config: [train] gamma_ramp: expected steps in increasing order, got {ramp!r}")
+        if self.lr_min > self.lr:  # a floor above the starting rate would raise the rate, not bound its decay
+            raise ValueError(f"config: [train] lr_min: expected a number <= lr = {self.lr:g}, got {self.lr_min!r}")
         if not (len(self.box_jitter) == 3 and all(checks._number(x) and x >= 0 for x in self.box_jitter)):
             raise ValueError(f"config: [train] box_jitter: expected 3 numbers >= 0 (yaw, centre, log-scale), "
                              f"got {self.box_jitter!r}")
@@ -310,17 +315,17 @@ def warm_start(path: str | Path, model: nn.Module) -> list[str]:
     model's larger expansion width (`S2UNetConfig.channels`; `widen_state`, which keeps what the network computes).
     The optimiser and the step start afresh.
     """
+    arch = "s2unet" if isinstance(model, S2UNet) else "pcn"
     if str(path).endswith(".onnx"):
         if not Path(path).is_file():
             raise ValueError(f"init_from: no such file {path}; expected a training checkpoint or a shipped .onnx")
-        state, cfg = _onnx_state(path)
+        state, cfg = _onnx_state(path, arch)
         width = cfg.get("channels")
     else:
         ckpt = checks.load_torch(path, "init_from", f"{CHECKPOINT} or a shipped .onnx model")
         if not isinstance(ckpt.get("model"), dict):
             raise ValueError(f"init_from: {path} has no model weights; expected {CHECKPOINT}")
         cfg = ckpt.get("model_config") or {}
-        arch = "s2unet" if isinstance(model, S2UNet) else "pcn"
         if cfg.get("arch", arch) != arch:
             raise ValueError(f"init_from: {path} is a {cfg.get('arch')!r} checkpoint; expected a {arch!r} one")
         state, width = ckpt["model"], cfg.get("channels")
@@ -334,17 +339,25 @@ def warm_start(path: str | Path, model: nn.Module) -> list[str]:
     return sorted(set(own) - set(state))
 
 
-def _onnx_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+def _onnx_state(path: str | Path, arch: str | None = None) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """The state dict of a shipped model and its network config: the network is rebuilt from the entry of the
-    `manifest.json` beside it (arch and config) and filled from the file's initializers."""
+    `manifest.json` beside it (arch and config) and filled from the file's initializers. With ``arch``, a model of
+    another network is a ``ValueError``."""
     from model_core.nets.onnx_weights import state_dict_from_onnx
 
     path = Path(path)
     manifest = path.parent / "manifest.json"
-    entries = json.loads(manifest.read_text())["models"] if manifest.exists() else {}
-    entry = next((e for e in entries.values() if e.get("file") == path.name and "arch" in e), None)
+    raw = checks.read_json(manifest, "init_from") if manifest.exists() else {"models": {}}
+    entries = raw.get("models") if isinstance(raw, dict) else None
+    if not isinstance(entries, dict):
+        raise ValueError(f"init_from: {manifest} is not a manifest (expected a JSON object whose \"models\" is an "
+                         "object of entries)")
+    entry = next((e for e in entries.values() if isinstance(e, dict) and e.get("file") == path.name and "arch" in e),
+                 None)
     if entry is None:
         raise ValueError(f"init_from: {path} has no entry with an arch in {manifest}; expected a shipped model")
+    if arch is not None and entry["arch"] != arch:
+        raise ValueError(f"init_from: {path} is a {entry['arch']!r} model; expected a {arch!r} one")
     template = build_model(entry["arch"], entry["config"]).state_dict()
     state = {k: torch.from_numpy(np.array(v)) for k, v in state_dict_from_onnx(path, template).items()}
     return state, dict(entry["config"])

@@ -182,3 +182,25 @@ def test_a_folder_whose_manifest_is_not_one_is_refused_before_anything_is_writte
         export_completion(ckpts["pcn"], out / "pcn.onnx")
     assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]
     assert (out / "manifest.json").read_text() == text
+
+
+def test_an_export_whose_manifest_write_fails_leaves_the_old_model_and_manifest(ckpts, models, request):
+    """The new graph is moved over the old one only together with its manifest entry: when the manifest write
+    fails (a full disk), the old file is put back, so the file and its entry's sha256 still agree (a mismatch
+    would stop the service loading the model)."""
+    from model_core.pipelines.completion import read_manifest, sha256_file
+
+    before = _state(models)
+    torch.manual_seed(1)
+    other = build_model("s2unet", S2U)
+    torch.save({"model": other.state_dict(), "model_config": other.config_dict(), "step": 2, "train_config": {},
+                "data": {"version": "cars-test"}}, models.parent / "other.pt")
+    request.getfixturevalue("full_disk")
+    with pytest.raises(OSError, match="No space"):
+        export_completion(models.parent / "other.pt", models / "s2unet.onnx", version="5")
+    with pytest.raises(OSError, match="No space"):
+        export_completion(ckpts["pcn"], models / "pcn.onnx")  # a new file: removed again
+    request.getfixturevalue("monkeypatch").undo()
+    assert _state(models) == before
+    entry = read_manifest(models)["models"]["s2unet"]
+    assert sha256_file(models / entry["file"]) == entry["sha256"]

@@ -222,3 +222,36 @@ def test_tampered_or_missing_models_are_refused(models, tmp_path):
     with pytest.raises(ModelLoadError, match="scene-detector"):
         ScenePipeline(bad)
 
+
+
+def test_a_weak_encoder_trained_on_cropped_points_is_not_exported(checkpoints, tmp_path):
+    """``crop_scale > 0`` trains the encoder on the points inside each (enlarged) box; the served pipeline feeds it
+    the whole ball of ``group_radius``, so such an encoder would be served other inputs than it learned from."""
+    from export.scene import export_scene
+
+    weak = torch.load(checkpoints / "weak_sp.pt", weights_only=False)
+    weak["train_config"] = {**weak["train_config"], "crop_scale": 1.2}
+    torch.save(weak, tmp_path / "weak_crop.pt")
+    with pytest.raises(ValueError, match=r"weak: .*weak_crop.pt was trained on points cropped to each box "
+                                         r"\(crop_scale = 1.2\)"):
+        export_scene(checkpoints / "det.pt", checkpoints / "prior.pt", tmp_path / "weak_crop.pt", tmp_path / "m")
+    assert not (tmp_path / "m").exists()
+
+
+def test_a_scene_export_whose_manifest_write_fails_leaves_the_models_folder_as_it_was(checkpoints, tmp_path,
+                                                                                     request):
+    """The three graphs go in with their entries or not at all: a failed manifest write (a full disk) puts back the
+    old files, so every file still matches its entry's sha256."""
+    from export.scene import export_scene
+    from model_core.pipelines.completion import sha256_file
+
+    out = tmp_path / "models"
+    export_scene(checkpoints / "det.pt", checkpoints / "prior.pt", None, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    full_disk = request.getfixturevalue("full_disk")
+    with pytest.raises(OSError, match="No space"):  # with the SP encoder: another shape_encoder.onnx
+        export_scene(checkpoints / "det.pt", checkpoints / "prior.pt", checkpoints / "weak_sp.pt", out)
+    full_disk.undo()
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    manifest = json.loads((out / "manifest.json").read_text())["models"]
+    assert all(sha256_file(out / e["file"]) == e["sha256"] for e in manifest.values())

@@ -112,3 +112,20 @@ def test_wrong_source_is_a_value_error(models_dir):
     with pytest.raises(ValueError, match="calibration"):
         quantize_completion(models_dir, [], source="s2unet")
 
+
+
+def test_a_quantisation_whose_manifest_write_fails_leaves_the_old_int8_model(models_dir, tmp_path, request):
+    """The new int8 graph replaces the old one only together with its entry: when the manifest write fails (a full
+    disk), the old file is put back and still matches the manifest's sha256."""
+    import shutil
+
+    folder = shutil.copytree(models_dir, tmp_path / "models")
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    clouds = [np.random.default_rng(5).normal(scale=[0.25, 0.1, 0.1], size=(n, 3)) for n in (40, 400)]
+    full_disk = request.getfixturevalue("full_disk")
+    with pytest.raises(OSError, match="No space"):
+        quantize_completion(folder, clouds, checks={})
+    full_disk.undo()
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+    entry = read_manifest(folder)["models"]["s2unet_int8"]
+    assert sha256_file(folder / entry["file"]) == entry["sha256"]
