@@ -667,6 +667,28 @@ def _detections(
     }
 
 
+def _detection_settings(cfg: WeakTrainConfig, num_points: int, detector_ckpt: str | Path,
+                        data_dir: str | Path) -> dict[str, Any]:
+    """What the cached detections depend on: the detector, the scenes and the config keys ``_detections`` reads."""
+    keys = ("max_scenes", "score_threshold", "nms_iou", "max_objects", "group_radius", "crop_scale", "cache_points",
+            "seed")
+    return {"detector_ckpt": str(Path(detector_ckpt).resolve()), "data": str(Path(data_dir).resolve()),
+            "num_points": int(num_points), **{k: getattr(cfg, k) for k in keys}}
+
+
+def _check_detection_cache(cache: Path, stored: np.ndarray | None, made_with: dict[str, Any]) -> None:
+    """ValueError when ``cache`` was made with other settings than this run's (it would be reused silently). A
+    cache from before the settings were recorded (no ``settings`` array) is used as it is."""
+    if stored is None:
+        return
+    was = json.loads(str(stored))
+    differ = [k for k in sorted(set(was) | set(made_with)) if was.get(k) != made_with.get(k)]
+    if differ:
+        said = ", ".join(f"{k} = {was.get(k)!r} there, {made_with.get(k)!r} here" for k in differ[:4])
+        raise ValueError(f"out: {cache} holds detections made with other settings ({said}); expected the same "
+                         "detector, data and config to reuse them, or a new folder (or delete that file)")
+
+
 def train_weak(
     variant: str,
     target: str,
@@ -680,6 +702,7 @@ def train_weak(
     """Weakly supervised encoder (``variant`` "pe" | "sp", ``target`` "mean" | "random"); see the module docstring.
 
     The detections are computed once (the detector is frozen) and cached in ``out_dir/detections.npz``.
+    A run reuses that cache only with the detector, data and detection settings that made it (ValueError otherwise).
     ``target="random"`` reads ``embeddings.pt`` next to ``prior_ckpt`` (written by :func:`train_shape_prior`).
     """
     if variant not in ("pe", "sp"):
@@ -720,13 +743,15 @@ def train_weak(
     use_color = bool(det_train.get("use_color", False))
 
     cache = out / "detections.npz"
+    made_with = _detection_settings(cfg, num_points, detector_ckpt, data_dir)
     if cache.exists():
         with np.load(cache) as z:
             dets = dict(z)
+        _check_detection_cache(cache, dets.pop("settings", None), made_with)
     else:
         dets = _detections(detector, SceneShards(data_dir, "train"), cfg, num_points, use_color, rank)
         if rank == 0:
-            np.savez(out / "detections.tmp.npz", **dets)
+            np.savez(out / "detections.tmp.npz", **dets, settings=np.array(json.dumps(made_with)))
             os.replace(out / "detections.tmp.npz", cache)
     del detector
 

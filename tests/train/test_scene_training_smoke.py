@@ -213,6 +213,25 @@ def test_weak_resume_refuses_another_variant_target_or_detector(detector_run, pr
     assert train_weak("pe", "mean", detector_run, prior_run, scenes, out, tmp_path / "c.toml", steps=3).exists()
 
 
+def test_weak_run_refuses_detections_cached_with_other_settings(detector_run, prior_run, scenes, tmp_path):
+    """The detections cached in a run folder are reused only by a run with the settings that made them (a changed
+    threshold or grouping radius used to train silently on the old detections)."""
+    (tmp_path / "c.toml").write_text(WEAK_TOML)
+    out = tmp_path / "run"
+    train_weak("pe", "mean", detector_run, prior_run, scenes, out, tmp_path / "c.toml")
+    (tmp_path / "d.toml").write_text(WEAK_TOML.replace("score_threshold = 0.0", "score_threshold = 0.2"))
+    with pytest.raises(ValueError, match=r"holds detections made with other settings \(score_threshold = 0.0 there, "
+                                         r"0.2 here\)"):
+        train_weak("pe", "mean", detector_run, prior_run, scenes, out, tmp_path / "d.toml", steps=3)
+    (tmp_path / "e.toml").write_text(WEAK_TOML + "group_radius = 2.0\n")
+    with pytest.raises(ValueError, match="group_radius = 1.0 there, 2.0 here"):
+        train_weak("pe", "mean", detector_run, prior_run, scenes, out, tmp_path / "e.toml", steps=3)
+    # the same settings reuse them, and more steps resume the run
+    assert train_weak("pe", "mean", detector_run, prior_run, scenes, out, tmp_path / "c.toml", steps=3).exists()
+    with np.load(out / "detections.npz") as z:
+        assert "settings" in z.files and z["points"].shape[1:] == (48, 3)
+
+
 def test_batch_norm_recalibration_matches_batch_statistics():
     """After re-estimating the statistics on one batch, eval mode computes what train mode computes on it."""
     from model_core.nets.shape_prior import ShapePrior, ShapePriorConfig
