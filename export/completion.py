@@ -152,13 +152,22 @@ def update_manifest(models_dir: Path, name: str, entry: dict[str, Any]) -> Path:
 
 
 def set_entries(models_dir: Path, entries: dict[str, dict[str, Any]]) -> Path:
-    """Set several entries of ``models_dir``'s manifest.json in one atomic write (see :func:`update_manifest`)."""
+    """Set several entries of ``models_dir``'s manifest.json in one atomic write (see :func:`update_manifest`).
+    The read-modify-write holds an exclusive lock on the folder, so two exports into one folder at once both keep
+    their entries (without it, the later write dropped the earlier one's)."""
+    import fcntl
+
     from model_core.cli import write_atomic
 
     path = models_dir / MANIFEST
-    manifest = json.loads(path.read_text()) if path.exists() else {"models": {}}
-    manifest.setdefault("models", {}).update(entries)
-    write_atomic(path, json.dumps(manifest, indent=2) + "\n")
+    fd = os.open(models_dir, os.O_RDONLY)  # the folder's own lock: no lock file left among the models
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        manifest = json.loads(path.read_text()) if path.exists() else {"models": {}}
+        manifest.setdefault("models", {}).update(entries)
+        write_atomic(path, json.dumps(manifest, indent=2) + "\n")
+    finally:
+        os.close(fd)  # (closing releases the lock)
     return path
 
 

@@ -4,6 +4,7 @@ naming what was wrong; a failed export leaves the models folder and its manifest
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -204,3 +205,25 @@ def test_an_export_whose_manifest_write_fails_leaves_the_old_model_and_manifest(
     assert _state(models) == before
     entry = read_manifest(models)["models"]["s2unet"]
     assert sha256_file(models / entry["file"]) == entry["sha256"]
+
+
+def _write_entries(models_dir: str, prefix: str, n: int) -> None:
+    from export.completion import update_manifest
+
+    for i in range(n):
+        update_manifest(Path(models_dir), f"{prefix}{i}", {"task": "completion", "file": f"{prefix}{i}.onnx"})
+
+
+def test_two_exports_into_one_folder_keep_both_entries(tmp_path):
+    """Manifest updates from two processes at once: none is lost (the read-modify-write is locked)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_write_entries, args=(str(tmp_path), p, 40)) for p in ("a", "b")]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+    assert all(p.exitcode == 0 for p in procs)
+    names = set(json.loads((tmp_path / "manifest.json").read_text())["models"])
+    assert names == {f"{p}{i}" for p in "ab" for i in range(40)}
