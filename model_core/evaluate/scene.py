@@ -1,8 +1,9 @@
 """Scene reconstruction metrics and the synthetic evaluation: detection AP, shape quality per class and method.
 
 Detection (VoteNet's ``eval_det``): per class, all detections of all scenes sorted by score (objectness x class
-probability), each matched greedily to the unmatched GT box of its scene and class with the highest 3D IoU; a
-match needs IoU > threshold (strictly, as VoteNet), else the detection is a false positive. AP is the VOC
+probability); each takes the GT box of its scene and class with the highest 3D IoU, taken or not, and is a true
+positive when that IoU > threshold (strictly, as VoteNet) and the box is still free, else a false positive (a
+duplicate whose best box is taken does not fall back to another one). AP is the VOC
 all-points area under the precision / recall curve (precision made monotone from the right). Classes without
 GT boxes get NaN and are left out of the mean.
 
@@ -35,7 +36,7 @@ import trimesh
 
 from model_core.cli import write_report
 from model_core.geometry.boxes import Box3D, box_iou_3d, points_in_box
-from model_core.geometry.validation import as_points, as_rng, check_count
+from model_core.geometry.validation import as_array, as_points, as_rng, as_vector, check_count, check_finite
 
 # ----------------------------------------------------------------------------------------------------------
 # detection
@@ -55,6 +56,36 @@ def _check_scene_lists(pred: list, gt: list) -> None:
         raise ValueError("pred, gt: expected two lists with one entry per scene, of the same length")
 
 
+def _scene_entry(entry: Any, name: str, num_classes: int, with_scores: bool) -> tuple[np.ndarray, ...]:
+    """One scene of :func:`detection_ap`'s ``pred`` (boxes, labels, scores) or ``gt`` (boxes, labels), checked:
+    boxes (P, 7) finite with sizes > 0, labels (P,) class ids in [0, num_classes), scores (P,) finite."""
+    fields = "(boxes, labels, scores)" if with_scores else "(boxes, labels)"
+    if not isinstance(entry, tuple | list) or len(entry) != 2 + with_scores:
+        raise ValueError(f"{name}: expected a tuple {fields}, got {type(entry).__name__}"
+                         + (f" of {len(entry)}" if isinstance(entry, tuple | list) else ""))
+    boxes = as_array(entry[0], f"{name} boxes")
+    boxes = as_points(np.zeros((0, 7)) if boxes.size == 0 else boxes, f"{name} boxes", min_points=0, dims=7)
+    flat = (boxes[:, 3:6] <= 0).any(axis=1)
+    if flat.any():
+        raise ValueError(f"{name} boxes: expected sizes l, w, h > 0 in columns 3-5, got {int(flat.sum())} box(es) "
+                         "without")
+    labels = as_array(entry[1], f"{name} labels")
+    if labels.shape != (len(boxes),) and not (labels.size == 0 == len(boxes)):
+        raise ValueError(f"{name} labels: expected shape ({len(boxes)},), one per box, got {labels.shape}")
+    whole = labels.dtype.kind in "iu" or (labels.dtype.kind == "f" and bool(np.isfinite(labels).all())
+                                          and bool((labels == np.round(labels)).all()))
+    if labels.size and (not whole or labels.min() < 0 or labels.max() >= num_classes):
+        raise ValueError(f"{name} labels: expected class ids in [0, {num_classes}), got dtype {labels.dtype}"
+                         + (f" with values in [{labels.min()}, {labels.max()}]" if labels.dtype.kind in "iuf" else ""))
+    out = (boxes, labels.astype(np.int64).reshape(len(boxes)))
+    if not with_scores:
+        return out
+    scores = as_array(entry[2], f"{name} scores")
+    if scores.size == 0 == len(boxes):
+        scores = np.zeros(0)
+    return (*out, as_vector(scores, f"{name} scores", len(boxes)))
+
+
 def detection_ap(
     pred: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
     gt: list[tuple[np.ndarray, np.ndarray]],
@@ -65,20 +96,27 @@ def detection_ap(
 
     Args:
         pred: per scene (boxes (P, 7) [cx, cy, cz, l, w, h, heading], labels (P,), scores (P,));
-        gt: per scene (boxes (K, 7), labels (K,)); iou_threshold: a match needs IoU > this.
+        gt: per scene (boxes (K, 7), labels (K,)); labels are class ids in [0, num_classes), sizes > 0, every value
+        finite; iou_threshold: in [0, 1], a match needs IoU > this; num_classes: >= 1.
     Returns:
         {"ap": [NC floats, NaN without GT], "mAP": mean over classes with GT, "num_gt": [NC], "num_pred": [NC]}.
+    Raises:
+        ValueError naming the argument (and the scene, ``pred[s]`` / ``gt[s]``) for anything else.
     """
     _check_scene_lists(pred, gt)
+    num_classes = check_count(num_classes, "num_classes")
+    iou_threshold = check_finite(iou_threshold, "iou_threshold")
+    if not 0.0 <= iou_threshold <= 1.0:
+        raise ValueError(f"iou_threshold: expected a number in [0, 1], got {iou_threshold}")
+    preds = [_scene_entry(p, f"pred[{s}]", num_classes, True) for s, p in enumerate(pred)]
+    gts_all = [_scene_entry(g, f"gt[{s}]", num_classes, False) for s, g in enumerate(gt)]
     aps, n_gt, n_pred = [], [], []
     for c in range(num_classes):
         dets: list[tuple[float, int, np.ndarray]] = []
         gts: list[list[Box3D]] = []
-        for s, ((pb, pl, ps), (gb, gl)) in enumerate(zip(pred, gt, strict=True)):
-            pb, gb = np.asarray(pb, np.float64).reshape(-1, 7), np.asarray(gb, np.float64).reshape(-1, 7)
-            dets += [(float(sc), s, b) for b, sc in zip(pb[np.asarray(pl) == c], np.asarray(ps)[np.asarray(pl) == c],
-                                                        strict=True)]
-            gts.append([Box3D.from_array(b) for b in gb[np.asarray(gl) == c]])
+        for s, ((pb, pl, ps), (gb, gl)) in enumerate(zip(preds, gts_all, strict=True)):
+            dets += [(float(sc), s, b) for b, sc in zip(pb[pl == c], ps[pl == c], strict=True)]
+            gts.append([Box3D.from_array(b) for b in gb[gl == c]])
         npos = sum(len(g) for g in gts)
         n_gt.append(npos)
         n_pred.append(len(dets))
@@ -335,7 +373,9 @@ def _object_meshes(prior, prior_points: int | None, encoders: dict, xyz: np.ndar
                    features: np.ndarray, rng_seed: list[int], mesh_resolution: int, extent: float) -> dict:
     """{method: mesh} for one matched detection: the box itself, the prior's class mean, the prior's own encoder on
     the grouped scan points (when ``prior_points`` is given) and each weak encoder. Each encoder groups the points
-    with a generator of its own from ``rng_seed``, so no method's points depend on which others run."""
+    with a generator of its own from ``rng_seed``, so no method's points depend on which others run, and as it was
+    trained (``train.scene.train_weak``): its ``object_points`` within its ``group_radius``, cropped to the box
+    enlarged by its ``crop_scale`` when that is > 0 (such an encoder can be evaluated here, not exported)."""
     import torch
 
     from model_core.pipelines.scene_objects import box_mesh, group_object_points
@@ -350,8 +390,10 @@ def _object_meshes(prior, prior_points: int | None, encoders: dict, xyz: np.ndar
     for name, (enc, enc_prior, ckpt) in encoders.items():
         wcfg = ckpt.get("train_config", {})
         rng = np.random.default_rng(rng_seed)
+        crop = float(wcfg.get("crop_scale") or 0.0)
         pts = torch.from_numpy(group_object_points(xyz, box, int(wcfg.get("object_points", 2048)),
-                                                   float(wcfg.get("group_radius", 1.0)), rng))[None]
+                                                   float(wcfg.get("group_radius", 1.0)), rng,
+                                                   crop if crop > 0 else None))[None]
         with torch.no_grad():
             z = enc(pts, torch.from_numpy(features)[None]) if ckpt["weak"]["variant"] == "sp" else enc(pts)
         meshes[name] = _decode_mesh(enc_prior, z, box, mesh_resolution, extent)

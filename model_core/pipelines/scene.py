@@ -201,7 +201,8 @@ class ScenePipeline:
 
     def detect(self, pts: np.ndarray, score_threshold: float, max_objects: int, nms_iou: float | None = None,
                seed: int = 0, per_class_nms: bool = False) -> dict[str, np.ndarray]:
-        """Detections of one scan: boxes (K, 7), labels, scores, objectness, class_prob, features (K, C_f).
+        """Detections of one scan: boxes (K, 7), labels, scores, objectness, class_prob, class_probs (K, NC), features
+        (K, C_f) (``select_detections``).
 
         Served (default): score = objectness x class probability, class-agnostic NMS (one answer per physical
         object: a proposal labelled chair and one labelled sofa on the same seat are duplicates to a user).

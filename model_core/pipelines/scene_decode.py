@@ -19,7 +19,15 @@ from typing import NamedTuple
 import numpy as np
 
 from model_core.geometry.boxes import Box3D, box_iou_3d
-from model_core.geometry.validation import as_points, as_rng, check_count, check_finite, check_positive
+from model_core.geometry.validation import (
+    as_array,
+    as_points,
+    as_rng,
+    check_count,
+    check_finite,
+    check_instance,
+    check_positive,
+)
 
 __all__ = [
     "DecodedBoxes",
@@ -54,6 +62,14 @@ class DecodedBoxes(NamedTuple):
     @property
     def boxes(self) -> np.ndarray:
         return np.concatenate([self.center, self.size, self.heading[:, None]], axis=1)
+
+
+def _numeric(value: object, name: str) -> np.ndarray:
+    """``value`` as a float64 array; text, objects or complex numbers are a ValueError naming ``name``."""
+    arr = as_array(value, name)
+    if arr.size and arr.dtype.kind not in "iuf":
+        raise ValueError(f"{name}: expected an array of real numbers, got dtype {arr.dtype}")
+    return arr.astype(np.float64)
 
 
 def height_above_floor(xyz: np.ndarray, percentile: float = 1.0) -> np.ndarray:
@@ -114,7 +130,7 @@ def subsample_indices(n: int, m: int, rng: int | np.random.Generator) -> np.ndar
 def angle_to_class(angle: np.ndarray, num_bins: int) -> tuple[np.ndarray, np.ndarray]:
     """Finite headings (radians, any range) -> (bin (…,) int64, residual (…,) in [-pi/NH, pi/NH)); num_bins >= 1."""
     num_bins = check_count(num_bins, "num_bins")
-    angle = np.asarray(angle, dtype=np.float64)
+    angle = _numeric(angle, "angle")
     if not np.isfinite(angle).all():
         raise ValueError("angle: expected finite headings in radians, got NaN or Inf")
     per = 2 * math.pi / num_bins
@@ -168,7 +184,7 @@ def decode_boxes(
     Args:
         center: (P, 3); heading_scores, heading_residuals: (P, NH), residuals in radians; size_scores: (P, NS);
         size_residuals: (P, NS, 3) metres; sem_scores: (P, NC) logits; objectness: (P, 2) logits;
-        mean_sizes: (NS, 3); min_size: > 0, sizes are clipped below at this (a residual can push a size to <= 0).
+        mean_sizes: (NS, 3) > 0; min_size: > 0, sizes are clipped below at this (a residual can push a size to <= 0).
     Returns:
         :class:`DecodedBoxes`; heading = best bin centre + that bin's residual, size = the best size class's mean +
         its residual, label = argmax of the class scores, score = softmax(objectness)[:, 1].
@@ -181,7 +197,7 @@ def decode_boxes(
     center = as_points(center, "center", min_points=0)
     p = len(center)
     nh = np.asarray(heading_scores).shape[-1] if np.ndim(heading_scores) == 2 else -1
-    ms = np.asarray(mean_sizes, dtype=np.float64)
+    ms = _numeric(mean_sizes, "mean_sizes")
     ns = len(ms) if ms.ndim == 2 and ms.shape[1] == 3 else -1
     expected = {
         "heading_scores": (p, nh),
@@ -205,17 +221,20 @@ def decode_boxes(
     for name, shape in expected.items():
         if np.shape(arrays[name]) != shape:
             raise ValueError(f"{name}: expected shape {shape} (P = {p} proposals), got {np.shape(arrays[name])}")
-    sem = np.asarray(sem_scores, dtype=np.float64)
+    sem = _numeric(sem_scores, "sem_scores")
     if sem.ndim != 2 or len(sem) != p or sem.shape[1] < 1:
         raise ValueError(f"sem_scores: expected a ({p}, NC) array, got shape {sem.shape}")
-    hs, hr = np.asarray(heading_scores, np.float64), np.asarray(heading_residuals, np.float64)
-    ss, sr = np.asarray(size_scores, np.float64), np.asarray(size_residuals, np.float64)
-    obj = np.asarray(objectness, np.float64)
+    hs, hr = _numeric(heading_scores, "heading_scores"), _numeric(heading_residuals, "heading_residuals")
+    ss, sr = _numeric(size_scores, "size_scores"), _numeric(size_residuals, "size_residuals")
+    obj = _numeric(objectness, "objectness")
     values = {"heading_scores": hs, "heading_residuals": hr, "size_scores": ss, "size_residuals": sr,
               "sem_scores": sem, "objectness": obj, "mean_sizes": ms}
     for name, a in values.items():
         if not np.isfinite(a).all():
             raise ValueError(f"{name}: expected finite values, got {int((~np.isfinite(a)).sum())} NaN or Inf")
+    if (ms <= 0).any():
+        raise ValueError(f"mean_sizes: expected class mean sizes > 0, got {int((ms <= 0).any(axis=1).sum())} row(s) "
+                         "without")
     h_cls = hs.argmax(axis=1)
     heading = class_to_angle(h_cls, _take(hr, h_cls), nh)
     s_cls = ss.argmax(axis=1)
@@ -243,10 +262,10 @@ def nms_3d(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.25, labels: np.
     Returns:
         (K',) int64 indices of the kept boxes, by descending score.
     """
-    b = np.asarray(boxes, dtype=np.float64)
+    b = _numeric(boxes, "boxes")
     if b.ndim != 2 or b.shape[1] != 7:
         raise ValueError(f"boxes: expected a (K, 7) array [cx, cy, cz, l, w, h, heading], got shape {b.shape}")
-    s = np.asarray(scores, dtype=np.float64)
+    s = _numeric(scores, "scores")
     if s.shape != (len(b),):
         raise ValueError(f"scores: expected shape ({len(b)},), got {s.shape}")
     b = as_points(b, "boxes", min_points=0, dims=7)  # finite
@@ -302,12 +321,21 @@ def select_detections(
 
     ``score`` is what ranks, is thresholded and comes back as ``scores``: "objectness" or "objectness_x_class"
     (objectness x the label's probability); ``per_class_nms`` lets only boxes of one label suppress each other.
+    features: (P, C_f), one row per proposal; score_threshold: a finite number (kept: score > it); max_objects:
+    an integer >= 1; nms_iou: in [0, 1] (``nms_3d``). Anything else is a ValueError naming the argument.
     """
+    check_instance(dec, "dec", DecodedBoxes)
     if score not in SCORES:
         raise ValueError(f"score: expected one of {SCORES}, got {score!r}")
+    feats = as_array(features, "features")
+    if feats.ndim != 2 or len(feats) != len(dec.score):
+        raise ValueError(f"features: expected a ({len(dec.score)}, C_f) array, one row per proposal, got shape "
+                         f"{feats.shape}")
+    score_threshold = check_finite(score_threshold, "score_threshold")  # NaN kept nothing, silently
+    max_objects = check_count(max_objects, "max_objects")
     s = dec.score * dec.class_prob if score == "objectness_x_class" else dec.score
     order = nms_3d(dec.boxes, s, nms_iou, labels=dec.label if per_class_nms else None)
     order = order[s[order] > score_threshold][:max_objects]
     return {"boxes": dec.boxes[order], "labels": dec.label[order], "scores": s[order],
             "objectness": dec.score[order], "class_prob": dec.class_prob[order], "class_probs": dec.class_probs[order],
-            "features": features[order]}
+            "features": feats[order]}

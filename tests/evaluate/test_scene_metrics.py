@@ -268,3 +268,115 @@ def test_detection_ap_a_duplicate_whose_best_gt_is_taken_is_a_false_positive():
     res = detection_ap(pred, [(gt, np.zeros(2, int))], 0.25, num_classes=1)
     assert res["ap"][0] == pytest.approx(_votenet_eval_det_cls(pred, [(gt, np.zeros(2, int))], 0, 0.25))
     assert res["ap"][0] == pytest.approx(0.5)  # recall 1/2 at precision 1, never more
+
+
+def test_ap_match_needs_iou_strictly_above_the_threshold_and_match_detections_at_or_above():
+    """VoteNet's rule (``ovmax > ovthresh``) against boxes of IoU exactly 0.5 and 0.25 (a box and its half / quarter
+    height, computed exactly); the shape evaluation's ``match_detections`` takes IoU >= its threshold."""
+    gt = np.array([[0.3, -0.2, 0.5, 2.0, 2.0, 2.0, 0.0]])
+    for height, iou in ((1.0, 0.5), (0.5, 0.25)):
+        det = gt.copy()
+        det[0, 5] = height
+        pred = [(det, np.zeros(1, int), np.array([0.9]))]
+        assert detection_ap(pred, [(gt, np.zeros(1, int))], iou, 1)["ap"][0] == 0.0
+        assert detection_ap(pred, [(gt, np.zeros(1, int))], iou - 1e-9, 1)["ap"][0] == pytest.approx(1.0)
+        assert match_detections(det, np.zeros(1, int), np.array([0.9]), gt, np.zeros(1, int), iou) == [(0, 0)]
+
+
+def test_votenet_protocol_keeps_each_class_score_with_its_box_and_label():
+    """Two boxes with points inside: every (box, class) candidate carries objectness(box) x p(class | box)."""
+    points = np.concatenate([np.tile(BOXES[0, :3], (MIN_POINTS_IN_BOX, 1)), np.tile(BOXES[1, :3], (9, 1))])
+    probs = np.array([[0.4, 0.6, 0.0], [0.7, 0.2, 0.1]])
+    boxes, labels, scores = ap_predictions(BOXES[:2], np.array([0.9, 0.5]), probs, points, "votenet")
+    for box, label, score in zip(boxes, labels, scores, strict=True):
+        k = int(np.flatnonzero((BOXES[:2] == box).all(axis=1))[0])
+        assert score == pytest.approx([0.9, 0.5][k] * probs[k, label])
+    assert sorted(zip(labels.tolist(), np.round(scores, 6).tolist(), strict=True)) == sorted(
+        [(0, 0.36), (1, 0.54), (2, 0.0), (0, 0.35), (1, 0.1), (2, 0.05)])
+
+
+_GOOD = (BOXES[:1], np.zeros(1, int), np.array([0.9]))
+
+
+@pytest.mark.parametrize(("pred", "gt", "kwargs", "match"), [
+    ([_GOOD], [(BOXES[:1], LABELS[:1])], {"num_classes": 0}, "num_classes: expected an integer >= 1"),
+    ([_GOOD], [(BOXES[:1], LABELS[:1])], {"num_classes": 1.5}, "num_classes: expected an integer"),  # TypeError
+    ([_GOOD], [(BOXES[:1], LABELS[:1])], {"iou_threshold": np.nan}, "iou_threshold: expected a finite"),  # AP 0
+    ([_GOOD], [(BOXES[:1], LABELS[:1])], {"iou_threshold": 2.0}, r"iou_threshold: expected a number in \[0, 1\]"),
+    ([(BOXES[:1], np.zeros(2, int), np.array([0.9]))], [(BOXES[:1], LABELS[:1])], {},
+     r"pred\[0\] labels: expected shape \(1,\)"),  # was: IndexError
+    ([(BOXES[:1], np.zeros(1, int), np.zeros(0))], [(BOXES[:1], LABELS[:1])], {}, r"pred\[0\] scores"),
+    ([(BOXES[:1], np.zeros(1, int), np.array([np.nan]))], [(BOXES[:1], LABELS[:1])], {},
+     r"pred\[0\] scores: expected finite"),  # was: ranked anywhere
+    ([(np.ones((7, 8)), np.zeros(7, int), np.ones(7))], [(BOXES[:1], LABELS[:1])], {},
+     r"pred\[0\] boxes: expected an \(N, 7\) array"),  # was: reshaped into 8 boxes of garbage, then IndexError
+    ([_GOOD], [(np.ones((7, 8)), np.zeros(7, int))], {}, r"gt\[0\] boxes: expected an \(N, 7\) array"),
+    ([_GOOD], [(np.array([[0, 0, 0, 0.0, 1, 1, 0]]), np.zeros(1, int))], {}, r"gt\[0\] boxes: expected sizes"),
+    ([(BOXES[:1], np.array([0.5]), np.array([0.9]))], [(BOXES[:1], LABELS[:1])], {},
+     r"pred\[0\] labels: expected class ids in \[0, 8\)"),  # was: never matched, silently
+    ([_GOOD], [(BOXES[:1], np.array([8]))], {}, r"gt\[0\] labels: expected class ids in \[0, 8\)"),  # was: dropped
+    ([BOXES[:1]], [(BOXES[:1], LABELS[:1])], {}, r"pred\[0\]: expected a tuple \(boxes, labels, scores\)"),
+    ([_GOOD], [(BOXES[:1], LABELS[:1])] * 2, {}, "pred, gt: expected two lists"),
+])
+def test_detection_ap_refuses_bad_input_with_a_value_error_naming_it(pred, gt, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        detection_ap(pred, gt, **kwargs)
+
+
+def test_detection_ap_takes_whole_float_labels_and_empty_scenes():
+    gt = [(BOXES[:1], np.array([0.0])), (np.zeros((0, 7)), np.zeros(0))]
+    pred = [(BOXES[:1], np.array([0.0]), np.array([0.9])), ([], [], [])]
+    assert detection_ap(pred, gt, 0.25, 1)["ap"] == [pytest.approx(1.0)]
+
+
+class _Field:
+    """A decoder of a sphere of radius 0.3 in the unit box, whatever the embedding (torch in, torch out)."""
+
+    def __call__(self, grid, z):
+        import torch
+
+        return torch.linalg.norm(grid, dim=-1) - 0.3
+
+
+class _Prior:
+    decoder = _Field()
+    class_means = np.zeros((3, 4), dtype=np.float32)
+
+
+class _Recorder:
+    """An encoder that records the grouped points it is given and returns a zero embedding."""
+
+    def __init__(self) -> None:
+        self.seen: list[np.ndarray] = []
+
+    def __call__(self, pts, *features):
+        import torch
+
+        self.seen.append(pts.numpy()[0])
+        return torch.zeros(1, 4)
+
+
+@pytest.mark.parametrize("crop_scale", [0.0, None, 1.2])
+def test_evaluation_groups_each_weak_encoders_points_as_it_was_trained(crop_scale):
+    """An encoder trained with ``crop_scale`` > 0 (``train_weak``: the ball's points also inside the box enlarged
+    by it) is evaluated on such points; it used to get the whole 1 m ball, other input than it learned on."""
+    from model_core.evaluate.scene import _object_meshes
+    from model_core.pipelines.scene_objects import group_object_points
+
+    box = np.array([0.5, -0.3, 0.4, 0.6, 0.4, 0.8, 0.7])
+    rng = np.random.default_rng(0)
+    inside = from_unit_box(rng.uniform(-0.5, 0.5, (200, 3)), box)
+    around = from_unit_box(rng.uniform(-0.5, 0.5, (200, 3)) * 2.5, box)  # mostly beyond 1.2x, within 1 m
+    xyz = np.concatenate([inside, around])
+    train_config = {"object_points": 128, "group_radius": 1.0}
+    if crop_scale is not None:
+        train_config["crop_scale"] = crop_scale
+    enc = _Recorder()
+    encoders = {"weak": (enc, _Prior(), {"train_config": train_config, "weak": {"variant": "pe"}})}
+    meshes = _object_meshes(_Prior(), None, encoders, xyz, box, 1, np.zeros(8, np.float32), [0, 1, 2], 8, 0.55)
+    assert len(meshes["weak"].faces) > 0
+    crop = crop_scale if crop_scale else None
+    want = group_object_points(xyz, box, 128, 1.0, np.random.default_rng([0, 1, 2]), crop)
+    np.testing.assert_array_equal(enc.seen[0], want)
+    beyond = (np.abs(enc.seen[0]) > 0.6 + 1e-6).any(axis=1).mean()
+    assert (beyond == 0) if crop else (beyond > 0.3)

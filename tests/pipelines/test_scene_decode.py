@@ -370,7 +370,81 @@ def test_select_detections_rejects_an_unknown_score():
     (lambda: detector_input(np.zeros((4, 3)), np.full((4, 3), np.nan), 2), r"rgb: expected finite values"),
     (lambda: detector_input(np.zeros((4, 3)), np.full((3, 3), 9.0), 2), r"rgb: expected \(4, 3\) colours"),
     (lambda: detector_input(np.zeros((4, 3)), np.full((4, 3), 300.0), 2), r"rgb: expected \(4, 3\) colours in \[0"),
+    # select_detections: a negative cap dropped boxes from the end, a NaN threshold kept none, short features were an
+    # IndexError
+    (lambda: select_detections(_proposals(), np.zeros((3, 2)), 0.0, -1, 0.25), r"max_objects: expected an integer"),
+    (lambda: select_detections(_proposals(), np.zeros((3, 2)), 0.0, 1.5, 0.25), r"max_objects: expected an integer"),
+    (lambda: select_detections(_proposals(), np.zeros((3, 2)), np.nan, 5, 0.25), r"score_threshold: expected a fin"),
+    (lambda: select_detections(_proposals(), np.zeros((2, 2)), 0.0, 5, 0.25), r"features: expected a \(3, C_f\)"),
+    (lambda: select_detections(tuple(_proposals()), np.zeros((3, 2)), 0.0, 5, 0.25), r"dec: expected a DecodedBoxes"),
+    # text where numbers belong: numpy's own "could not convert string to float" named no argument
+    (lambda: nms_3d([["a"] * 7], [0.9]), r"boxes: expected an array of real numbers"),
+    (lambda: nms_3d([A_BOX], ["a"]), r"scores: expected an array of real numbers"),
+    (lambda: angle_to_class(["a"], 12), r"angle: expected an array of real numbers"),
+    (lambda: decode_boxes(**{**_decode_args(), "heading_scores": [["a"] * 12] * 4}), r"heading_scores: expected an"),
+    (lambda: decode_boxes(**{**_decode_args(), "sem_scores": [["a"] * 8] * 4}), r"sem_scores: expected an array"),
+    # class mean sizes <= 0 gave every box min_size, silently
+    (lambda: decode_boxes(**{**_decode_args(), "mean_sizes": -MEAN_SIZES}), r"mean_sizes: expected class mean sizes"),
 ])
 def test_scene_helpers_refuse_bad_input_with_a_value_error_naming_it(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_decode_takes_the_size_from_the_size_class_and_class_prob_from_the_label():
+    """Size = the *size* head's best class mean + its residual, even where the semantic head prefers another class;
+    class_prob = softmax(sem_scores)[label] (one-hot logits, as in the test above, cannot tell these apart)."""
+    args = _decode_args(2)
+    args["size_scores"][:, 5] = 3.0  # size class 5 ...
+    args["sem_scores"] = np.array([[0.0, 2.0, 1.0, 0, 0, 0, 0, 0], [1.5, 0, 0, 0, 0, 0, 0, 0.5]])  # ... labels 1, 0
+    args["size_residuals"][:, 5] = [0.1, -0.05, 0.2]
+    args["size_residuals"][:, 1] = 5.0  # the label's residual and mean must not be used
+    args["size_residuals"][:, 0] = 5.0
+    dec = decode_boxes(**args)
+    np.testing.assert_allclose(dec.size, np.tile(MEAN_SIZES[5] + [0.1, -0.05, 0.2], (2, 1)))
+    np.testing.assert_array_equal(dec.label, [1, 0])
+    sem = np.exp(args["sem_scores"]) / np.exp(args["sem_scores"]).sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(dec.class_probs, sem)
+    np.testing.assert_allclose(dec.class_prob, sem[[0, 1], [1, 0]])
+    np.testing.assert_allclose(dec.score, 0.5)  # objectness logits (0, 0)
+
+
+def test_nms_suppresses_only_an_iou_above_the_threshold():
+    """At threshold 0 any overlap suppresses, touching boxes (IoU 0) do not; at 1 nothing is suppressed."""
+    a = np.array([0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 0.0])
+    touching, overlapping = a + [1.0, 0, 0, 0, 0, 0, 0], a + [0.99, 0, 0, 0, 0, 0, 0]
+    np.testing.assert_array_equal(nms_3d(np.stack([a, touching]), np.array([0.9, 0.8]), 0.0), [0, 1])
+    np.testing.assert_array_equal(nms_3d(np.stack([a, overlapping]), np.array([0.9, 0.8]), 0.0), [0])
+    np.testing.assert_array_equal(nms_3d(np.stack([a, a]), np.array([0.8, 0.9]), 1.0), [1, 0])
+    # corners overlapping diagonally (centres 1.27 apart: beyond the half sides, within the half diagonals) are
+    # still a pair the pre-filter must hand to the exact IoU
+    corner = a + [0.9, 0.9, 0, 0, 0, 0, 0]
+    assert box_iou_3d(Box3D.from_array(a), Box3D.from_array(corner)) > 0
+    np.testing.assert_array_equal(nms_3d(np.stack([a, corner]), np.array([0.9, 0.8]), 0.0), [0])
+
+
+def test_unit_box_frame_is_the_synthetic_scenes_object_frame():
+    """The convention end to end, against the synthetic ground truth (``synth.scenes``: an object's mesh is its
+    ``build_furniture`` mesh, of tight bounds +-size / 2, turned by the heading about +z and moved to the centre):
+    ``to_unit_box`` of the scene mesh is the canonical mesh / size (the unit box the prior was trained in) and
+    ``from_unit_box`` puts it back, for turned, asymmetric objects. A sign error in the heading made in both
+    directions passes every round trip and turns each mesh (and each object's grouped points) the wrong way."""
+    from model_core.geometry.boxes import Box3D
+    from model_core.pipelines.scene_objects import box_mesh, from_unit_box, to_unit_box
+    from model_core.synth.furniture import build_furniture
+    from model_core.synth.scenes import make_scene
+
+    objects = [o for o in make_scene(9_000_000).objects if abs(math.sin(2 * o.heading)) > 0.2]
+    assert len(objects) >= 3 and {o.cls for o in objects} & {"chair", "sofa", "table"}
+    for o in objects:
+        box = np.r_[o.center, o.size, o.heading]
+        unit = build_furniture(o.params).vertices / np.asarray(o.params.size)
+        np.testing.assert_allclose(to_unit_box(o.mesh.vertices, box), unit, atol=1e-9)
+        np.testing.assert_allclose(from_unit_box(unit, box), o.mesh.vertices, atol=1e-9)
+        # the box mesh is the geometry's box: its vertices are Box3D's corners
+        corners = Box3D.from_array(box).corners()
+        verts = box_mesh(box).vertices
+        assert np.abs(verts[:, None] - corners[None]).sum(-1).min(axis=1).max() < 1e-9
+        # and the grouped points of the object's own surface land in the unit box
+        pts = group_object_points(o.mesh.vertices, box, 256, 1.0, 0)
+        assert (np.abs(pts) <= 0.5 + 1e-6).all()
