@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from model_core.nets.checks import check_cloud
+
 
 @dataclass(frozen=True)
 class PCNConfig:
@@ -128,7 +130,8 @@ class PCN(nn.Module):
 
     def forward(self, points: torch.Tensor, coarse_subset: torch.Tensor | None = None):
         """`coarse_subset` (P',) or (B, P') int64 optionally restricts the fine stage to some coarse points
-        (training only; `select_points`)."""
+        (training only; `select_points`). A bad `points` shape or dtype is a ValueError naming it."""
+        check_cloud("points", points, 3, self.coarse.fc[0].weight.dtype)
         feature = self.encoder(points)  # (B, latent)
         coarse = self.coarse(feature)  # (B, P, 3)
         seeds = select_points(coarse, coarse_subset)

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from model_core.nets.checks import check_cloud
 from model_core.nets.pcn import CoarseDecoder, PointNetEncoder, select_points
 
 
@@ -33,7 +34,7 @@ class S2UNetConfig:
     up_ratio: int = 18  # r >= 16 so that P * r >= 16384 distinct points
     latent: int = 1024  # global feature width
     channels: int = 64  # C, width of the expansion features
-    knn: int = 8  # neighbours among coarse points for the local edge feature
+    knn: int = 8  # coarse points in each local edge feature: the point itself and its knn - 1 nearest
     grid_scale: float = 0.2  # 2-D codes in [-scale, scale]^2 (PU-GAN)
     offset_scale: float = 0.1  # offsets are tanh-bounded to this radius around the coarse point
     refine: int = 0  # width of the coarse-point refinement branch (0 = off, the paper's network; see CoarseRefine)
@@ -94,8 +95,10 @@ class GroupAttention(nn.Module):
 class UpFeature(nn.Module):
     """PU-GAN up_block: duplicate each point feature r times, append a grid code, attend within the r copies.
 
-    The first layer acts on [feature | code]; being linear, it splits into a per-point part (computed once per
-    coarse point, before duplication) and a per-copy part (r values), which is what keeps it cheap.
+    Layers: 1x1 conv + ReLU on [feature (C) | code (2)] -> C (`mix`); group attention at C; 1x1 convs C -> 2C -> C
+    with ReLUs (PU-GAN's 256 -> 128). Unlike PU-GAN, whose attention reads the (C + 2)-wide concatenation directly,
+    `mix` comes first: being linear, it splits into a per-point part (computed once per coarse point, before
+    duplication) and a per-copy part (r values), which is what keeps it cheap.
     """
 
     def __init__(self, c: int, r: int, grid_scale: float) -> None:
@@ -154,7 +157,11 @@ class UpDownUp(nn.Module):
 
 
 class CoarseFeatures(nn.Module):
-    """Per-coarse-point features: [xyz | projected global feature | max over kNN edge features] -> C."""
+    """Per-coarse-point features: [xyz | projected global feature | max over kNN edge features] -> C.
+
+    The k = `knn` neighbours of a coarse point are the k nearest coarse points, the point itself included (its own
+    edge feature is [xyz | 0]).
+    """
 
     def __init__(self, cfg: S2UNetConfig) -> None:
         super().__init__()
@@ -211,7 +218,9 @@ class S2UNet(nn.Module):
     def forward(self, points: torch.Tensor, coarse_subset: torch.Tensor | None = None):
         """`coarse_subset` (P',) or (B, P') int64 expands only those coarse points (training on a budget,
         `select_points`); None = all. With the neighbour attention, training also runs the patches of the subset's
-        neighbours (without gradient), so the subset's output equals the same rows of the full expansion."""
+        neighbours (without gradient), so the subset's output equals the same rows of the full expansion. A bad
+        `points` shape or dtype is a ValueError naming it."""
+        check_cloud("points", points, 3, self.coarse.fc[0].weight.dtype)
         feature = self.encoder(points)  # (B, latent)
         coarse = self.coarse(feature)  # (B, P, 3)
         seeds, feat, h, raw = self._patches(points, feature, coarse, coarse_subset)

@@ -20,6 +20,8 @@ from typing import cast
 import torch
 from torch import nn
 
+from model_core.nets.checks import check_cloud, check_rows
+
 
 @dataclass(frozen=True)
 class ShapePriorConfig:
@@ -60,7 +62,8 @@ class ResPointNetEncoder(nn.Module):
         self.fc_c = nn.Linear(hidden, c_dim)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        """points (B, N, 3) -> z (B, C)."""
+        """points (B, N, 3) -> z (B, C); a bad shape or dtype is a ValueError naming `points`."""
+        check_cloud("points", points, 3, self.fc_pos.weight.dtype)
         net = self.fc_pos(points)  # (B, N, 2H)
         for block in self.blocks[:-1]:
             net = block(net)  # (B, N, H)
@@ -120,7 +123,10 @@ class CBNDecoder(nn.Module):
         self.fc_out = nn.Conv1d(width, 1, 1)
 
     def forward(self, queries: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """queries (B, M, 3), z (B, C) -> tanh(f) (B, M) in [-1, 1], negative inside."""
+        """queries (B, M, 3), z (B, C) -> tanh(f) (B, M) in [-1, 1], negative inside. A bad shape or dtype (also
+        a z of another batch size, which would otherwise broadcast) is a ValueError naming the argument."""
+        check_cloud("queries", queries, 3, self.fc_p.weight.dtype)
+        check_rows("z", z, self.bn.gamma.in_channels, self.fc_p.weight.dtype, queries.shape[0])
         net = self.fc_p(queries.transpose(1, 2))  # (B, W, M)
         for block in self.blocks:
             net = block(net, z)
@@ -164,7 +170,9 @@ class ShapePrior(nn.Module):
         self.register_buffer("class_means", torch.zeros(cfg.num_classes, cfg.c_dim))
 
     def forward(self, surface: torch.Tensor, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """surface (B, N, 3), queries (B, M, 3) -> (z (B, C), tanh(f) (B, M))."""
+        """surface (B, N, 3), queries (B, M, 3) -> (z (B, C), tanh(f) (B, M)); bad shapes are a ValueError."""
+        check_cloud("surface", surface, 3, self.encoder.fc_pos.weight.dtype)
+        check_cloud("queries", queries, 3, self.encoder.fc_pos.weight.dtype, batch=surface.shape[0])
         z = self.encoder(surface)
         return z, self.decoder(queries, z)
 

@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from model_core.nets.checks import check_cloud, check_rows
 from model_core.nets.shape_prior import ResnetBlockFC, ResPointNetEncoder
 
 
@@ -46,7 +47,9 @@ class SkipPropagationEncoder(nn.Module):
         nn.init.zeros_(self.fc_feat_out.weight)
 
     def forward(self, points: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """points (B, N, 3), features (B, C_f) -> z (B, C)."""
+        """points (B, N, 3), features (B, C_f) -> z (B, C); a bad shape or dtype is a ValueError naming it."""
+        check_cloud("points", points, 3, self.fc_pos.weight.dtype)
+        check_rows("features", features, self.cfg.feature_dim, self.fc_pos.weight.dtype, points.shape[0])
         net = self.fc_pos(points) + self.fc_feat_in(features).unsqueeze(1)  # (B, N, 2H)
         for block in self.blocks[:-1]:
             net = block(net)  # (B, N, H)

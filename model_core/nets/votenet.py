@@ -34,6 +34,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 
+from model_core.nets.checks import check_cloud, check_indices
 from model_core.nets.pointnet2 import FeaturePropagation, SetAbstraction, gather_points, shared_mlp_1d
 from model_core.synth.furniture import CLASS_MEAN_SIZES, CLASSES
 
@@ -217,8 +218,11 @@ class VoteNet(nn.Module):
     def forward_with_features(self, points: torch.Tensor, fps_idx: torch.Tensor) -> tuple[VoteNetOutput, torch.Tensor]:
         """As :meth:`forward`, plus the proposal features (B, C', P) the head reads (C' = ``agg_mlp[-1]``).
 
-        The skip-propagation shape encoder takes these; ``forward`` (and so the ONNX graph) is unchanged.
+        The skip-propagation shape encoder takes these; ``forward`` (and so the ONNX graph) is unchanged. A bad
+        shape or dtype of ``points`` (B, N, 3 + F) or ``fps_idx`` (B, sa_points[0]) int64 is a ValueError naming it.
         """
+        check_cloud("points", points, 3 + self.cfg.in_features, self.voting.net[1].weight.dtype)
+        check_indices("fps_idx", fps_idx, (points.shape[0], self.cfg.sa_points[0]))
         seed_xyz, seed_feat = self.backbone(points, fps_idx)  # (B, S, 3), (B, C, S)
         vote_xyz, vote_feat = self.voting(seed_xyz, seed_feat)  # (B, S, 3), (B, C, S)
         heads, feat = self.proposal.forward_with_features(vote_xyz, vote_feat)

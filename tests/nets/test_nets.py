@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -57,12 +58,17 @@ def test_coarse_subset_expands_exactly_those_points():
 
 
 def test_offsets_are_bounded_around_the_coarse_points():
+    """offset_scale * tanh per coordinate: even a head whose raw offsets are far beyond 1 (a fresh head's are much
+    smaller, so without the large weights this would pass with the tanh removed) keeps every copy in the cube."""
+    torch.manual_seed(0)
     net = S2UNet(SMALL_S2U).eval()
+    torch.nn.init.normal_(net.head[2].weight, std=10.0)
     with torch.no_grad():
         coarse, dense = net(torch.randn(1, 20, 3))
-    r = SMALL_S2U.up_ratio
-    gap = (dense.view(1, 32, r, 3) - coarse.unsqueeze(2)).norm(dim=-1)
-    assert gap.max() <= SMALL_S2U.offset_scale * 3**0.5 + 1e-6
+    r, bound = SMALL_S2U.up_ratio, SMALL_S2U.offset_scale
+    offset = dense.view(1, 32, r, 3) - coarse.unsqueeze(2)
+    assert offset.abs().max() <= bound + 1e-6
+    assert offset.abs().max() > 0.9 * bound  # the raw offsets really were large: the bound is what held them
 
 
 def test_refine_branch_starts_as_the_network_without_it():
@@ -365,3 +371,110 @@ def test_split_linear_layers_equal_the_naive_concatenation():
     f = enc.mlp1(pts.transpose(1, 2))
     cat = torch.cat([f, f.max(dim=2, keepdim=True).values.expand_as(f)], dim=1)
     torch.testing.assert_close(enc(pts), enc.mlp2(cat).max(dim=2).values, atol=1e-5, rtol=0)
+
+
+def test_split_folding_layer_equals_the_naive_concatenation():
+    """PCN's folding MLP reads [grid (2) | coarse xyz (3) | global (latent)] per fine point; the split form
+    (local_in + global_in) must equal one Conv1d over that concatenation, in that order."""
+    torch.manual_seed(0)
+    fold = PCN(SMALL_PCN).fine.eval()
+    b, p, g = 2, SMALL_PCN.num_coarse, SMALL_PCN.grid_size**2
+    coarse, feature = torch.randn(b, p, 3), torch.randn(b, SMALL_PCN.latent)
+    grid = folding_grid(SMALL_PCN.grid_size, SMALL_PCN.grid_scale)  # (G, 2)
+    rows = torch.cat([grid.expand(b, p, g, 2), coarse.unsqueeze(2).expand(b, p, g, 3),
+                      feature.view(b, 1, 1, -1).expand(b, p, g, -1)], dim=3).reshape(b, p * g, -1)
+    weight = torch.cat([fold.local_in.weight[:, :, 0], fold.global_in.weight], dim=1)  # (w, 5 + latent)
+    hidden = rows @ weight.T + fold.local_in.bias  # (B, M, w)
+    expected = coarse.repeat_interleave(g, dim=1) + fold.mlp(hidden.transpose(1, 2)).transpose(1, 2)
+    with torch.no_grad():
+        torch.testing.assert_close(fold(coarse, feature), expected, atol=1e-5, rtol=0)
+
+
+def test_parameter_counts_are_the_ones_the_docs_quote():
+    """docs/completion.md, The networks: PCN 6.9 M; S2U-Net as shipped (refine 512, head context 512) 7.9 M, 7.3 M
+    before stage 4, 6.5 M before stage 3; head context 0.59 M; S2U-Net's fine stage proper (per-coarse-point
+    features, up-down-up, head) 0.39 M against PCN's folding's 0.79 M."""
+    def count(m):
+        return sum(p.numel() for p in m.parameters())
+
+    pcn = PCN()
+    assert round(count(pcn) / 1e6, 1) == 6.9
+    assert round(count(pcn.fine) / 1e6, 2) == 0.79
+    shipped = S2UNet(S2UNetConfig(refine=512, head_context=512))
+    assert round(count(shipped) / 1e6, 1) == 7.9
+    assert round(count(S2UNet(S2UNetConfig(refine=512))) / 1e6, 1) == 7.3
+    assert round(count(S2UNet(S2UNetConfig())) / 1e6, 1) == 6.5
+    assert round(count(shipped.context) / 1e6, 2) == 0.59
+    assert round((count(shipped.features) + count(shipped.expand) + count(shipped.head)) / 1e6, 2) == 0.39
+
+
+def test_the_up_down_up_unit_is_laid_out_as_documented():
+    """Layer by layer (C = 64, r = 18 as shipped): L = 1x1 conv C -> C; each up operator: 1x1 conv on
+    [feature | 2-D code] (C + 2 -> C), SAGAN attention (f, g at C/4, h at C, gamma one scalar starting at 0), then
+    C -> 2C -> C (PU-GAN's 256 -> 128, scaled); down: r*C -> 2C -> C; head C -> 64 -> 3; no batch norm anywhere in
+    either completion network."""
+    net = S2UNet(S2UNetConfig(refine=512, head_context=512))
+    c, r = 64, 18
+    ex = net.expand
+    assert (ex.pre[0].in_channels, ex.pre[0].out_channels) == (c, c)
+    for up in (ex.up0, ex.up1):
+        assert (up.mix[0].in_channels, up.mix[0].out_channels) == (c + 2, c)
+        assert up.codes.shape == (2, r) and float(up.codes.abs().max()) == pytest.approx(0.2)
+        att = up.attention
+        assert (att.f.out_channels, att.g.out_channels, att.h.out_channels) == (c // 4, c // 4, c)
+        assert att.gamma.shape == (1,) and att.gamma.detach().item() == 0.0
+        assert [(m.in_channels, m.out_channels) for m in up.out if isinstance(m, torch.nn.Conv1d)] == [(c, 2 * c),
+                                                                                                      (2 * c, c)]
+    assert ex.up0 is not ex.up1 and ex.up0.mix[0].weight is not ex.up1.mix[0].weight  # up' has its own weights
+    down = [(m.in_channels, m.out_channels) for m in ex.down.reduce if isinstance(m, torch.nn.Conv1d)]
+    assert down == [(r * c, 2 * c), (2 * c, c)]
+    assert (net.head[0].in_channels, net.head[0].out_channels, net.head[2].out_channels) == (c, 64, 3)
+    for model in (net, PCN()):
+        assert not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules())
+
+
+@pytest.mark.parametrize("arch", ["s2unet", "pcn"])
+@pytest.mark.parametrize(("points", "message"), [
+    (torch.randn(10, 3), r"points: expected shape \(B, N >= 1, 3\), got \(10, 3\)"),
+    (torch.randn(1, 10, 2), r"points: expected shape .* got \(1, 10, 2\)"),
+    (torch.randn(1, 0, 3), r"points: expected shape \(B, N >= 1, 3\), got \(1, 0, 3\)"),
+    (torch.randn(1, 10, 3, dtype=torch.float64), "points: expected dtype torch.float32"),
+    ([[[0.0, 0.0, 0.0]]], "points: expected a torch.Tensor"),
+], ids=["no-batch", "xy-only", "no-points", "float64", "list"])
+def test_bad_points_are_a_value_error_naming_them(arch, points, message):
+    with pytest.raises(ValueError, match=message):
+        _small(arch)(points)
+
+
+def test_state_dict_comes_back_from_the_onnx_file_of_a_fresh_network(tmp_path):
+    """state_dict_from_onnx on a network as built (not trained): the exporter stores the two equal zero attention
+    gammas once (the second becomes an Identity node) and the zero-initialised branch layers as they are; every
+    entry of the state dict must still come back, equal. (tests/export draws every weight at random, so no
+    initializer is shared there and the Identity path is not exercised.)"""
+    import warnings
+
+    pytest.importorskip("onnx")
+    import onnx
+
+    from export.completion import export_onnx
+    from model_core.nets.onnx_weights import state_dict_from_onnx
+
+    torch.manual_seed(0)
+    net = S2UNet(replace(SMALL_S2U, refine=32, head_context=16)).eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer warnings
+        path = export_onnx(net, tmp_path / "m.onnx")
+    stored = {i.name for i in onnx.load(str(path)).graph.initializer}
+    state = net.state_dict()
+    assert set(state) - stored, "expected the exporter to share an initializer (the test would prove nothing)"
+    back = state_dict_from_onnx(path, state)
+    assert set(back) == set(state)
+    for k, t in state.items():
+        assert torch.equal(torch.from_numpy(back[k].copy()), t), k
+    fresh = S2UNet(replace(SMALL_S2U, refine=32, head_context=16))
+    fresh.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in back.items()})
+    x = torch.randn(1, 30, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(fresh.eval()(x)[1], net(x)[1], atol=0, rtol=0)
+    with pytest.raises(ValueError, match="onnx_path: no initializer of the right shape"):
+        state_dict_from_onnx(path, {**state, "extra.weight": torch.zeros(2)})

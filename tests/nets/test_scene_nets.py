@@ -182,6 +182,54 @@ def test_votenet_config_rejects_bad_layouts():
     assert VoteNetConfig.paper().seed_dim == 256 and VoteNetConfig().seed_dim == 128
 
 
+def test_votenet_parameter_counts():
+    """The default (served) half-width detector has about a quarter of the paper-width one's parameters, as the
+    module docstring says: 0.24 M against 0.95 M."""
+    def count(cfg):
+        return sum(p.numel() for p in VoteNet(cfg).parameters())
+
+    assert round(count(VoteNetConfig()) / 1e6, 2) == 0.24
+    assert round(count(VoteNetConfig.paper()) / 1e6, 2) == 0.95
+
+
+def test_votenet_bad_inputs_are_a_value_error_naming_them():
+    """Wrong shapes or dtypes fail at once, naming the argument; a short fps_idx used to run silently with fewer
+    proposals than the configuration's (every SA layer takes a prefix of it)."""
+    net = VoteNet(TINY).eval()
+    pts, idx = _scene(100, seed=0)
+    m1 = TINY.sa_points[0]
+    cases = [
+        ((pts[0], idx), r"points: expected shape \(B, N >= 1, 4\), got \(100, 4\)"),
+        ((pts[..., :3], idx), r"points: expected shape \(B, N >= 1, 4\), got \(1, 100, 3\)"),  # no height
+        ((pts[:, :0], idx), r"points: expected shape .* got \(1, 0, 4\)"),
+        ((pts.double(), idx), "points: expected dtype torch.float32"),
+        ((pts, idx[:, :10]), rf"fps_idx: expected shape \(1, {m1}\), got \(1, 10\)"),
+        ((pts, idx.repeat(2, 1)), rf"fps_idx: expected shape \(1, {m1}\), got \(2, {m1}\)"),
+        ((pts, idx.float()), "fps_idx: expected dtype torch.int64"),
+    ]
+    for args, message in cases:
+        with pytest.raises(ValueError, match=message):
+            net(*args)
+
+
+def test_shape_prior_bad_inputs_are_a_value_error_naming_them():
+    """A z of another batch size used to broadcast silently against the queries."""
+    prior = ShapePrior(TINY_PRIOR).eval()
+    surface, queries = torch.rand(2, 50, 3) - 0.5, torch.rand(2, 20, 3) - 0.5
+    with torch.no_grad():
+        z, _ = prior(surface, queries)
+        with pytest.raises(ValueError, match=r"z: expected shape \(1, 16\)"):
+            prior.decoder(queries[:1], z)
+        with pytest.raises(ValueError, match="queries: expected batch size 2"):
+            prior(surface, queries[:1])
+        with pytest.raises(ValueError, match=r"surface: expected shape .* got \(50, 3\)"):
+            prior(surface[0], queries)
+        with pytest.raises(ValueError, match=r"points: expected shape .* got \(2, 0, 3\)"):
+            prior.encoder(surface[:, :0])
+        with pytest.raises(ValueError, match="queries: expected dtype torch.float32"):
+            prior.decoder(queries.double(), z)
+
+
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")  # the TorchScript exporter, as in export/completion.py
 @pytest.mark.parametrize("nearest", [False, True], ids=["first-by-index", "nearest"])
 def test_votenet_onnx_parity(tmp_path, nearest):

@@ -42,3 +42,32 @@ def test_votenet_forward_with_features_matches_forward():
     net(pts, idx)
     handle.remove()
     torch.testing.assert_close(hooked[0], feat)
+
+
+def test_the_box_feature_enters_every_point_as_a_concatenation_would():
+    """fc_feat_in adds the projected proposal feature to every point's first layer: the same as one Linear over
+    [xyz | feature] per point. (The test above perturbs only the output projection, so it would pass with the
+    input one dropped.)"""
+    import pytest
+
+    torch.manual_seed(0)
+    sp = SkipPropagationEncoder(SkipPropagationConfig(feature_dim=5, hidden=16, c_dim=8))
+    for p in sp.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    sp.double()  # float64, so that the two summation orders agree to 1e-10
+    pts, feat = torch.rand(3, 40, 3, dtype=torch.float64) - 0.5, torch.randn(3, 5, dtype=torch.float64)
+    first = torch.nn.Linear(3 + 5, 32, dtype=torch.float64)
+    with torch.no_grad():
+        first.weight.copy_(torch.cat([sp.fc_pos.weight, sp.fc_feat_in.weight], dim=1))
+        first.bias.copy_(sp.fc_pos.bias)
+        net = first(torch.cat([pts, feat.unsqueeze(1).expand(-1, 40, -1)], dim=2))  # (B, N, 2H)
+        for block in sp.blocks[:-1]:
+            net = block(net)
+            net = torch.cat([net, net.max(dim=1, keepdim=True).values.expand_as(net)], dim=2)
+        net = sp.blocks[-1](net).max(dim=1).values
+        expected = sp.fc_c(torch.relu(net)) + sp.fc_feat_out(feat)
+        torch.testing.assert_close(sp(pts, feat), expected, atol=1e-10, rtol=0)
+        with pytest.raises(ValueError, match=r"features: expected shape \(3, 5\)"):
+            sp(pts, feat[:2])
+        with pytest.raises(ValueError, match="points: expected shape"):
+            sp(pts[0], feat)
