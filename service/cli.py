@@ -1,6 +1,6 @@
 """``pcserve``: complete a file offline, run the server, list the models.
 
-    pcserve complete scan.ply -o done.ply [--box cx,cy,cz,l,w,h,yaw] [--model s2unet] [--num-points 16384]
+    pcserve complete scan.ply -o done.ply [--box cx,cy,cz,l,w,h,yaw | box.json] [--model s2unet] [--num-points 16384]
     pcserve serve [--host 0.0.0.0] [--port 8000]
     pcserve models [--json]
 
@@ -85,9 +85,20 @@ def _host(text: str) -> str:
 
 
 def _box(text: str) -> Any:
-    """``--box`` -> Box3D; CliError naming the value that is not a finite number."""
-    from service.codecs import parse_box_query
+    """``--box`` -> Box3D: seven comma-separated numbers, a JSON object ``{"center", "size", "yaw"}`` (as
+    ``/complete`` takes it), or a ``.json`` file holding one (``python -m model_core.synth examples`` writes
+    ``car_box.json``); CliError naming the value that is not a finite number or the file that cannot be read."""
+    from service.codecs import parse_box_json, parse_box_query
 
+    if text.strip().lower().endswith(".json"):
+        path = Path(text.strip())
+        try:
+            return parse_box_json(path.read_bytes())
+        except OSError as e:
+            raise CliError(f"--box: cannot read {path} ({e.strerror or e}); expected a JSON file with the box "
+                           '{"center": [x, y, z], "size": [l, w, h], "yaw": rad}') from None
+    if text.lstrip().startswith("{"):
+        return parse_box_json(text)
     parts = [p.strip() for p in text.split(",")]
     if len(parts) == len(BOX_FIELDS):
         for field, part in zip(BOX_FIELDS, parts, strict=True):
@@ -358,7 +369,8 @@ def parser() -> argparse.ArgumentParser:
     c = sub.add_parser("complete", help="complete one file offline with the served pipeline")
     c.add_argument("input", help="partial scan (.ply .pcd .npy .bin .xyz .txt .csv)")
     c.add_argument("-o", "--output", required=True, help=f"output file ({' '.join(OUTPUTS)})")
-    c.add_argument("--box", help="cx,cy,cz,l,w,h,yaw: the input is in the sensor frame (else canonical)")
+    c.add_argument("--box", help="cx,cy,cz,l,w,h,yaw, a JSON object {center, size, yaw} or a .json file holding "
+                   "one: the input is in the sensor frame (else canonical)")
     c.add_argument("--model", help="s2unet (default, or PCS_DEFAULT_MODEL), s2unet_int8 or pcn")
     c.add_argument("--num-points", type=_num_points, default=16384, help="points in the output (default 16384)")
     c.add_argument("--models-dir", help="models folder (default PCS_MODEL_DIR or ./models)")

@@ -632,6 +632,30 @@ def test_cli_complete_writes_the_pipelines_points(tmp_path, car_scan, capsys, pi
     assert out.stat().st_mode & 0o777 == 0o666 & ~umask
 
 
+def test_cli_box_as_numbers_json_or_json_file_is_the_same_box(tmp_path, car_scan, capsys):
+    """`--box` takes seven numbers, the JSON object `/complete` takes, or a .json file of it: the same answer."""
+    pts, box = car_scan
+    np.save(tmp_path / "scan.npy", pts)
+    as_json = json.dumps({"center": list(box[:3]), "size": list(box[3:6]), "yaw": box[6]})
+    (tmp_path / "box.json").write_text(as_json)
+    outs = []
+    for k, given in enumerate((",".join(map(str, box)), as_json, str(tmp_path / "box.json"))):
+        outs.append(tmp_path / f"done{k}.npy")
+        assert cli_main(["complete", str(tmp_path / "scan.npy"), "-o", str(outs[-1]), "--box", given,
+                         "--num-points", "300", "--models-dir", str(MODELS), "--threads", "1"]) == 0
+        assert json.loads(capsys.readouterr().out)["frame"] == "sensor"
+    first = np.load(outs[0])
+    assert all(np.array_equal(np.load(o), first) for o in outs[1:])
+    scan = str(tmp_path / "scan.npy")
+    _cli_fails(capsys, ["complete", scan, "-o", str(tmp_path / "x.npy"), "--box", str(tmp_path / "none.json"),
+                        "--models-dir", str(MODELS)], 1, "--box: cannot read", "none.json")
+    _cli_fails(capsys, ["complete", scan, "-o", str(tmp_path / "x.npy"), "--box", '{"center": [1, 2, 3]}',
+                        "--models-dir", str(MODELS)], 1, "box.size")
+    (tmp_path / "bad.json").write_text("{oops")
+    _cli_fails(capsys, ["complete", scan, "-o", str(tmp_path / "x.npy"), "--box", str(tmp_path / "bad.json"),
+                        "--models-dir", str(MODELS)], 1, "box: not valid JSON")
+
+
 def test_cli_subprocess_errors_are_one_line(tmp_path):
     """Through a real process (`python -m service.cli`): stderr is one line and stdout empty."""
     for argv, code in ([["complete", str(tmp_path / "missing.ply"), "-o", str(tmp_path / "o.ply")], 1],
