@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from model_core.data.cars import SPLIT_SEED_BASE, CarDataConfig, CarShards, build_cars, generate_car
+from tests.synth.test_synth_vehicles import distance_to_mesh  # exact point-to-surface distance
 
 CFG = CarDataConfig(lidar_scans=2, depth_views=2, range_max=20.0, shard_size=2)
 
@@ -235,7 +236,7 @@ def test_ground_truth_and_partials_are_in_the_canonical_frame():
     np.testing.assert_allclose(np.ptp(gt, axis=0), [1.0, h / l, w / l], atol=0.01)
     # mapped back, the ground truth lies on the mesh (which is in the box frame): wheels down, nose at +x
     back = from_canonical(gt[::16], own)
-    d = _mesh_distance(mesh, back)
+    d = distance_to_mesh(mesh, back, pad=0.02)
     assert d.max() < 1e-5
     src = np.asarray(car["src"])
     for p, s in zip(car["partials"], src, strict=True):
@@ -245,20 +246,5 @@ def test_ground_truth_and_partials_are_in_the_canonical_frame():
             assert p[:, 1].min() >= (-h / 2 + LidarConfig().crop_floor) / l - 1e-6
             assert p[:, 1].max() <= h / l / 2 + 1e-6
         else:  # depth views: back on the mesh within the 2 mm noise
-            assert np.quantile(_mesh_distance(mesh, from_canonical(p[::40], own)), 0.99) < 5 * 0.002
+            assert np.quantile(distance_to_mesh(mesh, from_canonical(p[::40], own), pad=0.02), 0.99) < 5 * 0.002
     assert set(src.tolist()) == {0, 1}
-
-
-def _mesh_distance(mesh, points: np.ndarray, pad: float = 0.02) -> np.ndarray:
-    """(N,) point-to-surface distance for points within ``pad`` of the surface (inf farther away; no rtree)."""
-    import trimesh
-
-    tri = mesh.triangles
-    lo, hi = tri.min(axis=1) - pad, tri.max(axis=1) + pad
-    out = np.full(len(points), np.inf)
-    for i, q in enumerate(points):
-        cand = np.flatnonzero(np.all((q >= lo) & (q <= hi), axis=1))
-        if len(cand):
-            cp = trimesh.triangles.closest_point(tri[cand], np.repeat(q[None], len(cand), axis=0))
-            out[i] = np.linalg.norm(cp - q, axis=1).min()
-    return out

@@ -25,7 +25,7 @@ def _parts(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
     return [trimesh.Trimesh(mesh.vertices, mesh.faces[a:b], process=False) for a, b in mesh.metadata["parts"]]
 
 
-def _distance_to_mesh(mesh: trimesh.Trimesh, points: np.ndarray, pad: float = 0.01) -> np.ndarray:
+def distance_to_mesh(mesh: trimesh.Trimesh, points: np.ndarray, pad: float = 0.01) -> np.ndarray:
     """Exact point-to-surface distance ``(N,)`` for points within ``pad`` of the surface (no rtree needed)."""
     tri = mesh.triangles  # (F, 3, 3)
     lo, hi = tri.min(axis=1) - pad, tri.max(axis=1) + pad
@@ -109,7 +109,7 @@ def test_ground_truth_lies_on_the_surface() -> None:
     assert gt.dtype == np.float32
     np.testing.assert_array_equal(gt, vehicle_ground_truth(mesh, n=16384, seed=1))
     sub = gt[::64].astype(np.float64)
-    assert _distance_to_mesh(mesh, sub).max() < 1e-5
+    assert distance_to_mesh(mesh, sub).max() < 1e-5
     assert np.all(gt >= mesh.bounds[0] - 1e-5) and np.all(gt <= mesh.bounds[1] + 1e-5)
 
 
