@@ -6,6 +6,7 @@ import argparse
 import datetime as dt
 import functools
 import json
+import math
 import shlex
 import sys
 import time
@@ -38,16 +39,22 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--concurrency", type=int, default=2, help="PCS_MAX_CONCURRENCY of the server (default 2)")
     p.add_argument("--queue-size", type=int, default=8, help="PCS_QUEUE_SIZE of the server (default 8)")
     p.add_argument("--requests", type=int, default=None, help="answers per cell (default 50, quick 6)")
-    p.add_argument("--requests-10k", type=int, default=None, help="answers per 10,000-point cell (default 25)")
+    p.add_argument("--requests-10k", type=int, default=None, help="answers per 10,000-point cell (default 25, quick 6)")
     p.add_argument("--cell-time", type=float, default=None, help="time limit of a cell in s (default 15, quick 6)")
-    p.add_argument("--model-runs", type=int, default=None, help="timed runs of the model-only parts (default 20)")
+    p.add_argument("--model-runs", type=int, default=None,
+                   help="timed runs of the model-only parts (default 20, quick 5)")
     p.add_argument("--retry-cap", type=float, default=1.0, help="longest wait on a 503's Retry-After, s")
     a = p.parse_args(argv)
     a.sizes = QUICK_SIZES if a.quick else SIZES
-    a.requests = a.requests or (6 if a.quick else 50)
-    a.requests_10k = a.requests_10k or (6 if a.quick else 25)
-    a.cell_time = a.cell_time or (6.0 if a.quick else 15.0)
-    a.model_runs = a.model_runs or (5 if a.quick else 20)
+    # `is None`, not `or`: an explicit 0 is refused below, not silently replaced by the default
+    if a.requests is None:
+        a.requests = 6 if a.quick else 50
+    if a.requests_10k is None:
+        a.requests_10k = 6 if a.quick else 25
+    if a.cell_time is None:
+        a.cell_time = 6.0 if a.quick else 15.0
+    if a.model_runs is None:
+        a.model_runs = 5 if a.quick else 20
     if a.out is None:
         a.out = ROOT / "docs" / "results" / ("bench-quick.json" if a.quick else "bench.json")
     if a.md is None and not a.quick:
@@ -57,9 +64,28 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')}: expected >= 1, got {getattr(a, name)}")
     if a.queue_size < 0:
         p.error(f"--queue-size: expected >= 0, got {a.queue_size}")
+    if not (math.isfinite(a.cell_time) and a.cell_time > 0):
+        p.error(f"--cell-time: expected a duration > 0 s, got {a.cell_time:g}")
+    if not (math.isfinite(a.retry_cap) and a.retry_cap >= 0):  # a client sleeps min(Retry-After, cap) after a 503
+        p.error(f"--retry-cap: expected a duration >= 0 s, got {a.retry_cap:g}")
     if not (a.models / "manifest.json").is_file():  # before minutes of model-only timing, not in the server's log
         p.error(f"--models: no manifest.json in {a.models} (expected the shipped models: manifest.json + .onnx)")
     return a
+
+
+def answer_problems(cell: dict, first_ok: tuple | None, num_points: int) -> list[str]:
+    """What is wrong with a cell's answers (`bench.load.run_cell`'s result with its "format"; `first_ok` its first
+    200 answer): answers that are neither 200 nor an overload status (503, 504; 5xx are counted apart, as
+    unexpected_5xx), no 200 answer at all, or a first 200 answer that does not hold `num_points` finite points."""
+    odd = {k: v for k, v in cell["status"].items() if k not in ("200", "503", "504") and not k.startswith("5")}
+    out = [f"{sum(odd.values())} answers neither 200 nor 5xx: {odd}"] if odd else []
+    if first_ok is None:
+        out.append("no 200 answer")
+    else:
+        problem = check_answer(cell["format"], first_ok[0], first_ok[1], num_points)
+        if problem:
+            out.append(problem)
+    return out
 
 
 def log(msg: str) -> None:
@@ -118,11 +144,9 @@ def main(argv: list[str] | None = None) -> int:
                     cell = run_cell(srv.url + "/complete", body, headers, c, budget, a.cell_time, a.retry_cap)
                     first = cell.pop("_first_ok")
                     cell = {"format": fmt, "points": n, "body_bytes": len(body), **cell}
-                    if first is not None:
-                        problem = check_answer(fmt, first[0], first[1], NUM_POINTS)
-                        if problem:
-                            bad_answers += 1
-                            warnings.append(f"{fmt} {n} pts {c} clients: {problem}")
+                    for problem in answer_problems(cell, first, NUM_POINTS):
+                        bad_answers += 1
+                        warnings.append(f"{fmt} {n} pts {c} clients: {problem}")
                     lat = cell["latency_ms"]
                     log(f"  {fmt:6s} {n:5d} pts {c:2d} clients: p50 {lat['p50'] or 0:7.1f} ms "
                         f"p99 {lat['p99'] or 0:7.1f} ms {cell['throughput_rps']:5.2f} req/s {cell['status']}")

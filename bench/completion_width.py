@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench._cli import at_least
+
 
 def main(argv: list[str] | None = None) -> int:
     import onnxruntime as ort
@@ -28,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     from model_core.nets.pcn import PCN
     from model_core.nets.s2unet import S2UNet, S2UNetConfig
 
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m bench.completion_width", description=__doc__.splitlines()[0])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--runs", type=int, default=7)
     p.add_argument("--points", type=int, default=2048)
@@ -36,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     grow.add_argument("--fold-head", type=int, nargs="+", default=None, metavar="W")
     grow.add_argument("--local-input", type=int, nargs="+", default=None, metavar="W")
     a = p.parse_args(argv)
+    at_least(p, a, threads=1, runs=1, points=1, fold_head=0, local_input=0)
     torch.manual_seed(0)
     x = np.random.default_rng(0).normal(scale=[0.25, 0.1, 0.1], size=(1, a.points, 3)).astype(np.float32)
     if a.fold_head is not None:

@@ -6,8 +6,8 @@ Each round takes one valid input, changes one to eight random places in it (a by
 something to one of the formats, a deletion, a cut, a copied chunk) and feeds it in:
 
 - `readers`: every format `model_core.data` reads (.npy, PLY points and meshes, PCD in all three encodings, text
-  tables, KITTI .bin, labels and calibration). A finding is any exception but ValueError, or a refusal that takes
-  over 2 s.
+  tables, KITTI .bin, labels and calibration). A finding is any exception but ValueError, or a read (refused or
+  not) that takes over 2 s.
 - `app`: the real app in-process (FastAPI's TestClient over the repository's `models/`): `/complete` with every
   body type and multipart upload, `/complete/batch`, `/complete/kitti` (one of its three files damaged),
   `/v2/models/s2unet/infer` (JSON and binary tensors) and `/reconstruct-scene`. A finding is a 5xx, or an error
@@ -243,10 +243,18 @@ def fuzz_app(seconds: float, rng: random.Random, damage: str = "body") -> tuple[
             counts[(name, r.status_code)] += 1
             shaped = r.status_code < 400 or _error_shaped(r, route)
             if r.status_code >= 500 or not shaped:
-                data = sent.get("content") or next(iter(sent["files"].values()))[1]
+                data = _sent_bytes(sent)
                 findings.append(f"{name}: {r.status_code} {r.text[:160]} <- {data[:160]!r}, query "
                                 f"{sent.get('params')}, Accept {(sent.get('headers') or {}).get('Accept')!r}")
     return counts, findings
+
+
+def _sent_bytes(sent: dict) -> bytes:
+    """The bytes a request sent: its body, or its first uploaded file's (a body a mutation emptied is still the
+    body: b"" is not a missing one)."""
+    if "content" in sent:
+        return sent["content"]
+    return next(iter(sent["files"].values()))[1]
 
 
 # Query values and Accept headers for the `query` target: numbers out of every range, wrong types, separators

@@ -18,6 +18,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from bench._cli import at_least
 from bench.model import _ort_session, time_interleaved
 from bench.report import machine_info
 from bench.stats import summarize
@@ -76,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--runs", type=int, default=20)
     a = p.parse_args(sys.argv[1:] if argv is None else argv)
+    at_least(p, a, points=1, threads=1, runs=1)
     print(json.dumps(layer_times(a.points, a.threads, a.runs), indent=2))
     return 0
 

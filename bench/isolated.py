@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from bench._cli import at_least
+
 ROOT = Path(__file__).resolve().parents[1]
 RUNTIMES = ("eager", "ort", "ort_int8")
 
@@ -144,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--in-process", action="store_true",
                    help="afterwards, bench.model.ort_vs_eager in this process at the same thread counts, to compare")
     a = p.parse_args(argv)
+    at_least(p, a, threads=1, blocks=1, per_block=1, pause=0, points=1)
     from bench.clouds import partial_cloud
 
     threads = tuple(a.threads)

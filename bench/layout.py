@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from bench._cli import at_least
 from model_core.nets.s2unet import S2UNet
 
 
@@ -109,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     from export.completion import export_onnx
     from model_core.pipelines.completion import sha256_file
 
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m bench.layout", description=__doc__.splitlines()[0])
     p.add_argument("--models-dir", default="models")
     p.add_argument("--data", default=None, help="cars dataset: also quantise the channels-last graph (its train split)")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
@@ -117,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--points", type=int, default=2048)
     p.add_argument("--keep", default=None, metavar="DIR", help="write the channels-last graphs there (else a temp dir)")
     a = p.parse_args(argv)
+    at_least(p, a, threads=1, runs=1, points=1)
     models = Path(a.models_dir)
     manifest = json.loads((models / "manifest.json").read_text())
     entry = manifest["models"]["s2unet"]

@@ -1,12 +1,13 @@
 """`python -m bench.memory`: peak memory of one completion request, per model and input size.
 
-Each cell runs in a fresh process: the pipeline loads the one model (ONNX Runtime, the service's thread count)
-with no warm-up and the input cloud is built; then the process's peak resident set (Linux VmHWM) is reset and one
-`CompletionPipeline.complete` call runs (input FPS cap, ONNX Runtime, output FPS, fidelity), cold, so that
-everything the request needs is allocated within it; three more calls of the same input are measured the same
-way (ONNX Runtime's arena grows once more in the second call, then stays). Reported: the resident set before the
-first call (interpreter, libraries and the loaded model), the peak during it, their difference (the request's own
-memory) and the highest peak of the later calls. Target (issue 3): at most 1.5 GB for one request.
+Each cell runs in a fresh process: the pipeline loads the one model (ONNX Runtime with `--threads` threads, default
+2, the machine's cores; the service's own default is 1) with no warm-up and the input cloud is built; then the
+process's peak resident set (Linux VmHWM) is reset and one `CompletionPipeline.complete` call runs (input FPS cap,
+ONNX Runtime, output FPS, fidelity), cold, so that everything the request needs is allocated within it; three more
+calls of the same input are measured the same way (ONNX Runtime's arena grows once more in the second call, then
+stays). Reported: the resident set before the first call (interpreter, libraries and the loaded model), the peak
+during it, their difference (the request's own memory) and the highest peak of the later calls. Target (issue 3): at
+most 1.5 GB for one request.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+
+from bench._cli import at_least
 
 SIZES = (1, 50, 2048, 4096, 200_000)
 MODELS = ("s2unet", "s2unet_int8", "pcn")
@@ -63,6 +66,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sizes", type=int, nargs="+", default=list(SIZES))
     p.add_argument("--threads", type=int, default=2)
     a = p.parse_args(argv)
+    at_least(p, a, sizes=1, threads=1)
+    manifest = Path(a.models_dir) / "manifest.json"
+    if not manifest.is_file():
+        p.error(f"--models-dir: no manifest.json in {a.models_dir}")
+    unknown = sorted(set(a.models) - set(json.loads(manifest.read_text())["models"]))
+    if unknown:
+        p.error(f"--models: {unknown} not in {manifest}")
     if not Path("/proc/self/clear_refs").exists():
         print("bench.memory needs Linux's /proc/self/clear_refs (peak RSS reset)", file=sys.stderr)
         return 1

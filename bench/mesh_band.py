@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench._cli import at_least
 from bench.scene import ROOT, room
 from model_core.evaluate.scene import point_to_mesh_distance
 from model_core.geometry.boxes import Box3D, points_in_box
@@ -23,11 +24,12 @@ from model_core.pipelines.scene_objects import coarse_to_fine_values, grid_point
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m bench.mesh_band", description=__doc__.splitlines()[0])
     p.add_argument("--models", type=Path, default=ROOT / "models")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--resolution", type=int, default=32)
     a = p.parse_args(argv)
+    at_least(p, a, threads=1, resolution=2)
     pipe = ScenePipeline(a.models, threads=a.threads)
     pts = room()
     det = pipe.detect(pts, 0.5, 64)

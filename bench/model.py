@@ -80,7 +80,9 @@ def torch_module(entry: dict, onnx_path: Path, session, x: np.ndarray, root: Pat
 def time_interleaved(fns: dict[str, Callable[[], Any]], runs: int, warmup: int = 2) -> dict[str, list[float]]:
     """Wall times (ms) of each function, called in turn `runs` times (after `warmup` untimed rounds), so that a
     drift in the machine's load hits every function alike. Round i starts at the i-th function (a rotation), so
-    each one follows each other equally often (what ran just before, e.g. the cache it left, is shared too)."""
+    over len(fns) rounds each one takes every position in the round equally often. With two functions each also
+    follows the other equally often; with more, within a round a function always follows the same one (the one
+    before it in `fns`, cyclically), so what that one leaves behind (e.g. the cache) is not shared out evenly."""
     if runs < 1:
         raise ValueError(f"runs: expected >= 1, got {runs}")
     for _ in range(warmup):

@@ -22,6 +22,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from bench._cli import at_least
 from bench.report import machine_info
 from bench.server import Server
 from bench.stats import summarize
@@ -61,6 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--models", type=Path, default=ROOT / "models")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "bench_scene.json")
     a = p.parse_args(argv)
+    from model_core.pipelines.scene import MAX_MESH_RESOLUTION, MIN_MESH_RESOLUTION
+
+    at_least(p, a, requests=1, points=1, threads=1, mesh_resolution=MIN_MESH_RESOLUTION)
+    if a.mesh_resolution > MAX_MESH_RESOLUTION:
+        p.error(f"--mesh-resolution: expected <= {MAX_MESH_RESOLUTION}, got {a.mesh_resolution}")
     xyz = room(a.points)
     body = {"points": np.round(xyz, 4).tolist(), "mesh_resolution": a.mesh_resolution}
     payload = json.dumps(body).encode()

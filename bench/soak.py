@@ -11,8 +11,9 @@ Last, as many clients send a real completion each and hang up at once (`hung_up_
 for a slot leave the queue without an inference (`pcs_rejected_total{reason="client_gone"}`), and the queue is
 empty again.
 
-Prints one markdown row per round; exit status 2 on a 5xx, a transport error, an unexpected status, or more than
-`--max-growth-mb` growth from the end of the first round to the end of the last.
+Prints one markdown row per round; exit status 2 on a 5xx, a transport error, an unexpected status, a kind of
+request that was never answered with its expected status (only ever 503), stalled uploads or hung-up clients not
+handled as above, or more than `--max-growth-mb` growth from the end of the first round to the end of the last.
 """
 
 from __future__ import annotations
@@ -75,23 +76,32 @@ def _rss_mb(pid: int) -> float:
     raise RuntimeError(f"pid {pid}: no VmRSS in /proc")
 
 
-def soak(url: str, pid: int, rounds: int, requests: int, clients: int, seed: int = 0) -> dict:
-    """`rounds` rounds of `requests` requests from `clients` threads; statuses, surprises and RSS per round."""
-    bad = bad_bodies(seed)
-    good = (partial_cloud(2048, seed=2048).astype("<f4").tobytes(), OCTET, 200)
-    plan = [good if i % 10 == 0 else bad[i % len(bad)][1:] for i in range(requests)]
-    surprises: list[str] = []
+GOOD = "real 2048-point completion"
 
-    def send(item: tuple[bytes, str, int]) -> str:
-        body, kind, expected = item
+
+def soak(url: str, pid: int, rounds: int, requests: int, clients: int, seed: int = 0) -> dict:
+    """`rounds` rounds of `requests` requests from `clients` threads; statuses, surprises and RSS per round, and
+    `never_expected`: the kinds of request (`GOOD` or a `bad_bodies` name) sent but never answered with their expected
+    status in any round (a 503 is no surprise under load, but a kind only ever answered 503 was never checked).
+    growth_mb: RSS at the end of the last round minus at the end of the first; None with one round."""
+    bad = bad_bodies(seed)
+    good = (GOOD, partial_cloud(2048, seed=2048).astype("<f4").tobytes(), OCTET, 200)
+    plan = [good if i % 10 == 0 else bad[i % len(bad)] for i in range(requests)]
+    surprises: list[str] = []
+    checked: set[str] = set()  # the kinds answered with their expected status at least once
+
+    def send(item: tuple[str, bytes, str, int]) -> str:
+        name, body, kind, expected = item
         with httpx.Client(timeout=120.0) as c:
             try:
                 r = c.post(url + "/complete", content=body, headers={"Content-Type": kind, "Accept": OCTET})
             except httpx.TransportError as e:
                 surprises.append(f"transport error: {type(e).__name__}")
                 return "transport"
-        if r.status_code != expected and r.status_code != 503:  # 503: a full queue is a valid answer under load
-            surprises.append(f"{kind} expected {expected}, got {r.status_code}: {r.text[:120]}")
+        if r.status_code == expected:
+            checked.add(name)
+        elif r.status_code != 503:  # 503: a full queue is a valid answer under load
+            surprises.append(f"{name} ({kind}) expected {expected}, got {r.status_code}: {r.text[:120]}")
         return str(r.status_code)
 
     rows = []
@@ -102,8 +112,25 @@ def soak(url: str, pid: int, rounds: int, requests: int, clients: int, seed: int
         ready = httpx.get(url + "/v2/health/ready", timeout=10).status_code == 200
         rows.append({"round": k + 1, "seconds": time.perf_counter() - t0, "rss_mb": _rss_mb(pid),
                      "statuses": dict(sorted(statuses.items())), "ready": ready})
+    sent = {name for name, *_ in plan}
     return {"rounds": rows, "surprises": surprises[:20], "surprise_count": len(surprises),
-            "growth_mb": rows[-1]["rss_mb"] - rows[0]["rss_mb"]}
+            "growth_mb": rows[-1]["rss_mb"] - rows[0]["rss_mb"] if rounds > 1 else None,  # one round: no growth
+            "never_expected": sorted(sent - checked)}
+
+
+def soak_problems(res: dict, max_growth_mb: float) -> list[str]:
+    """Why the rounds of `soak` failed (empty: they passed): surprises, a round that ended not ready, a kind of
+    request never answered with its expected status, or more RSS growth than `max_growth_mb`."""
+    out = []
+    if res["surprise_count"]:
+        out.append(f"{res['surprise_count']} unexpected answers or transport errors")
+    if not all(r["ready"] for r in res["rounds"]):
+        out.append("not ready after a round")
+    if res["never_expected"]:
+        out.append(f"never answered with the expected status (only 503s): {res['never_expected']}")
+    if res["growth_mb"] is not None and res["growth_mb"] > max_growth_mb:
+        out.append(f"RSS grew {res['growth_mb']:.1f} MB > {max_growth_mb:g} MB")
+    return out
 
 
 def stalled_uploads(url: str, capacity: int, body_timeout_s: float) -> dict:
@@ -211,10 +238,11 @@ def main(argv: list[str] | None = None) -> int:
     print("| round | s | RSS MB | statuses | ready |\n|---|---|---|---|---|")
     for r in res["rounds"]:
         print(f"| {r['round']} | {r['seconds']:.1f} | {r['rss_mb']:.0f} | {r['statuses']} | {r['ready']} |")
-    bad = (res["surprise_count"] or not all(r["ready"] for r in res["rounds"]) or res["growth_mb"] > a.max_growth_mb
-           or not stall_ok or not hang_ok)
-    print(f"\ngrowth from round 1 to {a.rounds}: {res['growth_mb']:+.1f} MB (limit {a.max_growth_mb:g}); "
-          f"surprises: {res['surprise_count']} {res['surprises'][:3]}")
+    problems = soak_problems(res, a.max_growth_mb)
+    bad = problems or not stall_ok or not hang_ok
+    growth = "not measured (one round)" if res["growth_mb"] is None else f"{res['growth_mb']:+.1f} MB"
+    print(f"\ngrowth from round 1 to {a.rounds}: {growth} (limit {a.max_growth_mb:g}); "
+          f"surprises: {res['surprise_count']} {res['surprises'][:3]}; rounds: {'; '.join(problems) or 'as expected'}")
     verdict = "as expected" if stall_ok else "NOT as expected"
     print(f"stalled uploads (body timeout {STALL_TIMEOUT_S:g} s): {res['stalled']} -> {verdict}")
     print(f"clients that hang up at once: {hang} -> {'as expected' if hang_ok else 'NOT as expected'}")

@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     from model_core.data.scenes import SceneDataConfig, generate_scene
     from model_core.synth.vehicles import make_vehicle
 
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m bench.synth", description=__doc__.splitlines()[0])
     p.add_argument("--cars", type=int, default=10, help="seeds timed for the vehicle steps")
     p.add_argument("--scenes", type=int, default=3, help="seeds timed for the room")
     a = p.parse_args(argv)
