@@ -158,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
                         log("!!! " + msg)
                     if cell["timed_out"]:
                         warnings.append(f"{fmt} {n} pts {c} clients: hit the {a.cell_time:g} s cell limit")
+                    if cell.get("attempts_capped"):
+                        warnings.append(f"{fmt} {n} pts {c} clients: stopped at the attempt cap (mostly 503s)")
                     cells.append(cell)
         server = {"env": env, "capacity": a.concurrency + a.queue_size, "startup_s": srv.startup_s,
                   "command": " ".join(srv.command[1:])}

@@ -73,7 +73,8 @@ def run_cell(url: str, body: bytes, headers: dict[str, str], clients: int, reque
 
     Returns {clients, requests, attempts, status {code: count}, retry_after_missing, transport_errors,
     unexpected_5xx, latency_ms (200s), latency_all_ms, throughput_rps (200s per second of the window), wall_s,
-    timed_out}.
+    timed_out (stopped by `time_limit_s` short of `requests` answers), attempts_capped (stopped short of them by the
+    cap of 4 x requests + 4 x clients attempts: a server answering mostly 503)}.
     """
     if clients < 1:
         raise ValueError(f"clients: expected >= 1, got {clients}")
@@ -83,10 +84,11 @@ def run_cell(url: str, body: bytes, headers: dict[str, str], clients: int, reque
     tally = _Tally()
     barrier = threading.Barrier(clients + 1)
     stop_at: list[float] = [0.0]
+    cap = 4 * requests + 4 * clients  # attempts, 503s included
 
     def take() -> bool:
         with tally.lock:
-            if tally.budget_used >= requests or tally.attempts >= 4 * requests + 4 * clients:
+            if tally.budget_used >= requests or tally.attempts >= cap:
                 return False
             if time.perf_counter() >= stop_at[0]:
                 return False
@@ -157,7 +159,8 @@ def run_cell(url: str, body: bytes, headers: dict[str, str], clients: int, reque
         "latency_all_ms": summarize(tally.latencies_all),
         "throughput_rps": throughput(ok, wall) if wall > 0 else 0.0,
         "wall_s": wall,
-        "timed_out": tally.budget_used < requests,
+        "timed_out": tally.budget_used < requests and tally.attempts < cap,
+        "attempts_capped": tally.budget_used < requests and tally.attempts >= cap,
         "_first_ok": tally.first_ok,
     }
 

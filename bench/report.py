@@ -154,7 +154,7 @@ def render_markdown(results: dict) -> str:
             lat = c["latency_ms"]
             pipe = results["pipeline_ms"].get(str(c["points"]), {}).get("p50")
             over = lat["p50"] / pipe if lat["p50"] is not None and pipe else None
-            flag = " (time limit)" if c.get("timed_out") else ""
+            flag = " (attempt cap)" if c.get("attempts_capped") else " (time limit)" if c.get("timed_out") else ""
             L.append(f"| {c['points']} | {c['clients']} | {fmt_num(lat['p50'])} | {fmt_num(lat['p95'])} | "
                      f"{fmt_num(lat['p99'])} | {fmt_num(c['throughput_rps'], 2)} | {fmt_num(over, 2)} | "
                      f"{_statuses(c['status'])}{flag} |")

@@ -73,6 +73,19 @@ def test_run_cell_counts_503s_retry_after_and_unexpected_5xx():
     assert sum(m == "POST" for m, _, _ in asked) == 6
 
 
+def test_run_cell_says_whether_the_attempt_cap_or_the_time_limit_stopped_it():
+    """A server answering only 503 stops a cell at its attempt cap (4 x requests + 4 x clients), not its time limit."""
+    from bench.load import run_cell
+
+    with local_server(lambda method, path, body: 200 if method == "GET" else 503) as (port, _):
+        cell = run_cell(f"http://127.0.0.1:{port}/complete", b"body", {}, clients=1, requests=2, time_limit_s=30,
+                        retry_cap_s=0.0)
+    assert cell["attempts"] == 4 * 2 + 4 * 1 and cell["attempts_capped"] and not cell["timed_out"]
+    with local_server(lambda method, path, body: (time.sleep(0.3), 200)[1] if method == "POST" else 200) as (port, _):
+        cell = run_cell(f"http://127.0.0.1:{port}/complete", b"body", {}, clients=1, requests=50, time_limit_s=0.5)
+    assert cell["timed_out"] and not cell["attempts_capped"] and cell["status"].get("200", 0) < 50
+
+
 def _soak_server(expected_of):
     return local_server(lambda method, path, body: 200 if method == "GET" else expected_of(body))
 
