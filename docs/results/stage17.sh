@@ -15,4 +15,4 @@ train runs/s2unet_c96s_v3 configs/completion_s2unet_stage17c.toml
 train runs/s2unet_c96s_v4 configs/completion_s2unet_stage17d.toml
 $PY -m model_core.evaluate checkpoints runs/s2unet_c96s_v1/last.pt runs/s2unet_c96s_v2/last.pt \
     runs/s2unet_c96s_v3/last.pt runs/s2unet_c96s_v4/last.pt --data data/cars-v1 --split val --cars 60 \
-    > docs/results/stage17_val.md
+    > docs/results/stage17_val_abcd.md  # part a alone, evaluated at its end: stage17_val.md
