@@ -66,8 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     print("| decoder evaluation | queries / object | grid signs differing from dense | decoder time / object (ms) "
           "| point-to-mesh (mm) |\n|---|---|---|---|---|")
     for name, s in stats.items():
+        p2m = f"{1e3 * np.mean(s['p2m']):.1f}" if s["p2m"] else "- (no mesh)"  # (np.mean of nothing: nan)
         print(f"| {name} | {s['queries'] / n_obj:.0f} | {s['flips'] / (n_obj * r**3):.3%} | "
-              f"{1e3 * s['seconds'] / n_obj:.0f} | {1e3 * np.mean(s['p2m']):.1f} |")
+              f"{1e3 * s['seconds'] / n_obj:.0f} | {p2m} |")
     return 0
 
 
