@@ -164,6 +164,28 @@ def check_model_ranges(cfg: Any, what: str = "model") -> None:
 # files
 
 
+def digest_path(path: str | Path) -> Path:
+    """Where a checkpoint's sha256 is kept: ``<path>.sha256`` (written by ``train.completion.save_atomic``)."""
+    p = Path(path)
+    return p.with_name(p.name + ".sha256")
+
+
+def check_digest(path: str | Path, what: str) -> None:
+    """ValueError when ``path`` has a ``.sha256`` beside it that its bytes do not match (a checkpoint damaged
+    after it was written); a checkpoint without one (written before 2026-12-25, or copied alone) is not checked."""
+    from model_core.pipelines.completion import sha256_file
+
+    sidecar = digest_path(path)
+    if not sidecar.is_file():
+        return
+    expected = sidecar.read_text().strip()
+    actual = sha256_file(path)
+    if actual != expected:
+        raise ValueError(f"{what}: {path} does not match its checksum in {sidecar.name} (sha256 {actual[:12]}..., "
+                         f"recorded {expected[:12]}...): the file was damaged after it was written; expected the "
+                         "file as saved (or delete the .sha256 to load it anyway)")
+
+
 def load_torch(path: str | Path, what: str, expected: str, weights_only: bool = True) -> dict[str, Any]:
     """The dict saved with ``torch.save`` at ``path``; ``ValueError`` for a missing file, a folder, a file torch
     cannot read, or one that holds no dict. ``what`` names the argument, ``expected`` describes a good file."""
@@ -174,6 +196,7 @@ def load_torch(path: str | Path, what: str, expected: str, weights_only: bool = 
         raise ValueError(f"{what}: no such file {p}; expected {expected}")
     if not p.is_file():
         raise ValueError(f"{what}: {p} is a folder; expected {expected}")
+    check_digest(p, what)
     try:
         obj = torch.load(p, map_location="cpu", weights_only=weights_only)
     except (pickle.UnpicklingError, zipfile.BadZipFile, EOFError, RuntimeError, KeyError, ValueError,

@@ -289,6 +289,7 @@ def resume(ckpt_path: Path, model: nn.Module, opt: torch.optim.Optimizer, device
     continuation asked for a new data order) the caller reseeds from the step."""
     if not ckpt_path.exists():
         return 0, None
+    checks.check_digest(ckpt_path, "out")  # a damaged checkpoint, not one to go on from
     ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
     model.load_state_dict(ckpt["model"])
     opt.load_state_dict(ckpt["optimizer"])
@@ -444,9 +445,16 @@ def _open_log(path: Path, write_header: bool) -> tuple[Any, Any, list[str]]:
 
 def save_atomic(path: Path, state: dict) -> None:
     """``torch.save`` to a file beside ``path``, then rename it into place: an interrupted save never leaves a
-    broken checkpoint (both trainers write theirs this way)."""
-    torch.save(state, path.with_suffix(".tmp"))
-    os.replace(path.with_suffix(".tmp"), path)
+    broken checkpoint (both trainers write theirs this way). The file's sha256 goes beside it, in ``<path>.sha256``,
+    which ``checks.load_torch`` compares: torch itself reads a tensor whose bytes were damaged without a word."""
+    from model_core.cli import write_atomic
+    from model_core.pipelines.completion import sha256_file
+
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    digest = sha256_file(tmp)
+    os.replace(tmp, path)
+    write_atomic(checks.digest_path(path), digest + "\n")
 
 
 def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, cfg: TrainConfig,

@@ -92,3 +92,27 @@ def test_a_run_folder_with_a_truncated_or_foreign_checkpoint_is_a_one_line_error
     torch.save({"model": {}, "optimizer": {}, "step": 3, "model_config": {"arch": "votenet"}}, out / "last.pt")
     with pytest.raises(ValueError, match=r"out: .* holds a 'votenet' run; expected a new folder or a 'pcn' run"):
         check_resume(out, {"arch": "pcn"})
+
+
+def test_a_checkpoint_damaged_after_saving_is_refused(tmp_path):
+    """torch reads a checkpoint whose tensor bytes were flipped without a word; the sha256 beside it does not."""
+    from model_core.train import checks
+
+    path = tmp_path / "last.pt"
+    weights = torch.arange(4096, dtype=torch.float32)
+    completion.save_atomic(path, {"model": {"w": weights}, "step": 3})
+    assert checks.digest_path(path).read_text().strip() == __import__("hashlib").sha256(path.read_bytes()).hexdigest()
+    assert torch.equal(checks.load_torch(path, "init_from", "a checkpoint")["model"]["w"], weights)
+    data = bytearray(path.read_bytes())
+    at = data.find(weights.numpy().tobytes()[4000:4016])  # inside the tensor's bytes, not the zip's structure
+    assert at > 0
+    data[at] ^= 0x40
+    path.write_bytes(bytes(data))
+    assert not torch.equal(torch.load(path, weights_only=True)["model"]["w"], weights)  # torch alone: no error
+    with pytest.raises(ValueError, match=r"init_from: .*last.pt does not match its checksum in last.pt.sha256"):
+        checks.load_torch(path, "init_from", "a checkpoint")
+    model = torch.nn.Linear(2, 2)
+    with pytest.raises(ValueError, match="out: .*does not match its checksum"):
+        completion.resume(path, model, torch.optim.Adam(model.parameters()), torch.device("cpu"))
+    checks.digest_path(path).unlink()  # a checkpoint without its .sha256 (older, or copied alone) loads as before
+    assert checks.load_torch(path, "init_from", "a checkpoint")["step"] == 3
