@@ -292,18 +292,9 @@ def lidar_examples(path: Path, seed: int = 0) -> Path:
 EXAMPLE_CAR_POINTS = (30, 2000)  # the example crop's point count: sparse, as real KITTI crops often are
 
 
-def _write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:
-    import plyfile
-
-    fields = [("x", "f4"), ("y", "f4"), ("z", "f4")] + ([("red", "u1"), ("green", "u1"), ("blue", "u1")]
-                                                         if rgb is not None else [])
-    vertex = np.empty(len(xyz), dtype=fields)
-    for k, axis in enumerate("xyz"):
-        vertex[axis] = xyz[:, k]
-    if rgb is not None:
-        for k, channel in enumerate(("red", "green", "blue")):
-            vertex[channel] = np.clip(np.round(rgb[:, k]), 0, 255)
-    plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")]).write(str(path))
+def _rounded(values) -> list[float]:
+    """Numbers for the example JSON files: 0.1 mm / 1e-4 rad is far below the sensor's noise."""
+    return [round(float(v), 4) for v in values]
 
 
 def example_car(seed: int = 0) -> tuple[np.ndarray, dict]:
@@ -326,8 +317,7 @@ def example_car(seed: int = 0) -> tuple[np.ndarray, dict]:
             break
     else:  # pragma: no cover - every car tried gets there in a few draws
         raise RuntimeError(f"car seed {car_seed}: no placement gave {lo}-{hi - 1} points in 100 draws")
-    box_json = {"center": [round(float(v), 4) for v in box.center], "size": [round(float(v), 4) for v in box.size],
-                "yaw": round(float(box.yaw), 4)}
+    box_json = {"center": _rounded(box.center), "size": _rounded(box.size), "yaw": _rounded([box.yaw])[0]}
     return np.asarray(points, dtype=np.float32), box_json
 
 
@@ -336,6 +326,7 @@ def examples(out: str | Path = "examples", seed: int = 0) -> dict[str, Path]:
     import json
 
     from model_core.data.cars import SPLIT_SEED_BASE
+    from model_core.data.ply import write_ply
     from model_core.data.scenes import generate_scene
     from model_core.synth.furniture import CLASSES
 
@@ -345,14 +336,14 @@ def examples(out: str | Path = "examples", seed: int = 0) -> dict[str, Path]:
     points, box = example_car(seed)
     written = {name: out / name for name in ("car_scan.ply", "car_box.json", "car_request.json", "room.ply",
                                              "room_labels.json")}
-    _write_ply(written["car_scan.ply"], points)
+    write_ply(written["car_scan.ply"], points)
     written["car_box.json"].write_text(json.dumps(box) + "\n")
-    request = {"points": [[round(float(v), 4) for v in p] for p in points], "box": box}
+    request = {"points": [_rounded(p) for p in points], "box": box}
     written["car_request.json"].write_text(json.dumps(request) + "\n")
     scan, _ = generate_scene(SPLIT_SEED_BASE["test"] + seed)
-    _write_ply(written["room.ply"], scan.vert[:, :3], scan.vert[:, 3:6])
-    objects = [{"label": CLASSES[int(b[7])], "center": [round(float(v), 4) for v in b[:3]],
-                "size": [round(float(v), 4) for v in b[3:6]], "heading": round(float(b[6]), 4)} for b in scan.boxes]
+    write_ply(written["room.ply"], scan.vert[:, :3], np.clip(np.round(scan.vert[:, 3:6]), 0, 255).astype(np.uint8))
+    objects = [{"label": CLASSES[int(b[7])], "center": _rounded(b[:3]), "size": _rounded(b[3:6]),
+                "heading": _rounded([b[6]])[0]} for b in scan.boxes]
     lines = ",\n  ".join(json.dumps(o) for o in objects)  # one object a line
     written["room_labels.json"].write_text(f'{{"objects": [\n  {lines}\n]}}\n')
     for path in written.values():
