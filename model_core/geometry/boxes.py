@@ -259,10 +259,11 @@ def points_in_box(points: np.ndarray, box: Box3D, scale: float = 1.0) -> np.ndar
     return (np.abs(local) <= box.size * scale / 2.0).all(axis=1)
 
 
-def _footprint(box: Box3D, origin: np.ndarray) -> np.ndarray:
-    """``(4, 2)`` bottom corners of ``box`` seen from above (counter-clockwise), relative to ``origin[:2]``."""
-    local = np.stack([_UNIT_X[:4] * box.size[0], _UNIT_Y[:4] * box.size[1]], axis=1)
-    return local @ box.rotation[:2, :2].T + (box.center[:2] - origin[:2])
+def _footprint(box: Box3D, origin: np.ndarray, scale: float) -> np.ndarray:
+    """``(4, 2)`` bottom corners of ``box`` seen from above (counter-clockwise), relative to ``origin[:2]``, in
+    units of ``scale`` metres."""
+    local = np.stack([_UNIT_X[:4] * (box.size[0] / scale), _UNIT_Y[:4] * (box.size[1] / scale)], axis=1)
+    return local @ box.rotation[:2, :2].T + (box.center[:2] - origin[:2]) / scale
 
 
 def _clip_polygon(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
@@ -299,11 +300,15 @@ def box_iou_3d(a: Box3D, b: Box3D) -> float:
     check_instance(b, "b", Box3D)
     if np.hypot(*(b.center[:2] - a.center[:2])) > (np.hypot(*a.size[:2]) + np.hypot(*b.size[:2])) / 2:
         return 0.0  # footprints' circumcircles apart (also spares the clipping coordinates far beyond the boxes)
-    # footprints relative to a's centre: the clipping and the area keep their precision far from the origin
-    inter_bev = _polygon_area(_clip_polygon(_footprint(a, a.center), _footprint(b, a.center)))
-    za, zb = a.center[2], b.center[2]
-    ha, hb = a.size[2] / 2.0, b.size[2] / 2.0
+    # IoU does not change when x and y are scaled together and z on its own: measure x-y in units of the larger
+    # footprint side and z in units of the taller box, relative to a's centre. The clipping and the areas keep
+    # their precision far from the origin, and boxes of 1e150 m or 1e-150 m neither overflow nor underflow.
+    s_xy = float(max(a.size[:2].max(), b.size[:2].max()))
+    s_z = float(max(a.size[2], b.size[2]))
+    inter_bev = _polygon_area(_clip_polygon(_footprint(a, a.center, s_xy), _footprint(b, a.center, s_xy)))
+    za, zb = 0.0, (b.center[2] - a.center[2]) / s_z
+    ha, hb = a.size[2] / (2.0 * s_z), b.size[2] / (2.0 * s_z)
     dz = max(0.0, min(za + ha, zb + hb) - max(za - ha, zb - hb))
     inter = inter_bev * dz
-    union = float(np.prod(a.size) + np.prod(b.size)) - inter
+    union = float(np.prod(a.size[:2] / s_xy) * ha * 2.0 + np.prod(b.size[:2] / s_xy) * hb * 2.0) - inter
     return float(np.clip(inter / union, 0.0, 1.0))

@@ -272,6 +272,11 @@ def test_iou_at_extreme_scales_and_far_from_the_origin():
         assert box_iou_3d(a, a) == pytest.approx(1.0)
         assert box_iou_3d(a, Box3D([s, 0, 0], [2 * s, s, s], 0.0)) == pytest.approx(half_shifted)
     a, b = Box3D([0.0, 0, 0], [4.0, 2, 1.5], 0.3), Box3D([0.5, 0, 0], [4.0, 2, 1.5], 0.5)
+    c, d = Box3D([0.0, 0, 0], [1.0, 0.8, 1.5], 0.3), Box3D([0.2, 0.1, 0.3], [1.0, 0.8, 1.5], 0.5)
+    for s_xy, s_z in ((1e154, 1e-300), (1e-160, 1e300)):  # the volume is representable, the footprint's area not
+        scaled = [Box3D(box.center * [s_xy, s_xy, s_z], box.size * [s_xy, s_xy, s_z], box.yaw) for box in (c, d)]
+        assert box_iou_3d(scaled[0], scaled[0]) == pytest.approx(1.0)  # was NaN (inf / inf) or 0
+        assert box_iou_3d(*scaled) == pytest.approx(box_iou_3d(c, d), rel=1e-9)
     for offset in (1e6, 1e8, 1e10):  # e.g. UTM coordinates
         shifted = [Box3D(box.center + offset, box.size, box.yaw) for box in (a, b)]
         assert box_iou_3d(*shifted) == pytest.approx(box_iou_3d(a, b), rel=1e-6)
