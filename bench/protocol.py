@@ -4,6 +4,8 @@ Starts a real uvicorn server (bench.server) and completes the same cloud through
 octet-stream in and out) and through `/v2/models/s2unet/infer` with binary tensors, with JSON tensors, and through
 `tritonclient.http` (binary tensors), one after the other in rotation (bench.model.time_interleaved). Prints the
 median wall time of each (ms) and its ratio to `/complete`, and checks that all four return the same points.
+A time is what the client sees, from sending the request to holding the points as a numpy array: the JSON path's
+includes the client's encoding and parsing of the numbers, as it would for any client of that path.
 
     python -m bench.protocol [--points 2048] [--num-points 16384] [--runs 20] [--threads 2]
 """
