@@ -429,6 +429,21 @@ LOG_COLUMNS = ["step", "lr", "gamma", "loss", "emd_coarse", "cd_fine", "sec_per_
                "emd_fine"]
 
 
+def trim_log(path: Path, step: int) -> int:
+    """Drop the rows of a resumed run's ``train_log.csv`` past ``step``, the checkpoint it resumes from: they were
+    logged by steps whose work was lost, and the resumed run logs those steps again. Returns how many rows went;
+    the file is rewritten atomically, and only when something goes. The step is the first column (both trainers)."""
+    if not path.exists() or not path.stat().st_size:
+        return 0
+    lines = path.read_text().splitlines(keepends=True)
+    kept = lines[:1] + [ln for ln in lines[1:] if not ln.strip() or int(ln.split(",", 1)[0]) <= step]
+    if len(kept) < len(lines):
+        from model_core.cli import write_atomic
+
+        write_atomic(path, "".join(kept))
+    return len(lines) - len(kept)
+
+
 def _open_log(path: Path, write_header: bool) -> tuple[Any, Any, list[str]]:
     """(file, csv writer, columns) of the run's train_log.csv, appended to; a log from before a column was added
     (repulsion, emd_fine) keeps its columns."""
@@ -516,6 +531,8 @@ def train(
         torch.manual_seed(cfg.seed + rank + step)
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
+    if rank == 0 and (dropped := trim_log(out / "train_log.csv", step)):
+        print(f"train_log.csv: dropped {dropped} rows logged after the step-{step} checkpoint")
     log_file, log, columns = _open_log(out / "train_log.csv", write_header=rank == 0)
     # the share of the dense cloud the pipeline's final FPS keeps (1 for PCN: exactly OUTPUT_POINTS already)
     fps_keep = min(1.0, OUTPUT_POINTS / (model.cfg.num_dense if arch == "s2unet" else model.cfg.num_fine))

@@ -251,6 +251,18 @@ def test_a_log_from_before_the_repulsion_column_keeps_its_columns(tmp_path):
     assert path.read_text().splitlines() == [",".join(before), "0,1,2,3,4,5,6,7"]
 
 
+def test_trim_log_drops_the_rows_past_the_resumed_step(tmp_path):
+    from model_core.train.completion import trim_log
+
+    path = tmp_path / "train_log.csv"
+    assert trim_log(path, 5) == 0 and not path.exists()  # no log yet: nothing to do, nothing written
+    path.write_text("step,loss\n10,1\n20,2\n30,3\n")  # a run killed at 30, after its step-20 checkpoint
+    assert trim_log(path, 20) == 1
+    assert path.read_text() == "step,loss\n10,1\n20,2\n"
+    assert trim_log(path, 20) == 0 and trim_log(path, 0) == 2
+    assert path.read_text() == "step,loss\n"
+
+
 def test_a_resumed_run_continues_exactly_as_an_uninterrupted_one(cars, tmp_path):
     """Stopped at a checkpoint and resumed, a run ends with the weights, optimiser state and logged losses of the
     same run never stopped: the checkpoint carries the random state (data order, subsets), not only the step."""
@@ -260,8 +272,10 @@ def test_a_resumed_run_continues_exactly_as_an_uninterrupted_one(cars, tmp_path)
     train("s2unet", cars, tmp_path / "straight", cfg)
     cfg.write_text(text.format(steps=2))
     train("s2unet", cars, tmp_path / "resumed", cfg)
+    with (tmp_path / "resumed" / "train_log.csv").open("a") as f:  # a step logged, then killed before its checkpoint
+        f.write("3,0.001,1.0,9.9,9.9,9.9,1.0,1.0,-0.1,0.0\n")
     cfg.write_text(text.format(steps=4))
-    train("s2unet", cars, tmp_path / "resumed", cfg)  # picks up the step-2 checkpoint
+    train("s2unet", cars, tmp_path / "resumed", cfg)  # picks up the step-2 checkpoint; the lost step's row goes
     a, b = (torch.load(tmp_path / d / "last.pt", weights_only=False) for d in ("straight", "resumed"))
     assert a["step"] == b["step"] == 4
     for k, v in a["model"].items():

@@ -153,9 +153,12 @@ def test_detector_resumes(scenes, detector_run, tmp_path):
 
     cfg = detector_run.parent.parent / "c.toml"
     run = shutil.copytree(detector_run.parent, tmp_path / "run")
+    with (run / "train_log.csv").open("a") as f:  # a step logged, then killed before its checkpoint
+        f.write("3,0.001,9.9\n")
     path = train_detector(scenes, run, cfg, steps=3)
     assert load_detector(path)[1]["step"] == 3
-    assert len((run / "train_log.csv").read_text().splitlines()) == 4  # the header, steps 1-2, then step 3
+    log = (run / "train_log.csv").read_text().splitlines()
+    assert [row.split(",")[0] for row in log[1:]] == ["1", "2", "3"] and "9.9" not in log[-1]  # the lost row went
     assert load_detector(detector_run)[1]["step"] == 2
 
 
