@@ -444,6 +444,21 @@ def trim_log(path: Path, step: int) -> int:
     return len(lines) - len(kept)
 
 
+def logged_wall_s(path: Path) -> float:
+    """The ``wall_s`` of a log's last row (0 without one): a resumed run counts its wall time on from there, so the
+    column stays the run's own clock across interruptions (the time between the last checkpoint and the
+    interruption, lost, is not counted)."""
+    if not path.exists() or not path.stat().st_size:
+        return 0.0
+    rows = list(csv.reader(path.read_text().splitlines()))
+    if len(rows) < 2 or "wall_s" not in rows[0] or not rows[-1]:
+        return 0.0
+    try:
+        return float(rows[-1][rows[0].index("wall_s")])
+    except (IndexError, ValueError):  # a row cut short by the interruption: the clock starts again
+        return 0.0
+
+
 def _open_log(path: Path, write_header: bool) -> tuple[Any, Any, list[str]]:
     """(file, csv writer, columns) of the run's train_log.csv, appended to; a log from before a column was added
     (repulsion, emd_fine) keeps its columns."""
@@ -536,7 +551,8 @@ def train(
     log_file, log, columns = _open_log(out / "train_log.csv", write_header=rank == 0)
     # the share of the dense cloud the pipeline's final FPS keeps (1 for PCN: exactly OUTPUT_POINTS already)
     fps_keep = min(1.0, OUTPUT_POINTS / (model.cfg.num_dense if arch == "s2unet" else model.cfg.num_fine))
-    t_start, t_last = time.time(), time.time()
+    t_last = time.time()
+    t_start = t_last - (logged_wall_s(out / "train_log.csv") if step else 0.0)
     bar = tqdm(total=cfg.steps, initial=step, disable=rank != 0, desc=f"train {arch}")
     while step < cfg.steps:
         lr, gamma = lr_at(step, cfg), gamma_at(step, cfg.gamma_ramp)

@@ -62,7 +62,7 @@ from model_core.pipelines.scene_decode import (
 from model_core.pipelines.scene_objects import group_object_points
 from model_core.synth.furniture import CLASSES
 from model_core.train import checks
-from model_core.train.completion import _dist_setup, resume, rng_states, save_atomic, trim_log
+from model_core.train.completion import _dist_setup, logged_wall_s, resume, rng_states, save_atomic, trim_log
 
 # ----------------------------------------------------------------------------------------------------------
 # configs
@@ -286,7 +286,8 @@ def _loop(
     header_done = log_path.exists() and log_path.stat().st_size > 0
     log_file = log_path.open("a", newline="") if rank == 0 else None
     log = csv.writer(log_file) if log_file is not None else None
-    t_start = t_last = time.time()
+    t_last = time.time()
+    t_start = t_last - (logged_wall_s(log_path) if step else 0.0)
 
     def save(states: list[dict[str, Any]] | None) -> None:
         state = {

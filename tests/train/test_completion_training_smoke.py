@@ -263,6 +263,21 @@ def test_trim_log_drops_the_rows_past_the_resumed_step(tmp_path):
     assert path.read_text() == "step,loss\n"
 
 
+def test_logged_wall_s_reads_the_last_row(tmp_path):
+    from model_core.train.completion import logged_wall_s
+
+    path = tmp_path / "train_log.csv"
+    assert logged_wall_s(path) == 0.0
+    path.write_text("step,wall_s\n")
+    assert logged_wall_s(path) == 0.0
+    path.write_text("step,lr,wall_s\n10,0.1,12.5\n20,0.1,30.25\n")
+    assert logged_wall_s(path) == 30.25
+    path.write_text("step,lr,wall_s\n10,0.1,12.5\n20,0.1\n")  # a row cut short
+    assert logged_wall_s(path) == 0.0
+    path.write_text("step,loss\n10,1\n")  # a log without the column
+    assert logged_wall_s(path) == 0.0
+
+
 def test_a_resumed_run_continues_exactly_as_an_uninterrupted_one(cars, tmp_path):
     """Stopped at a checkpoint and resumed, a run ends with the weights, optimiser state and logged losses of the
     same run never stopped: the checkpoint carries the random state (data order, subsets), not only the step."""
@@ -285,6 +300,8 @@ def test_a_resumed_run_continues_exactly_as_an_uninterrupted_one(cars, tmp_path)
             assert torch.equal(v, b["optimizer"]["state"][k][name]), (k, name)
     rows = [list(csv.DictReader((tmp_path / d / "train_log.csv").open())) for d in ("straight", "resumed")]
     assert [r["step"] for r in rows[1]] == ["1", "2", "3", "4"]
+    walls = [float(r["wall_s"]) for r in rows[1]]
+    assert walls == sorted(walls) and walls[2] >= walls[1]  # the resumed run's clock goes on from step 2's
     assert [(r["loss"], r["cd_fine"]) for r in rows[0]] == [(r["loss"], r["cd_fine"]) for r in rows[1]]
     load_checkpoint(tmp_path / "resumed" / "last.pt")  # the random state does not stop a weights-only load
 
