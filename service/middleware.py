@@ -19,7 +19,7 @@ from typing import Any
 from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import BodyTimeout, BodyTooLarge, UnsupportedMediaType, internal_error, response_for
+from service.errors import BodyTimeout, BodyTooLarge, NotReady, UnsupportedMediaType, internal_error, response_for
 from service.logs import request_id
 from service.metrics import Metrics
 
@@ -120,6 +120,12 @@ class RequestContextMiddleware:
                 if started:  # context, so it carries the request id and so does the traceback's log record
                     raise
                 await internal_error(exc, scope.get("path", ""))(scope, receive, send_with_id)
+            except asyncio.CancelledError:  # only the server cancels a request's task: uvicorn, when its
+                if not started:  # graceful-shutdown timeout runs out. Its own answer would be a plain-text 500
+                    gone = NotReady("the server shut down before this request finished; send it again",
+                                    headers={"Connection": "close", "Retry-After": "1"})
+                    await response_for(gone, scope.get("path", ""))(scope, receive, send_with_id)
+                raise
         finally:
             elapsed = time.perf_counter() - t0
             self.metrics.http_in_flight.dec()

@@ -460,3 +460,61 @@ def test_the_input_points_histogram_resolves_scenes_up_to_their_limit(make_setti
     assert top >= limit  # the largest scene allowed is in a bucket of its own, not only in +Inf
     assert metrics.registry.get_sample_value("pcs_input_points_bucket", {"le": "200000.0"}) == 0
     assert metrics.registry.get_sample_value("pcs_input_points_bucket", {"le": f"{top:.1f}"}) == 2
+
+
+def _read_answer(sock, deadline_s: float = 20.0) -> bytes:
+    import time
+
+    sock.settimeout(0.5)
+    data, end = b"", time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        try:
+            chunk = sock.recv(65536)
+        except TimeoutError:
+            continue
+        if not chunk:
+            break
+        data += chunk
+    return data
+
+
+def test_a_request_cut_off_by_the_graceful_shutdown_timeout_gets_a_json_503(pipeline, scene_pipeline, make_settings):
+    """uvicorn cancels what still runs when --timeout-graceful-shutdown is over; its own answer to such a request
+    is a plain-text 500. Here a real uvicorn (1 s timeout) shuts down under an upload that stalled half way: the
+    client gets the service's JSON 503 with the request id, and the server stops."""
+    import json
+    import socket
+    import time
+
+    import uvicorn
+
+    from bench.server import listen
+
+    app = create_app(make_settings(), pipeline_factory=lambda _: pipeline, scene_factory=lambda _: scene_pipeline)
+    sock = listen()
+    port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, log_level="critical", timeout_graceful_shutdown=1))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    try:
+        end = time.monotonic() + 60
+        while not server.started and time.monotonic() < end:
+            time.sleep(0.05)
+        assert server.started
+        client = socket.create_connection(("127.0.0.1", port))
+        client.sendall(b"POST /complete HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
+                       b"X-Request-ID: cut-off-1\r\nContent-Length: 1200\r\n\r\n" + bytes(120))  # 10% of it
+        time.sleep(0.5)  # the request is in the app, waiting for the rest of its body
+        server.should_exit = True
+        answer = _read_answer(client)
+        client.close()
+    finally:
+        server.should_exit = True
+        thread.join(30)
+        sock.close()
+    assert not thread.is_alive()
+    head, _, body = answer.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 503"), answer[:300]
+    assert b"x-request-id: cut-off-1" in head.lower() and b"application/json" in head.lower()
+    error = json.loads(body)["error"]
+    assert error["code"] == "not_ready" and "shut down" in error["message"]
