@@ -5,7 +5,8 @@ at once, with a Retry-After), runs at most ``max_concurrency`` of them in its ow
 deadline from the moment its decoded input is handed over (``InferenceTimeout``; the upload before that has its own
 limit, ``BodyLimitMiddleware``). A slot stays taken until its thread really finishes, even after a timeout, so a
 timed-out request never lets more work onto the CPUs than configured. A request whose client has hung up
-(``admit``'s ``disconnected``, asked every ``poll_s`` while the request waits, and once more when its slot comes)
+(``admit``'s ``disconnected``, asked while the request waits, first after ``poll_s`` and then at intervals that
+double up to ``poll_max_s``, and once more when its slot comes)
 gives its place back without running (``ClientGone``), or, once running, stops at its work's next check
 (``Ticket.expired``). Nothing here sees an HTTP request.
 """
@@ -71,9 +72,12 @@ class Ticket:
 
 class InferenceQueue:
     def __init__(self, max_concurrency: int, queue_size: int, timeout_s: float, retry_after_s: int,
-                 metrics: Metrics, poll_s: float = 0.1) -> None:
+                 metrics: Metrics, poll_s: float = 0.1, poll_max_s: float = 1.0) -> None:
         self.max_concurrency = max_concurrency
-        self.poll_s = poll_s  # how often a waiting request asks whether its client is still there
+        # how often a waiting request asks whether its client is still there: after poll_s, then at doubling
+        # intervals up to poll_max_s, so that hundreds of long waits do not keep the event loop busy
+        self.poll_s = poll_s
+        self.poll_max_s = max(poll_s, poll_max_s)
         self.capacity = max_concurrency + queue_size
         self.timeout_s = timeout_s
         self.retry_after_s = retry_after_s
@@ -114,18 +118,21 @@ class InferenceQueue:
 
     async def _await(self, ticket: Ticket, future: asyncio.Future[T], deadline: float) -> T:
         """``future``'s result, TimeoutError at the loop time ``deadline``, or ClientGone as soon as the ticket's
-        client has hung up (asked every ``poll_s``). Leaves ``future`` running when it gives up."""
+        client has hung up (asked after ``poll_s``, then at doubling intervals up to ``poll_max_s``). Leaves
+        ``future`` running when it gives up."""
         loop = asyncio.get_running_loop()
+        interval = self.poll_s
         while True:
             remaining = deadline - loop.time()
             if remaining <= 0:
                 raise TimeoutError
-            wait = remaining if ticket.disconnected is None else min(remaining, self.poll_s)
+            wait = remaining if ticket.disconnected is None else min(remaining, interval)
             done, _ = await asyncio.wait({future}, timeout=wait)
             if done:
                 return future.result()
             if await self._client_gone(ticket):
                 raise ClientGone("the client closed the connection before its answer was ready")
+            interval = min(2.0 * interval, self.poll_max_s)
 
     async def _client_gone(self, ticket: Ticket) -> bool:
         """Whether the ticket's client has hung up; if so the ticket is marked gone (the work stops at its next

@@ -480,3 +480,17 @@ def test_synth_bench_times_each_step_once_per_seed(capsys):
     rows = [ln.strip("| ").split(" | ") for ln in capsys.readouterr().out.splitlines()[2:]]
     assert [r[0].split(" (")[0] for r in rows] == ["vehicle mesh", "car example", "room"]
     assert all(r[1] == "1" and float(r[2]) > 0 for r in rows)
+
+
+def test_queue_poll_measures_both_schedules_and_refuses_bad_counts(capsys):
+    """`python -m bench.queue_poll`: one row per number of waiting requests, a CPU share for each schedule."""
+    from bench.queue_poll import main
+
+    assert main(["--waiting", "3", "--seconds", "0.5", "--warmup", "0.2"]) == 0
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| 3 |")]
+    assert len(rows) == 1
+    shares = [float(x) for x in rows[0].strip("|").split("|")[1:]]
+    assert len(shares) == 2 and all(0 <= s < 2 for s in shares)
+    for bad in (["--waiting", "0"], ["--seconds", "0"], ["--warmup", "nan"]):
+        with pytest.raises(SystemExit):
+            main(bad)

@@ -182,6 +182,34 @@ def test_a_client_gone_between_two_polls_costs_no_inference():
     queue.close()
 
 
+def test_a_waiting_request_asks_for_its_client_at_doubling_intervals_up_to_the_cap():
+    """The first hang-up check comes after poll_s, the next ones at doubling intervals up to poll_max_s: a request
+    that waits long asks about once a poll_max_s, so hundreds waiting do not keep the event loop busy."""
+    queue = InferenceQueue(1, 1, 30.0, 1, Metrics(), poll_s=0.02, poll_max_s=0.16)
+    asked: list[float] = []
+
+    async def scenario() -> None:
+        loop = asyncio.get_running_loop()
+
+        async def disconnected() -> bool:
+            asked.append(loop.time())
+            return len(asked) >= 7  # the client leaves at the 7th check
+
+        await queue._slots.acquire()  # someone else holds the only slot
+        t0 = loop.time()
+        async with queue.admit(disconnected) as ticket:
+            with pytest.raises(ClientGone):
+                await asyncio.wait_for(ticket.run(lambda: None), 10)
+        gaps = [b - a for a, b in zip([t0, *asked], asked, strict=False)]
+        expected = [0.02, 0.04, 0.08, 0.16, 0.16, 0.16, 0.16]
+        assert len(gaps) == 7
+        for gap, want in zip(gaps, expected, strict=True):
+            assert want - 0.005 <= gap <= want + 0.1, (gaps, expected)
+
+    asyncio.run(scenario())
+    queue.close()
+
+
 @pytest.mark.parametrize("how", ["hang-up", "cancel"])
 def test_running_work_stops_at_its_next_check_once_nobody_waits_for_it(how):
     """Once the client hangs up (the request is answered 499 at once) or uvicorn cancels the request (its
