@@ -431,12 +431,18 @@ LOG_COLUMNS = ["step", "lr", "gamma", "loss", "emd_coarse", "cd_fine", "sec_per_
 
 def trim_log(path: Path, step: int) -> int:
     """Drop the rows of a resumed run's ``train_log.csv`` past ``step``, the checkpoint it resumes from: they were
-    logged by steps whose work was lost, and the resumed run logs those steps again. Returns how many rows went;
-    the file is rewritten atomically, and only when something goes. The step is the first column (both trainers)."""
+    logged by steps whose work was lost, and the resumed run logs those steps again. A row cut short by the
+    interruption (no line end, or no step) goes too. Returns how many rows went; the file is rewritten atomically,
+    and only when something goes. The step is the first column (both trainers)."""
     if not path.exists() or not path.stat().st_size:
         return 0
+
+    def keep(line: str) -> bool:
+        first = line.split(",", 1)[0]
+        return line.endswith("\n") and first.isdigit() and int(first) <= step
+
     lines = path.read_text().splitlines(keepends=True)
-    kept = lines[:1] + [ln for ln in lines[1:] if not ln.strip() or int(ln.split(",", 1)[0]) <= step]
+    kept = lines[:1] + [ln for ln in lines[1:] if keep(ln)]
     if len(kept) < len(lines):
         from model_core.cli import write_atomic
 

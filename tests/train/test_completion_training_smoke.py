@@ -261,6 +261,8 @@ def test_trim_log_drops_the_rows_past_the_resumed_step(tmp_path):
     assert path.read_text() == "step,loss\n10,1\n20,2\n"
     assert trim_log(path, 20) == 0 and trim_log(path, 0) == 2
     assert path.read_text() == "step,loss\n"
+    path.write_text("step,loss\n10,1\nx,2\n20,2\n2")  # a damaged row, and a last one cut short mid-write
+    assert trim_log(path, 20) == 2 and path.read_text() == "step,loss\n10,1\n20,2\n"
 
 
 def test_logged_wall_s_reads_the_last_row(tmp_path):
