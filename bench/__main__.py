@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+from bench._cli import at_least
 from bench.clouds import partial_cloud
 from bench.load import FORMATS, check_answer, encode_body, overhead_in_turn, run_cell
 from bench.model import load_pipeline, ort_vs_eager, time_pipeline
@@ -59,15 +60,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         a.out = ROOT / "docs" / "results" / ("bench-quick.json" if a.quick else "bench.json")
     if a.md is None and not a.quick:
         a.md = ROOT / "docs" / "performance.md"
-    for name in ("threads", "concurrency", "requests", "requests_10k", "model_runs"):
-        if getattr(a, name) < 1:
-            p.error(f"--{name.replace('_', '-')}: expected >= 1, got {getattr(a, name)}")
-    if a.queue_size < 0:
-        p.error(f"--queue-size: expected >= 0, got {a.queue_size}")
+    # (--retry-cap: a client sleeps min(Retry-After, cap) after a 503, so 0 is allowed)
+    at_least(p, a, threads=1, concurrency=1, requests=1, requests_10k=1, model_runs=1, queue_size=0, retry_cap=0)
     if not (math.isfinite(a.cell_time) and a.cell_time > 0):
         p.error(f"--cell-time: expected a duration > 0 s, got {a.cell_time:g}")
-    if not (math.isfinite(a.retry_cap) and a.retry_cap >= 0):  # a client sleeps min(Retry-After, cap) after a 503
-        p.error(f"--retry-cap: expected a duration >= 0 s, got {a.retry_cap:g}")
     if not (a.models / "manifest.json").is_file():  # before minutes of model-only timing, not in the server's log
         p.error(f"--models: no manifest.json in {a.models} (expected the shipped models: manifest.json + .onnx)")
     return a

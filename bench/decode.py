@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from bench._cli import at_least
 from bench.report import machine_info
 
 
@@ -156,8 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=9)
     p.add_argument("--memory", action="store_true", help="also time and peak memory of decoding large bodies")
     a = p.parse_args(argv)
-    if a.runs < 1:
-        p.error("--runs: expected >= 1")
+    at_least(p, a, runs=1)
     info = machine_info()
     print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {info['cpu']}, median of {a.runs}\n")
     print("| format | points | body MiB | decode ms |\n|---|---|---|---|")

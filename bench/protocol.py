@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench._cli import at_least
 from bench.clouds import partial_cloud
 from bench.model import time_interleaved
 from bench.report import machine_info
@@ -46,9 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--threads", type=int, default=2)
     a = p.parse_args(argv)
-    for name in ("points", "num_points", "runs", "threads"):
-        if getattr(a, name) < 1:
-            p.error(f"--{name.replace('_', '-')}: expected >= 1")
+    at_least(p, a, points=1, num_points=1, runs=1, threads=1)
     points = np.ascontiguousarray(partial_cloud(a.points, seed=a.points), dtype="<f4")
     settings = {"PCS_MODEL_DIR": str(ROOT / "models"), "PCS_THREADS": str(a.threads), "PCS_LOG_LEVEL": "WARNING"}
     with Server(settings, cwd=ROOT) as srv, httpx.Client(base_url=srv.url, timeout=60) as http:

@@ -30,6 +30,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from bench._cli import at_least
 from bench.clouds import partial_cloud
 from bench.report import machine_info
 from bench.server import Server
@@ -209,8 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--models", type=Path, default=ROOT / "models")
     p.add_argument("--out", type=Path, default=None, help="results JSON (default: none)")
     a = p.parse_args(argv)
-    if min(a.rounds, a.requests, a.clients) < 1:
-        p.error("--rounds, --requests, --clients: expected >= 1")
+    at_least(p, a, rounds=1, requests=1, clients=1)
     env = {"PCS_MODEL_DIR": str(a.models), "PCS_THREADS": "1", "PCS_LOG_LEVEL": "WARNING", "OMP_NUM_THREADS": "1",
            "PCS_MAX_CONCURRENCY": str(SOAK_CONCURRENCY), "PCS_QUEUE_SIZE": "8",
            "PCS_BODY_TIMEOUT_S": str(STALL_TIMEOUT_S)}

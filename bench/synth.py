@@ -13,6 +13,7 @@ import argparse
 import time
 from collections.abc import Callable
 
+from bench._cli import at_least
 from bench.stats import summarize
 
 
@@ -35,8 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cars", type=int, default=10, help="seeds timed for the vehicle steps")
     p.add_argument("--scenes", type=int, default=3, help="seeds timed for the room")
     a = p.parse_args(argv)
-    if a.cars < 1 or a.scenes < 1:
-        p.error(f"--cars, --scenes: expected at least 1 each, got {a.cars} and {a.scenes}")
+    at_least(p, a, cars=1, scenes=1)
     base = SPLIT_SEED_BASE["val"]
     cars = [base + i for i in range(a.cars)]
     steps = {
