@@ -465,6 +465,15 @@ def logged_wall_s(path: Path) -> float:
         return 0.0
 
 
+def continue_log(path: Path, step: int, rank: int = 0) -> float:
+    """Ready a run's ``train_log.csv`` for a run starting at ``step`` (0 or a checkpoint's): rank 0 drops the rows
+    past it (``trim_log``; at 0, those of a run stopped before its first checkpoint). Returns the wall time the run's
+    clock goes on from (``logged_wall_s``; 0 for a run from step 0)."""
+    if rank == 0 and (dropped := trim_log(path, step)):
+        print(f"{path.name}: dropped {dropped} rows logged after the step-{step} checkpoint")
+    return logged_wall_s(path) if step else 0.0
+
+
 def _open_log(path: Path, write_header: bool) -> tuple[Any, Any, list[str]]:
     """(file, csv writer, columns) of the run's train_log.csv, appended to; a log from before a column was added
     (repulsion, emd_fine) keeps its columns."""
@@ -552,13 +561,12 @@ def train(
         torch.manual_seed(cfg.seed + rank + step)
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
-    if rank == 0 and (dropped := trim_log(out / "train_log.csv", step)):
-        print(f"train_log.csv: dropped {dropped} rows logged after the step-{step} checkpoint")
+    wall_before = continue_log(out / "train_log.csv", step, rank)
     log_file, log, columns = _open_log(out / "train_log.csv", write_header=rank == 0)
     # the share of the dense cloud the pipeline's final FPS keeps (1 for PCN: exactly OUTPUT_POINTS already)
     fps_keep = min(1.0, OUTPUT_POINTS / (model.cfg.num_dense if arch == "s2unet" else model.cfg.num_fine))
     t_last = time.time()
-    t_start = t_last - (logged_wall_s(out / "train_log.csv") if step else 0.0)
+    t_start = t_last - wall_before
     bar = tqdm(total=cfg.steps, initial=step, disable=rank != 0, desc=f"train {arch}")
     while step < cfg.steps:
         lr, gamma = lr_at(step, cfg), gamma_at(step, cfg.gamma_ramp)

@@ -62,7 +62,7 @@ from model_core.pipelines.scene_decode import (
 from model_core.pipelines.scene_objects import group_object_points
 from model_core.synth.furniture import CLASSES
 from model_core.train import checks
-from model_core.train.completion import _dist_setup, logged_wall_s, resume, rng_states, save_atomic, trim_log
+from model_core.train.completion import _dist_setup, continue_log, resume, rng_states, save_atomic
 
 # ----------------------------------------------------------------------------------------------------------
 # configs
@@ -279,15 +279,14 @@ def _loop(
         torch.manual_seed(cfg.seed + 1000 * rank + step)
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
     log_path = out / "train_log.csv"
-    if rank == 0 and (dropped := trim_log(log_path, step)):
-        print(f"train_log.csv: dropped {dropped} rows logged after the step-{step} checkpoint")
+    wall_before = continue_log(log_path, step, rank)
     # rank 0 alone opens the log; a header is written unless the file already has one (a file left empty by a run
     # stopped before its first row gets one too)
     header_done = log_path.exists() and log_path.stat().st_size > 0
     log_file = log_path.open("a", newline="") if rank == 0 else None
     log = csv.writer(log_file) if log_file is not None else None
     t_last = time.time()
-    t_start = t_last - (logged_wall_s(log_path) if step else 0.0)
+    t_start = t_last - wall_before
 
     def save(states: list[dict[str, Any]] | None) -> None:
         state = {
