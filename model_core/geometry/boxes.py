@@ -310,5 +310,6 @@ def box_iou_3d(a: Box3D, b: Box3D) -> float:
     ha, hb = a.size[2] / (2.0 * s_z), b.size[2] / (2.0 * s_z)
     dz = max(0.0, min(za + ha, zb + hb) - max(za - ha, zb - hb))
     inter = inter_bev * dz
-    union = float(np.prod(a.size[:2] / s_xy) * ha * 2.0 + np.prod(b.size[:2] / s_xy) * hb * 2.0) - inter
+    units = np.array([s_xy, s_xy, s_z])
+    union = float(np.prod(a.size / units) + np.prod(b.size / units)) - inter
     return float(np.clip(inter / union, 0.0, 1.0))
