@@ -32,17 +32,25 @@ def _gather(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(points, 1, idx.unsqueeze(-1).expand(-1, -1, 3))  # (B, N, 3)
 
 
+def chamfer_halves(a: torch.Tensor, b: torch.Tensor, squared: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two halves of the Chamfer distance, per sample: (mean_a min|a-b|, mean_b min|b-a|), each (B,); squared
+    distances with squared=True. For a point cloud `a` against its ground truth `b` they are accuracy (a -> b) and
+    completeness (b -> a)."""
+    if a.ndim != 3 or b.ndim != 3 or a.shape[-1] != 3 or b.shape[-1] != 3 or a.shape[0] != b.shape[0]:
+        raise ValueError(f"a, b: expected (B, N, 3) and (B, M, 3), got {tuple(a.shape)} and {tuple(b.shape)}")
+    d_ab = ((a - _gather(b, nearest_indices(a, b))) ** 2).sum(-1)  # (B, N)
+    d_ba = ((b - _gather(a, nearest_indices(b, a))) ** 2).sum(-1)  # (B, M)
+    if squared:
+        return d_ab.mean(1), d_ba.mean(1)
+    eps = 1e-12  # sqrt has an infinite gradient at 0
+    return (d_ab + eps).sqrt().mean(1), (d_ba + eps).sqrt().mean(1)
+
+
 def chamfer(a: torch.Tensor, b: torch.Tensor, squared: bool = False) -> torch.Tensor:
     """Per-sample Chamfer distance (B,).
 
     squared=False: CD-L1 = (mean_a min|a-b| + mean_b min|b-a|) / 2 (PCN convention);
     squared=True: CD-L2 = mean_a min|a-b|^2 + mean_b min|b-a|^2.
     """
-    if a.ndim != 3 or b.ndim != 3 or a.shape[-1] != 3 or b.shape[-1] != 3 or a.shape[0] != b.shape[0]:
-        raise ValueError(f"a, b: expected (B, N, 3) and (B, M, 3), got {tuple(a.shape)} and {tuple(b.shape)}")
-    d_ab = ((a - _gather(b, nearest_indices(a, b))) ** 2).sum(-1)  # (B, N)
-    d_ba = ((b - _gather(a, nearest_indices(b, a))) ** 2).sum(-1)  # (B, M)
-    if squared:
-        return d_ab.mean(1) + d_ba.mean(1)
-    eps = 1e-12  # sqrt has an infinite gradient at 0
-    return ((d_ab + eps).sqrt().mean(1) + (d_ba + eps).sqrt().mean(1)) / 2
+    ab, ba = chamfer_halves(a, b, squared)
+    return ab + ba if squared else (ab + ba) / 2

@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from model_core.data.cars import CarShards
-from model_core.losses.chamfer import chamfer
+from model_core.losses.chamfer import chamfer_halves
 from model_core.losses.emd import emd_subset
 from model_core.losses.repulsion import repulsion
 from model_core.nets.pcn import PCN, PCNConfig
@@ -69,6 +69,8 @@ class TrainConfig:
     repulsion_k: int = 4  # neighbours per point
     fine_emd: float = 0.0  # weight of an EMD term between the expanded points and their GT region (0 = off, the
     # paper's loss; PU-GAN's reconstruction loss for its dense output; docs/completion_experiments.md, stage 15)
+    completeness: float = 1.0  # weight of the fine Chamfer term's GT -> output half against its output -> GT half
+    # (1 = plain CD-L1, the paper's loss; the term is (accuracy + w completeness) / (1 + w); stage 18)
     init_from: str = ""  # warm start: a checkpoint whose matching weights start a new run (see warm_start)
     checkpoint_every: int = 200
     log_every: int = 10
@@ -82,7 +84,7 @@ class TrainConfig:
             self, "train",
             positive=("steps", "batch_size", "decay_every", "input_points", "gt_points", "coarse_subset",
                       "emd_subset", "repulsion_k", "checkpoint_every", "log_every"),
-            non_negative=("seed", "threads"), positive_float=("lr", "repulsion_h"),
+            non_negative=("seed", "threads"), positive_float=("lr", "repulsion_h", "completeness"),
             non_negative_float=("lr_min", "repulsion", "fine_emd"))
         checks.above("train", "lr_decay", self.lr_decay, 0.0, 1.0)
         ramp = self.gamma_ramp
@@ -401,7 +403,8 @@ def step_losses(net: nn.Module, model: S2UNet | PCN, inputs: torch.Tensor, gt: t
                 gamma: float, fps_keep: float, rng: np.random.Generator) -> dict[str, torch.Tensor]:
     """One training step's loss and its terms, {loss, emd_coarse, cd_fine, repulsion, emd_fine}: the expanded coarse
     points (a random set or a ball, `coarse_subset` of them), EMD(coarse, GT subset) + gamma * CD-L1(fine, the GT
-    region they stand for) (+ repulsion) (+ EMD(fine, that region)). ``net`` is ``model`` or its DDP wrapper."""
+    region they stand for; its completeness half weighted by `completeness`) (+ repulsion) (+ EMD(fine, that
+    region)). ``net`` is ``model`` or its DDP wrapper."""
     if cfg.coarse_region == "ball":  # placed on this step's coarse cloud (one more encoder pass, no gradient)
         with torch.no_grad():
             subset = ball_subset(model.coarse(model.encoder(inputs)), cfg.coarse_subset, rng)
@@ -412,8 +415,10 @@ def step_losses(net: nn.Module, model: S2UNet | PCN, inputs: torch.Tensor, gt: t
     emd = emd_subset(coarse, gt_sub, cfg.emd_subset).mean()
     scored = fps_kept(fine, fps_keep) if cfg.fine_fps else fine
     region = expanded_region(gt, coarse, subset, cfg.gt_points, rng)
-    cd = chamfer(scored, region).mean()
-    loss = emd + gamma * cd
+    accuracy, completeness = (h.mean() for h in chamfer_halves(scored, region))
+    cd = (accuracy + completeness) / 2  # CD-L1, logged as cd_fine whatever the weight
+    w = cfg.completeness
+    loss = emd + gamma * (cd if w == 1 else (accuracy + w * completeness) / (1 + w))
     rep = torch.zeros((), device=inputs.device)
     if cfg.repulsion:
         rep = repulsion(fine, cfg.repulsion_h, cfg.repulsion_k).mean()

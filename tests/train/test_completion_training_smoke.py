@@ -391,3 +391,41 @@ def test_the_fine_emd_term_adds_its_weight_times_the_emd_of_the_expanded_points(
     torch.testing.assert_close(on["loss"], off["loss"] + 0.5 * on["emd_fine"])
     on["emd_fine"].backward()
     assert net.head[2].weight.grad.abs().sum() > 0
+
+
+def test_the_completeness_weight_reweights_only_the_gt_to_output_half_of_the_fine_chamfer_term():
+    """`completeness` = w makes the fine term (accuracy + w completeness) / (1 + w) of the same two halves: w = 1 is
+    the plain CD-L1 the paper trains with, the logged cd_fine stays CD-L1 whatever w, and the other terms do not
+    move."""
+    import numpy as np
+
+    from model_core.losses.chamfer import chamfer, chamfer_halves
+    from model_core.nets.s2unet import S2UNet, S2UNetConfig
+    from model_core.train.completion import TrainConfig, step_losses
+
+    torch.manual_seed(0)
+    net = S2UNet(S2UNetConfig(num_coarse=32, up_ratio=4, latent=64, channels=8, knn=4))
+    inputs, gt = torch.randn(2, 40, 3) * 0.2, torch.randn(2, 256, 3) * 0.2
+    terms = {}
+    for w in (1.0, 3.0):
+        torch.manual_seed(0)
+        terms[w] = step_losses(net, net, inputs, gt, TrainConfig(gt_points=64, coarse_subset=8, completeness=w),
+                               0.5, 1.0, np.random.default_rng(0))
+    plain, weighted = terms[1.0], terms[3.0]
+    for k in ("emd_coarse", "cd_fine", "repulsion"):
+        assert torch.equal(plain[k], weighted[k]), k
+    # the two halves, from the plain run's loss and CD-L1: cd = (a + c) / 2, loss = emd + gamma * cd
+    cd, emd = plain["cd_fine"], plain["emd_coarse"]
+    torch.testing.assert_close(plain["loss"], emd + 0.5 * cd)
+    # weighted: emd + gamma (a + 3 c) / 4 = emd + gamma (2 cd + 2 c) / 4, so c is read back from the two losses
+    c = (weighted["loss"] - emd) / 0.5 * 2 - cd
+    a = 2 * cd - c
+    assert a > 0 and c > 0 and not torch.isclose(a, c)  # the weight changed the loss: the halves differ here
+    # and the halves are what chamfer_halves gives, which chamfer sums
+    x, y = torch.randn(2, 50, 3), torch.randn(2, 70, 3)
+    ab, ba = chamfer_halves(x, y)
+    torch.testing.assert_close(chamfer(x, y), (ab + ba) / 2)
+    torch.testing.assert_close(ab, torch.cdist(x, y).min(2).values.mean(1))
+    torch.testing.assert_close(ba, torch.cdist(y, x).min(2).values.mean(1))
+    with pytest.raises(ValueError, match="completeness"):
+        TrainConfig(completeness=0)
