@@ -8,7 +8,7 @@ PORT    ?= $(or $(PCS_PORT),8000)
 # the installers themselves, pinned like everything else (a fresh clone gets the same ones every time)
 BOOTSTRAP := pip==26.3.1 setuptools==84.2.1 wheel==0.48.0
 
-.PHONY: serve test lint venv-serve venv-dev clean gallery
+.PHONY: serve test lint venv-serve venv-dev clean gallery examples
 
 # Runtime only (no torch): what the service needs.
 $(BIN)/.serve-installed: pyproject.toml
@@ -17,12 +17,17 @@ $(BIN)/.serve-installed: pyproject.toml
 	$(BIN)/pip install -q -e '.[serve]'
 	touch $@
 
-# Everything the tests need: serve + train (torch 2.13.0 CPU) + dev tools.
+# serve + the simulated scanners' ray caster (open3d, the `scan` extra): enough for `make examples`, still no torch.
+$(BIN)/.scan-installed: $(BIN)/.serve-installed
+	$(BIN)/pip install -q -e '.[serve,scan]'
+	touch $@
+
+# Everything the tests need: serve + train (torch 2.13.0 CPU, and scan) + dev tools.
 $(BIN)/.dev-installed: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
 	$(BIN)/pip install -q $(BOOTSTRAP)
 	$(BIN)/pip install -q -e '.[serve,train,dev]'
-	touch $(BIN)/.serve-installed $@
+	touch $(BIN)/.serve-installed $(BIN)/.scan-installed $@
 
 venv-serve: $(BIN)/.serve-installed
 venv-dev: $(BIN)/.dev-installed
@@ -41,6 +46,10 @@ test: $(BIN)/.dev-installed
 	$(BIN)/ruff check .
 	$(BIN)/mypy $(TYPED)
 	$(BIN)/python -m pytest
+
+# the README's example requests (a held-out car's LiDAR crop and box, a scanned room) into examples/
+examples: $(BIN)/.scan-installed
+	$(BIN)/python -m model_core.synth examples --out examples
 
 gallery: $(BIN)/.dev-installed
 	$(BIN)/python -m model_core.synth gallery --out docs/img

@@ -1,6 +1,6 @@
 """Request-body decoding alone: every body format /complete reads, at 2048 and 200,000 points.
 
-    python -m bench.decode [--runs 9] [--memory]
+    python -m bench.decode [--runs 9] [--memory [--match TEXT]]
 
 Times the service's own decoders (`service.codecs`: the functions a request's body goes through before it reaches
 the pipeline) on a synthetic cloud written in each format, median of `--runs` after one warm-up. Decoding runs in
@@ -95,6 +95,16 @@ def _json_batch() -> bytes:
     return b'{"items": [' + b",".join([item] * 40) + b"]}"
 
 
+def _one_long_row() -> bytes:
+    return b" 0.1" * (59 * 2**20 // 4)  # 15.5 M values on one line: a 59 MiB row
+
+
+def _wide_rows_bad_last() -> bytes:
+    text = io.BytesIO()
+    np.savetxt(text, np.random.default_rng(0).normal(size=(100_000, 100)), fmt="%.3f")
+    return text.getvalue() + b"1 2 x\n"  # numpy refuses it at the end: the line-by-line path reads it all again
+
+
 # (name, decoder kind, body builder): bodies whose parsing the size guards bound (docs/service.md#errors)
 MEMORY_CASES = [
     ("JSON, 200,000 points (the largest valid /complete body)", "json",
@@ -112,6 +122,14 @@ MEMORY_CASES = [
     ("ASCII PCD, 3 M points", "file:s.pcd",
      lambda: b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 3000000\nHEIGHT 1\n"
              b"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3000000\nDATA ascii\n" + _three_million_rows()),
+    ("ASCII PLY, 1 vertex declared, one 59 MiB row", "ply",
+     lambda: b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
+             b"end_header\n" + _one_long_row() + b"\n"),
+    (".xyz upload, one 59 MiB line", "file:s.xyz", lambda: b"1 2 3\n" + _one_long_row() + b"\n"),
+    ("ASCII PCD, POINTS 1, one 59 MiB row", "file:s.pcd",
+     lambda: b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA ascii\n"
+             + _one_long_row() + b"\n"),
+    (".xyz upload, 100,000 lines of 100 values, a bad one last", "file:s.xyz", _wide_rows_bad_last),
 ]
 
 _MEASURE = """
@@ -133,14 +151,14 @@ print(status, time.perf_counter() - t0, peak_mb() - base)
 """
 
 
-def decode_memory() -> list[dict]:
-    """Peak RSS growth (MB, Linux VmHWM) of decoding each MEMORY_CASES body, each in a fresh process that reads the
-    body from a file first (so building the body does not count)."""
+def decode_memory(match: str = "") -> list[dict]:
+    """Peak RSS growth (MB, Linux VmHWM) of decoding each MEMORY_CASES body whose name holds ``match``, each in a
+    fresh process that reads the body from a file first (so building the body does not count)."""
     import subprocess
     import tempfile
 
     rows = []
-    for name, kind, build in MEMORY_CASES:
+    for name, kind, build in (case for case in MEMORY_CASES if match in case[0]):
         with tempfile.NamedTemporaryFile(suffix=".json") as f:
             body = build()
             f.write(body)
@@ -156,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.decode", description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", type=int, default=9)
     p.add_argument("--memory", action="store_true", help="also time and peak memory of decoding large bodies")
+    p.add_argument("--match", default="", help="with --memory: only the bodies whose name holds this text")
     a = p.parse_args(argv)
     at_least(p, a, runs=1)
     info = machine_info()
@@ -165,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {r['format']} | {r['points']} | {r['body_mib']:.2f} | {r['median_ms']:.1f} |")
     if a.memory:
         print("\n| body | MiB | result | s | peak RSS growth MB |\n|---|---|---|---|---|")
-        for r in decode_memory():
+        for r in decode_memory(a.match):
             print(f"| {r['body']} | {r['body_mib']:.1f} | {r['result']} | {r['seconds']:.2f} | "
                   f"{r['peak_growth_mb']:.0f} |")
     return 0

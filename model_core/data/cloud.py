@@ -74,6 +74,32 @@ def count_lines(data: bytes) -> int:
     return breaks + (bool(data) and not data.endswith((b"\n", b"\r", *_OTHER_LINE_BREAKS)))
 
 
+# The longest line a text reader takes: a point's row of 1024 values of 25 characters is 25 KiB. The readers (numpy,
+# plyfile, the table's slow path) hold a line's values as one object each before they can refuse a row: one line of
+# 59 MiB, its header declaring one vertex, took 2.4 GB to refuse.
+MAX_LINE_BYTES = 2**20
+_LINE_PIECE = 8 * 2**20  # bytes scanned at a time for line breaks
+
+
+def check_line_lengths(data: bytes, label: str, start: int = 0) -> None:
+    """ValueError when a line of text ``data`` after byte ``start`` (lines end at \n or \r) is longer than
+    MAX_LINE_BYTES; checked before the text is parsed, in 8 MiB pieces (no copy of the text)."""
+    piece = _LINE_PIECE
+    last = start - 1  # the last line break seen (before the first line: start - 1)
+    for lo in range(start, len(data), piece):
+        b = np.frombuffer(data, dtype=np.uint8, count=min(piece, len(data) - lo), offset=lo)
+        ends = np.flatnonzero((b == 10) | (b == 13)) + lo  # (L,) the piece's line breaks
+        lengths = np.diff(ends, prepend=last) - 1  # (L,) the lines they end
+        long = np.flatnonzero(lengths > MAX_LINE_BYTES)
+        if long.size:
+            last = int(ends[long[0]] - lengths[long[0]] - 1)
+        elif ends.size:
+            last = int(ends[-1])
+        if long.size or lo + len(b) - last - 1 > MAX_LINE_BYTES:  # a line ended, or one still open, too long
+            raise ValueError(f"{label}: a line longer than {MAX_LINE_BYTES} bytes (from byte {last + 1}); expected "
+                             "text lines of at most that (one point, or one element, a line)")
+
+
 def open_sink(sink: str | os.PathLike[str] | BinaryIO) -> tuple[BinaryIO, bool]:
     """A binary stream for ``sink`` (a path or a stream); the flag says whether the caller must close it."""
     if isinstance(sink, str | os.PathLike):

@@ -12,11 +12,13 @@ from __future__ import annotations
 import io
 import os
 import re
+from array import array
+from collections.abc import Iterator
 from pathlib import PurePath
 
 import numpy as np
 
-from model_core.data.cloud import PointCloud, Source, check_cloud, read_source, source_label
+from model_core.data.cloud import PointCloud, Source, check_cloud, check_line_lengths, read_source, source_label
 from model_core.data.kitti import read_float32_bin
 from model_core.data.npy import read_npy
 from model_core.data.pcd import read_pcd
@@ -71,15 +73,22 @@ def cloud_from_columns(values: np.ndarray, label: str) -> PointCloud:
     return PointCloud(points, colors, extra)
 
 
+# line breaks to str.splitlines() (and count_lines) that numpy's text reader takes for spaces within a row: a table
+# holding one goes the line-aware way, so that "1 2 3\f4 5 6" is two points, as the service's line count says
+_BREAKS_NUMPY_JOINS = re.compile(rb"[\x0b\x0c\x1c-\x1e]")
+
+
 def _read_table(data: bytes, label: str) -> np.ndarray:
     """Rows of numbers split by commas or whitespace, ``#`` and ``//`` comments skipped -> (N, C) float64.
 
     numpy's C parser reads well-formed tables (the Python split below took 13 s and 1.3 GB for a 56 MiB file);
-    anything it refuses is read again the slow way, which names what is wrong."""
+    anything it refuses is read again line by line, which names what is wrong, into one float64 buffer (8 bytes a
+    value, where the text takes at least 2). Lines longer than MAX_LINE_BYTES are refused first."""
+    check_line_lengths(data, label)
     # an empty field before a value ("1,2,,4", ",1,2") would vanish in the whitespace split and shift the next
     # values into its column: refused (the slow path below names the line); a trailing comma shifts nothing
     empty_field = re.search(rb"(^|[\r\n])[ \t]*,|,[ \t]*,", data) is not None
-    if not empty_field:
+    if not empty_field and not _BREAKS_NUMPY_JOINS.search(data):
         try:
             table = np.loadtxt(io.BytesIO(data.replace(b",", b" ")), comments=("#", "//"), ndmin=2)
             return table if table.size else np.zeros((0, 3), dtype=np.float64)
@@ -89,24 +98,48 @@ def _read_table(data: bytes, label: str) -> np.ndarray:
         text = data.decode("utf-8")
     except UnicodeDecodeError as err:
         raise ValueError(f"{label}: not a text file ({err})") from err
-    rows = []
-    for number, line in enumerate(text.splitlines(), 1):
+    values = array("d")  # the rows' values, one after another
+    width = 0
+    for number, line in enumerate(split_lines(text), 1):
         if line.lstrip().startswith(("#", "//")):
             continue
         if "," in line and any(not field.strip() for field in line.split(",")[:-1]):
             raise ValueError(f"{label}: line {number}: an empty field between commas ({line.strip()[:80]!r})")
         row = line.replace(",", " ").split()
-        if row:
-            rows.append(row)
-    if not rows:
+        if not row:
+            continue
+        if width and len(row) != width:
+            raise ValueError(f"{label}: line {number} has {len(row)} values, the rows before it {width}")
+        width = len(row)
+        try:
+            values.extend(map(float, row))
+        except ValueError:
+            bad = next(v for v in row if not _is_float(v))
+            raise ValueError(f"{label}: line {number}: non-numeric value {bad[:40]!r}") from None
+    if not width:
         return np.zeros((0, 3), dtype=np.float64)
-    widths = {len(r) for r in rows}
-    if len(widths) != 1:
-        raise ValueError(f"{label}: rows have different numbers of values {sorted(widths)}")
+    return np.frombuffer(values, dtype=np.float64).reshape(-1, width)  # (N, C)
+
+
+_LINE_BREAK = re.compile("\r\n|[\n\r\x0b\x0c\x1c-\x1e\x85\u2028\u2029]")  # every break str.splitlines() knows
+
+
+def split_lines(text: str) -> Iterator[str]:
+    """The lines of ``str.splitlines()``, one at a time: a table's slow path keeps one line, not all of them."""
+    start = 0
+    for brk in _LINE_BREAK.finditer(text):
+        yield text[start : brk.start()]
+        start = brk.end()
+    if start < len(text):
+        yield text[start:]
+
+
+def _is_float(text: str) -> bool:
     try:
-        return np.array(rows, dtype=np.float64)  # (N, C)
-    except ValueError as err:
-        raise ValueError(f"{label}: non-numeric value: {err}") from err
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def load_points(

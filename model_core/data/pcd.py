@@ -25,6 +25,7 @@ from model_core.data.cloud import (
     PointCloud,
     Source,
     check_cloud,
+    check_line_lengths,
     open_sink,
     read_source,
     writable_colors,
@@ -41,17 +42,21 @@ MAX_VALUES_PER_POINT = 1024  # the widest PCL point type, the ESF descriptor, ha
 
 def _header(data: bytes, label: str) -> tuple[list[str], int]:
     """The PCD header lines up to and including DATA (comments dropped) and the offset of the data after them;
-    raises when there is no DATA line."""
+    raises when there is no DATA line. The lines are the ones pypcd4 reads (split at \n, UTF-8, stripped, the
+    first to start with "DATA" in capitals the last), so that the sizes checked here are the sizes it reads."""
     end = 0
     lines: list[str] = []
     while end < len(data) and len(lines) < 64:
         stop = data.find(b"\n", end)
         stop = len(data) if stop < 0 else stop
-        line = data[end:stop].decode("utf-8", errors="replace").strip()
+        try:
+            line = data[end:stop].decode("utf-8").strip()
+        except UnicodeDecodeError as err:
+            raise ValueError(f"{label}: PCD header line at byte {end} is not UTF-8 ({err.reason})") from None
         end = stop + 1
         if line and not line.startswith("#"):
             lines.append(line)
-            if line.upper().startswith("DATA"):
+            if line.startswith("DATA"):
                 return lines, end
     raise ValueError(f"{label}: not a PCD file (no DATA line in the header)")
 
@@ -66,7 +71,7 @@ def declared_points(data: bytes) -> int | None:
     """The point count a PCD header declares (POINTS, else WIDTH x HEIGHT), from the header alone; None without a
     readable one. Lets a caller refuse a file that is too large before any of it is parsed."""
     try:
-        return _points({line.split()[0].upper(): line.split()[1:] for line in _header(data, "pcd")[0]})
+        return _points(_check_header(_header(data, "pcd")[0], "pcd"))
     except (ValueError, KeyError, IndexError):
         return None
 
@@ -91,6 +96,9 @@ def _row_bytes(header: dict[str, list[str]]) -> int:
 
 
 def _check_header(lines: list[str], label: str) -> dict[str, list[str]]:
+    for line in lines:  # pypcd4 takes a keyword in any letters: "POINTſ" would be POINTS here and nothing there
+        if not line.split()[0].isascii():
+            raise ValueError(f"{label}: PCD header line {line[:40]!r}: expected an ASCII keyword")
     header = {line.split()[0].upper(): line.split()[1:] for line in lines}
     for key in ("FIELDS", "SIZE", "TYPE", "WIDTH", "DATA"):
         if key not in header:
@@ -182,6 +190,8 @@ def _decode(data: bytes, label: str) -> PointCloud:
     lines, offset = _header(data, label)
     header = _check_header(lines, label)
     _check_data_size(data, offset, header, label)
+    if header["DATA"][0].lower() == "ascii":
+        check_line_lengths(data, label, offset)
     try:
         cloud = pypcd4.PointCloud.from_fileobj(io.BufferedReader(io.BytesIO(data)))
     except (ValueError, RuntimeError, TypeError, KeyError, IndexError, struct.error) as err:

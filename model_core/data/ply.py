@@ -27,6 +27,7 @@ from model_core.data.cloud import (
     PointCloud,
     Source,
     check_cloud,
+    check_line_lengths,
     open_sink,
     read_source,
     writable_colors,
@@ -98,6 +99,11 @@ def _read_binary(data: bytes) -> plyfile.PlyData:
     return ply
 
 
+# what plyfile's header parser also splits words on (str.split), beside spaces and tabs: a line written with one
+# of them would be read by plyfile and missed by _ELEMENT, its count never checked
+_OTHER_BLANKS = re.compile(rb"[\x0b\x0c\x1c-\x1f]")
+
+
 def _layout(data: bytes) -> tuple[plyfile.PlyData, list[int], int] | None:
     """(the header's elements and properties, each element's declared count, where the data starts), read from the
     header alone (its counts set to 0 for plyfile); None when there is no end_header line."""
@@ -105,6 +111,10 @@ def _layout(data: bytes) -> tuple[plyfile.PlyData, list[int], int] | None:
     if end is None:
         return None
     header = data[:end]
+    blank = _OTHER_BLANKS.search(header)
+    if blank:
+        raise ValueError(f"the header holds the control character {blank.group()!r} at byte {blank.start()}; "
+                         "expected words separated by spaces or tabs")
     counts = [n for _name, n in _element_counts(header)]
     layout = plyfile.PlyData.read(io.BytesIO(_ELEMENT.sub(rb"\g<1>0", header)))
     if len(counts) != len(layout.elements):  # an element line the pattern does not see
@@ -132,7 +142,9 @@ def _ascii_vertices(data: bytes, layout: plyfile.PlyData, counts: list[int], end
 def _check_counts(data: bytes, layout: plyfile.PlyData, counts: list[int], end: int, label: str) -> None:
     """plyfile allocates every element's declared rows before it reads them (an 'element face 10000000000' line
     asks for ~100 GB): refuse a header whose counts need more bytes than the file has after it. A binary row takes
-    at least its scalars' sizes and its lists' length fields; an ASCII row two characters per value."""
+    at least its scalars' sizes and its lists' length fields; an ASCII row two characters per value. A row of an
+    element without properties is counted as one byte, not none: plyfile's general path still visits each row (a
+    260-byte file declaring 10^12 of them would take it hours)."""
     need = 0
     for element, count in zip(layout.elements, counts, strict=True):
         if layout.text:
@@ -140,26 +152,32 @@ def _check_counts(data: bytes, layout: plyfile.PlyData, counts: list[int], end: 
         else:
             row = sum(np.dtype(p.len_dtype if isinstance(p, plyfile.PlyListProperty) else p.val_dtype).itemsize
                       for p in element.properties)
-        need += count * row
+        need += count * max(row, 1)
     if need > len(data) - end + 1:  # + 1: the last ASCII row may lack its newline
         declared = ", ".join(f"{n} {e.name}" for e, n in zip(layout.elements, counts, strict=True))
-        raise ValueError(f"{label}: the PLY header declares {declared} rows, at least {need} bytes, and the file "
-                         f"holds {len(data) - end} after the header (truncated?)")
+        raise ValueError(f"{label}: malformed PLY: the header declares {declared} rows, at least {need} bytes, and "
+                         f"the file holds {len(data) - end} after the header (truncated?)")
 
 
 def _parse(data: bytes, label: str, vertices_only: bool = False) -> plyfile.PlyData:
     if not data.startswith(b"ply"):
         raise ValueError(f"{label}: not a PLY file (it does not start with 'ply')")
+    errors = (plyfile.PlyParseError, ValueError, TypeError, IndexError, EOFError, OverflowError)
     try:
         header = _layout(data)
-        if header is None:  # never handed to plyfile: its counts could not be checked against the file's size
-            raise ValueError("no end_header line")
-        _check_counts(data, *header, label)
+    except errors as err:
+        raise ValueError(f"{label}: malformed PLY: {err}") from err
+    if header is None:  # never handed to plyfile: its counts could not be checked against the file's size
+        raise ValueError(f"{label}: malformed PLY: no end_header line")
+    _check_counts(data, *header, label)
+    if header[0].text:  # one element row a line, split into one object a value
+        check_line_lengths(data, f"{label}: malformed PLY", header[2])
+    try:
         if not header[0].text:
             return _read_binary(data)
         fast = _ascii_vertices(data, *header) if vertices_only else None
         return fast if fast is not None else plyfile.PlyData.read(io.BytesIO(data))
-    except (plyfile.PlyParseError, ValueError, TypeError, IndexError, EOFError, OverflowError) as err:
+    except errors as err:
         raise ValueError(f"{label}: malformed PLY: {err}") from err
 
 
@@ -220,6 +238,10 @@ def _triangles(ply: plyfile.PlyData, n_vertices: int, label: str) -> np.ndarray:
     key = next((k for k in ("vertex_indices", "vertex_index") if k in (face.dtype.names or ())), None)
     if key is None:
         raise ValueError(f"{label}: PLY face element has no 'vertex_indices' list")
+    # plyfile gives a list property as an object array, or as fixed (F, 3) rows when it maps triangles
+    if face.dtype[key].kind != "O" and face.dtype[key].shape != (3,):
+        raise ValueError(f"{label}: PLY face property {key!r} is a {face.dtype[key]}; expected a list of vertex "
+                         "indices ('property list uchar int ...')")
     polygons = face[key]
     if len(polygons) == 0:
         return np.zeros((0, 3), dtype=np.int64)

@@ -15,8 +15,9 @@ writes five PNGs into ``--out`` and prints the points-per-car table of docs/data
 
 Everything is deterministic in ``--seed``; the whole run takes about a minute on a 2-core machine.
 
-``examples`` writes requests to try the service with (a few seconds; no torch, so it runs in ``make serve``'s
-environment), from the *test* split's seeds (never trained on):
+``examples`` writes requests to try the service with (a few seconds; no torch: ``make examples`` runs it in
+``make serve``'s environment plus open3d, the scanners' ray caster), from the *test* split's seeds (never trained
+on):
 
 - ``car_scan.ply``      a simulated HDL-64E crop of one car, sensor frame, metres (float32 x, y, z);
 - ``car_box.json``      its box, ``{"center", "size", "yaw"}``, as ``/complete`` takes it;

@@ -98,7 +98,12 @@ class _Hits(NamedTuple):
 
 def _cast(meshes: list[trimesh.Trimesh], origins: np.ndarray, dirs: np.ndarray) -> _Hits:
     """First hit of each ray against several meshes. origins, dirs: (R, 3), dirs unit length."""
-    import open3d as o3d  # heavy import, only where rays are cast
+    try:
+        import open3d as o3d  # heavy import, only where rays are cast
+    except ModuleNotFoundError as e:  # serve-only environments have the core without it
+        raise ModuleNotFoundError(
+            "the simulated scanners cast their rays with open3d, which is not installed here: `make examples` (or "
+            "pip install -e '.[scan]') adds it to make serve's environment; make test's has it", name="open3d") from e
 
     scene = o3d.t.geometry.RaycastingScene()
     ids = []

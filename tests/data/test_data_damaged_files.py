@@ -126,12 +126,12 @@ def test_ply_element_counts_the_file_cannot_hold_are_refused_before_allocation(b
     # plyfile allocates the declared rows first: 10**12 vertices of 15 bytes would be 15 TB
     data = ply_bytes(POINTS, COLORS, binary=binary)
     _refused(lambda d: read_ply(d, name="c.ply"), data.replace(b"element vertex 40", b"element vertex 1000000000000"),
-             r"c\.ply: the PLY header declares 1000000000000 vertex rows, at least \d+ bytes, .* \(truncated\?\)")
+             r"c\.ply: malformed PLY: the header declares 1000000000000 vertex rows, at least \d+ bytes, .* \(truncated\?\)")
     mesh = (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
             b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
     assert read_ply_mesh(mesh)[1].tolist() == [[0, 1, 2]]
     _refused(lambda d: read_ply_mesh(d, name="m.ply"), mesh.replace(b"face 1", b"face 300000000000"),
-             r"m\.ply: the PLY header declares 3 vertex, 300000000000 face rows")
+             r"m\.ply: malformed PLY: the header declares 3 vertex, 300000000000 face rows")
 
 
 @pytest.mark.parametrize("binary", [True, False])
@@ -152,7 +152,7 @@ def test_ply_element_lines_are_read_as_plyfile_reads_them(binary):
     assert np.array_equal(read_ply(data, name="c.ply").points, POINTS) and declared_vertices(data) == 40
     huge = data.replace(b"  element vertex 40", b"  element vertex 10000000000")
     assert declared_vertices(huge) == 10**10
-    _refused(lambda d: read_ply(d, name="c.ply"), huge, r"c\.ply: the PLY header declares 10000000000 vertex rows")
+    _refused(lambda d: read_ply(d, name="c.ply"), huge, r"c\.ply: malformed PLY: the header declares 10000000000 vertex rows")
 
 
 @pytest.mark.parametrize("binary", [True, False])
@@ -175,7 +175,7 @@ def test_ply_size_check_sees_every_header_plyfile_reads(binary, layout):
     np.testing.assert_array_equal(read_ply(good, name="c.ply").points, POINTS)
     huge = good.replace(b"element vertex 40", b"element vertex 1000000000000")
     assert declared_vertices(huge) == 10**12
-    _refused(lambda d: read_ply(d, name="c.ply"), huge, r"c\.ply: the PLY header declares 1000000000000 vertex rows")
+    _refused(lambda d: read_ply(d, name="c.ply"), huge, r"c\.ply: malformed PLY: the header declares 1000000000000 vertex rows")
 
 
 def test_ply_without_an_end_header_line_is_refused():
@@ -273,3 +273,71 @@ def test_pcd_corrupt_compressed_block_is_named_as_such():
     start = data.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n") + 8
     data[start : start + 32] = b"\xff" * 32  # was: "object of type 'NoneType' has no len()" or LZF's "error in ..."
     _refused(lambda d: read_pcd(d, name="c.pcd"), bytes(data), r"c\.pcd: PCD binary_compressed data is corrupt")
+
+
+XYZ_PROPS = b"property float x\nproperty float y\nproperty float z\n"
+
+
+@pytest.mark.parametrize("blank", [b"\x0b", b"\x0c", b"\x1c", b"\x1f"])
+def test_ply_header_words_split_by_other_blanks_are_refused(blank):
+    # plyfile splits header words on these too (str.split): 'element\vvertex\v10**13' was an element line to it and
+    # none to the size check, and plyfile asked for 109 TiB while reading the header
+    data = b"ply\nformat ascii 1.0\nelement" + blank + b"vertex" + blank + b"10000000000000\n" + XYZ_PROPS + b"end_header\n"
+    _refused(lambda d: read_ply(d, name="c.ply"), data, rf"c\.ply: malformed PLY: the header holds the control "
+             rf"character {re.escape(repr(blank))} at byte 28; expected words separated by spaces or tabs")
+    assert declared_vertices(data) is None
+
+
+def test_ply_elements_without_properties_count_a_byte_a_row():
+    # plyfile's general path (a quad face is not mappable) visits every row of an element without properties:
+    # a 260-byte file declaring 10**12 of them ran for hours
+    quad = (b"ply\nformat binary_little_endian 1.0\nelement vertex 4\n" + XYZ_PROPS
+            + b"element face 1\nproperty list uchar int vertex_indices\nelement pad {n}\nend_header\n")
+    body = np.zeros(12, "<f4").tobytes() + struct.pack("<B4i", 4, 0, 1, 2, 3)
+    assert read_ply_mesh(quad.replace(b"{n}", b"3") + body + b"\0\0\0")[1].tolist() == [[0, 1, 2], [0, 2, 3]]
+    _refused(lambda d: read_ply(d, name="c.ply"), quad.replace(b"{n}", b"1000000000000") + body,
+             r"c\.ply: malformed PLY: the header declares 4 vertex, 1 face, 1000000000000 pad rows")
+
+
+def test_ply_face_indices_that_are_no_list_are_a_value_error():
+    mesh = (b"ply\nformat ascii 1.0\nelement vertex 3\n" + XYZ_PROPS
+            + b"element face 1\nproperty int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n2\n")
+    with pytest.raises(ValueError, match=r"m\.ply: PLY face property 'vertex_indices' is a int32; expected a list"):
+        read_ply_mesh(mesh, name="m.ply")  # was TypeError: object of type 'numpy.int32' has no len()
+
+
+@pytest.mark.parametrize("kind", ["ply", "pcd", "xyz"])
+def test_text_lines_over_the_limit_are_refused_before_they_are_split(kind):
+    # one 3 MiB row after a header declaring one point: the readers split it into a Python object a value first
+    # (a 59 MiB row took 2.4 GB to refuse); a row is one point or one element
+    from model_core.data.cloud import MAX_LINE_BYTES
+    from model_core.data.formats import load_points
+
+    row = b" 0.1" * (3 * 2**20 // 4)
+    if kind == "ply":
+        data = b"ply\nformat ascii 1.0\nelement vertex 1\n" + XYZ_PROPS + b"end_header\n" + row + b"\n"
+    elif kind == "pcd":
+        data = b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n" + row + b"\n"
+    else:
+        data = b"1 2 3\n" + row + b"\n"
+    _refused(lambda d: load_points(d, f"c.{kind}"), data,
+             rf"c\.{kind}: (malformed PLY: )?a line longer than {MAX_LINE_BYTES} bytes \(from byte {data.index(row)}\); "
+             r"expected text lines of at most that")
+    # a line at the limit is read (and refused, or not, for what it holds)
+    assert load_points(b"1 2 3\n" + b" " * (MAX_LINE_BYTES - 6) + b"4 5 6\n", "c.xyz").points.tolist() == [
+        [1, 2, 3], [4, 5, 6]]
+
+
+@pytest.mark.parametrize("line", [b"Data binary\nPOINTS 10000000000000", "POINT\u017f 1".encode()])
+def test_pcd_header_is_read_as_pypcd4_reads_it(line):
+    # the header used to end at a DATA line in any case, where pypcd4 reads on to one in capitals, and to take
+    # 'POINTſ' for POINTS (str.upper), where pypcd4 ignores it: either way pypcd4 read a POINTS of 10**13 that the
+    # size check never saw, and asked for 120 TB
+    header = b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\nPOINTS 1\n"
+    data = header.replace(b"POINTS 1\n", line + b"\n") + b"DATA binary\n" + bytes(12)
+    # the POINTS checked is now the one pypcd4 reads
+    message = r"says POINTS 10000000000000" if line.startswith(b"Data") else r"'POINTſ 1': expected an ASCII keyword"
+    _refused(lambda d: read_pcd(d, name="c.pcd"), data, rf"c\.pcd: PCD header .*{message}")
+    # and the service's size guard sees what pypcd4 would read (it used to see one 12-byte point)
+    assert declared_data_bytes(data) == (12 * 10**13 if line.startswith(b"Data") else None)
+    assert read_pcd(header + b"DATA binary\n" + bytes(12)).points.tolist() == [[0, 0, 0]]

@@ -665,8 +665,10 @@ def test_load_points_errors():
     for fmt in (5, b"ply"):
         with pytest.raises(ValueError, match=r"filename_or_format: expected a file name or one of \('ply'"):
             load_points(b"", fmt)
-    with pytest.raises(ValueError, match=r"t\.txt: rows have different numbers of values \[2, 3\]"):
+    with pytest.raises(ValueError, match=r"t\.txt: line 2 has 2 values, the rows before it 3"):
         load_points(b"1 2 3\n4 5\n", "t.txt")
+    with pytest.raises(ValueError, match=r"t\.txt: line 3: non-numeric value 'x'"):
+        load_points(b"1 2 3\n# a comment\n4 x 6\n", "t.txt")
     with pytest.raises(ValueError, match=r"t\.xyz: expected an \(N, C >= 3\) table"):
         load_points(b"1 2\n4 5\n", "t.xyz")
     with pytest.raises(ValueError, match=r"u\.ply: malformed PLY"):
@@ -684,6 +686,13 @@ def test_count_lines_bounds_every_way_the_readers_split_lines(text):
     assert len(data.splitlines()) <= n
 
 
+@given(st.text(alphabet=st.sampled_from(list("ab \n\r\x0b\x0c\x1c\x1d\x1e\x1f\x85\u2028\u2029")), max_size=40))
+def test_split_lines_is_str_splitlines_one_line_at_a_time(text):
+    from model_core.data.formats import split_lines
+
+    assert list(split_lines(text)) == text.splitlines()
+
+
 def test_a_source_that_is_no_file_is_named(tmp_path):
     with pytest.raises(IsADirectoryError, match=r"a directory; expected a point-cloud file"):  # was "no such file"
         load_points(tmp_path, "ply")
@@ -691,3 +700,57 @@ def test_a_source_that_is_no_file_is_named(tmp_path):
         load_points(tmp_path / "missing.ply")
     with pytest.raises(ValueError, match=r"source: expected a path, bytes or a binary stream, got int"):  # TypeError
         load_points(123, "ply")
+
+
+def test_a_table_splits_rows_where_the_service_counts_lines():
+    """numpy's text reader takes a form feed or vertical tab for a space within a row, where str.splitlines() and
+    the service's line count (count_lines) end the line there: "1 2 3\\f4 5 6" was one point of nine values."""
+    for sep in ("\x0b", "\x0c", "\x1c", "\x1d", "\x1e"):
+        data = f"1 2 3{sep}4 5 6{sep}7 8 9\n".encode()
+        cloud = load_points(data, "t.xyz")
+        assert cloud.points.tolist() == [[1, 2, 3], [4, 5, 6], [7, 8, 9]] and not cloud.extra, repr(sep)
+        assert count_lines(data) == 3
+
+
+def test_a_table_read_the_slow_way_keeps_its_values_in_one_buffer():
+    """A table numpy refuses is read line by line to name the bad line: its values used to be kept as one Python
+    string each (371 MB for 27 MiB of text), now as float64 (8 bytes a value, the text at least 2)."""
+    import tracemalloc
+
+    rows = np.random.default_rng(0).normal(size=(20_000, 3))
+    good = "\n".join(" ".join(f"{v:.6f}" for v in r) for r in rows).encode() + b"\n"
+    tracemalloc.start()
+    try:
+        with pytest.raises(ValueError, match=r"line 20001: non-numeric value 'x'"):
+            load_points(good + b"1 2 x\n", "t.xyz")  # numpy refuses: the slow path reads every line first
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 * len(good), f"{peak / len(good):.1f} x the text"  # 3.0 now, 16.7 before
+    # and what it reads is what numpy reads (here sent the slow way by a vertical tab, a line break to both)
+    np.testing.assert_array_equal(load_points(good.replace(b"\n", b"\x0b", 1), "t.xyz").points,
+                                  load_points(good, "t.xyz").points)
+
+
+@given(st.lists(st.tuples(st.integers(0, 25), st.sampled_from([b"\n", b"\r", b"\r\n", b""])), max_size=8),
+       st.integers(0, 3))
+def test_check_line_lengths_finds_the_first_long_line_across_its_pieces(lines, start):
+    """Against a plain split, with a 10-byte limit and 7-byte pieces, so that lines cross the pieces' edges."""
+    import re
+    from unittest import mock
+
+    from model_core.data import cloud
+
+    data = b"".join(b"a" * n + end for n, end in lines)
+    expected, pos = None, start
+    for line in re.split(rb"[\r\n]", data[start:]):
+        if len(line) > 10:
+            expected = pos
+            break
+        pos += len(line) + 1
+    with mock.patch.object(cloud, "MAX_LINE_BYTES", 10), mock.patch.object(cloud, "_LINE_PIECE", 7):
+        if expected is None:
+            cloud.check_line_lengths(data, "t", start)
+        else:
+            with pytest.raises(ValueError, match=rf"^t: a line longer than 10 bytes \(from byte {expected}\)"):
+                cloud.check_line_lengths(data, "t", start)

@@ -122,8 +122,10 @@ def test_unknown_model_lists_only_completion_models(client):
 def test_unknown_model_and_route(client):
     r = client.get("/v2/models/nope")  # the protocol's model metadata route: the protocol's error shape
     assert r.status_code == 404 and r.json()["code"] == "not_found"
-    _error(client.get("/no/such/route"), 404)
-    _error(client.get("/complete"), 405)
+    _error(client.get("/no/such/route"), 404, "not_found")
+    r = client.get("/complete")  # the documented code, and the methods the route takes
+    _error(r, 405, "method_not_allowed")
+    assert r.headers["allow"] == "POST"
 
 
 @pytest.mark.parametrize("accept", ["text/html", "image/png", "application/json;q=0"])

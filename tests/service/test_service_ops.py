@@ -407,7 +407,7 @@ def _broken_inputs(tmp_path: Path) -> dict[str, tuple[Path, str]]:
               "bad.npy": "not a readable .npy array", "objects.npy": "pickle", "nan.npy": "finite",
               "flat.npy": "shape (5, 2)",
               "bad.pcd": "the data holds 0", "bad.bin": "not a whole number of float32 rows",
-              "bad.xyz": "could not convert string to float: 'five'", "binary.xyz": "not a text file",
+              "bad.xyz": "line 2: non-numeric value 'five'", "binary.xyz": "not a text file",
               "scan.foo": "expected one of .ply", "folder.ply": "is a folder"}
     return {name: (tmp_path / name, word) for name, word in expect.items()}
 

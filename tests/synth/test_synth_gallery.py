@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -91,3 +93,30 @@ def test_examples_are_deterministic_and_check_their_seed(tmp_path):
         main(["examples", "--out", str(tmp_path / "ex"), "--seed", "-2"])
     assert e.value.code == 2
     assert not (tmp_path / "ex").exists()
+
+
+def test_examples_need_only_the_core_and_open3d(tmp_path):
+    """`make examples` installs the `scan` extra (open3d) beside make serve's environment: the command must run with
+    torch, onnx and matplotlib (the `train` extra's others) unimportable, and without open3d it names the fix in one
+    line instead of a traceback."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    code = ("import sys\n"
+            "for m in {blocked}: sys.modules[m] = None  # import m now raises ModuleNotFoundError\n"
+            "from model_core.synth.__main__ import main\n"
+            "main(['examples', '--out', {out!r}])\n")
+
+    def run(blocked: list[str], out: Path) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", code.format(blocked=blocked, out=str(out))], cwd=root,
+                              capture_output=True, text=True, timeout=300)
+
+    ok = run(["torch", "onnx", "matplotlib"], tmp_path / "ok")
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert sorted(p.name for p in (tmp_path / "ok").iterdir()) == ["car_box.json", "car_request.json",
+                                                                    "car_scan.ply", "room.ply", "room_labels.json"]
+    missing = run(["torch", "onnx", "matplotlib", "open3d"], tmp_path / "no")
+    assert missing.returncode == 1
+    assert missing.stderr.startswith("python -m model_core.synth: error: ") and "Traceback" not in missing.stderr
+    assert "open3d" in missing.stderr and "make examples" in missing.stderr
