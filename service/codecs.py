@@ -97,7 +97,7 @@ def negotiate(accept: str | None, offered: tuple[str, ...] = ANSWER_TYPES) -> st
         q = 1.0
         for param in parts[1:]:
             name, _, value = param.partition("=")
-            if name.strip() == "q":
+            if name.strip().lower() == "q":  # parameter names are case-insensitive (RFC 9110 5.6.6)
                 try:
                     q = float(value)
                 except ValueError:

@@ -54,12 +54,17 @@ ApiKey = Depends(require_api_key)
 
 
 async def known_query_only(request: Request) -> None:
-    """422 for a query parameter the route does not take: a typo (``?num_point=``) would otherwise be ignored."""
+    """422 for a query parameter the route does not take: a typo (``?num_point=``) would otherwise be ignored; and
+    for one given twice (``?num_points=8&num_points=9`` would be read as 9), as for a form field."""
     route = request.scope.get("route")
     known = {p.alias for p in get_flat_dependant(route.dependant).query_params} if route is not None else set()
     unknown = sorted(set(request.query_params) - known)
     if unknown:
         raise InvalidInput(f"query string: unknown parameter(s) {unknown}; this route takes {sorted(known)}")
+    keys = [key for key, _ in request.query_params.multi_items()]
+    twice = sorted({key for key in keys if keys.count(key) > 1})
+    if twice:
+        raise InvalidInput(f"query string: parameter(s) {twice} given more than once; expected each at most once")
 
 
 KnownQuery = Depends(known_query_only)

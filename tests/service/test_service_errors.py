@@ -128,7 +128,7 @@ def test_unknown_model_and_route(client):
     assert r.headers["allow"] == "POST"
 
 
-@pytest.mark.parametrize("accept", ["text/html", "image/png", "application/json;q=0"])
+@pytest.mark.parametrize("accept", ["text/html", "image/png", "application/json;q=0", "application/json;Q=0"])
 def test_not_acceptable(client, accept):
     assert "offered" in _error(client.post("/complete", json=SMALL, headers={"Accept": accept}), 406,
                                "not_acceptable")
@@ -408,6 +408,16 @@ def test_bad_query_box_is_422(client, box):
 def test_unknown_query_parameter_is_422(client, route):
     message = _error(client.post(route, json=SMALL, params={"num_point": "2048"}), 422, "invalid_input")
     assert message.startswith("query string: unknown parameter(s) ['num_point'];"), message  # not num_points
+
+
+@pytest.mark.parametrize("route, name", [("/complete", "num_points"), ("/complete/kitti", "num_points"),
+                                         ("/reconstruct-scene", "max_objects")])
+def test_a_query_parameter_given_twice_is_422(client, route, name):
+    # "?num_points=8&num_points=9" was read as 9 without a word, where a form field given twice is refused
+    pts = np.zeros((3, 3), np.float32).tobytes()
+    r = client.post(f"{route}?{name}=8&{name}=9", content=pts, headers={"content-type": OCTET})
+    assert _error(r, 422, "invalid_input") == (f"query string: parameter(s) ['{name}'] given more than once; "
+                                               "expected each at most once")
 
 
 def test_declared_query_parameters_are_not_refused(client):
