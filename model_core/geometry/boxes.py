@@ -312,4 +312,7 @@ def box_iou_3d(a: Box3D, b: Box3D) -> float:
     inter = inter_bev * dz
     units = np.array([s_xy, s_xy, s_z])
     union = float(np.prod(a.size / units) + np.prod(b.size / units)) - inter
+    if not union > 0:  # both volumes underflowed in those units: a footprint 1e-200 wide and 1e200 long
+        raise ValueError(f"a, b: footprints of sides {a.size[:2].tolist()} and {b.size[:2].tolist()} are too thin "
+                         "against their length to measure in float64; expected side ratios under about 1e300")
     return float(np.clip(inter / union, 0.0, 1.0))

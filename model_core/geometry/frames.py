@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 from model_core.geometry.boxes import Box3D, _box_from_corners
-from model_core.geometry.transforms import rotation_z
+from model_core.geometry.transforms import finite_result, rotation_z
 from model_core.geometry.validation import as_points
 
 __all__ = ["canonical_params", "to_canonical", "from_canonical", "canonical_transform"]
@@ -67,8 +67,9 @@ def to_canonical(points: np.ndarray, box: Box3D | np.ndarray) -> np.ndarray:
     """Sensor-frame ``(N, 3)`` points -> canonical ``(N, 3)`` float64 (``N = 0`` allowed)."""
     pts = as_points(points, "points", min_points=0)
     centre, yaw, length = canonical_params(box)
-    # rows: p @ R_z(-yaw).T == R_z(-yaw) p
-    local = (pts - centre) @ rotation_z(-yaw).T / length
+    with np.errstate(over="ignore", invalid="ignore"):  # far points in a tiny box overflow: a ValueError
+        # rows: p @ R_z(-yaw).T == R_z(-yaw) p
+        local = finite_result((pts - centre) @ rotation_z(-yaw).T / length, "points, box")
     return local[:, [0, 2, 1]]
 
 
@@ -76,4 +77,5 @@ def from_canonical(points: np.ndarray, box: Box3D | np.ndarray) -> np.ndarray:
     """Canonical ``(N, 3)`` points -> sensor frame ``(N, 3)``: the exact inverse of :func:`to_canonical`."""
     pts = as_points(points, "points", min_points=0)
     centre, yaw, length = canonical_params(box)
-    return (pts[:, [0, 2, 1]] * length) @ rotation_z(yaw).T + centre
+    with np.errstate(over="ignore", invalid="ignore"):
+        return finite_result((pts[:, [0, 2, 1]] * length) @ rotation_z(yaw).T + centre, "points, box")

@@ -71,6 +71,7 @@ def farthest_point_sampling_naive(points: np.ndarray, m: int, start_index: int =
         distinct point is taken (duplicates), the remaining picks repeat an already chosen index.
     """
     pts, m, start = _check_fps_args(points, m, start_index)
+    pts = _normalise_for_fps(pts)  # squared distances of 1e-300 (or 1e308) clouds under- (or over-)flow float64
     n = len(pts)
     idx = np.empty(m, dtype=np.int64)
     idx[0] = start
@@ -208,7 +209,10 @@ def sample_surface(
     rng = as_rng(seed)
     tri = v[f]  # (F, 3, 3)
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    # areas relative to the longest edge coordinate: only their ratios matter, and |e1 x e2|'s squares overflow
+    # float64 for edges of ~1e77 (every sample went to the one small face of a mesh with vertices at 1e100)
+    scale = max(float(np.abs(e1).max()), float(np.abs(e2).max())) or 1.0
+    area = np.linalg.norm(np.cross(e1 / scale, e2 / scale), axis=1)
     cum = np.cumsum(area)
     if not cum[-1] > 0:
         raise ValueError("faces: expected a mesh with positive total area, got 0")

@@ -69,7 +69,7 @@ def _as_transform(T, name: str = "T") -> np.ndarray:
     return T
 
 
-def _finite_result(out: np.ndarray | np.floating, what: str) -> Any:
+def finite_result(out: np.ndarray | np.floating, what: str) -> Any:
     """``out`` unless the arithmetic overflowed: finite inputs far beyond any scene (1e200 scales) give inf."""
     if not np.isfinite(out).all():
         raise ValueError(f"{what}: expected values whose result stays finite, got an overflow to inf or NaN")
@@ -81,7 +81,7 @@ def apply_rigid(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     T = _as_transform(T)
     pts = as_points(points, "points", min_points=0)
     with np.errstate(over="ignore", invalid="ignore"):
-        return _finite_result(pts @ T[:3, :3].T + T[:3, 3], "T, points")
+        return finite_result(pts @ T[:3, :3].T + T[:3, 3], "T, points")
 
 
 def invert_rigid(T: np.ndarray) -> np.ndarray:
@@ -103,7 +103,7 @@ def invert_rigid(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = R_inv
     with np.errstate(over="ignore", invalid="ignore"):
         out[:3, 3] = -R_inv @ t
-    return _finite_result(out, "T")
+    return finite_result(out, "T")
 
 
 def random_rotation(rng: int | np.random.Generator | None) -> np.ndarray:
@@ -157,4 +157,4 @@ def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> float:
     a = _as_transform(a, "t_est")[:3, 3] if a.shape == (4, 4) else as_vector(a, "t_est", 3)
     b = _as_transform(b, "t_gt")[:3, 3] if b.shape == (4, 4) else as_vector(b, "t_gt", 3)
     with np.errstate(over="ignore", invalid="ignore"):
-        return float(_finite_result(np.linalg.norm(a - b), "t_est, t_gt"))
+        return float(finite_result(np.linalg.norm(a - b), "t_est, t_gt"))

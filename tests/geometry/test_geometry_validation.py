@@ -335,3 +335,42 @@ def test_ragged_nested_lists_are_a_value_error_naming_the_argument(call, name):
     # numpy's own message ("setting an array element with a sequence") named no argument
     with pytest.raises(ValueError, match=rf"^{name}: expected a numeric array"):
         call()
+
+
+def test_iou_of_footprints_too_thin_for_float64_is_a_value_error():
+    # a 1e-200 x 1e200 footprint has a representable volume and no area in units of its length: IoU was NaN
+    thin = Box3D([0.0, 0, 0], [1e-200, 1e200, 1.0], 0.0)
+    with pytest.raises(ValueError, match=r"a, b: footprints of sides .* too thin .* expected side ratios under"):
+        box_iou_3d(thin, thin)
+    long = Box3D([0.0, 0, 0], [1e-100, 1e100, 1.0], 0.0)  # a ratio of 1e200 still measures
+    assert box_iou_3d(long, long) == pytest.approx(1.0)
+
+
+def test_surface_sampling_weights_faces_by_area_at_any_scale():
+    # |e1 x e2| overflowed for vertices at 1e100 (area inf): every sample went to the one unit face
+    big = np.array([[0, 0, 0], [1e100, 0, 0], [0, 1e100, 0], [5, 5, 5], [6, 5, 5], [5, 6, 5]], float)
+    assert np.bincount(sample_surface(big, [[0, 1, 2], [3, 4, 5]], 1000, 0)[1], minlength=2).tolist() == [1000, 0]
+    equal = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 5, 5], [6, 5, 5], [5, 6, 5]], float)
+    for s in (1e-150, 1.0, 1e140):  # two equal faces: about half the samples each, whatever the unit
+        counts = np.bincount(sample_surface(equal * s, [[0, 1, 2], [3, 4, 5]], 4000, 0)[1], minlength=2)
+        assert abs(counts[0] - 2000) < 150, (s, counts)
+
+
+@pytest.mark.parametrize("scale", [1e-300, 1e-150, 1.0, 1e150, 1e300])
+def test_naive_fps_picks_the_same_points_at_any_scale(scale):
+    # its squared distances underflowed to 0 at 1e-300 ([0, 49, 49, 49, 49]) and overflowed at 1e308
+    from model_core.geometry import farthest_point_sampling, farthest_point_sampling_naive
+
+    pts = np.random.default_rng(0).normal(size=(50, 3))
+    expected = farthest_point_sampling_naive(pts, 8)
+    np.testing.assert_array_equal(farthest_point_sampling_naive(pts * scale, 8), expected)
+    np.testing.assert_array_equal(farthest_point_sampling(pts * scale, 8), expected)
+    ends = np.array([[1.7e308, 0, 0], [-1.7e308, 0, 0], [0, 0, 0]])
+    assert farthest_point_sampling_naive(ends, 3).tolist() == [0, 1, 2]
+
+
+def test_canonical_frame_overflow_is_a_value_error():
+    with pytest.raises(ValueError, match=r"points, box: expected values whose result stays finite"):
+        from_canonical([[1e300, 0, 0]], Box3D([0.0, 0, 0], [1e10, 1, 1], 0.0))  # was [inf, nan, nan]
+    with pytest.raises(ValueError, match=r"points, box: expected values whose result stays finite"):
+        to_canonical([[1e300, 0, 0]], Box3D([0.0, 0, 0], [1e-10, 1, 1], 0.0))
