@@ -201,7 +201,9 @@ def parse_box_query(text: str) -> Box3D:
 
 def parse_box_json(text: str | bytes) -> Box3D:
     """A ``box`` form field: the JSON object of the JSON body. An empty field is an error, as ``?box=`` is: a
-    client whose box came out empty must not get the canonical frame back without a word."""
+    client whose box came out empty must not get the canonical frame back without a word. A UTF-8 byte-order
+    mark before it is read past, as for a JSON body (which json reads with one)."""
+    text = text.removeprefix("\ufeff") if isinstance(text, str) else text.removeprefix(b"\xef\xbb\xbf")
     if not text.strip():
         raise InvalidInput('box: the form field is empty; expected the box JSON {"center": [x, y, z], "size": '
                            '[l, w, h], "yaw": rad}, or no box field for the canonical frame')

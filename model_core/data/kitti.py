@@ -55,8 +55,10 @@ def read_float32_bin(
     Raises ValueError naming the file when its size is not a multiple of 4 * columns bytes or, unless
     ``finite=False`` (NaN/inf are then left for the caller), a value is not finite.
     """
-    if isinstance(columns, bool) or not isinstance(columns, int) or not 3 <= columns <= MAX_BIN_COLUMNS:
+    if isinstance(columns, bool | np.bool_) or not isinstance(columns, int | np.integer) \
+            or not 3 <= columns <= MAX_BIN_COLUMNS:
         raise ValueError(f"columns: expected an int in [3, {MAX_BIN_COLUMNS}], got {columns!r}")
+    columns = int(columns)  # a numpy integer, as the geometry helpers take
     data, label = read_source(path_or_bytes, name)
     row = 4 * columns
     if len(data) % row:

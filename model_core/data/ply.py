@@ -189,6 +189,8 @@ def _to_uint8_colors(channels: list[np.ndarray], label: str) -> np.ndarray:
         # Float colours are 0-1 by convention; values above 1 are taken as already 0-255.
         scale = 255.0 if rgb.size == 0 or rgb.max() <= 1.0 else 1.0
         rgb = np.rint(rgb * scale)
+    elif rgb.dtype in (np.uint16, np.int32, np.uint32) and rgb.size and rgb.max() > 255:
+        rgb = np.rint(rgb / 257.0)  # 16-bit colours (0-65535, as some scanners write): 65535 -> 255, not clipped
     return np.clip(rgb, 0, 255).astype(np.uint8)
 
 

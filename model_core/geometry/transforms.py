@@ -34,7 +34,7 @@ __all__ = [
 
 def wrap_angle(angle: float) -> float:
     """``angle`` (radians) wrapped into [-pi, pi); an angle already there comes back unchanged."""
-    angle = float(angle)
+    angle = check_finite(angle, "angle")  # float() let NaN through and gave inf a "math domain error"
     if -math.pi <= angle < math.pi:
         return angle
     wrapped = math.fmod(angle + math.pi, 2 * math.pi)

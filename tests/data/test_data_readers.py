@@ -754,3 +754,21 @@ def test_check_line_lengths_finds_the_first_long_line_across_its_pieces(lines, s
         else:
             with pytest.raises(ValueError, match=rf"^t: a line longer than 10 bytes \(from byte {expected}\)"):
                 cloud.check_line_lengths(data, "t", start)
+
+
+def test_sixteen_bit_ply_colours_are_scaled_not_clipped():
+    # a ushort colour of 65535 32768 0 came back as 255 255 0
+    from model_core.data.ply import read_ply
+
+    header = (b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+              b"property ushort red\nproperty ushort green\nproperty ushort blue\nend_header\n")
+    cloud = read_ply(header + b"0 0 0 65535 32768 0\n1 1 1 257 0 514\n")
+    assert cloud.colors.tolist() == [[255, 128, 0], [1, 0, 2]]
+    small = read_ply(header + b"0 0 0 255 128 0\n1 1 1 1 0 2\n")  # 8-bit values in a ushort: as they are
+    assert small.colors.tolist() == [[255, 128, 0], [1, 0, 2]]
+
+
+def test_bin_columns_take_numpy_integers():
+    data = np.arange(12, dtype="<f4").tobytes()
+    np.testing.assert_array_equal(load_points(data, "a.bin", columns=np.int64(3)).points,
+                                  load_points(data, "a.bin", columns=3).points)

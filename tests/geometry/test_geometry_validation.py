@@ -374,3 +374,11 @@ def test_canonical_frame_overflow_is_a_value_error():
         from_canonical([[1e300, 0, 0]], Box3D([0.0, 0, 0], [1e10, 1, 1], 0.0))  # was [inf, nan, nan]
     with pytest.raises(ValueError, match=r"points, box: expected values whose result stays finite"):
         to_canonical([[1e300, 0, 0]], Box3D([0.0, 0, 0], [1e-10, 1, 1], 0.0))
+
+
+@pytest.mark.parametrize("angle", [float("nan"), float("inf"), -float("inf"), "x", None])
+def test_wrap_angle_names_a_bad_angle(angle):
+    from model_core.geometry.transforms import wrap_angle
+
+    with pytest.raises(ValueError, match=r"^angle: "):  # NaN came back as NaN, inf gave "math domain error"
+        wrap_angle(angle)

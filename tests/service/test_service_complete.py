@@ -169,6 +169,9 @@ def test_box_in_json_multipart_and_query_give_the_same_answer(client, car_scan):
                     data={"box": json.dumps(_box_json(box))}, params={"num_points": 256}),
         client.post("/complete", files={"file": ("scan.ply", ply_bytes(pts))},
                     params={"box": ",".join(map(str, box)), "num_points": 256}),
+        # a box file saved with a UTF-8 byte-order mark (Windows editors): read as the JSON body's would be
+        client.post("/complete", files={"file": ("scan.ply", ply_bytes(pts))},
+                    data={"box": "\ufeff" + json.dumps(_box_json(box))}, params={"num_points": 256}),
         client.post("/complete", content=ply_bytes(pts), headers={"Content-Type": PLY},
                     params={"box": ",".join(map(str, box)), "num_points": 256}),
     ]
