@@ -4,7 +4,8 @@ Run from the repository root: `.venv/bin/python docs/results/pareto.py`. The num
 rows of the tables in docs/completion_experiments.md (stages 5-18) and docs/completion.md (stage 4), each
 measured by the command given beside its table; this script only plots them. x: PU-GAN uniformity at p = 1.2%
 (lower is more uniform), y: CD-L1 x1000 (lower is better). A PCN point and the S2U-Net points trained on the
-same steps share a stage number; stage 17's S2U-Net was trained on the same steps as PCN's stage 4, stage 18's on PCN's stage 12's.
+same steps share a stage number; stage 17's S2U-Net was trained on the same steps as PCN's stage 4, stage 18's
+on PCN's stage 12's.
 """
 
 import matplotlib
