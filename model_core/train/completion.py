@@ -415,10 +415,9 @@ def step_losses(net: nn.Module, model: S2UNet | PCN, inputs: torch.Tensor, gt: t
     emd = emd_subset(coarse, gt_sub, cfg.emd_subset).mean()
     scored = fps_kept(fine, fps_keep) if cfg.fine_fps else fine
     region = expanded_region(gt, coarse, subset, cfg.gt_points, rng)
-    accuracy, completeness = (h.mean() for h in chamfer_halves(scored, region))
+    accuracy, completeness = (h.mean() for h in chamfer_halves(scored, region))  # output -> GT, GT -> output
     cd = (accuracy + completeness) / 2  # CD-L1, logged as cd_fine whatever the weight
-    w = cfg.completeness
-    loss = emd + gamma * (cd if w == 1 else (accuracy + w * completeness) / (1 + w))
+    loss = emd + gamma * (accuracy + cfg.completeness * completeness) / (1 + cfg.completeness)
     rep = torch.zeros((), device=inputs.device)
     if cfg.repulsion:
         rep = repulsion(fine, cfg.repulsion_h, cfg.repulsion_k).mean()

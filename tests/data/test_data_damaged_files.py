@@ -235,18 +235,45 @@ def test_pcd_xyz_with_count_above_one_is_a_value_error_naming_the_file(encoding)
 # --- every format: mutated valid files ---
 
 
+def _check_well_formed(result: object) -> None:
+    """What a reader promises when it answers: (N, 3) finite float32 points, colours None or (N, 3) uint8, every
+    extra attribute N long; a mesh's faces (F, 3) int64 indices of its vertices. Labels and calibrations pass."""
+    from model_core.data.cloud import PointCloud
+
+    if isinstance(result, PointCloud):  # a NamedTuple: before the (cloud, faces) pair
+        cloud, faces = result, None
+    elif isinstance(result, tuple) and len(result) == 2 and isinstance(result[0], PointCloud):
+        cloud, faces = result
+    else:
+        return
+    n = len(cloud.points)
+    assert cloud.points.dtype == np.float32 and cloud.points.shape == (n, 3) and np.isfinite(cloud.points).all()
+    assert cloud.colors is None or (cloud.colors.dtype == np.uint8 and cloud.colors.shape == (n, 3))
+    assert all(len(v) == n for v in cloud.extra.values()), {k: v.shape for k, v in cloud.extra.items()}
+    if faces is not None:
+        assert faces.dtype == np.int64 and faces.ndim == 2 and faces.shape[1] == 3
+        assert faces.size == 0 or (faces.min() >= 0 and faces.max() < n)
+
+
 @pytest.mark.parametrize("fmt", list(valid_files()))
 def test_mutated_files_give_a_cloud_or_a_value_error(fmt):
+    from bench.fuzz import _cloud
+
     data, read = valid_files()[fmt]
-    read(data)  # the unmutated file is valid
+    valid = read(data)  # the unmutated file is valid, and reads as the cloud it was written from
+    _check_well_formed(valid)
+    if fmt not in ("ply mesh", "kitti label", "kitti calib"):
+        np.testing.assert_allclose(valid.points, _cloud()[0], rtol=1e-5, atol=1e-6)
 
     @settings(max_examples=250, deadline=None, suppress_health_check=list(HealthCheck))
     @given(mutated(data))
     def check(damaged: bytes) -> None:
         start = time.perf_counter()
+        result = None
         with contextlib.suppress(ValueError):
-            read(damaged)
+            result = read(damaged)
         assert time.perf_counter() - start < 2.0, "a damaged file took seconds to refuse"
+        _check_well_formed(result)  # a cloud, when not a ValueError: never NaN points or misaligned colours
 
     check()
 

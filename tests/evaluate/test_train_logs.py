@@ -21,7 +21,10 @@ def test_a_warm_started_stage_follows_the_stage_before(tmp_path):
     first = _log(tmp_path / "1.csv", [10, 20, 30], 1)
     restart = _log(tmp_path / "2.csv", [10, 20], 2)  # a new run counting from 0 again
     resumed = _log(tmp_path / "3.csv", [40, 50], 3)  # a resumed run counting on: no shift
-    assert [int(r["step"]) for r in read_train_logs([first, restart])] == [10, 20, 30, 40, 50]
-    assert [int(r["step"]) for r in read_train_logs([first, resumed])] == [10, 20, 30, 40, 50]
+    # the steps shifted onto the first stage's, and each row still the row of its own file
+    rows = [(int(r["step"]), r["emd_coarse"]) for r in read_train_logs([first, restart])]
+    assert rows == [(10, "1"), (20, "1"), (30, "1"), (40, "2"), (50, "2")]
+    rows = [(int(r["step"]), r["cd_fine"]) for r in read_train_logs([first, resumed])]
+    assert rows == [(10, "1"), (20, "1"), (30, "1"), (40, "3"), (50, "3")]
     png = training_curves({"net": [first, restart]}, tmp_path / "curves.png")
     assert png.exists() and png.stat().st_size > 1000

@@ -95,7 +95,12 @@ def test_more_points_than_the_model_reads_are_thinned_by_fps_and_still_counted(p
         ({"points": [[1e6, 0, 0]], "box": Box3D([1e6, 0, 0], [4, 2, 1.5], 0.0)}, "centre within"),
     ],
 )
-def test_bad_input_is_a_value_error_before_onnxruntime(pipe, kwargs, match):
+def test_bad_input_is_a_value_error_before_onnxruntime(pipe, kwargs, match, monkeypatch):
+    def no_inference(*args, **kwargs):
+        raise AssertionError("inference ran on an input that should have been refused before it")
+
+    for model in pipe.models.values():
+        monkeypatch.setattr(model, "run", no_inference)
     with pytest.raises(ValueError, match=match):
         pipe.complete(**kwargs)
     with pytest.raises(ValueError, match=match):  # the checks a batch runs on every cloud before it runs any

@@ -54,11 +54,15 @@ def test_numpy_scalars_are_numbers_for_score_threshold(pipe, kind):
     # threshold between the scan's detection scores keeps some of them and not all, the same as the plain float
     room = _room()
     scores = pipe.detect(room, score_threshold=0.0, max_objects=64)["scores"]
-    threshold = kind(np.median(scores)) if kind is not np.int64 else kind(1)
+    # an integer threshold can only be 0 (every detection kept) or 1 (none): 0, so that the answer is not empty
+    threshold = kind(np.median(scores)) if kind is not np.int64 else kind(0)
     want = pipe.detect(room, score_threshold=float(threshold), max_objects=64)["scores"]
     if kind is not np.int64:
         assert 0 < len(want) < len(scores)
+    else:
+        assert len(want) == len(scores) > 0
     got = pipe.reconstruct(room, score_threshold=threshold, max_objects=64, mesh_resolution=8).objects
+    assert len(got) == len(want)
     np.testing.assert_allclose(sorted(o.score for o in got), sorted(want), rtol=1e-6)
     assert all(o.score > threshold for o in got)
 
@@ -133,3 +137,29 @@ def test_decoder_class_means_must_follow_the_detectors_classes(tmp_path, edit):
 
     with pytest.raises(ModelLoadError, match="same classes in the same order"):
         ScenePipeline(_scene_models(tmp_path, change), threads=1)
+
+
+@pytest.mark.parametrize("empty_calls", [1, 2])
+def test_an_object_whose_shape_has_no_surface_falls_back_to_its_class_mean_then_its_box(pipe, monkeypatch,
+                                                                                       empty_calls):
+    """The decoder's grid has no zero crossing for an object's code (1: its own embedding) or for that and its
+    class mean (2): its mesh is then the class mean's shape, or the box itself, and it says so."""
+    from model_core.pipelines.scene_objects import box_mesh, mesh_from_grid
+
+    real_decode, calls = pipe.decode, []
+
+    def decode(z, resolution):
+        calls.append(1)
+        if len(calls) <= empty_calls:
+            return np.ones(resolution**3, dtype=np.float32)  # positive everywhere: outside, no surface
+        return real_decode(z, resolution)
+
+    monkeypatch.setattr(pipe, "decode", decode)
+    first = pipe.reconstruct(_room(), score_threshold=0.0, max_objects=1, mesh_resolution=16).objects[0]
+    assert first.mesh_source == ("class_mean" if empty_calls == 1 else "box")
+    assert len(calls) == empty_calls + (1 if empty_calls == 1 else 0)
+    if empty_calls == 1:  # the class mean's own mesh, placed in this object's box
+        expected = mesh_from_grid(real_decode(pipe.class_means[first.label_id], 16), first.box, pipe.extent)
+        np.testing.assert_allclose(first.mesh.vertices, expected.vertices)
+    else:
+        np.testing.assert_allclose(first.mesh.vertices, box_mesh(first.box).vertices)

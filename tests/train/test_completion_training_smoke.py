@@ -393,16 +393,19 @@ def test_the_fine_emd_term_adds_its_weight_times_the_emd_of_the_expanded_points(
     assert net.head[2].weight.grad.abs().sum() > 0
 
 
-def test_the_completeness_weight_reweights_only_the_gt_to_output_half_of_the_fine_chamfer_term():
-    """`completeness` = w makes the fine term (accuracy + w completeness) / (1 + w) of the same two halves: w = 1 is
-    the plain CD-L1 the paper trains with, the logged cd_fine stays CD-L1 whatever w, and the other terms do not
-    move."""
+def test_the_completeness_weight_reweights_only_the_gt_to_output_half_of_the_fine_chamfer_term(monkeypatch):
+    """`completeness` = w makes the fine term (accuracy + w completeness) / (1 + w) of the two Chamfer halves of the
+    expanded points against their GT region (accuracy: output -> GT, completeness: GT -> output): w = 1 is the
+    plain CD-L1 the paper trains with, the logged cd_fine stays CD-L1 whatever w, and the other terms do not move."""
     import numpy as np
 
     from model_core.losses.chamfer import chamfer, chamfer_halves
     from model_core.nets.s2unet import S2UNet, S2UNetConfig
+    from model_core.train import completion
     from model_core.train.completion import TrainConfig, step_losses
 
+    calls = []  # (expanded points, GT region) of each step's fine term
+    monkeypatch.setattr(completion, "chamfer_halves", lambda a, b: calls.append((a, b)) or chamfer_halves(a, b))
     torch.manual_seed(0)
     net = S2UNet(S2UNetConfig(num_coarse=32, up_ratio=4, latent=64, channels=8, knn=4))
     inputs, gt = torch.randn(2, 40, 3) * 0.2, torch.randn(2, 256, 3) * 0.2
@@ -414,18 +417,20 @@ def test_the_completeness_weight_reweights_only_the_gt_to_output_half_of_the_fin
     plain, weighted = terms[1.0], terms[3.0]
     for k in ("emd_coarse", "cd_fine", "repulsion"):
         assert torch.equal(plain[k], weighted[k]), k
-    # the two halves, from the plain run's loss and CD-L1: cd = (a + c) / 2, loss = emd + gamma * cd
-    cd, emd = plain["cd_fine"], plain["emd_coarse"]
-    torch.testing.assert_close(plain["loss"], emd + 0.5 * cd)
-    # weighted: emd + gamma (a + 3 c) / 4 = emd + gamma (2 cd + 2 c) / 4, so c is read back from the two losses
-    c = (weighted["loss"] - emd) / 0.5 * 2 - cd
-    a = 2 * cd - c
-    assert a > 0 and c > 0 and not torch.isclose(a, c)  # the weight changed the loss: the halves differ here
-    # and the halves are what chamfer_halves gives, which chamfer sums
+    fine, region = calls[-1]  # the same points both times (same seeds): the halves, computed here on their own
+    assert torch.equal(fine, calls[0][0]) and torch.equal(region, calls[0][1])
+    assert fine.shape == (2, 8 * 4, 3) and region.shape[1] > 0
+    accuracy = torch.cdist(fine, region).min(2).values.mean()  # output -> GT
+    completeness = torch.cdist(region, fine).min(2).values.mean()  # GT -> output
+    assert not torch.isclose(accuracy, completeness)  # so that weighting the wrong half would show
+    emd = plain["emd_coarse"]
+    torch.testing.assert_close(plain["cd_fine"], (accuracy + completeness) / 2)
+    torch.testing.assert_close(plain["loss"], emd + 0.5 * (accuracy + completeness) / 2)
+    torch.testing.assert_close(weighted["loss"], emd + 0.5 * (accuracy + 3 * completeness) / 4)
+    # and chamfer is the halves' mean
     x, y = torch.randn(2, 50, 3), torch.randn(2, 70, 3)
     ab, ba = chamfer_halves(x, y)
     torch.testing.assert_close(chamfer(x, y), (ab + ba) / 2)
     torch.testing.assert_close(ab, torch.cdist(x, y).min(2).values.mean(1))
-    torch.testing.assert_close(ba, torch.cdist(y, x).min(2).values.mean(1))
     with pytest.raises(ValueError, match="completeness"):
         TrainConfig(completeness=0)
