@@ -107,7 +107,7 @@ def create_app(settings: Settings | None = None,
         app.include_router(router)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes,
                        body_timeout_s=settings.body_timeout_s)
-    app.add_middleware(RequestContextMiddleware, metrics=app_metrics)
+    app.add_middleware(RequestContextMiddleware, metrics=app_metrics, retry_after_s=settings.retry_after_s)
     app.openapi = _openapi(app)  # type: ignore[method-assign]
     return app
 

@@ -372,7 +372,8 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--box", help="cx,cy,cz,l,w,h,yaw, a JSON object {center, size, yaw} or a .json file holding "
                    "one: the input is in the sensor frame (else canonical)")
     c.add_argument("--model", help="s2unet (default, or PCS_DEFAULT_MODEL), s2unet_int8 or pcn")
-    c.add_argument("--num-points", type=_num_points, default=16384, help="points in the output (default 16384)")
+    c.add_argument("--num-points", type=_num_points, default=16384,  # OUTPUT_POINTS, unimported: --help stays light
+                   help="points in the output (default 16384)")
     c.add_argument("--models-dir", help="models folder (default PCS_MODEL_DIR or ./models)")
     c.add_argument("--threads", type=_threads, help=f"ONNX Runtime threads, 1 to {MAX_THREADS} (default PCS_THREADS)")
     s = sub.add_parser("serve", help="run the HTTP server (uvicorn service.app:app)")

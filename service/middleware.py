@@ -87,9 +87,10 @@ class BodyLimitMiddleware:
 class RequestContextMiddleware:
     """Request id (``X-Request-ID`` in, or a new one; echoed back), one JSON access-log line, HTTP metrics."""
 
-    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+    def __init__(self, app: ASGIApp, metrics: Metrics, retry_after_s: int = 1) -> None:
         self.app = app
         self.metrics = metrics
+        self.retry_after = str(retry_after_s)  # PCS_RETRY_AFTER_S, as every other not_ready answer says
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -123,7 +124,7 @@ class RequestContextMiddleware:
             except asyncio.CancelledError:  # only the server cancels a request's task: uvicorn, when its
                 if not started:  # graceful-shutdown timeout runs out. Its own answer would be a plain-text 500
                     gone = NotReady("the server shut down before this request finished; send it again",
-                                    headers={"Connection": "close", "Retry-After": "1"})
+                                    headers={"Connection": "close", "Retry-After": self.retry_after})
                     await response_for(gone, scope.get("path", ""))(scope, receive, send_with_id)
                 raise
         finally:

@@ -33,7 +33,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from model_core.geometry.boxes import Box3D
-from model_core.pipelines.completion import CompletionResult
+from model_core.pipelines.completion import OUTPUT_POINTS, CompletionResult
 from service.codecs import JSON_TYPE_NAMES, Job, check_json_values, check_points, load_json
 from service.errors import InvalidInput, MalformedInput, TooManyPoints, brief, validation_message
 from service.schemas import Integer
@@ -203,7 +203,7 @@ def _outputs(req: InferRequest) -> dict[str, bool]:
 
 
 def decode_infer(body: bytes, header_length: str | None, max_points: int, model: str,
-                 default_points: int = 16384) -> Infer:
+                 default_points: int = OUTPUT_POINTS) -> Infer:
     """An infer request body (and its ``Inference-Header-Content-Length``, if any) -> Infer for ``model``."""
     head, binary = split_body(body, header_length)
     check_json_values(head, max_points)

@@ -10,6 +10,8 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
+from model_core.pipelines.completion import OUTPUT_POINTS
+
 
 def _json_number(value: Any) -> Any:
     # pydantic's lax mode would read true as 1 and "4.2" as 4.2; a JSON number (16.0 for an integer too) stays valid
@@ -47,7 +49,8 @@ class CompleteOptions(BaseModel):
         None, description="'s2unet' (the default unless the server's PCS_DEFAULT_MODEL says otherwise), "
                           "'s2unet_int8' (the same network quantised to int8, faster) or 'pcn'"
     )
-    num_points: Integer = Field(16384, ge=1, description="points in the answer (at most the model's dense output)")
+    num_points: Integer = Field(OUTPUT_POINTS, ge=1,
+                                description="points in the answer (at most the model's dense output)")
 
 
 class CompleteRequest(CompleteOptions):

@@ -274,7 +274,8 @@ def translation_error_at(T: np.ndarray, T_gt: np.ndarray, origin: np.ndarray) ->
 
 
 def simulate_pair(seed: int, cfg: RegistrationConfig):
-    """Two LiDAR frames of one static car from a moving sensor: (points1, box1, points2, box2, T_2_to_1)."""
+    """Two LiDAR frames of one static car from a moving sensor: (points1, box1, points2, box2, T_2_to_1, rng), the
+    pair's generator returned to draw its box noise from, so that a pair and its noise come from its seed alone."""
     from model_core.synth.scanners import random_vehicle_placement, scan_vehicle_lidar
     from model_core.synth.vehicles import make_vehicle
 

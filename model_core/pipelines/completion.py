@@ -158,7 +158,8 @@ class CompletionModel:
 
 
 class CompletionPipeline:
-    """All completion models of a models folder, loaded once (sha256-checked) and warmed up."""
+    """All completion models of a models folder, loaded once (sha256-checked). The service warms them up after
+    loading (``Runtime.load``); an offline caller's first call pays onnxruntime's first-run cost."""
 
     def __init__(
         self, models_dir: str | Path, threads: int = 2, names: tuple[str, ...] | None = None

@@ -9,6 +9,7 @@ from fastapi.concurrency import run_in_threadpool
 from starlette.responses import JSONResponse, Response
 
 from model_core.geometry.boxes import Box3D
+from model_core.pipelines.completion import OUTPUT_POINTS
 from service import codecs
 from service.codecs import JSON, MULTIPART, NPY, OCTET, PLY, Job
 from service.deps import (
@@ -91,7 +92,7 @@ async def _job_from_request(request: Request, kind: str, max_points: int, box: s
             raise InvalidInput("box: expected a text field holding the box JSON, got a file")
         form_box = codecs.parse_box_json(raw) if raw is not None else None
     query_box = codecs.parse_box_query(box) if box is not None else None
-    return Job(points, _pick("box", form_box, query_box), model, num_points or 16384)
+    return Job(points, _pick("box", form_box, query_box), model, num_points or OUTPUT_POINTS)
 
 
 @router.post("/complete", summary="Complete one partial point cloud", openapi_extra=_COMPLETE_BODY,

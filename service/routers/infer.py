@@ -9,6 +9,7 @@ from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from starlette.responses import Response
 
+from model_core.pipelines.completion import OUTPUT_POINTS
 from service import codecs, oip
 from service.codecs import JSON, OCTET
 from service.deps import ApiKey, KnownQuery, RuntimeDep, SettingsDep
@@ -89,7 +90,7 @@ async def infer(name: str, request: Request, runtime: RuntimeDep, settings: Sett
         t0 = time.perf_counter()
         body = await request.body()
         req = await run_in_threadpool(oip.decode_infer, body, request.headers.get(oip.HEADER_LENGTH),
-                                      settings.max_points, name, int(entry.get("default_output_points", 16384)))
+                                      settings.max_points, name, int(entry.get("default_output_points", OUTPUT_POINTS)))
         await run_in_threadpool(runtime.validate, req.job)
         decode_ms = (time.perf_counter() - t0) * 1e3
         result = await ticket.run(lambda: runtime.complete_one(req.job))

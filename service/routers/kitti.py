@@ -13,7 +13,7 @@ from starlette.responses import JSONResponse, Response
 from model_core.data.cloud import count_lines
 from model_core.data.kitti import kitti_frame_objects, read_kitti_calib, read_kitti_labels, read_velodyne_bin
 from model_core.geometry.transforms import wrap_angle
-from model_core.pipelines.completion import CompletionResult, check_box
+from model_core.pipelines.completion import OUTPUT_POINTS, CompletionResult, check_box
 from service import codecs
 from service.codecs import JSON, MULTIPART, PLY, Job
 from service.deps import ApiKey, JsonOrPly, KnownQuery, ModelQuery, RuntimeDep, SettingsDep
@@ -87,7 +87,7 @@ def _decode_frame(velodyne: bytes, label: bytes, calib: bytes, max_points: int, 
 async def complete_kitti(
     request: Request, runtime: RuntimeDep, settings: SettingsDep, answer: JsonOrPly, model: ModelQuery = None,
     include_van: Annotated[bool, Query(description="also complete the Van objects")] = False,
-    num_points: Annotated[int, Query(ge=1, description="points per completed object")] = 16384,
+    num_points: Annotated[int, Query(ge=1, description="points per completed object")] = OUTPUT_POINTS,
     min_points: Annotated[int, Query(ge=1, description="objects with fewer points in their box are skipped")] = 1,
 ) -> Response:
     """Multipart with a KITTI `velodyne` .bin, its `label` (label_2 .txt) and `calib` .txt. Each Car (and Van with

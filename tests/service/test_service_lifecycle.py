@@ -518,7 +518,8 @@ def test_a_request_cut_off_by_the_graceful_shutdown_timeout_gets_a_json_503(pipe
 
     from bench.server import listen
 
-    app = create_app(make_settings(), pipeline_factory=lambda _: pipeline, scene_factory=lambda _: scene_pipeline)
+    app = create_app(make_settings(retry_after_s=7), pipeline_factory=lambda _: pipeline,
+                     scene_factory=lambda _: scene_pipeline)
     sock = listen()
     port = sock.getsockname()[1]
     server = uvicorn.Server(uvicorn.Config(app, log_level="critical", timeout_graceful_shutdown=1))
@@ -544,5 +545,6 @@ def test_a_request_cut_off_by_the_graceful_shutdown_timeout_gets_a_json_503(pipe
     head, _, body = answer.partition(b"\r\n\r\n")
     assert head.startswith(b"HTTP/1.1 503"), answer[:300]
     assert b"x-request-id: cut-off-1" in head.lower() and b"application/json" in head.lower()
+    assert b"retry-after: 7" in head.lower()  # PCS_RETRY_AFTER_S, as the other not_ready answers (it said 1)
     error = json.loads(body)["error"]
     assert error["code"] == "not_ready" and "shut down" in error["message"]

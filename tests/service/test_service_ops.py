@@ -664,3 +664,11 @@ def test_cli_subprocess_errors_are_one_line(tmp_path):
                               text=True, timeout=60)
         assert proc.returncode == code and proc.stdout == "", proc
         assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_the_cli_default_output_size_is_the_pipelines():
+    # the CLI writes the number out (importing the pipeline would slow its --help); it must stay the same number
+    from model_core.pipelines.completion import OUTPUT_POINTS
+    from service.cli import parser
+
+    assert parser().parse_args(["complete", "a.ply", "-o", "b.ply"]).num_points == OUTPUT_POINTS
