@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from bench.model import _ort_session, time_interleaved, torch_module
     from export.completion import export_onnx
-    from model_core.pipelines.completion import sha256_file
+    from model_core.pipelines.manifest import sha256_file
 
     p = argparse.ArgumentParser(prog="python -m bench.layout", description=__doc__.splitlines()[0])
     p.add_argument("--models-dir", default="models")

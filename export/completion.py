@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from model_core.pipelines.completion import MANIFEST, sha256_file
+from model_core.pipelines.manifest import MANIFEST, sha256_file
 
 PARITY_SIZES = (1, 37, 2048, 10000)
 

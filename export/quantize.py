@@ -23,7 +23,7 @@ import numpy as np
 from onnxruntime.quantization import CalibrationDataReader
 
 from export.completion import check_target, installing, metrics_for, update_manifest
-from model_core.pipelines.completion import read_manifest, sha256_file
+from model_core.pipelines.manifest import read_manifest, sha256_file
 
 # ops quantised in QDQ form (ONNX Runtime fuses each DQ -> op -> Q into one int8 kernel, or drops Q/DQ pairs
 # around data-movement ops)
@@ -245,7 +245,7 @@ def _entry(src: dict[str, Any], source: str, out: Path, version: str | None,
 def check_source(models_dir: Path, source: str, name: str | None) -> tuple[dict[str, Any], str]:
     """(manifest entry of `source`, the result's name) after checking, from the manifest alone, that `source` is an
     fp32 completion model whose file is there and that `name` does not overwrite it or another kind of entry."""
-    from model_core.pipelines.completion import ModelLoadError
+    from model_core.pipelines.manifest import ModelLoadError
 
     try:
         entries = read_manifest(models_dir).get("models", {})

@@ -27,7 +27,7 @@ from export.completion import check_target, installing, set_entries
 from model_core.geometry.validation import check_count
 from model_core.nets.shape_prior import CBNDecoder
 from model_core.nets.votenet import VoteNet, VoteNetOutput
-from model_core.pipelines.completion import sha256_file
+from model_core.pipelines.manifest import sha256_file
 from model_core.synth.furniture import CLASSES
 
 OPSET = 17

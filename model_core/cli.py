@@ -16,7 +16,7 @@ def _expected(e: Exception) -> bool:
     """Whether ``e`` is what the library raises for a caller's mistake: ValueError (an argument, a file's content),
     OSError (a path), ModelLoadError (a models folder), ModuleNotFoundError (an optional dependency this environment
     lacks, e.g. open3d for the scanners); imported here only, so that this module stays light."""
-    from model_core.pipelines.completion import ModelLoadError
+    from model_core.pipelines.manifest import ModelLoadError
 
     return isinstance(e, ValueError | OSError | ModelLoadError | ModuleNotFoundError)
 

@@ -17,7 +17,8 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.openapi.utils import get_openapi
 from pydantic.json_schema import models_json_schema
 
-from model_core.pipelines.completion import CompletionPipeline, ModelLoadError
+from model_core.pipelines.completion import CompletionPipeline
+from model_core.pipelines.manifest import ModelLoadError
 from model_core.pipelines.scene import ScenePipeline
 from service import errors, logs
 from service.metrics import Metrics

@@ -142,7 +142,7 @@ def _settings() -> Settings:
 def _manifest(folder: Path, source: str) -> dict[str, dict[str, Any]]:
     """The ``models`` of ``folder``'s manifest.json, its structure checked (``read_manifest``); CliError naming what
     is wrong. ``source`` says where the folder came from (for the message)."""
-    from model_core.pipelines.completion import MANIFEST, ModelLoadError, read_manifest
+    from model_core.pipelines.manifest import MANIFEST, ModelLoadError, read_manifest
 
     hint = f"expected {source} to name the folder holding {MANIFEST} and the .onnx files"
     if not folder.exists():
@@ -157,7 +157,7 @@ def _manifest(folder: Path, source: str) -> dict[str, dict[str, Any]]:
 
 def _file_state(folder: Path, entry: dict[str, Any]) -> str:
     """"ok", "missing" or "sha256 mismatch" for the file of manifest ``entry``."""
-    from model_core.pipelines.completion import sha256_file
+    from model_core.pipelines.manifest import sha256_file
 
     path = folder / entry["file"]
     if not path.is_file():
@@ -328,7 +328,8 @@ def _loaded_app(settings: Settings) -> Any:
     """The service app with its models already loaded (each file's sha256 checked once, by the pipelines), so that
     a missing, mismatched or unloadable model file is one CliError line here, not a traceback from uvicorn's
     lifespan; the lifespan warms them up."""
-    from model_core.pipelines.completion import CompletionPipeline, ModelLoadError
+    from model_core.pipelines.completion import CompletionPipeline
+    from model_core.pipelines.manifest import ModelLoadError
     from service.app import create_app
     from service.runtime import default_scene
 

@@ -22,7 +22,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
-from model_core.pipelines.completion import CompletionPipeline, CompletionResult, ModelLoadError, read_manifest
+from model_core.pipelines.completion import CompletionPipeline, CompletionResult
+from model_core.pipelines.manifest import ModelLoadError, read_manifest
 from model_core.pipelines.scene import TASKS as SCENE_TASKS
 from model_core.pipelines.scene import ScenePipeline, SceneResult, check_scene_points
 from service.codecs import Job

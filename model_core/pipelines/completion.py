@@ -11,8 +11,6 @@ Shapes: N input points, M output points, P coarse points.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,8 +23,8 @@ from model_core.geometry.frames import from_canonical, to_canonical
 from model_core.geometry.metrics import fidelity
 from model_core.geometry.sampling import farthest_point_sampling_bucket
 from model_core.geometry.validation import as_points, check_within
+from model_core.pipelines.manifest import MANIFEST, ModelLoadError, open_session, read_manifest
 
-MANIFEST = "manifest.json"
 # QuickFPS KD-tree height (bucket size N / 2**h) for the FPS of the dense output (16-18k points, most of them kept):
 # h = 5-6 is ~30% faster than the library default's 7 there (docs/completion.md#speed); the FPS is exact either way
 OUTPUT_FPS_HEIGHT = 6
@@ -49,10 +47,6 @@ def default_model(names) -> str:
     return "s2unet" if "s2unet" in names else sorted(names)[0]
 
 
-class ModelLoadError(RuntimeError):
-    """A shipped model is missing, corrupt or does not match its manifest entry."""
-
-
 @dataclass(frozen=True)
 class CompletionResult:
     points: np.ndarray  # (M, 3) float32, in the caller's frame (sensor frame with a box, else canonical)
@@ -63,68 +57,6 @@ class CompletionResult:
     input_points: int
     fidelity: float  # mean squared input -> output distance, canonical frame
     timing_ms: dict[str, float] = field(default_factory=dict)
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-MANIFEST_SHAPE = '{"models": {name: {"task": ..., "file": ..., "sha256": ...}}}'
-
-
-def read_manifest(models_dir: str | Path) -> dict[str, Any]:
-    """The manifest of ``models_dir``, its structure checked: ModelLoadError naming what is wrong (no file, not
-    JSON, no "models" object, an entry without its "file" and "sha256" strings)."""
-    path = Path(models_dir) / MANIFEST
-    if not path.is_file():
-        raise ModelLoadError(f"models: no {MANIFEST} in {Path(models_dir).resolve()}")
-    try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
-    except UnicodeDecodeError as e:
-        raise ModelLoadError(f"models: {path} is not UTF-8 text ({e.reason} at byte {e.start}); expected JSON") from e
-    except json.JSONDecodeError as e:
-        raise ModelLoadError(f"models: {path} is not valid JSON ({e})") from e
-    models = data.get("models") if isinstance(data, dict) else None
-    if not isinstance(models, dict):
-        raise ModelLoadError(f"models: {path} has no \"models\" object; expected {MANIFEST_SHAPE}")
-    for name, entry in models.items():
-        named = isinstance(entry, dict) and all(isinstance(entry.get(k), str) and entry[k] for k in ("file", "sha256"))
-        if not named:
-            raise ModelLoadError(f"models: {path}: model {name!r} is not an object with \"file\" and \"sha256\" "
-                                 f"strings; expected {MANIFEST_SHAPE}")
-        if entry.get("task") == "completion":
-            try:
-                sizes = int(entry["outputs"]["dense"]["shape"][1]), int(entry.get("max_input_points", 4096))
-            except (KeyError, IndexError, TypeError, ValueError):
-                sizes = (0, 0)
-            if min(sizes) < 1:
-                raise ModelLoadError(f"models: {path}: completion model {name!r} needs outputs.dense.shape [1, M, 3] "
-                                     "and a max_input_points, both >= 1")
-    return data
-
-
-def open_session(name: str, entry: dict[str, Any], models_dir: str | Path, threads: int = 2) -> Any:
-    """An ONNX Runtime CPU session of manifest entry ``name``; ModelLoadError when its file is missing, does not
-    match the manifest's sha256, or onnxruntime cannot load it."""
-    import onnxruntime as ort
-
-    path = Path(models_dir) / entry["file"]
-    if not path.exists():
-        raise ModelLoadError(f"model {name!r}: file {path} is missing")
-    digest = sha256_file(path)
-    if digest != entry.get("sha256"):
-        raise ModelLoadError(f"model {name!r}: sha256 of {path} is {digest}, manifest says {entry.get('sha256')}")
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    try:
-        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    except Exception as e:  # onnxruntime raises its own exception types for corrupt files
-        raise ModelLoadError(f"model {name!r}: onnxruntime cannot load {path}: {e}") from e
 
 
 def check_box(box: Any) -> None:

@@ -36,7 +36,7 @@ import numpy as np
 import trimesh
 
 from model_core.geometry.validation import as_points, check_count, check_within
-from model_core.pipelines.completion import MANIFEST, ModelLoadError, open_session, read_manifest
+from model_core.pipelines.manifest import MANIFEST, ModelLoadError, open_session, read_manifest
 from model_core.pipelines.scene_decode import (
     VOTENET_NMS_IOU,
     DecodedBoxes,

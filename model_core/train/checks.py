@@ -173,7 +173,7 @@ def digest_path(path: str | Path) -> Path:
 def check_digest(path: str | Path, what: str) -> None:
     """ValueError when ``path`` has a ``.sha256`` beside it that its bytes do not match (a checkpoint damaged
     after it was written); a checkpoint without one (written before 2026-12-25, or copied alone) is not checked."""
-    from model_core.pipelines.completion import sha256_file
+    from model_core.pipelines.manifest import sha256_file
 
     sidecar = digest_path(path)
     if not sidecar.is_file():

@@ -497,7 +497,7 @@ def save_atomic(path: Path, state: dict) -> None:
     broken checkpoint (both trainers write theirs this way). The file's sha256 goes beside it, in ``<path>.sha256``,
     which ``checks.load_torch`` compares: torch itself reads a tensor whose bytes were damaged without a word."""
     from model_core.cli import write_atomic
-    from model_core.pipelines.completion import sha256_file
+    from model_core.pipelines.manifest import sha256_file
 
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)

@@ -102,9 +102,9 @@ def test_failure_reason_is_the_last_exception_line():
 
     log = ("ERROR:    Traceback (most recent call last):\n  File \"x.py\", line 1\n"
            "ValueError: first\nDuring handling ...\n"
-           "model_core.pipelines.completion.ModelLoadError: models: no manifest.json in /m\n"
+           "model_core.pipelines.manifest.ModelLoadError: models: no manifest.json in /m\n"
            "ERROR:    Application startup failed. Exiting.\n")
-    assert failure_reason(log) == "model_core.pipelines.completion.ModelLoadError: models: no manifest.json in /m"
+    assert failure_reason(log) == "model_core.pipelines.manifest.ModelLoadError: models: no manifest.json in /m"
     assert failure_reason("ERROR:    Application startup failed. Exiting.\n") is None
 
 

@@ -189,7 +189,7 @@ def test_an_export_whose_manifest_write_fails_leaves_the_old_model_and_manifest(
     """The new graph is moved over the old one only together with its manifest entry: when the manifest write
     fails (a full disk), the old file is put back, so the file and its entry's sha256 still agree (a mismatch
     would stop the service loading the model)."""
-    from model_core.pipelines.completion import read_manifest, sha256_file
+    from model_core.pipelines.manifest import read_manifest, sha256_file
 
     before = _state(models)
     torch.manual_seed(1)

@@ -75,7 +75,7 @@ def test_parameters_come_back_from_the_onnx_file(arch, config, tmp_path):
 
 def test_shipped_models_match_their_manifest():
     """Every shipped model's file exists and its sha256 matches models/manifest.json."""
-    from model_core.pipelines.completion import read_manifest, sha256_file
+    from model_core.pipelines.manifest import read_manifest, sha256_file
     from tests.conftest import ROOT
 
     models = ROOT / "models"
@@ -101,7 +101,7 @@ def test_shipped_int8_model_stays_close_to_its_fp32_source():
     import onnxruntime as ort
 
     from bench.clouds import partial_cloud
-    from model_core.pipelines.completion import read_manifest
+    from model_core.pipelines.manifest import read_manifest
     from tests.conftest import ROOT
 
     entries = {k: e for k, e in read_manifest(ROOT / "models")["models"].items() if "quantized_from" in e}
@@ -121,7 +121,7 @@ def test_shipped_completion_model_matches_torch_rebuilt_from_it(name):
     """The shipped file itself: ONNX Runtime on it and the torch module rebuilt from its initializers alone (as
     bench/model.py `torch_module` does without a checkpoint) agree to 1e-4 at 1, 37 and 2048 input points."""
     from model_core.nets.onnx_weights import state_dict_from_onnx
-    from model_core.pipelines.completion import read_manifest
+    from model_core.pipelines.manifest import read_manifest
     from model_core.train.completion import build_model
     from tests.conftest import ROOT
 

@@ -15,7 +15,7 @@ import trimesh
 from model_core.nets.shape_prior import ShapePrior, ShapePriorConfig
 from model_core.nets.skip_propagation import SkipPropagationConfig, SkipPropagationEncoder
 from model_core.nets.votenet import VoteNet, VoteNetConfig
-from model_core.pipelines.completion import ModelLoadError
+from model_core.pipelines.manifest import ModelLoadError
 
 pytest.importorskip("onnxruntime")
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # the TorchScript exporter
@@ -243,7 +243,7 @@ def test_a_scene_export_whose_manifest_write_fails_leaves_the_models_folder_as_i
     """The three graphs go in with their entries or not at all: a failed manifest write (a full disk) puts back the
     old files, so every file still matches its entry's sha256."""
     from export.scene import export_scene
-    from model_core.pipelines.completion import sha256_file
+    from model_core.pipelines.manifest import sha256_file
 
     out = tmp_path / "models"
     export_scene(checkpoints / "det.pt", checkpoints / "prior.pt", None, out)

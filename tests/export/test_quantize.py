@@ -11,7 +11,8 @@ import torch
 from export.completion import export_onnx, manifest_entry, parity, update_manifest
 from export.quantize import coordinate_nodes, float_for_speed, quantize_completion
 from model_core.nets.s2unet import S2UNet, S2UNetConfig
-from model_core.pipelines.completion import CompletionPipeline, read_manifest, sha256_file
+from model_core.pipelines.completion import CompletionPipeline
+from model_core.pipelines.manifest import read_manifest, sha256_file
 
 CFG = S2UNetConfig(num_coarse=64, up_ratio=18, latent=128, channels=32, refine=64, head_context=32, fold_head=24,
                     local_input=16, thickness=0.02)

@@ -9,7 +9,8 @@ import pytest
 
 from model_core.geometry.boxes import Box3D
 from model_core.geometry.frames import from_canonical, to_canonical
-from model_core.pipelines.completion import CompletionPipeline, ModelLoadError
+from model_core.pipelines.completion import CompletionPipeline
+from model_core.pipelines.manifest import ModelLoadError
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +156,7 @@ def test_corrupt_or_missing_model_fails_loading(tiny_models_dir, tmp_path):
     (b"\xff\xfe", "UTF-8"),
 ])
 def test_a_malformed_manifest_is_a_model_load_error(tmp_path, text, word):
-    from model_core.pipelines.completion import ModelLoadError, read_manifest
+    from model_core.pipelines.manifest import ModelLoadError, read_manifest
 
     (tmp_path / "manifest.json").write_bytes(text)
     with pytest.raises(ModelLoadError, match=re.escape(word)):

@@ -125,7 +125,7 @@ def test_detector_outputs_are_read_by_the_graphs_names_not_the_manifests_order(p
 def test_decoder_class_means_must_follow_the_detectors_classes(tmp_path, edit):
     """A detector label indexes the decoder's class means (the fallback shape): another class order, or fewer
     rows, gave chairs a table's mean shape (or an IndexError mid-request); it is refused at load."""
-    from model_core.pipelines.completion import ModelLoadError
+    from model_core.pipelines.manifest import ModelLoadError
 
     def change(entries):
         dec = next(e for e in entries.values() if e["task"] == "scene-decoder")["config"]

@@ -37,7 +37,7 @@ def test_json_canonical_answer_shape(client):
     body = r.json()
     assert body["frame"] == "canonical"
     assert body["num_points"] == 256 and np.asarray(body["points"]).shape == (256, 3)
-    from model_core.pipelines.completion import read_manifest
+    from model_core.pipelines.manifest import read_manifest
     from tests.service.conftest import MODELS
 
     shipped = read_manifest(MODELS)["models"]["s2unet"]["version"]

@@ -20,7 +20,7 @@ from bench.server import free_port
 from model_core.data.ply import read_ply, write_ply
 from model_core.geometry.boxes import Box3D
 from model_core.geometry.frames import to_canonical
-from model_core.pipelines.completion import ModelLoadError
+from model_core.pipelines.manifest import ModelLoadError
 from service.app import create_app
 from service.cli import main as cli_main
 

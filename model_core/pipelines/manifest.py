@@ -1,0 +1,78 @@
+"""The models folder: its ``manifest.json`` (every shipped model's file, sha256, task and input/output spec), the
+files' checksums and the ONNX Runtime sessions opened from them. Used by both pipelines, the exporters, the
+trainers (a warm start from an exported file), the CLI and the service."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+MANIFEST = "manifest.json"
+
+
+class ModelLoadError(RuntimeError):
+    """A shipped model is missing, corrupt or does not match its manifest entry."""
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+MANIFEST_SHAPE = '{"models": {name: {"task": ..., "file": ..., "sha256": ...}}}'
+
+
+def read_manifest(models_dir: str | Path) -> dict[str, Any]:
+    """The manifest of ``models_dir``, its structure checked: ModelLoadError naming what is wrong (no file, not
+    JSON, no "models" object, an entry without its "file" and "sha256" strings)."""
+    path = Path(models_dir) / MANIFEST
+    if not path.is_file():
+        raise ModelLoadError(f"models: no {MANIFEST} in {Path(models_dir).resolve()}")
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ModelLoadError(f"models: {path} is not UTF-8 text ({e.reason} at byte {e.start}); expected JSON") from e
+    except json.JSONDecodeError as e:
+        raise ModelLoadError(f"models: {path} is not valid JSON ({e})") from e
+    models = data.get("models") if isinstance(data, dict) else None
+    if not isinstance(models, dict):
+        raise ModelLoadError(f"models: {path} has no \"models\" object; expected {MANIFEST_SHAPE}")
+    for name, entry in models.items():
+        named = isinstance(entry, dict) and all(isinstance(entry.get(k), str) and entry[k] for k in ("file", "sha256"))
+        if not named:
+            raise ModelLoadError(f"models: {path}: model {name!r} is not an object with \"file\" and \"sha256\" "
+                                 f"strings; expected {MANIFEST_SHAPE}")
+        if entry.get("task") == "completion":
+            try:
+                sizes = int(entry["outputs"]["dense"]["shape"][1]), int(entry.get("max_input_points", 4096))
+            except (KeyError, IndexError, TypeError, ValueError):
+                sizes = (0, 0)
+            if min(sizes) < 1:
+                raise ModelLoadError(f"models: {path}: completion model {name!r} needs outputs.dense.shape [1, M, 3] "
+                                     "and a max_input_points, both >= 1")
+    return data
+
+
+def open_session(name: str, entry: dict[str, Any], models_dir: str | Path, threads: int = 2) -> Any:
+    """An ONNX Runtime CPU session of manifest entry ``name``; ModelLoadError when its file is missing, does not
+    match the manifest's sha256, or onnxruntime cannot load it."""
+    import onnxruntime as ort
+
+    path = Path(models_dir) / entry["file"]
+    if not path.exists():
+        raise ModelLoadError(f"model {name!r}: file {path} is missing")
+    digest = sha256_file(path)
+    if digest != entry.get("sha256"):
+        raise ModelLoadError(f"model {name!r}: sha256 of {path} is {digest}, manifest says {entry.get('sha256')}")
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types for corrupt files
+        raise ModelLoadError(f"model {name!r}: onnxruntime cannot load {path}: {e}") from e
