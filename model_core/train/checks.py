@@ -165,7 +165,7 @@ def check_model_ranges(cfg: Any, what: str = "model") -> None:
 
 
 def digest_path(path: str | Path) -> Path:
-    """Where a checkpoint's sha256 is kept: ``<path>.sha256`` (written by ``train.completion.save_atomic``)."""
+    """Where a checkpoint's sha256 is kept: ``<path>.sha256`` (written by ``train.run.save_atomic``)."""
     p = Path(path)
     return p.with_name(p.name + ".sha256")
 

@@ -2,7 +2,7 @@
 
 All three share the completion loop's habits (``train.completion``): a frozen ``*TrainConfig`` dataclass read
 from the ``[train]`` table of a TOML file (``[model]`` for the network's config), CPU by default and CUDA when
-present, DDP through torchrun's environment variables (``completion._dist_setup``), resumable ``last.pt``
+present, DDP through torchrun's environment variables (``run.dist_setup``), resumable ``last.pt``
 checkpoints that carry the model config (so ``load_*`` rebuilds a model from the file alone), a tqdm bar and a
 ``train_log.csv``.
 
@@ -62,7 +62,7 @@ from model_core.pipelines.scene_decode import (
 from model_core.pipelines.scene_objects import group_object_points
 from model_core.synth.furniture import CLASSES
 from model_core.train import checks
-from model_core.train.completion import _dist_setup, continue_log, resume, rng_states, save_atomic
+from model_core.train.run import continue_log, dist_setup, resume, rng_states, save_atomic
 
 # ----------------------------------------------------------------------------------------------------------
 # configs
@@ -336,7 +336,7 @@ def _loop(
 def _setup(cfg: Any) -> tuple[int, int, torch.device]:
     """(rank, world size, device), with torch seeded from ``cfg.seed`` (the same on every rank): the networks the
     trainers build next start from an initialisation the config fixes, as the completion trainer's do."""
-    rank, world, device = _dist_setup()
+    rank, world, device = dist_setup()
     if cfg.threads and device.type == "cpu":
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)

@@ -252,7 +252,7 @@ def test_a_log_from_before_the_repulsion_column_keeps_its_columns(tmp_path):
 
 
 def test_trim_log_drops_the_rows_past_the_resumed_step(tmp_path):
-    from model_core.train.completion import trim_log
+    from model_core.train.run import trim_log
 
     path = tmp_path / "train_log.csv"
     assert trim_log(path, 5) == 0 and not path.exists()  # no log yet: nothing to do, nothing written
@@ -266,7 +266,7 @@ def test_trim_log_drops_the_rows_past_the_resumed_step(tmp_path):
 
 
 def test_logged_wall_s_reads_the_last_row(tmp_path):
-    from model_core.train.completion import logged_wall_s
+    from model_core.train.run import logged_wall_s
 
     path = tmp_path / "train_log.csv"
     assert logged_wall_s(path) == 0.0

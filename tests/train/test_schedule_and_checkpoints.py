@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model_core.train import completion
+from model_core.train import run
 from model_core.train.completion import TrainConfig, gamma_at, lr_at
 
 
@@ -43,7 +43,7 @@ def test_a_schedule_that_would_not_do_what_it_says_is_refused(changes, match):
 
 def test_a_checkpoint_write_that_fails_part_way_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
     path = tmp_path / "last.pt"
-    completion.save_atomic(path, {"step": 1})
+    run.save_atomic(path, {"step": 1})
     real = torch.save
 
     def full_disk(obj, f, *args, **kwargs):
@@ -52,9 +52,9 @@ def test_a_checkpoint_write_that_fails_part_way_leaves_the_previous_checkpoint(t
             fh.truncate(20)
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(completion.torch, "save", full_disk)
+    monkeypatch.setattr(run.torch, "save", full_disk)
     with pytest.raises(OSError, match="No space"):
-        completion.save_atomic(path, {"step": 2})
+        run.save_atomic(path, {"step": 2})
     monkeypatch.undo()
     assert torch.load(path, weights_only=True) == {"step": 1}
 
@@ -100,7 +100,7 @@ def test_a_checkpoint_damaged_after_saving_is_refused(tmp_path):
 
     path = tmp_path / "last.pt"
     weights = torch.arange(4096, dtype=torch.float32)
-    completion.save_atomic(path, {"model": {"w": weights}, "step": 3})
+    run.save_atomic(path, {"model": {"w": weights}, "step": 3})
     assert checks.digest_path(path).read_text().strip() == __import__("hashlib").sha256(path.read_bytes()).hexdigest()
     assert torch.equal(checks.load_torch(path, "init_from", "a checkpoint")["model"]["w"], weights)
     data = bytearray(path.read_bytes())
@@ -113,6 +113,6 @@ def test_a_checkpoint_damaged_after_saving_is_refused(tmp_path):
         checks.load_torch(path, "init_from", "a checkpoint")
     model = torch.nn.Linear(2, 2)
     with pytest.raises(ValueError, match="out: .*does not match its checksum"):
-        completion.resume(path, model, torch.optim.Adam(model.parameters()), torch.device("cpu"))
+        run.resume(path, model, torch.optim.Adam(model.parameters()), torch.device("cpu"))
     checks.digest_path(path).unlink()  # a checkpoint without its .sha256 (older, or copied alone) loads as before
     assert checks.load_torch(path, "init_from", "a checkpoint")["step"] == 3
