@@ -106,21 +106,21 @@ def build_config(cls: type, table: dict[str, Any], what: str) -> Any:
 # value ranges
 
 
-def _number(v: Any) -> bool:
+def is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def at_least(what: str, name: str, value: Any, minimum: float, integer: bool = True) -> None:
     """Raise unless ``value`` is a finite number (an int when ``integer``) >= ``minimum``."""
     kind = "an integer" if integer else "a number"
-    ok = _number(value) and (isinstance(value, int) or not integer) and value >= minimum
+    ok = is_number(value) and (isinstance(value, int) or not integer) and value >= minimum
     if not ok:
         raise ValueError(f"config: [{what}] {name}: expected {kind} >= {minimum:g}, got {value!r}")
 
 
 def above(what: str, name: str, value: Any, bound: float, upper: float | None = None) -> None:
     """Raise unless ``value`` is a finite number > ``bound`` (and <= ``upper`` when given)."""
-    ok = _number(value) and value > bound and (upper is None or value <= upper)
+    ok = is_number(value) and value > bound and (upper is None or value <= upper)
     if not ok:
         rng = f"> {bound:g}" + ("" if upper is None else f" and <= {upper:g}")
         raise ValueError(f"config: [{what}] {name}: expected a number {rng}, got {value!r}")

@@ -88,8 +88,8 @@ class TrainConfig:
             non_negative_float=("lr_min", "repulsion", "fine_emd"))
         checks.above("train", "lr_decay", self.lr_decay, 0.0, 1.0)
         ramp = self.gamma_ramp
-        if not ramp or not all(isinstance(p, tuple) and len(p) == 2 and checks._number(p[0]) and p[0] >= 0
-                               and checks._number(p[1]) and p[1] >= 0 for p in ramp):
+        if not ramp or not all(isinstance(p, tuple) and len(p) == 2 and checks.is_number(p[0]) and p[0] >= 0
+                               and checks.is_number(p[1]) and p[1] >= 0 for p in ramp):
             raise ValueError(f"config: [train] gamma_ramp: expected [[step, gamma], ...] with steps and gammas >= 0, "
                              f"got {ramp!r}")
         # gamma_at takes the last entry whose step is reached: an unordered ramp would be read as another one
@@ -97,7 +97,7 @@ class TrainConfig:
             raise ValueError(f"config: [train] gamma_ramp: expected steps in increasing order, got {ramp!r}")
         if self.lr_min > self.lr:  # a floor above the starting rate would raise the rate, not bound its decay
             raise ValueError(f"config: [train] lr_min: expected a number <= lr = {self.lr:g}, got {self.lr_min!r}")
-        if not (len(self.box_jitter) == 3 and all(checks._number(x) and x >= 0 for x in self.box_jitter)):
+        if not (len(self.box_jitter) == 3 and all(checks.is_number(x) and x >= 0 for x in self.box_jitter)):
             raise ValueError(f"config: [train] box_jitter: expected 3 numbers >= 0 (yaw, centre, log-scale), "
                              f"got {self.box_jitter!r}")
 

@@ -131,7 +131,7 @@ class ShapePriorTrainConfig:
                              f"{self.n_surface * self.pool_factor} (the cached surface points), got "
                              f"{self.encoder_points}")
         for pair in self.lr_schedule:
-            if not (len(pair) == 2 and checks._number(pair[0]) and pair[0] >= 0 and checks._number(pair[1])
+            if not (len(pair) == 2 and checks.is_number(pair[0]) and pair[0] >= 0 and checks.is_number(pair[1])
                     and pair[1] > 0):
                 raise ValueError(f"config: [train] lr_schedule: expected [[from_step, lr], ...] with steps >= 0 and "
                                  f"lr > 0, got {self.lr_schedule!r}")
@@ -163,7 +163,7 @@ class WeakTrainConfig:
                             non_negative=("max_scenes", "num_points", "seed", "threads"),
                             positive_float=("lr", "group_radius"), non_negative_float=("crop_scale",))
         checks.above("train", "nms_iou", self.nms_iou, 0.0, 1.0)
-        if not checks._number(self.score_threshold):
+        if not checks.is_number(self.score_threshold):
             raise ValueError(f"config: [train] score_threshold: expected a finite number, got {self.score_threshold!r}")
 
 
