@@ -1,4 +1,6 @@
-"""Bodies in, answers out: the formats of the HTTP API, as pure functions of bytes and arrays.
+"""Bodies in, answers out: the formats of the HTTP API, as functions of bytes and arrays (``read_form`` and
+``read_points_body`` also read the Starlette request a body comes in), and ``Job``, what a decoded completion
+request is to the runtime.
 
 Request bodies: ``application/json``, ``application/octet-stream`` (little-endian float32, N x 3),
 ``application/x-npy`` (``allow_pickle=False``), ``application/x-ply`` (ascii or binary) and ``multipart/form-data``
