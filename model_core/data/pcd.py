@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import struct
 from typing import BinaryIO
 
@@ -186,12 +187,27 @@ def _corrupt_block(data: bytes, offset: int, header: dict[str, list[str]], label
             f"{uncompressed})")
 
 
+_EDGE_BLANKS = re.compile(rb"^[ \t]+|[ \t]+(?=\r?$)", re.M)
+_INNER_BLANKS = re.compile(rb"[ \t]{2,}|\t")
+
+
+def _single_spaced(rows: bytes) -> bytes:
+    """ASCII point rows with their values one space apart: PCL reads values split by any run of spaces and tabs,
+    pypcd4 (numpy's ``delimiter=" "``) only by one space, and refused a tab-separated file."""
+    odd = (b"\t" in rows or b"  " in rows or b"\n " in rows or b" \n" in rows or b" \r" in rows
+           or rows.startswith(b" ") or rows.endswith(b" "))  # substring tests: a regex pass took as long as the read
+    if not odd:
+        return rows
+    return _INNER_BLANKS.sub(b" ", _EDGE_BLANKS.sub(b"", rows))
+
+
 def _decode(data: bytes, label: str) -> PointCloud:
     lines, offset = _header(data, label)
     header = _check_header(lines, label)
     _check_data_size(data, offset, header, label)
     if header["DATA"][0].lower() == "ascii":
         check_line_lengths(data, label, offset)
+        data = data[:offset] + _single_spaced(data[offset:])
     try:
         cloud = pypcd4.PointCloud.from_fileobj(io.BufferedReader(io.BytesIO(data)))
     except (ValueError, RuntimeError, TypeError, KeyError, IndexError, struct.error) as err:

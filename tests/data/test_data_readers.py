@@ -772,3 +772,15 @@ def test_bin_columns_take_numpy_integers():
     data = np.arange(12, dtype="<f4").tobytes()
     np.testing.assert_array_equal(load_points(data, "a.bin", columns=np.int64(3)).points,
                                   load_points(data, "a.bin", columns=3).points)
+
+
+@pytest.mark.parametrize("sep", [b"\t", b"  ", b" \t "])
+def test_ascii_pcd_values_may_be_split_by_any_run_of_spaces_and_tabs(sep):
+    # as PCL reads them; pypcd4 (numpy, delimiter " ") refused a tab-separated file
+    from model_core.data.pcd import pcd_bytes, read_pcd
+
+    pts = np.random.default_rng(3).normal(size=(20, 3)).astype(np.float32)
+    data = pcd_bytes(pts, encoding="ascii")
+    start = data.index(b"DATA ascii\n") + len(b"DATA ascii\n")
+    rows = data[start:].replace(b" ", sep).replace(b"\n", b" \n" + sep.strip(b" ") + b" ")
+    np.testing.assert_array_equal(read_pcd(data[:start] + rows).points, pts)
