@@ -28,7 +28,7 @@ from service.routers import complete, health, infer, kitti, metrics, models, sce
 from service.runtime import Runtime
 from service.scene_io import SceneRequest
 from service.schemas import BatchRequest, CompleteRequest
-from service.settings import Settings, from_env
+from service.settings import Settings, from_env, unknown_variables
 
 log = logging.getLogger("service.app")
 
@@ -67,6 +67,8 @@ def create_app(settings: Settings | None = None,
     pipeline (default: a ``ScenePipeline`` when the manifest has scene models, else None)."""
     settings = settings or from_env()  # SettingsError naming each bad PCS_* variable
     logs.configure(settings.log_level)
+    for message in unknown_variables():  # a misspelt variable: its default is used, and the log says so
+        log.warning(message)
     app_metrics = Metrics()
 
     @asynccontextmanager

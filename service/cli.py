@@ -289,7 +289,7 @@ def _complete(args: argparse.Namespace, settings: Settings) -> int:
 # --------------------------------------------------------------------------------------------------- serve
 
 
-def _check_listen(host: str, port: int) -> None:
+def _check_listen(host: str, port: int, host_from: str = "--host") -> None:
     """CliError when ``host:port`` cannot be listened on (unknown address, port taken, no permission), before
     the models are loaded; uvicorn would only say so after."""
     where = f"{host}:{port}" if ":" not in host else f"[{host}]:{port}"
@@ -297,7 +297,7 @@ def _check_listen(host: str, port: int) -> None:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
     except (socket.gaierror, UnicodeError) as e:
         reason = e.strerror if isinstance(e, socket.gaierror) else str(e)
-        raise CliError(f"--host {host!r}: not an address to listen on ({reason}); expected e.g. 127.0.0.1 or "
+        raise CliError(f"{host_from} {host!r}: not an address to listen on ({reason}); expected e.g. 127.0.0.1 or "
                        f"0.0.0.0") from e
     family, kind, proto, _, address = infos[0]
     with socket.socket(family, kind, proto) as s:
@@ -318,27 +318,34 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
     models = _manifest(folder, where)
     if not any(v.get("task") == "completion" for v in models.values()):
         raise CliError(f"models: no completion model in {folder}/manifest.json")
-    _check_listen(host, port)
+    _check_listen(host, port, "--host" if args.host is not None else "PCS_HOST")
     app = _loaded_app(settings)
     uvicorn.run(app, host=host, port=port, access_log=False, log_level=settings.log_level.lower())
     return 0
 
 
 def _loaded_app(settings: Settings) -> Any:
-    """The service app with its models already loaded (each file's sha256 checked once, by the pipelines), so that
-    a missing, mismatched or unloadable model file is one CliError line here, not a traceback from uvicorn's
-    lifespan; the lifespan warms them up."""
+    """The service app with its models already loaded (each file's sha256 checked once, by the pipelines), the
+    default model checked and every model warmed up, so that a missing, mismatched or unloadable model file, a
+    PCS_DEFAULT_MODEL that is not loaded or a graph that fails its warm-up is one CliError line here, not a
+    traceback from uvicorn's lifespan (which then has nothing left to warm up)."""
     from model_core.pipelines.completion import CompletionPipeline
     from model_core.pipelines.manifest import ModelLoadError
     from service.app import create_app
-    from service.runtime import default_scene
+    from service.runtime import default_completion_model, default_scene
 
     try:
         pipeline = CompletionPipeline(settings.model_dir, threads=settings.threads)
         scene = default_scene(settings)
+        default_completion_model(settings, pipeline)
+        if settings.warmup:
+            pipeline.warmup()
+            if scene is not None:
+                scene.warmup()
     except ModelLoadError as e:
         raise CliError(f"models: {e}") from e
-    return create_app(settings, pipeline_factory=lambda _: pipeline, scene_factory=lambda _: scene)
+    return create_app(settings.model_copy(update={"warmup": False}), pipeline_factory=lambda _: pipeline,
+                      scene_factory=lambda _: scene)
 
 
 # -------------------------------------------------------------------------------------------------- models

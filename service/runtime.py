@@ -212,6 +212,16 @@ def default_scene(settings: Settings) -> ScenePipeline | None:
     return ScenePipeline(settings.model_dir, threads=settings.threads, max_input_points=settings.max_scene_points)
 
 
+def default_completion_model(settings: Settings, pipeline: CompletionPipeline) -> str:
+    """What a request that names no model gets (PCS_DEFAULT_MODEL; unset: the pipeline's own, s2unet); a
+    ModelLoadError naming the variable when it is not a loaded completion model (the start-up fails)."""
+    name = settings.default_model or pipeline.default
+    if name not in pipeline.models:
+        raise ModelLoadError(f"PCS_DEFAULT_MODEL: expected one of the loaded completion models "
+                             f"{sorted(pipeline.models)}, got {name!r}")
+    return name
+
+
 class Runtime:
     """The loaded models plus the queue; built (and warmed up) in the app's lifespan."""
 
@@ -219,11 +229,7 @@ class Runtime:
                  scene: ScenePipeline | None = None) -> None:
         self.settings = settings
         self.pipeline = pipeline
-        # what a request that names no model gets (PCS_DEFAULT_MODEL; unset: the pipeline's own, s2unet)
-        self.default_model = settings.default_model or pipeline.default
-        if self.default_model not in pipeline.models:  # fails the start-up, naming the variable
-            raise ModelLoadError(f"PCS_DEFAULT_MODEL: expected one of the loaded completion models "
-                                 f"{sorted(pipeline.models)}, got {self.default_model!r}")
+        self.default_model = default_completion_model(settings, pipeline)
         self.scene = scene
         self.metrics = metrics
         self.manifest = read_manifest(settings.model_dir)

@@ -7,6 +7,7 @@ Bad values are refused when the app is created, not on the first request. The ta
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
 
 from pydantic import Field, SecretStr, ValidationError, field_validator
@@ -32,6 +33,14 @@ class Settings(BaseSettings):
                                       hide_input_in_errors=True)
 
     model_dir: Path = Field(Path("models"), description="folder holding manifest.json and the .onnx files")
+
+    @field_validator("model_dir", mode="before")
+    @classmethod
+    def _a_folder_name(cls, value: object) -> object:
+        if isinstance(value, str) and not value.strip():  # Path("") is the working directory, taken without a word
+            raise ValueError("is empty; expected the models folder (e.g. models)")
+        return value
+
     threads: int = Field(1, ge=1, le=256, description="ONNX Runtime intra-op threads per inference")
     max_concurrency: int = Field(default_factory=_cpu_count, ge=1, le=256,
                                  description="inferences running at once (default: CPU count)")
@@ -102,6 +111,25 @@ def describe(error: ValidationError) -> str:
         value = value if len(value) <= 80 else f"{value[:80]}... ({len(value)} characters)"
         parts.append(f"{name}={value}: {msg}")
     return "; ".join(parts)
+
+
+# PCS_ variables read elsewhere: the evaluation's and the tests' real-data folder
+OTHER_VARIABLES = frozenset({"PCS_REAL_DATA"})
+
+
+def unknown_variables(environ: Mapping[str, str] | None = None) -> list[str]:
+    """One message for each ``PCS_*`` variable of ``environ`` (default: this process's) that is no setting: a typo
+    (``PCS_MODELS_DIR``) would otherwise be ignored without a word, the default used in its place."""
+    import difflib
+
+    names = {f"PCS_{name.upper()}" for name in Settings.model_fields} | OTHER_VARIABLES
+    out = []
+    for var in sorted(v for v in (os.environ if environ is None else environ) if v.upper().startswith("PCS_")):
+        if var.upper() in names:
+            continue
+        close = difflib.get_close_matches(var.upper(), sorted(names), n=1, cutoff=0.8)
+        out.append(f"{var} is not a setting and is ignored" + (f" (did you mean {close[0]}?)" if close else ""))
+    return out
 
 
 def from_env() -> Settings:

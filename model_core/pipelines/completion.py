@@ -23,7 +23,7 @@ from model_core.geometry.frames import from_canonical, to_canonical
 from model_core.geometry.metrics import fidelity
 from model_core.geometry.sampling import farthest_point_sampling_bucket
 from model_core.geometry.validation import as_points, check_within
-from model_core.pipelines.manifest import MANIFEST, ModelLoadError, open_session, read_manifest
+from model_core.pipelines.manifest import MANIFEST, ModelLoadError, open_session, read_manifest, run_session
 
 # QuickFPS KD-tree height (bucket size N / 2**h) for the FPS of the dense output (16-18k points, most of them kept):
 # h = 5-6 is ~30% faster than the library default's 7 there (docs/completion.md#speed); the FPS is exact either way
@@ -83,7 +83,8 @@ class CompletionModel:
 
     def run(self, canonical: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """canonical (N, 3) -> (coarse (P, 3), dense (M_dense, 3)), float32."""
-        coarse, dense = self.session.run(["coarse", "dense"], {"points": canonical[None].astype(np.float32)})
+        feeds = {"points": canonical[None].astype(np.float32)}
+        coarse, dense = run_session(self.name, self.session, ["coarse", "dense"], feeds)
         if not (np.isfinite(coarse).all() and np.isfinite(dense).all()):  # a fault of the model, not of the input
             raise RuntimeError(f"{self.name}: the network gave non-finite output for a valid input")
         return coarse[0], dense[0]
@@ -111,12 +112,14 @@ class CompletionPipeline:
         self.load_ms = (time.perf_counter() - t0) * 1e3  # reading, checking and opening the files
 
     def warmup(self) -> None:
+        """One small completion through every model; ModelLoadError naming the model whose graph fails on it."""
         rng = np.random.default_rng(0)
         for name in self.models:
             net = self.models[name]
-            self.complete(
-                rng.normal(scale=0.2, size=(64, 3)), model=name, num_points=min(2048, net.num_dense)
-            )
+            try:
+                self.complete(rng.normal(scale=0.2, size=(64, 3)), model=name, num_points=min(2048, net.num_dense))
+            except RuntimeError as e:
+                raise ModelLoadError(f"model {name!r}: the warm-up completion failed: {e}") from e
 
     def prepare(
         self, points: Any, box: Box3D | None = None, model: str | None = None, num_points: int = OUTPUT_POINTS

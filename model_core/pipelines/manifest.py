@@ -10,6 +10,8 @@ from pathlib import Path
 from typing import Any
 
 MANIFEST = "manifest.json"
+# what an entry's "task" may be: a completion network, or one of the scene pipeline's three
+TASKS = ("completion", "scene-detector", "scene-encoder", "scene-decoder")
 
 
 class ModelLoadError(RuntimeError):
@@ -47,6 +49,12 @@ def read_manifest(models_dir: str | Path) -> dict[str, Any]:
         if not named:
             raise ModelLoadError(f"models: {path}: model {name!r} is not an object with \"file\" and \"sha256\" "
                                  f"strings; expected {MANIFEST_SHAPE}")
+        if entry.get("task") not in TASKS:  # a missing or misspelled task left the model out without a word
+            raise ModelLoadError(f"models: {path}: model {name!r} has task {entry.get('task')!r}; expected one of "
+                                 f"{list(TASKS)}")
+        if entry["task"] != "completion" and not isinstance(entry.get("config"), dict):
+            raise ModelLoadError(f"models: {path}: scene model {name!r} has no \"config\" object (its network's "
+                                 "sizes, which the scene pipeline reads)")
         if entry.get("task") == "completion":
             try:
                 sizes = int(entry["outputs"]["dense"]["shape"][1]), int(entry.get("max_input_points", 4096))
@@ -66,7 +74,12 @@ def open_session(name: str, entry: dict[str, Any], models_dir: str | Path, threa
     path = Path(models_dir) / entry["file"]
     if not path.exists():
         raise ModelLoadError(f"model {name!r}: file {path} is missing")
-    digest = sha256_file(path)
+    if not path.is_file():
+        raise ModelLoadError(f"model {name!r}: {path} is not a file; expected the model's ONNX file")
+    try:
+        digest = sha256_file(path)
+    except OSError as e:
+        raise ModelLoadError(f"model {name!r}: cannot read {path} ({e.strerror or e})") from e
     if digest != entry.get("sha256"):
         raise ModelLoadError(f"model {name!r}: sha256 of {path} is {digest}, manifest says {entry.get('sha256')}")
     opts = ort.SessionOptions()
@@ -76,3 +89,13 @@ def open_session(name: str, entry: dict[str, Any], models_dir: str | Path, threa
         return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types for corrupt files
         raise ModelLoadError(f"model {name!r}: onnxruntime cannot load {path}: {e}") from e
+
+
+def run_session(name: str, session: Any, outputs: list[str] | None, feeds: dict[str, Any]) -> list[Any]:
+    """``session.run(outputs, feeds)`` of model ``name``, its inputs already checked by the pipeline: whatever
+    onnxruntime raises then (a graph that is not the manifest's, an input it lacks; also its ValueError) is the
+    model's fault, a RuntimeError naming it (a 500 in the service, not the caller's 422)."""
+    try:
+        return session.run(outputs, feeds)
+    except Exception as e:  # onnxruntime's own exception types, and ValueError for a missing or unknown input
+        raise RuntimeError(f"model {name!r}: onnxruntime failed on a checked input ({type(e).__name__}: {e})") from e

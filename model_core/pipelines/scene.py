@@ -36,7 +36,7 @@ import numpy as np
 import trimesh
 
 from model_core.geometry.validation import as_points, check_count, check_within
-from model_core.pipelines.manifest import MANIFEST, ModelLoadError, open_session, read_manifest
+from model_core.pipelines.manifest import MANIFEST, ModelLoadError, open_session, read_manifest, run_session
 from model_core.pipelines.scene_decode import (
     VOTENET_NMS_IOU,
     DecodedBoxes,
@@ -94,7 +94,7 @@ class _Session:
         self.outputs = [o.name for o in self.session.get_outputs()]  # the graph's order, whatever the manifest's
 
     def run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
-        out = self.session.run(None, feeds)
+        out = run_session(self.name, self.session, None, feeds)
         if not all(np.isfinite(o).all() for o in out):  # a fault of the model, not of the input
             raise RuntimeError(f"{self.name}: the network gave non-finite output for a valid input")
         return out
@@ -170,9 +170,14 @@ class ScenePipeline:
         return {s.entry["task"]: f"{s.name}:{s.version}" for s in (self.detector, self.encoder, self.decoder)}
 
     def warmup(self) -> None:
+        """One small room through the three models (at most ``max_input_points`` points, whatever the limit is);
+        ModelLoadError when a graph fails on it."""
         rng = np.random.default_rng(0)
-        pts = rng.uniform([-2, -2, 0], [2, 2, 2], size=(2000, 3))
-        self.reconstruct(pts, score_threshold=0.0, max_objects=1, mesh_resolution=16)
+        pts = rng.uniform([-2, -2, 0], [2, 2, 2], size=(min(2000, self.max_input_points), 3))
+        try:
+            self.reconstruct(pts, score_threshold=0.0, max_objects=1, mesh_resolution=16)
+        except RuntimeError as e:
+            raise ModelLoadError(f"scene models: the warm-up reconstruction failed: {e}") from e
 
     def detector_points(self, pts: np.ndarray, seed: int = 0) -> np.ndarray:
         """The random subset of ``pts (N, 3 or 6)`` the detector reads for ``seed`` (``num_points`` rows)."""

@@ -144,6 +144,9 @@ def test_corrupt_or_missing_model_fails_loading(tiny_models_dir, tmp_path):
     (bad / "pcn.onnx").unlink()
     with pytest.raises(ModelLoadError, match="missing"):
         CompletionPipeline(bad, names=("pcn",))
+    (bad / "pcn.onnx").mkdir()  # was a bare "[Errno 21] Is a directory", naming no model
+    with pytest.raises(ModelLoadError, match=r"model 'pcn': .*pcn\.onnx is not a file"):
+        CompletionPipeline(bad, names=("pcn",))
     with pytest.raises(ModelLoadError, match="manifest"):
         CompletionPipeline(tmp_path / "nowhere")
 
@@ -153,6 +156,10 @@ def test_corrupt_or_missing_model_fails_loading(tiny_models_dir, tmp_path):
     (b'{"models": {"s2unet": "x"}}', "not an object"),
     (b'{"models": {"s2unet": {"task": "completion", "sha256": "0"}}}', '"file"'),
     (b'{"models": {"s2unet": {"task": "completion", "file": "a.onnx", "sha256": "0"}}}', "outputs.dense.shape"),
+    # a missing or misspelled task left the model out without a word; a scene entry without its config was a KeyError
+    (b'{"models": {"pcn": {"file": "a.onnx", "sha256": "0"}}}', "model 'pcn' has task None; expected one of"),
+    (b'{"models": {"pcn": {"task": "complete", "file": "a.onnx", "sha256": "0"}}}', "has task 'complete'"),
+    (b'{"models": {"v": {"task": "scene-detector", "file": "a.onnx", "sha256": "0"}}}', 'no "config" object'),
     (b"\xff\xfe", "UTF-8"),
 ])
 def test_a_malformed_manifest_is_a_model_load_error(tmp_path, text, word):

@@ -163,3 +163,10 @@ def test_an_object_whose_shape_has_no_surface_falls_back_to_its_class_mean_then_
         np.testing.assert_allclose(first.mesh.vertices, expected.vertices)
     else:
         np.testing.assert_allclose(first.mesh.vertices, box_mesh(first.box).vertices)
+
+
+def test_the_warm_up_fits_any_scene_point_limit():
+    # it sent 2000 points whatever the limit: PCS_MAX_SCENE_POINTS=1000 stopped the service from starting
+    if not (MODELS / "shape_decoder.onnx").exists():
+        pytest.skip(f"no scene models in {MODELS}")
+    ScenePipeline(MODELS, threads=1, max_input_points=500).warmup()

@@ -467,6 +467,31 @@ def test_environment_errors_name_the_variable_and_never_the_key(monkeypatch, cap
     assert Settings().api_key.get_secret_value() == "hunter2-secret"
 
 
+def test_a_misspelt_variable_is_logged_and_an_empty_models_folder_refused(monkeypatch, make_settings):
+    """PCS_MODELS_DIR (for PCS_MODEL_DIR) was ignored without a word, the default folder used; PCS_MODEL_DIR=''
+    was the working directory."""
+    from service.settings import unknown_variables
+
+    env = {"PCS_MODELS_DIR": "/srv/models", "PCS_THREADS": "2", "PCS_REAL_DATA": "/data", "PCS_FOO": "1", "PATH": "x"}
+    assert unknown_variables(env) == ["PCS_FOO is not a setting and is ignored",
+                                      "PCS_MODELS_DIR is not a setting and is ignored (did you mean PCS_MODEL_DIR?)"]
+    records = []
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = records.append  # type: ignore[method-assign]
+    logging.getLogger("service.app").addHandler(handler)
+    monkeypatch.setenv("PCS_MODELS_DIR", "/srv/models")
+    try:
+        create_app(make_settings())
+    finally:
+        logging.getLogger("service.app").removeHandler(handler)
+    assert any("PCS_MODELS_DIR" in r.getMessage() and "PCS_MODEL_DIR" in r.getMessage() for r in records)
+    with pytest.raises(ValueError, match=r"(?s)model_dir.*is empty; expected the models folder"):
+        Settings(model_dir="")
+    monkeypatch.setenv("PCS_MODEL_DIR", " ")
+    with pytest.raises(ValueError, match=r"(?s)PCS_MODEL_DIR.*is empty"):
+        create_app()
+
+
 def test_an_empty_bind_address_is_refused_by_its_name(monkeypatch, capsys):
     """PCS_HOST='' was taken (asyncio binds every interface for ''); `pcserve serve` then blamed --host."""
     with pytest.raises(ValueError, match="host"):
@@ -522,7 +547,12 @@ def test_a_request_cut_off_by_the_graceful_shutdown_timeout_gets_a_json_503(pipe
                      scene_factory=lambda _: scene_pipeline)
     sock = listen()
     port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, log_level="critical", timeout_graceful_shutdown=1))
+    errors: list[logging.LogRecord] = []  # uvicorn's own error log: it had one traceback per request cut off
+    catch = logging.Handler(logging.ERROR)
+    catch.emit = errors.append  # type: ignore[method-assign]
+    uv_log = logging.getLogger("uvicorn.error")
+    uv_log.addHandler(catch)
+    server = uvicorn.Server(uvicorn.Config(app, log_level="error", log_config=None, timeout_graceful_shutdown=1))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     try:
@@ -541,7 +571,12 @@ def test_a_request_cut_off_by_the_graceful_shutdown_timeout_gets_a_json_503(pipe
         server.should_exit = True
         thread.join(30)
         sock.close()
+        uv_log.removeHandler(catch)
     assert not thread.is_alive()
+    # uvicorn says it cancelled the task, and logs the cancellation the app lets through (the ASGI contract: a
+    # cancelled task raises CancelledError) as "Exception in ASGI application", once (docs/deploy.md)
+    assert any("graceful shutdown exceeded" in r.getMessage() for r in errors)
+    assert sum("Exception in ASGI application" in r.getMessage() for r in errors) == 1
     head, _, body = answer.partition(b"\r\n\r\n")
     assert head.startswith(b"HTTP/1.1 503"), answer[:300]
     assert b"x-request-id: cut-off-1" in head.lower() and b"application/json" in head.lower()

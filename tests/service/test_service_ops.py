@@ -556,6 +556,36 @@ def test_cli_bad_models_folder(tmp_path, capsys, monkeypatch):
     assert calls == []
 
 
+def test_cli_serve_refuses_what_only_the_warm_up_finds_in_one_line(tmp_path, capsys, monkeypatch):
+    """A PCS_DEFAULT_MODEL that is not loaded, and a model file of the right sha256 holding another graph, used to
+    pass `serve`'s checks and fail in uvicorn's lifespan: 70 lines of traceback and exit 3. Now one line, exit 1,
+    before uvicorn; and a request to such a graph with the warm-up off is the server's 500, not the caller's 422."""
+    import uvicorn
+
+    calls = []
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: calls.append(a))
+    monkeypatch.setenv("PCS_MODEL_DIR", str(MODELS))
+    monkeypatch.setenv("PCS_DEFAULT_MODEL", "nope")
+    _cli_fails(capsys, ["serve", "--port", str(free_port())], 1, "PCS_DEFAULT_MODEL", "'nope'")
+    monkeypatch.delenv("PCS_DEFAULT_MODEL")
+    swapped = tmp_path / "swapped"
+    shutil.copytree(MODELS, swapped)
+    manifest = json.loads((swapped / "manifest.json").read_text())
+    shutil.copy(swapped / manifest["models"]["shape-decoder"]["file"], swapped / manifest["models"]["pcn"]["file"])
+    manifest["models"]["pcn"]["sha256"] = manifest["models"]["shape-decoder"]["sha256"]
+    (swapped / "manifest.json").write_text(json.dumps(manifest))
+    monkeypatch.setenv("PCS_MODEL_DIR", str(swapped))
+    _cli_fails(capsys, ["serve", "--port", str(free_port())], 1, "model 'pcn'", "warm-up", "onnxruntime failed")
+    assert calls == []
+    from service.app import create_app
+    from service.settings import Settings
+
+    with TestClient(create_app(Settings(model_dir=swapped, warmup=False))) as client:
+        r = client.post("/complete", json={"points": [[0.1, 0.0, 0.0], [0.0, 0.1, 0.0]], "model": "pcn"})
+        assert r.status_code == 500 and r.json()["error"]["code"] == "internal", r.text
+        assert client.post("/complete", json={"points": [[0.1, 0.0, 0.0], [0.0, 0.1, 0.0]]}).status_code == 200
+
+
 def test_cli_bad_settings_in_the_environment(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("PCS_PORT", "abc")
     _cli_fails(capsys, ["models", "--models-dir", str(MODELS)], 1, "PCS_PORT='abc'", "integer")
@@ -575,7 +605,10 @@ def test_cli_serve_bad_address(capsys, monkeypatch):
     for port in ("0", "-1", "70000", "abc"):
         _cli_fails(capsys, ["serve", f"--port={port}"], 2, "--port", "from 1 to 65535")
     _cli_fails(capsys, ["serve", "--host", ""], 2, "--host", "bind address")
-    _cli_fails(capsys, ["serve", "--host", "999.1.1.1"], 1, "999.1.1.1", "not an address")
+    _cli_fails(capsys, ["serve", "--host", "999.1.1.1"], 1, "--host '999.1.1.1'", "not an address")
+    monkeypatch.setenv("PCS_HOST", "999.1.1.1")  # named as where it came from (it said --host)
+    _cli_fails(capsys, ["serve"], 1, "PCS_HOST '999.1.1.1'", "not an address")
+    monkeypatch.delenv("PCS_HOST")
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
