@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from typing import Annotated
 
 import numpy as np
@@ -99,12 +100,7 @@ async def complete_kitti(
     classes = ("Car", "Van") if include_van else ("Car",)
     name = runtime.check_options(model, num_points)
     async with runtime.queue.admit(request.is_disconnected) as ticket:
-        form = await codecs.read_form(request, max_files=3)
-        try:
-            codecs.check_form_fields(form, ("velodyne", "label", "calib"))
-            velodyne, label, calib = [await codecs.form_file(form, f).read() for f in ("velodyne", "label", "calib")]
-        finally:  # free the spooled uploads now
-            await form.close()
+        velodyne, label, calib = await _read_frame_files(request)
         index, objects = await run_in_threadpool(_decode_frame, velodyne, label, calib, settings.max_points, classes,
                                                   settings.max_batch_items)
         kept = [(obj, box, pts) for obj, box, pts in objects if len(pts) >= min_points]
@@ -112,34 +108,58 @@ async def complete_kitti(
         await run_in_threadpool(runtime.check_jobs, jobs,
                                 lambda i: f"label: object {index[id(kept[i][0])]} ({kept[i][0].type}): ")
         t0 = time.perf_counter()
-        results = iter(await ticket.run(lambda: runtime.complete_many(jobs, ticket.expired)))
+        results = await ticket.run(lambda: runtime.complete_many(jobs, ticket.expired))
         infer_ms = (time.perf_counter() - t0) * 1e3
+    out = _object_entries(objects, iter(results), index, min_points)
+    version = runtime.pipeline.models[name].version
+    if answer == PLY:
+        return await run_in_threadpool(_ply_answer, out, name, version)
+    assert answer == JSON
+    timing = {"queue": ticket.wait_ms, "inference": infer_ms}
+    return await run_in_threadpool(_json_answer, out, name, version, timing)
+
+
+async def _read_frame_files(request: Request) -> tuple[bytes, bytes, bytes]:
+    """The form's three files (velodyne, label, calib), and no other field."""
+    form = await codecs.read_form(request, max_files=3)
+    try:
+        codecs.check_form_fields(form, ("velodyne", "label", "calib"))
+        velodyne, label, calib = [await codecs.form_file(form, f).read() for f in ("velodyne", "label", "calib")]
+    finally:  # free the spooled uploads now
+        await form.close()
+    return velodyne, label, calib
+
+
+def _object_entries(objects: list, results: Iterator[CompletionResult], index: dict[int, int],
+                    min_points: int) -> list[tuple[dict, CompletionResult | None]]:
+    """One answer entry per object of the frame, in label order, with its completion (None for one skipped for
+    having fewer than ``min_points`` points in its box; ``results`` holds the others' completions in order)."""
     out: list[tuple[dict, CompletionResult | None]] = []
     for i, (obj, box, pts) in enumerate(objects):
         result = next(results) if len(pts) >= min_points else None
-        label_index = index[id(obj)]
-        entry = {"id": i, "label_index": label_index, "type": obj.type,
+        entry = {"id": i, "label_index": index[id(obj)], "type": obj.type,
                  "box": {"center": box.center.tolist(), "size": box.size.tolist(), "yaw": wrap_angle(box.yaw)},
                  "input_points": len(pts), "num_points": 0 if result is None else len(result.points),
                  "fidelity": None if result is None else result.fidelity, "points": None,
                  "skipped": None if result is not None else f"{len(pts)} points in the box, fewer than {min_points}"}
         out.append((entry, result))
-    version = runtime.pipeline.models[name].version
-    if answer == PLY:
-        done = [(e["id"], r.points) for e, r in out if r is not None]
-        points = np.concatenate([p for _, p in done]) if done else np.zeros((0, 3), np.float32)
-        ids = np.concatenate([np.full(len(p), i, np.int32) for i, p in done]) if done else np.zeros(0, np.int32)
-        body = await run_in_threadpool(codecs.array_bytes, points, PLY, {"object_id": ids})
-        return Response(body, media_type=PLY, headers={"X-Frame": "velodyne", "X-Model": name,
-                                                       "X-Model-Version": version, "X-Objects": str(len(done))})
-    assert answer == JSON
+    return out
 
-    def encode() -> JSONResponse:
-        for entry, result in out:
-            if result is not None:
-                entry["points"] = codecs.rounded(result.points).tolist()
-        return JSONResponse({"frame": "velodyne", "model": {"name": name, "version": version},
-                             "objects": [e for e, _ in out],
-                             "timing_ms": {"queue": ticket.wait_ms, "inference": infer_ms}})
 
-    return await run_in_threadpool(encode)
+def _ply_answer(out: list[tuple[dict, CompletionResult | None]], name: str, version: str) -> Response:
+    """All completions in one PLY, each point's ``object_id`` the ``id`` of its entry."""
+    done = [(e["id"], r.points) for e, r in out if r is not None]
+    points = np.concatenate([p for _, p in done]) if done else np.zeros((0, 3), np.float32)
+    ids = np.concatenate([np.full(len(p), i, np.int32) for i, p in done]) if done else np.zeros(0, np.int32)
+    return Response(codecs.array_bytes(points, PLY, {"object_id": ids}), media_type=PLY,
+                    headers={"X-Frame": "velodyne", "X-Model": name, "X-Model-Version": version,
+                             "X-Objects": str(len(done))})
+
+
+def _json_answer(out: list[tuple[dict, CompletionResult | None]], name: str, version: str,
+                 timing: dict[str, float]) -> JSONResponse:
+    for entry, result in out:
+        if result is not None:
+            entry["points"] = codecs.rounded(result.points).tolist()
+    return JSONResponse({"frame": "velodyne", "model": {"name": name, "version": version},
+                         "objects": [e for e, _ in out], "timing_ms": timing})
