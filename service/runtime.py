@@ -145,9 +145,18 @@ class InferenceQueue:
         return True
 
     async def _run(self, ticket: Ticket, fn: Callable[[], T]) -> T:
+        """``fn()`` in the pool once a slot is free, within the deadline: wait for the slot, hand the work to a
+        thread, wait for its answer (each step may end in 504, 499 or 503)."""
         loop = asyncio.get_running_loop()
-        deadline, queued_at = loop.time() + self.timeout_s, time.perf_counter()
+        deadline = loop.time() + self.timeout_s
         ticket._stop_at = time.monotonic() + self.timeout_s  # the same instant on the clock threads can read
+        await self._acquire_slot(ticket, deadline)
+        future = self._hand_over(ticket, fn, loop)
+        return await self._await_result(ticket, future, deadline, loop)
+
+    async def _acquire_slot(self, ticket: Ticket, deadline: float) -> None:
+        """One of the slots, by ``deadline`` and while the client stays; the wait goes into ``ticket.wait_ms``."""
+        queued_at = time.perf_counter()
         slot = asyncio.ensure_future(self._slots.acquire())
         try:
             await self._await(ticket, slot, deadline)
@@ -163,13 +172,16 @@ class InferenceQueue:
                 raise self._timeout() from None
             raise
         ticket.wait_ms = (time.perf_counter() - queued_at) * 1e3
+
+    def _hand_over(self, ticket: Ticket, fn: Callable[[], T], loop: asyncio.AbstractEventLoop) -> asyncio.Future[T]:
+        """``fn`` started in the pool with the slot held: from here the thread owns the slot and the ticket, and
+        gives both back when it ends (not before, even when nobody waits for it any more)."""
         ctx = contextvars.copy_context()  # keeps the request id in log records written by the thread
         try:
             future = loop.run_in_executor(self._executor, ctx.run, fn)
         except RuntimeError:  # the pool is shut down (the server is stopping): the slot back, and 503, not 500
             self._slots.release()
             raise self._stopping() from None
-        # from here the thread owns the slot and the ticket, and gives both back when it ends (not before)
         ticket._handed_over = True
         self.running += 1
         self._gauges()
@@ -182,6 +194,11 @@ class InferenceQueue:
                 f.exception()  # mark it retrieved when nobody awaits it any more (after a timeout)
 
         future.add_done_callback(done)
+        return future
+
+    async def _await_result(self, ticket: Ticket, future: asyncio.Future[T], deadline: float,
+                            loop: asyncio.AbstractEventLoop) -> T:
+        """The thread's answer by ``deadline`` (504 after it), unless the client leaves (499) or the server stops."""
         try:
             return await self._await(ticket, future, deadline)
         except asyncio.CancelledError:
