@@ -26,7 +26,7 @@ from starlette.datastructures import UploadFile
 from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 
-from model_core.data.cloud import PointCloud, count_lines
+from model_core.data.cloud import NonFiniteError, PointCloud, count_lines
 from model_core.data.formats import FORMATS, load_points
 from model_core.data.npy import declared_shape, npy_bytes, read_npy
 from model_core.data.pcd import declared_data_bytes, declared_points
@@ -358,25 +358,22 @@ def check_declared_size(data: bytes, suffix: str, name: str, max_points: int) ->
                             "bytes) are read")
 
 
-def _read_cloud(read: Callable[[str | None], PointCloud], max_points: int) -> np.ndarray:
-    """``read(None)``'s points (the reader's own NaN rule: PCD drops them, as PCL does, the others refuse them);
-    its ValueError as MalformedInput (400), unless the file reads once NaN/Inf points are dropped,
-    ``read("drop")``: then it is decodable with invalid content, InvalidInput (422)."""
+def _read_cloud(read: Callable[[], PointCloud], max_points: int) -> np.ndarray:
+    """``read()``'s points, read once: its NonFiniteError (a file that reads, with NaN/Inf points) as InvalidInput
+    (422), any other ValueError (a file that cannot be read) as MalformedInput (400)."""
     try:
-        cloud = read(None)
-    except ValueError as e:
-        try:
-            read("drop")
-        except ValueError:
-            raise MalformedInput(str(e)) from e
+        cloud = read()
+    except NonFiniteError as e:
         raise InvalidInput(str(e)) from e
+    except ValueError as e:
+        raise MalformedInput(str(e)) from e
     return check_points(cloud.points, max_points)
 
 
 def decode_ply(body: bytes, max_points: int, name: str = "body") -> np.ndarray:
     """A PLY file (ascii or binary) -> its vertices (N, 3)."""
     check_declared_size(body, "ply", name, max_points)
-    return _read_cloud(lambda nonfinite: read_ply(body, name=name, nonfinite=nonfinite or "raise"), max_points)
+    return _read_cloud(lambda: read_ply(body, name=name), max_points)
 
 
 def decode_file(data: bytes, filename: str, max_points: int, npy_columns: tuple[int, ...] = (3,)) -> np.ndarray:
@@ -390,7 +387,7 @@ def decode_file(data: bytes, filename: str, max_points: int, npy_columns: tuple[
     if suffix not in FORMATS:
         raise UnsupportedMediaType(f"file: cannot read {brief(filename)}; expected one of .{', .'.join(FORMATS)}")
     check_declared_size(data, suffix, filename, max_points)
-    return _read_cloud(lambda nonfinite: load_points(data, filename, nonfinite=nonfinite), max_points)
+    return _read_cloud(lambda: load_points(data, filename), max_points)
 
 
 async def read_form(request: Request, max_files: int = 3):

@@ -17,6 +17,11 @@ import numpy as np
 Source: TypeAlias = str | os.PathLike[str] | bytes | bytearray | memoryview | BinaryIO
 
 
+class NonFiniteError(ValueError):
+    """A file that reads, with points (or values) NaN, Inf or beyond float32's range: decodable but not usable
+    (the service's 422, where a file that cannot be read at all is its 400)."""
+
+
 class PointCloud(NamedTuple):
     """A point cloud as read from a file.
 
@@ -165,7 +170,7 @@ def check_cloud(cloud: PointCloud, label: str, nonfinite: str = "raise") -> Poin
         return PointCloud(points, cloud.colors, cloud.extra)
     if nonfinite == "raise":
         bad = int(np.flatnonzero(~finite)[0])
-        raise ValueError(f"{label}: {int((~finite).sum())} of {n} points have non-finite coordinates "
+        raise NonFiniteError(f"{label}: {int((~finite).sum())} of {n} points have non-finite coordinates "
                          f"(first at index {bad}); expected finite x, y, z within float32's range")
     colors = None if cloud.colors is None else cloud.colors[finite]
     extra = {key: value[finite] for key, value in cloud.extra.items()}

@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from model_core.data.cloud import Source, read_source, source_label
+from model_core.data.cloud import NonFiniteError, Source, read_source, source_label
 from model_core.geometry.boxes import Box3D, KittiCalib, box_from_kitti_label, points_in_box
 from model_core.geometry.validation import as_array, as_points
 
@@ -71,7 +71,7 @@ def read_float32_bin(
     ok = np.isfinite(values)
     if finite and not ok.all():
         bad = int(np.flatnonzero(~ok.all(axis=1))[0])
-        raise ValueError(f"{label}: {int((~ok).sum())} non-finite values (first in row {bad})")
+        raise NonFiniteError(f"{label}: {int((~ok).sum())} non-finite values (first in row {bad})")
     return values
 
 

@@ -709,3 +709,19 @@ def test_every_body_of_the_soak_benchmark_gets_its_status(client):
 def test_a_whole_json_number_is_a_valid_integer_option(client):
     r = client.post("/complete", json={"points": [[0.1, 0.0, 0.0]], "num_points": 16.0})
     assert r.status_code == 200 and r.json()["num_points"] == 16
+
+
+def test_a_damaged_upload_is_read_once_and_a_nan_one_is_422(client, monkeypatch):
+    # each failing upload used to be parsed twice, the second time with NaN points dropped, to tell 422 from 400
+    from service import codecs
+
+    calls = []
+    real = codecs.load_points
+    monkeypatch.setattr(codecs, "load_points", lambda *a, **k: calls.append(a[1]) or real(*a, **k))
+    r = client.post("/complete", files={"file": ("s.xyz", b"1 2 3\n4 five 6\n")})
+    assert _error(r, 400, "malformed_input").startswith("s.xyz: line 2: non-numeric value 'five'")
+    assert calls == ["s.xyz"]
+    r = client.post("/complete", files={"file": ("s.xyz", b"1 2 3\nnan 5 6\n")})
+    assert "non-finite" in _error(r, 422, "invalid_input") and calls == ["s.xyz", "s.xyz"]
+    r = client.post("/complete", files={"file": ("s.bin", np.array([[0, 0, 0, np.nan]], "<f4").tobytes())})
+    assert "non-finite" in _error(r, 422, "invalid_input")  # a NaN reflectance: readable, not usable
