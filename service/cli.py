@@ -332,16 +332,14 @@ def _loaded_app(settings: Settings) -> Any:
     from model_core.pipelines.completion import CompletionPipeline
     from model_core.pipelines.manifest import ModelLoadError
     from service.app import create_app
-    from service.runtime import default_completion_model, default_scene
+    from service.runtime import default_completion_model, default_scene, warm_up
 
     try:
         pipeline = CompletionPipeline(settings.model_dir, threads=settings.threads)
         scene = default_scene(settings)
         default_completion_model(settings, pipeline)
         if settings.warmup:
-            pipeline.warmup()
-            if scene is not None:
-                scene.warmup()
+            warm_up(pipeline, scene)
     except ModelLoadError as e:
         raise CliError(f"models: {e}") from e
     return create_app(settings.model_copy(update={"warmup": False}), pipeline_factory=lambda _: pipeline,

@@ -4,6 +4,7 @@ runs a plain ``def`` dependency in its thread pool, a hop per dependency per req
 from __future__ import annotations
 
 import hmac
+from collections import Counter
 from collections.abc import Awaitable, Callable
 from typing import Annotated
 
@@ -61,8 +62,8 @@ async def known_query_only(request: Request) -> None:
     unknown = sorted(set(request.query_params) - known)
     if unknown:
         raise InvalidInput(f"query string: unknown parameter(s) {unknown}; this route takes {sorted(known)}")
-    keys = [key for key, _ in request.query_params.multi_items()]
-    twice = sorted({key for key in keys if keys.count(key) > 1})
+    counts = Counter(key for key, _ in request.query_params.multi_items())  # one pass: a long query costs O(n)
+    twice = sorted(key for key, n in counts.items() if n > 1)
     if twice:
         raise InvalidInput(f"query string: parameter(s) {twice} given more than once; expected each at most once")
 

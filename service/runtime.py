@@ -229,6 +229,14 @@ def default_scene(settings: Settings) -> ScenePipeline | None:
     return ScenePipeline(settings.model_dir, threads=settings.threads, max_input_points=settings.max_scene_points)
 
 
+def warm_up(pipeline: CompletionPipeline, scene: ScenePipeline | None) -> None:
+    """Every model run once (onnxruntime's first-run cost paid before readiness); ModelLoadError naming the model
+    whose graph fails on it."""
+    pipeline.warmup()
+    if scene is not None:
+        scene.warmup()
+
+
 def default_completion_model(settings: Settings, pipeline: CompletionPipeline) -> str:
     """What a request that names no model gets (PCS_DEFAULT_MODEL; unset: the pipeline's own, s2unet); a
     ModelLoadError naming the variable when it is not a loaded completion model (the start-up fails)."""
@@ -277,9 +285,7 @@ class Runtime:
         # the pipelines' own loading time: a factory may hand over pipelines loaded before (``pcserve serve``)
         load_ms = sum(getattr(p, "load_ms", 0.0) for p in (pipeline, scene) if p is not None)
         if settings.warmup:
-            pipeline.warmup()
-            if scene is not None:
-                scene.warmup()
+            warm_up(pipeline, scene)
         runtime = cls(settings, pipeline, metrics, scene)
         log.info("models loaded", extra={"models": sorted(pipeline.models), "model_dir": str(Path(settings.model_dir)),
                                           "load_ms": round(max(load_ms, (t1 - t0) * 1e3), 1),

@@ -33,14 +33,6 @@ class Settings(BaseSettings):
                                       hide_input_in_errors=True)
 
     model_dir: Path = Field(Path("models"), description="folder holding manifest.json and the .onnx files")
-
-    @field_validator("model_dir", mode="before")
-    @classmethod
-    def _a_folder_name(cls, value: object) -> object:
-        if isinstance(value, str) and not value.strip():  # Path("") is the working directory, taken without a word
-            raise ValueError("is empty; expected the models folder (e.g. models)")
-        return value
-
     threads: int = Field(1, ge=1, le=256, description="ONNX Runtime intra-op threads per inference")
     max_concurrency: int = Field(default_factory=_cpu_count, ge=1, le=256,
                                  description="inferences running at once (default: CPU count)")
@@ -65,6 +57,13 @@ class Settings(BaseSettings):
     warmup: bool = Field(True, description="run every model once before readiness turns true")
     default_model: str | None = Field(None, min_length=1, description="completion model for requests that name "
                                       "none (unset: s2unet); e.g. s2unet_int8 on a CPU with int8 dot products")
+
+    @field_validator("model_dir", mode="before")
+    @classmethod
+    def _a_folder_name(cls, value: object) -> object:
+        if isinstance(value, str) and not value.strip():  # Path("") is the working directory, taken without a word
+            raise ValueError("is empty; expected the models folder (e.g. models)")
+        return value
 
     @field_validator("host")
     @classmethod

@@ -191,14 +191,16 @@ _EDGE_BLANKS = re.compile(rb"^[ \t]+|[ \t]+(?=\r?$)", re.M)
 _INNER_BLANKS = re.compile(rb"[ \t]{2,}|\t")
 
 
-def _single_spaced(rows: bytes) -> bytes:
-    """ASCII point rows with their values one space apart: PCL reads values split by any run of spaces and tabs,
-    pypcd4 (numpy's ``delimiter=" "``) only by one space, and refused a tab-separated file."""
-    odd = (b"\t" in rows or b"  " in rows or b"\n " in rows or b" \n" in rows or b" \r" in rows
-           or rows.startswith(b" ") or rows.endswith(b" "))  # substring tests: a regex pass took as long as the read
+def _single_spaced(data: bytes, start: int) -> bytes:
+    """``data`` with the values of its ASCII point rows (from byte ``start``) one space apart: PCL reads values split
+    by any run of spaces and tabs, pypcd4 (numpy's ``delimiter=" "``) only by one space, and refused a tab-separated
+    file. A file that needs nothing comes back as it is, not copied (substring searches from ``start``; a regex pass
+    took as long as the read)."""
+    odd = (any(data.find(blank, start) >= 0 for blank in (b"\t", b"  ", b"\n ", b" \n", b" \r"))
+           or data[start : start + 1] == b" " or data.endswith(b" "))
     if not odd:
-        return rows
-    return _INNER_BLANKS.sub(b" ", _EDGE_BLANKS.sub(b"", rows))
+        return data
+    return data[:start] + _INNER_BLANKS.sub(b" ", _EDGE_BLANKS.sub(b"", data[start:]))
 
 
 def _decode(data: bytes, label: str) -> PointCloud:
@@ -207,7 +209,7 @@ def _decode(data: bytes, label: str) -> PointCloud:
     _check_data_size(data, offset, header, label)
     if header["DATA"][0].lower() == "ascii":
         check_line_lengths(data, label, offset)
-        data = data[:offset] + _single_spaced(data[offset:])
+        data = _single_spaced(data, offset)
     try:
         cloud = pypcd4.PointCloud.from_fileobj(io.BufferedReader(io.BytesIO(data)))
     except (ValueError, RuntimeError, TypeError, KeyError, IndexError, struct.error) as err:

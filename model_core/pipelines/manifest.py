@@ -10,8 +10,9 @@ from pathlib import Path
 from typing import Any
 
 MANIFEST = "manifest.json"
-# what an entry's "task" may be: a completion network, or one of the scene pipeline's three
-TASKS = ("completion", "scene-detector", "scene-encoder", "scene-decoder")
+# what an entry's "task" may be: a completion network, or one of the scene pipeline's three (in its order)
+SCENE_TASKS = ("scene-detector", "scene-encoder", "scene-decoder")
+TASKS = ("completion", *SCENE_TASKS)
 
 
 class ModelLoadError(RuntimeError):
@@ -52,10 +53,10 @@ def read_manifest(models_dir: str | Path) -> dict[str, Any]:
         if entry.get("task") not in TASKS:  # a missing or misspelled task left the model out without a word
             raise ModelLoadError(f"models: {path}: model {name!r} has task {entry.get('task')!r}; expected one of "
                                  f"{list(TASKS)}")
-        if entry["task"] != "completion" and not isinstance(entry.get("config"), dict):
+        if entry["task"] in SCENE_TASKS and not isinstance(entry.get("config"), dict):
             raise ModelLoadError(f"models: {path}: scene model {name!r} has no \"config\" object (its network's "
                                  "sizes, which the scene pipeline reads)")
-        if entry.get("task") == "completion":
+        if entry["task"] == "completion":
             try:
                 sizes = int(entry["outputs"]["dense"]["shape"][1]), int(entry.get("max_input_points", 4096))
             except (KeyError, IndexError, TypeError, ValueError):

@@ -36,7 +36,14 @@ import numpy as np
 import trimesh
 
 from model_core.geometry.validation import as_points, check_count, check_within
-from model_core.pipelines.manifest import MANIFEST, ModelLoadError, open_session, read_manifest, run_session
+from model_core.pipelines.manifest import (
+    MANIFEST,
+    SCENE_TASKS,
+    ModelLoadError,
+    open_session,
+    read_manifest,
+    run_session,
+)
 from model_core.pipelines.scene_decode import (
     VOTENET_NMS_IOU,
     DecodedBoxes,
@@ -47,7 +54,7 @@ from model_core.pipelines.scene_decode import (
 )
 from model_core.pipelines.scene_objects import box_mesh, coarse_to_fine_values, group_object_points, mesh_from_grid
 
-TASKS = ("scene-detector", "scene-encoder", "scene-decoder")
+TASKS = SCENE_TASKS  # the manifest's scene tasks, in the pipeline's order: detector, encoder, decoder
 # what the pipeline reads of the detector graph (``export.scene.DETECTOR_OUTPUTS`` has these and the votes)
 DETECTOR_OUTPUTS = ("center", "heading_scores", "heading_residuals", "size_scores", "size_residuals", "sem_scores",
                     "objectness", "features")
