@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextvars
 import json
 import logging
@@ -44,3 +45,23 @@ def configure(level: str = "INFO") -> None:
         handler._pcs_json = True  # type: ignore[attr-defined]
         logger.addHandler(handler)
     logger.propagate = False
+    server_log = logging.getLogger("uvicorn.error")
+    if not any(isinstance(f, CutOffFilter) for f in server_log.filters):
+        server_log.addFilter(CutOffFilter())
+
+
+class CutOffFilter(logging.Filter):
+    """uvicorn logs every request its graceful-shutdown timeout cancels as ``Exception in ASGI application`` with
+    the ``CancelledError``'s traceback, an ERROR. The app has already answered such a request (a JSON 503
+    ``not_ready``, ``middleware.RequestContext``) and lets the cancellation through, as a cancelled task must. This
+    filter turns that one record into one WARNING line without a traceback; uvicorn's own ERROR line, ``Cancel N
+    running task(s), timeout graceful shutdown exceeded``, is kept. Any other record passes unchanged."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if isinstance(exc, asyncio.CancelledError) and record.getMessage().startswith("Exception in ASGI"):
+            record.msg, record.args = ("a request was cut off at the graceful-shutdown timeout and answered "
+                                       "503 not_ready"), None
+            record.levelno, record.levelname = logging.WARNING, "WARNING"
+            record.exc_info, record.exc_text = None, None
+        return True

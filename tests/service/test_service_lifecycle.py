@@ -548,7 +548,7 @@ def test_a_request_cut_off_by_the_graceful_shutdown_timeout_gets_a_json_503(pipe
     sock = listen()
     port = sock.getsockname()[1]
     errors: list[logging.LogRecord] = []  # uvicorn's own error log: it had one traceback per request cut off
-    catch = logging.Handler(logging.ERROR)
+    catch = logging.Handler(logging.DEBUG)
     catch.emit = errors.append  # type: ignore[method-assign]
     uv_log = logging.getLogger("uvicorn.error")
     uv_log.addHandler(catch)
@@ -573,13 +573,35 @@ def test_a_request_cut_off_by_the_graceful_shutdown_timeout_gets_a_json_503(pipe
         sock.close()
         uv_log.removeHandler(catch)
     assert not thread.is_alive()
-    # uvicorn says it cancelled the task, and logs the cancellation the app lets through (the ASGI contract: a
-    # cancelled task raises CancelledError) as "Exception in ASGI application", once (docs/deploy.md)
-    assert any("graceful shutdown exceeded" in r.getMessage() for r in errors)
-    assert sum("Exception in ASGI application" in r.getMessage() for r in errors) == 1
+    # uvicorn says it cancelled the task (an ERROR), and would log the cancellation the app lets through (the ASGI
+    # contract: a cancelled task raises CancelledError) as "Exception in ASGI application" with a traceback: the
+    # service's filter makes that one WARNING line, once (docs/deploy.md)
+    assert any("graceful shutdown exceeded" in r.getMessage() and r.levelno == logging.ERROR for r in errors)
+    assert not any("Exception in ASGI application" in r.getMessage() or r.exc_info for r in errors)
+    cut = [r for r in errors if "cut off at the graceful-shutdown timeout" in r.getMessage()]
+    assert len(cut) == 1 and cut[0].levelno == logging.WARNING
     head, _, body = answer.partition(b"\r\n\r\n")
     assert head.startswith(b"HTTP/1.1 503"), answer[:300]
     assert b"x-request-id: cut-off-1" in head.lower() and b"application/json" in head.lower()
     assert b"retry-after: 7" in head.lower()  # PCS_RETRY_AFTER_S, as the other not_ready answers (it said 1)
     error = json.loads(body)["error"]
     assert error["code"] == "not_ready" and "shut down" in error["message"]
+
+
+def test_the_cut_off_filter_rewrites_only_a_cancelled_request():
+    """Only uvicorn's ``Exception in ASGI application`` for a CancelledError becomes a WARNING line: a real crash
+    of the app keeps its ERROR and its traceback, and so does any other record that carries a CancelledError."""
+    import asyncio
+
+    from service.logs import CutOffFilter
+
+    def record(msg: str, exc: BaseException) -> logging.LogRecord:
+        return logging.LogRecord("uvicorn.error", logging.ERROR, __file__, 1, msg, None, (type(exc), exc, None))
+
+    cut = record("Exception in ASGI application\n", asyncio.CancelledError())
+    crash = record("Exception in ASGI application\n", ValueError("boom"))
+    other = record("something else", asyncio.CancelledError())
+    assert all(CutOffFilter().filter(r) for r in (cut, crash, other))  # nothing is dropped
+    assert cut.levelno == logging.WARNING and cut.exc_info is None and "cut off" in cut.getMessage()
+    assert crash.levelno == logging.ERROR and crash.exc_info is not None
+    assert other.levelno == logging.ERROR and other.exc_info is not None
