@@ -18,8 +18,16 @@ Source: TypeAlias = str | os.PathLike[str] | bytes | bytearray | memoryview | Bi
 
 
 class NonFiniteError(ValueError):
-    """A file that reads, with points (or values) NaN, Inf or beyond float32's range: decodable but not usable
-    (the service's 422, where a file that cannot be read at all is its 400)."""
+    """A file that reads, with points NaN, Inf or beyond float32's range: decodable but not usable (the service's
+    422, where a file that cannot be read at all is its 400). Only the coordinates count: every reader carries the
+    other columns (intensity, ring, ...) through as the file has them, NaN included."""
+
+
+def nonfinite_points(label: str, finite: np.ndarray) -> NonFiniteError:
+    """The error for the points whose row of ``finite`` (N,) bool is False: how many, and the first."""
+    bad = int(np.flatnonzero(~finite)[0])
+    return NonFiniteError(f"{label}: {int((~finite).sum())} of {finite.size} points have non-finite coordinates "
+                          f"(first at index {bad}); expected finite x, y, z within float32's range")
 
 
 class PointCloud(NamedTuple):
@@ -169,9 +177,7 @@ def check_cloud(cloud: PointCloud, label: str, nonfinite: str = "raise") -> Poin
     if finite.all():
         return PointCloud(points, cloud.colors, cloud.extra)
     if nonfinite == "raise":
-        bad = int(np.flatnonzero(~finite)[0])
-        raise NonFiniteError(f"{label}: {int((~finite).sum())} of {n} points have non-finite coordinates "
-                         f"(first at index {bad}); expected finite x, y, z within float32's range")
+        raise nonfinite_points(label, finite)
     colors = None if cloud.colors is None else cloud.colors[finite]
     extra = {key: value[finite] for key, value in cloud.extra.items()}
     return PointCloud(points[finite], colors, extra)

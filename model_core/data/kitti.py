@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from model_core.data.cloud import NonFiniteError, Source, read_source, source_label
+from model_core.data.cloud import Source, nonfinite_points, read_source, source_label
 from model_core.geometry.boxes import Box3D, KittiCalib, box_from_kitti_label, points_in_box
 from model_core.geometry.validation import as_array, as_points
 
@@ -53,7 +53,8 @@ def read_float32_bin(
     """Read a headerless little-endian float32 scan as an (N, columns) array.
 
     Raises ValueError naming the file when its size is not a multiple of 4 * columns bytes or, unless
-    ``finite=False`` (NaN/inf are then left for the caller), a value is not finite.
+    ``finite=False`` (NaN/inf are then left for the caller), a row's x, y, z (its first three values) are not
+    finite (NonFiniteError). The other columns are returned as the file has them, as every reader carries them.
     """
     if isinstance(columns, bool | np.bool_) or not isinstance(columns, int | np.integer) \
             or not 3 <= columns <= MAX_BIN_COLUMNS:
@@ -68,10 +69,10 @@ def read_float32_bin(
             "truncated, or another column count"
         )
     values = np.frombuffer(data, dtype="<f4").reshape(-1, columns).astype(np.float32)  # (N, columns)
-    ok = np.isfinite(values)
-    if finite and not ok.all():
-        bad = int(np.flatnonzero(~ok.all(axis=1))[0])
-        raise NonFiniteError(f"{label}: {int((~ok).sum())} non-finite values (first in row {bad})")
+    if finite:
+        ok = np.isfinite(values[:, :3]).all(axis=1)
+        if not ok.all():
+            raise nonfinite_points(label, ok)
     return values
 
 

@@ -432,7 +432,7 @@ def test_bin_truncated_and_nan(tmp_path):
     with pytest.raises(ValueError, match=r"cut\.bin: 158 bytes is not a whole number of float32 rows of 4"):
         read_velodyne_bin(tmp_path / "cut.bin")
     scan[4, 2] = np.nan
-    with pytest.raises(ValueError, match=r"nan\.bin: 1 non-finite values \(first in row 4\)"):
+    with pytest.raises(ValueError, match=r"nan\.bin: 1 of 10 points have non-finite coordinates \(first at index 4\)"):
         read_float32_bin(scan.tobytes(), 4, name="nan.bin")
     assert len(load_points(scan.tobytes(), "nan.bin", nonfinite="drop").points) == 9
 
@@ -643,7 +643,7 @@ def test_load_points_drops_nonfinite_bin_rows():
     values = np.arange(16, dtype=np.float32).reshape(4, 4)
     values[1, 2] = np.nan
     assert load_points(values.tobytes(), "a.bin", nonfinite="drop").points.tolist() == values[[0, 2, 3], :3].tolist()
-    with pytest.raises(ValueError, match=r"a\.bin: 1 non-finite values \(first in row 1\)"):
+    with pytest.raises(ValueError, match=r"a\.bin: 1 of 4 points have non-finite coordinates \(first at index 1\)"):
         load_points(values.tobytes(), "a.bin")
 
 
@@ -784,3 +784,38 @@ def test_ascii_pcd_values_may_be_split_by_any_run_of_spaces_and_tabs(sep):
     start = data.index(b"DATA ascii\n") + len(b"DATA ascii\n")
     rows = data[start:].replace(b" ", sep).replace(b"\n", b" \n" + sep.strip(b" ") + b" ")
     np.testing.assert_array_equal(read_pcd(data[:start] + rows).points, pts)
+
+
+@pytest.mark.parametrize("fmt", ["bin", "npy", "xyz", "ply", "pcd"])
+def test_every_format_refuses_nonfinite_coordinates_and_carries_a_nan_attribute(fmt):
+    """One rule for every reader: a point whose x, y or z is NaN is a NonFiniteError (the service's 422), while a
+    NaN in another column (an intensity the sensor did not measure) is carried through as the file has it. The
+    KITTI .bin reader used to refuse the NaN intensity that the other formats read."""
+    from model_core.data.cloud import NonFiniteError
+    from model_core.data.pcd import pcd_bytes
+    from model_core.data.ply import ply_bytes
+
+    points = np.arange(12, dtype=np.float32).reshape(4, 3)
+    intensity = np.array([0.5, np.nan, 0.25, 1.0], np.float32)
+
+    def encoded(xyz: np.ndarray) -> bytes:
+        if fmt == "bin":
+            return np.column_stack([xyz, intensity]).astype("<f4").tobytes()
+        if fmt == "npy":
+            buf = io.BytesIO()
+            np.save(buf, np.column_stack([xyz, intensity]).astype(np.float32))
+            return buf.getvalue()
+        if fmt == "xyz":
+            return "\n".join(" ".join(repr(float(v)) for v in row) for row in np.column_stack([xyz, intensity])).encode()
+        if fmt == "ply":
+            return ply_bytes(xyz, extra={"intensity": intensity})
+        return pcd_bytes(xyz, extra={"intensity": intensity})
+
+    cloud = load_points(encoded(points), f"scan.{fmt}")
+    assert np.array_equal(cloud.points, points)
+    (key,) = [k for k in cloud.extra if k != "ring"]
+    assert np.array_equal(cloud.extra[key], intensity, equal_nan=True)
+    broken = points.copy()
+    broken[2, 1] = np.nan
+    with pytest.raises(NonFiniteError, match=rf"scan\.{fmt}: 1 of 4 points have non-finite coordinates"):
+        load_points(encoded(broken), f"scan.{fmt}", nonfinite="raise")  # PCD drops such points by default
