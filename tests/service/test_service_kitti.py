@@ -174,7 +174,8 @@ def test_kitti_errors(client, frame):
     assert "Maximum number of files is 3" in error(400, "malformed_input",
                                                    files=dict(frame, extra=("x.txt", b"")))  # a 4th file
     nan = np.full((4, 4), np.nan, np.float32).tobytes()
-    assert "velodyne: 4 of 4 points have non-finite coordinates" in error(422, "invalid_input", files=dict(frame, velodyne=("x.bin", nan)))
+    assert "velodyne: 4 of 4 points have non-finite coordinates" in error(
+        422, "invalid_input", files=dict(frame, velodyne=("x.bin", nan)))
     assert "model: expected a completion model" in error(422, "invalid_input", files=frame, params={"model": "nope"})
     error(406, "not_acceptable", files=frame, headers={"Accept": "application/x-npy"})
     error(415, "unsupported_media_type", content=b"{}", headers={"Content-Type": "application/json"})
