@@ -266,11 +266,10 @@ def _complete(args: argparse.Namespace, settings: Settings) -> int:
     if args.model is not None and args.model not in completion:
         raise CliError(f"--model {args.model!r}: expected one of {', '.join(completion)} (the completion models of "
                        f"{folder}/manifest.json)")
-    if args.model is None and settings.default_model is not None and settings.default_model not in completion:
-        raise CliError(f"PCS_DEFAULT_MODEL {settings.default_model!r}: expected one of {', '.join(completion)} (the "
-                       f"completion models of {folder}/manifest.json)")
-    # as the server: --model, else PCS_DEFAULT_MODEL, else the pipeline's default
-    name = args.model or settings.default_model or default_model(completion)
+    try:  # as the server: --model, else PCS_DEFAULT_MODEL, else the pipeline's default
+        name = args.model or default_model(completion, settings.default_model)
+    except ValueError as e:
+        raise CliError(f"PCS_DEFAULT_MODEL: {e} (the completion models of {folder}/manifest.json)") from e
     try:
         cloud = load_points(source)
     except PermissionError as e:

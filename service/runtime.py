@@ -22,7 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
-from model_core.pipelines.completion import CompletionPipeline, CompletionResult
+from model_core.pipelines.completion import CompletionPipeline, CompletionResult, default_model
 from model_core.pipelines.manifest import ModelLoadError, read_manifest
 from model_core.pipelines.scene import TASKS as SCENE_TASKS
 from model_core.pipelines.scene import ScenePipeline, SceneResult, check_scene_points
@@ -240,11 +240,10 @@ def warm_up(pipeline: CompletionPipeline, scene: ScenePipeline | None) -> None:
 def default_completion_model(settings: Settings, pipeline: CompletionPipeline) -> str:
     """What a request that names no model gets (PCS_DEFAULT_MODEL; unset: the pipeline's own, s2unet); a
     ModelLoadError naming the variable when it is not a loaded completion model (the start-up fails)."""
-    name = settings.default_model or pipeline.default
-    if name not in pipeline.models:
-        raise ModelLoadError(f"PCS_DEFAULT_MODEL: expected one of the loaded completion models "
-                             f"{sorted(pipeline.models)}, got {name!r}")
-    return name
+    try:
+        return default_model(pipeline.models, settings.default_model)
+    except ValueError as e:
+        raise ModelLoadError(f"PCS_DEFAULT_MODEL: {e} (the loaded completion models)") from e
 
 
 class Runtime:

@@ -328,7 +328,7 @@ def test_cli_complete_uses_the_default_model_setting(tmp_path, capsys, monkeypat
     assert cli_main(argv) == 0 and json.loads(capsys.readouterr().out)["model"] == "pcn"
     assert cli_main([*argv, "--model", "s2unet"]) == 0 and json.loads(capsys.readouterr().out)["model"] == "s2unet"
     monkeypatch.setenv("PCS_DEFAULT_MODEL", "nope")
-    _cli_fails(capsys, argv, 1, "PCS_DEFAULT_MODEL 'nope': expected one of")
+    _cli_fails(capsys, argv, 1, "PCS_DEFAULT_MODEL: expected one of", "got 'nope'")
 
 
 def test_every_setting_is_documented():
