@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import BinaryIO, NamedTuple, TypeAlias
 
 import numpy as np
+import numpy.typing as npt
 
 Source: TypeAlias = str | os.PathLike[str] | bytes | bytearray | memoryview | BinaryIO
 
@@ -23,8 +24,9 @@ class NonFiniteError(ValueError):
     other columns (intensity, ring, ...) through as the file has them, NaN included."""
 
 
-def nonfinite_points(label: str, finite: np.ndarray) -> NonFiniteError:
+def nonfinite_points(label: str, finite: npt.ArrayLike) -> NonFiniteError:
     """The error for the points whose row of ``finite`` (N,) bool is False: how many, and the first."""
+    finite = np.asarray(finite, dtype=bool)
     bad = int(np.flatnonzero(~finite)[0])
     return NonFiniteError(f"{label}: {int((~finite).sum())} of {finite.size} points have non-finite coordinates "
                           f"(first at index {bad}); expected finite x, y, z within float32's range")
