@@ -723,5 +723,9 @@ def test_a_damaged_upload_is_read_once_and_a_nan_one_is_422(client, monkeypatch)
     assert calls == ["s.xyz"]
     r = client.post("/complete", files={"file": ("s.xyz", b"1 2 3\nnan 5 6\n")})
     assert "non-finite" in _error(r, 422, "invalid_input") and calls == ["s.xyz", "s.xyz"]
-    r = client.post("/complete", files={"file": ("s.bin", np.array([[0, 0, 0, np.nan]], "<f4").tobytes())})
-    assert "non-finite" in _error(r, 422, "invalid_input")  # a NaN reflectance: readable, not usable
+    r = client.post("/complete", files={"file": ("s.bin", np.array([[0, 0, np.nan, 1]], "<f4").tobytes())})
+    assert "non-finite coordinates" in _error(r, 422, "invalid_input")  # readable, not usable
+    # a NaN reflectance is a column the service does not use: the point is read, as from every other format
+    scan = np.array([[0, 0, 0, np.nan]], "<f4").tobytes()
+    r = client.post("/complete?num_points=64", files={"file": ("s.bin", scan)})
+    assert r.status_code == 200 and r.json()["quality"]["input_points"] == 1
