@@ -267,9 +267,10 @@ def _complete(args: argparse.Namespace, settings: Settings) -> int:
         raise CliError(f"--model {args.model!r}: expected one of {', '.join(completion)} (the completion models of "
                        f"{folder}/manifest.json)")
     try:  # as the server: --model, else PCS_DEFAULT_MODEL, else the pipeline's default
-        name = args.model or default_model(completion, settings.default_model)
+        name = args.model or default_model(completion, settings.default_model,
+                                           f"completion models of {folder}/manifest.json")
     except ValueError as e:
-        raise CliError(f"PCS_DEFAULT_MODEL: {e} (the completion models of {folder}/manifest.json)") from e
+        raise CliError(f"PCS_DEFAULT_MODEL: {e}") from e
     try:
         cloud = load_points(source)
     except PermissionError as e:

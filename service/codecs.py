@@ -322,7 +322,7 @@ def decode_npy(body: bytes, max_points: int, name: str = "body", columns: tuple[
     if arr.dtype.kind not in "fiu":
         raise InvalidInput(f"{name}: expected a numeric (N, 3) array, got dtype {arr.dtype}")
     shape = "an (N, 3) array" if columns == (3,) else " or ".join(f"(N, {c})" for c in columns) + " array"
-    return check_points(arr, max_points, columns=columns, shape=shape)[:, :3]
+    return check_points(arr, max_points, name=name, columns=columns, shape=shape)[:, :3]
 
 
 # Lines a text table may have besides its points' (a header, comments, blank lines)

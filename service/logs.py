@@ -59,9 +59,10 @@ class CutOffFilter(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         exc = record.exc_info[1] if record.exc_info else None
-        if isinstance(exc, asyncio.CancelledError) and record.getMessage().startswith("Exception in ASGI"):
-            record.msg, record.args = ("a request was cut off at the graceful-shutdown timeout and answered "
-                                       "503 not_ready"), None
+        if (isinstance(exc, asyncio.CancelledError) and record.getMessage().startswith("Exception in ASGI")
+                and "graceful shutdown" in str(exc)):  # uvicorn's cancel message; any other cancellation is a bug
+            record.msg, record.args = ("a request was cut off at the graceful-shutdown timeout (answered 503 "
+                                       "not_ready unless its response had started)"), None
             record.levelno, record.levelname = logging.WARNING, "WARNING"
             record.exc_info, record.exc_text = None, None
         return True

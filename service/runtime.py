@@ -241,9 +241,9 @@ def default_completion_model(settings: Settings, pipeline: CompletionPipeline) -
     """What a request that names no model gets (PCS_DEFAULT_MODEL; unset: the pipeline's own, s2unet); a
     ModelLoadError naming the variable when it is not a loaded completion model (the start-up fails)."""
     try:
-        return default_model(pipeline.models, settings.default_model)
+        return default_model(pipeline.models, settings.default_model, "loaded completion models")
     except ValueError as e:
-        raise ModelLoadError(f"PCS_DEFAULT_MODEL: {e} (the loaded completion models)") from e
+        raise ModelLoadError(f"PCS_DEFAULT_MODEL: {e}") from e
 
 
 class Runtime:

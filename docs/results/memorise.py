@@ -5,6 +5,9 @@ Builds ``data/cars-mem16`` from ``data/cars-v1``: the first 16 training cars wit
 ``train`` and the ``val`` split. Nothing of the validation or test cars is read. Then (the commands in the page):
 
     .venv/bin/python docs/results/memorise.py                   # writes data/cars-mem16 (a few seconds)
+    for m in s2unet pcn; do                                     # the shipped weights as checkpoints (seconds)
+        .venv/bin/python -m model_core.train completion --model $m --data data/cars-mem16 \
+            --out runs/${m}_mem16_start --config configs/completion_${m}_mem16_start.toml; done
     .venv/bin/python -m model_core.train completion --model s2unet --data data/cars-mem16 \
         --out runs/s2unet_mem16 --config configs/completion_s2unet_mem16.toml &
     .venv/bin/python -m model_core.train completion --model pcn --data data/cars-mem16 \
@@ -20,7 +23,7 @@ Builds ``data/cars-mem16`` from ``data/cars-v1``: the first 16 training cars wit
 
 The results and what they say: docs/results/memorise16.md.
 
-(``*_mem16_start``: configs/completion_*_mem16_start.toml, one step at lr 1e-12: the shipped weights as a checkpoint.)
+(``*_mem16_start``: one step at lr 1e-12, which leaves the shipped weights as they are.)
 """
 
 from __future__ import annotations

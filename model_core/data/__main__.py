@@ -1,6 +1,6 @@
 """Dataset builders.
 
-    python -m model_core.data cars --count 2000 --val 100 --test 500 --out data/cars-v1 [--workers 2]
+    python -m model_core.data cars --count 6000 --val 100 --test 500 --out data/cars-v1 [--workers 2]
     python -m model_core.data scenes --count 300 --val 20 --test 60 --out data/scenes-v1 [--workers 2]
 
 Splits are fixed by disjoint seed ranges, so a held-out car or scene is never seen in training. ``--out`` must be

@@ -20,8 +20,22 @@ Source: TypeAlias = str | os.PathLike[str] | bytes | bytearray | memoryview | Bi
 
 class NonFiniteError(ValueError):
     """A file that reads, with points NaN, Inf or beyond float32's range: decodable but not usable (the service's
-    422, where a file that cannot be read at all is its 400). Only the coordinates count: every reader carries the
-    other columns (intensity, ring, ...) through as the file has them, NaN included."""
+    422, where a file that cannot be read at all is its 400). The coordinates count, and a point's colour (it has
+    to become 0-255); every reader carries the other columns (intensity, ring, ...) through as the file has them,
+    NaN included."""
+
+
+def finite_colours(rgb: np.ndarray, points: np.ndarray, label: str) -> np.ndarray:
+    """``rgb`` (N, 3) float colours with the rows of non-finite ``points`` (N, 3) zeroed (those points are dropped
+    or refused by ``check_cloud``, whatever their colour); a NonFiniteError when a finite point's colour is not
+    finite."""
+    rows = np.isfinite(points).all(axis=1)
+    finite = np.isfinite(rgb).all(axis=1)
+    if not finite[rows].all():
+        bad = int(np.flatnonzero(rows & ~finite)[0])
+        raise NonFiniteError(f"{label}: {int((rows & ~finite).sum())} colours are NaN or Inf (first at index {bad}); "
+                             "expected finite red, green, blue values")
+    return np.where(rows[:, None], rgb, 0)
 
 
 def nonfinite_points(label: str, finite: npt.ArrayLike) -> NonFiniteError:

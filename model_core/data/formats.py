@@ -18,7 +18,15 @@ from pathlib import PurePath
 
 import numpy as np
 
-from model_core.data.cloud import PointCloud, Source, check_cloud, check_line_lengths, read_source, source_label
+from model_core.data.cloud import (
+    PointCloud,
+    Source,
+    check_cloud,
+    check_line_lengths,
+    finite_colours,
+    read_source,
+    source_label,
+)
 from model_core.data.kitti import read_float32_bin
 from model_core.data.npy import read_npy
 from model_core.data.pcd import read_pcd
@@ -53,23 +61,24 @@ def cloud_from_columns(values: np.ndarray, label: str) -> PointCloud:
         raise ValueError(f"{label}: expected an (N, C >= 3) table of points, got shape {values.shape}")
     if values.dtype.kind not in "fiu":
         raise ValueError(f"{label}: expected numeric values, got dtype {values.dtype}")
-    with np.errstate(over="ignore"):  # beyond float32's range becomes Inf: non-finite to check_cloud
+    # beyond float32's range becomes Inf: check_cloud refuses it in a point, the other columns carry it as it is
+    with np.errstate(over="ignore"):
         points = values[:, :3].astype(np.float32)  # (N, 3)
-    rest = values[:, 3:]  # (N, C - 3)
-    colors = None
-    extra: dict[str, np.ndarray] = {}
-    if rest.shape[1] == 1:
-        extra["intensity"] = rest[:, 0].astype(np.float32)
-    elif rest.shape[1] == 2:
-        extra["intensity"] = rest[:, 0].astype(np.float32)
-        extra["ring"] = rest[:, 1].astype(np.float32)
-    elif rest.shape[1] == 3:
-        if not np.isfinite(rest).all():
-            raise ValueError(f"{label}: colour columns contain NaN or inf")
-        scale = 255.0 if rest.size and np.issubdtype(rest.dtype, np.floating) and rest.max() <= 1.0 else 1.0
-        colors = np.clip(np.rint(rest * scale), 0, 255).astype(np.uint8)
-    elif rest.shape[1] > 3:
-        extra["features"] = rest.astype(np.float32)
+        rest = values[:, 3:]  # (N, C - 3)
+        colors = None
+        extra: dict[str, np.ndarray] = {}
+        if rest.shape[1] == 1:
+            extra["intensity"] = rest[:, 0].astype(np.float32)
+        elif rest.shape[1] == 2:
+            extra["intensity"] = rest[:, 0].astype(np.float32)
+            extra["ring"] = rest[:, 1].astype(np.float32)
+        elif rest.shape[1] == 3:
+            if np.issubdtype(rest.dtype, np.floating):
+                rest = finite_colours(rest, points, label)
+            scale = 255.0 if rest.size and np.issubdtype(rest.dtype, np.floating) and rest.max() <= 1.0 else 1.0
+            colors = np.clip(np.rint(rest * scale), 0, 255).astype(np.uint8)
+        elif rest.shape[1] > 3:
+            extra["features"] = rest.astype(np.float32)
     return PointCloud(points, colors, extra)
 
 

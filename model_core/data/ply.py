@@ -28,6 +28,7 @@ from model_core.data.cloud import (
     Source,
     check_cloud,
     check_line_lengths,
+    finite_colours,
     open_sink,
     read_source,
     writable_colors,
@@ -181,11 +182,10 @@ def _parse(data: bytes, label: str, vertices_only: bool = False) -> plyfile.PlyD
         raise ValueError(f"{label}: malformed PLY: {err}") from err
 
 
-def _to_uint8_colors(channels: list[np.ndarray], label: str) -> np.ndarray:
+def _to_uint8_colors(channels: list[np.ndarray], points: np.ndarray, label: str) -> np.ndarray:
     rgb = np.stack(channels, axis=1)
     if np.issubdtype(rgb.dtype, np.floating):
-        if not np.isfinite(rgb).all():
-            raise ValueError(f"{label}: colours contain NaN or inf")
+        rgb = finite_colours(rgb, points, label)
         # Float colours are 0-1 by convention; values above 1 are taken as already 0-255.
         scale = 255.0 if rgb.size == 0 or rgb.max() <= 1.0 else 1.0
         rgb = np.rint(rgb * scale)
@@ -210,7 +210,7 @@ def _vertex_cloud(ply: plyfile.PlyData, label: str) -> PointCloud:
     colors = None
     for triple in _COLOR_NAMES:
         if all(channel in names for channel in triple):
-            colors = _to_uint8_colors([vertex[channel] for channel in triple], label)
+            colors = _to_uint8_colors([vertex[channel] for channel in triple], points, label)
             used.update(triple)
             break
     extra = {}

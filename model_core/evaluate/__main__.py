@@ -61,7 +61,7 @@ def _outputs(args) -> list[tuple[str, Path]]:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m model_core.evaluate")
     sub = parser.add_subparsers(dest="task", required=True)
-    comp = sub.add_parser("completion")
+    comp = sub.add_parser("completion", help="the held-out cars, the real cars, registration and the figures")
     comp.add_argument(
         "--models",
         nargs="+",

@@ -41,13 +41,13 @@ MAX_BOX_SIZE_M = 100.0
 MIN_BOX_SIZE_M = 0.01
 
 
-def default_model(names, configured: str | None = None) -> str:
+def default_model(names, configured: str | None = None, what: str = "completion models") -> str:
     """The completion model a request that names none gets, of the model names ``names``: ``configured`` (the
     service's ``PCS_DEFAULT_MODEL``) when given, else S2U-Net when it is there, else the first by name. A
-    ValueError when ``configured`` is not one of ``names``."""
+    ValueError when ``configured`` is not one of ``names`` (``what`` says what they are)."""
     if configured is not None:
         if configured not in names:
-            raise ValueError(f"expected one of {', '.join(sorted(names))}, got {configured!r}")
+            raise ValueError(f"expected one of the {what} ({', '.join(sorted(names))}), got {configured!r}")
         return configured
     return "s2unet" if "s2unet" in names else sorted(names)[0]
 

@@ -13,7 +13,8 @@ writes five PNGs into ``--out`` and prints the points-per-car table of docs/data
   and said so in the legend, when they are absent);
 - ``lidar_examples.png``    simulated HDL-64E scans of three cars at 8, 20 and 40 m beside their meshes.
 
-Everything is deterministic in ``--seed``; the whole run takes about a minute on a 2-core machine.
+Everything is deterministic in ``--seed``; the whole run takes under a minute (35 s on the 2-core machine of
+docs/data.md).
 
 ``examples`` writes requests to try the service with (a few seconds; no torch: ``make examples`` runs it in
 ``make serve``'s environment plus open3d, the scanners' ray caster), from the *test* split's seeds (never trained

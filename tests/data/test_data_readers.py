@@ -819,3 +819,21 @@ def test_every_format_refuses_nonfinite_coordinates_and_carries_a_nan_attribute(
     broken[2, 1] = np.nan
     with pytest.raises(NonFiniteError, match=rf"scan\.{fmt}: 1 of 4 points have non-finite coordinates"):
         load_points(encoded(broken), f"scan.{fmt}", nonfinite="raise")  # PCD drops such points by default
+
+
+def test_a_nan_colour_is_a_nonfinite_error_unless_its_point_is_dropped():
+    """A colour has to become 0-255, so a NaN one is refused as a NaN coordinate is (NonFiniteError, the service's
+    422, not a damaged file's 400); on a point that is itself dropped (nonfinite='drop') it is dropped with it."""
+    from model_core.data.cloud import NonFiniteError
+    from model_core.data.ply import ply_bytes
+
+    table = b"0 0 0 0.5 0.5 0.5\n1 1 1 0.5 nan 0.5\n"
+    with pytest.raises(NonFiniteError, match=r"c\.xyz: 1 colours are NaN or Inf \(first at index 1\)"):
+        load_points(table, "c.xyz")
+    ply = ply_bytes(np.zeros((2, 3), np.float32), extra={"red": np.array([0.5, np.nan], np.float32),
+                                                          "green": np.zeros(2, np.float32),
+                                                          "blue": np.zeros(2, np.float32)})
+    with pytest.raises(NonFiniteError, match=r"c\.ply: 1 colours are NaN or Inf"):
+        load_points(ply, "c.ply")
+    dropped = load_points(b"0 0 0 0.5 0.5 0.5\nnan 1 1 nan nan nan\n", "d.xyz", nonfinite="drop")
+    assert dropped.points.tolist() == [[0, 0, 0]] and dropped.colors.tolist() == [[128, 128, 128]]

@@ -725,6 +725,10 @@ def test_a_damaged_upload_is_read_once_and_a_nan_one_is_422(client, monkeypatch)
     assert "non-finite" in _error(r, 422, "invalid_input") and calls == ["s.xyz", "s.xyz"]
     r = client.post("/complete", files={"file": ("s.bin", np.array([[0, 0, np.nan, 1]], "<f4").tobytes())})
     assert "non-finite coordinates" in _error(r, 422, "invalid_input")  # readable, not usable
+    buf = io.BytesIO()
+    np.save(buf, np.array([[0, 0, 0], [np.nan, 1, 1]], np.float32))
+    r = client.post("/complete", files={"file": ("s.npy", buf.getvalue())})  # named, as every other format's
+    assert _error(r, 422, "invalid_input").startswith("s.npy: 1 point(s) with NaN or Inf")
     # a NaN reflectance is a column the service does not use: the point is read, as from every other format
     scan = np.array([[0, 0, 0, np.nan]], "<f4").tobytes()
     r = client.post("/complete?num_points=64", files={"file": ("s.bin", scan)})

@@ -589,8 +589,9 @@ def test_a_request_cut_off_by_the_graceful_shutdown_timeout_gets_a_json_503(pipe
 
 
 def test_the_cut_off_filter_rewrites_only_a_cancelled_request():
-    """Only uvicorn's ``Exception in ASGI application`` for a CancelledError becomes a WARNING line: a real crash
-    of the app keeps its ERROR and its traceback, and so does any other record that carries a CancelledError."""
+    """Only uvicorn's ``Exception in ASGI application`` for the CancelledError of its graceful-shutdown timeout
+    becomes a WARNING line: a real crash of the app keeps its ERROR and its traceback, and so do a cancellation that
+    is not the server's and any other record that carries one."""
     import asyncio
 
     from service.logs import CutOffFilter
@@ -598,10 +599,12 @@ def test_the_cut_off_filter_rewrites_only_a_cancelled_request():
     def record(msg: str, exc: BaseException) -> logging.LogRecord:
         return logging.LogRecord("uvicorn.error", logging.ERROR, __file__, 1, msg, None, (type(exc), exc, None))
 
-    cut = record("Exception in ASGI application\n", asyncio.CancelledError())
+    shutdown = "Task cancelled, timeout graceful shutdown exceeded"  # what uvicorn cancels the task with
+    cut = record("Exception in ASGI application\n", asyncio.CancelledError(shutdown))
     crash = record("Exception in ASGI application\n", ValueError("boom"))
-    other = record("something else", asyncio.CancelledError())
-    assert all(CutOffFilter().filter(r) for r in (cut, crash, other))  # nothing is dropped
+    leaked = record("Exception in ASGI application\n", asyncio.CancelledError())  # not the server's: a bug
+    other = record("something else", asyncio.CancelledError(shutdown))
+    assert all(CutOffFilter().filter(r) for r in (cut, crash, leaked, other))  # nothing is dropped
     assert cut.levelno == logging.WARNING and cut.exc_info is None and "cut off" in cut.getMessage()
-    assert crash.levelno == logging.ERROR and crash.exc_info is not None
-    assert other.levelno == logging.ERROR and other.exc_info is not None
+    for kept in (crash, leaked, other):
+        assert kept.levelno == logging.ERROR and kept.exc_info is not None
