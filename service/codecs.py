@@ -195,6 +195,8 @@ def parse_box_query(text: str) -> Box3D:
         values = np.array([float(p) for p in parts])
     except ValueError as e:
         raise InvalidInput(f"box: expected 7 comma-separated numbers cx,cy,cz,l,w,h,yaw ({e})") from e
+    if not np.isfinite(values).all():
+        raise InvalidInput(f"box: expected 7 finite numbers cx,cy,cz,l,w,h,yaw, got {brief(text)}")
     try:
         return Box3D.from_array(values)
     except ValueError as e:

@@ -137,7 +137,7 @@ class ProtocolErrorResponse(BaseModel):
 # ``{"error": "<message>"}``, which Triton and KServe clients read (tritonclient fails on an object there), with the
 # same ``code`` beside it; every other route, ``/v2/health`` and the ``/v2/models`` list included, answers the
 # service's shape.
-_OIP_ROUTE = re.compile(r"/v2/models/[^/]+(/versions/[^/]+)?(/infer|/ready)?$")  # after any root_path prefix
+_OIP_ROUTE = re.compile(r"/v2/models/[^/]*(/versions/[^/]*)?(/infer|/ready)?$")  # after any root_path prefix
 
 
 def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None,

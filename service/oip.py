@@ -220,8 +220,11 @@ def decode_infer(body: bytes, header_length: str | None, max_points: int, model:
         raise InvalidInput(f"parameters: unknown {', '.join(brief(k) for k in unknown)}; this server reads "
                            f"{list(REQUEST_PARAMETERS)}")
     num_points = req.parameters.get("num_points", default_points)
+    if isinstance(num_points, float) and num_points.is_integer():  # 16.0, as /complete's JSON body takes it
+        num_points = int(num_points)
     if not isinstance(num_points, int) or isinstance(num_points, bool) or num_points < 1:
-        raise InvalidInput(f"parameters.num_points: expected an integer >= 1, got {brief(num_points)}")
+        raise InvalidInput(f"parameters.num_points: expected an integer >= 1 (at most the model's dense output "
+                           f"size), got {brief(num_points)}")
     names = [t.name for t in req.inputs]
     for t in req.inputs:
         _check_tensor(t, max_points)

@@ -398,10 +398,13 @@ def test_binary_shape_and_empty_are_422(client):
     _error(_post(client, ply_bytes(np.zeros((0, 3))), PLY), 422, "invalid_input")
 
 
-@pytest.mark.parametrize("box", ["1,2,3", "1,2,3,4,5,6,x", "0,0,0,4,0,1.5,0", "0,0,0,4,2,1.5,nan", ""])
-def test_bad_query_box_is_422(client, box):
+@pytest.mark.parametrize("box,words", [("1,2,3", "got 3 values"), ("1,2,3,4,5,6,x", "could not convert"),
+                                       ("0,0,0,4,0,1.5,0", "size"),
+                                       ("0,0,0,4,2,1.5,nan", "7 finite numbers cx,cy,cz,l,w,h,yaw"), ("", "box")])
+def test_bad_query_box_is_422(client, box, words):
     pts = np.zeros((3, 3), np.float32)
-    _error(_post(client, pts.tobytes(), OCTET, params={"box": box}), 422, "invalid_input")
+    message = _error(_post(client, pts.tobytes(), OCTET, params={"box": box}), 422, "invalid_input")
+    assert message.startswith("box") and words in message and "array" not in message, message
 
 
 @pytest.mark.parametrize("route", ["/complete", "/complete/batch", "/complete/kitti", "/reconstruct-scene"])

@@ -249,6 +249,20 @@ def test_bad_framing_media_type_model_and_query(client):
     assert r.status_code == 404 and "no version '999'" in r.json()["error"]
     r = client.get("/v2/health/nope")
     assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
+    for empty in ("/v2/models//infer", "/v2/models/s2unet/versions//infer"):  # an empty name is the protocol's too
+        r = client.post(empty, content=body, headers=headers)
+        assert r.status_code == 404 and r.json()["code"] == "not_found" and isinstance(r.json()["error"], str), empty
+
+
+def test_an_integral_float_num_points_is_read_as_on_post_complete(client):
+    """``"num_points": 16.0`` is 16 on /complete's JSON body (docs/service.md); the protocol route refused it."""
+    body = {"inputs": [_points(P)], "parameters": {"num_points": 16.0}}
+    r = client.post(INFER.format("s2unet"), content=json.dumps(body).encode())
+    assert r.status_code == 200, r.text
+    assert r.json()["outputs"][0]["shape"] == [16, 3]
+    body["parameters"]["num_points"] = 16.5
+    r = client.post(INFER.format("s2unet"), content=json.dumps(body).encode())
+    assert r.status_code == 422 and "parameters.num_points" in r.json()["error"]
 
 
 def test_api_key_and_body_limit_answer_in_the_protocols_shape(make_client):
