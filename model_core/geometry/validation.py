@@ -97,7 +97,7 @@ def check_within(points: np.ndarray, name: str, limit: float, expected: str) -> 
     if far.any():
         raise ValueError(
             f"{name}: expected {expected} (|coordinate| <= {limit:g}), got {int(far.sum())} point(s) beyond it "
-            f"(largest |coordinate| {float(np.abs(points).max()):.3g})"
+            f"(largest |coordinate| {float(np.abs(points).max()):.9g})"
         )
 
 

@@ -63,6 +63,13 @@ MIN_MESH_RESOLUTION = 8
 MAX_OBJECTS = 128
 # Largest |coordinate| (metres) of a scene point: float32, which the detector computes in, still resolves ~1 mm there
 SCENE_LIMIT_M = 1e4
+# The largest extent of one scan along x, y or z. The detector's ball queries compute squared distances in float32
+# as |a|^2 - 2 a.b + |b|^2 about the scan's mean (model_core/nets/pointnet2.py), whose rounding grows as the
+# square of the distance from it: at 100 m (at most 173 m from the mean) it stays under 1e-2 of the smallest
+# search radius squared (0.2 m), while two rooms 1.4 km apart got 5 x 15 m "tables" and a room with a few points
+# near a far corner of the 1e4 m range made onnxruntime index past the scan (a 500; a review on 2026-12-25).
+# Indoor scans span 5-30 m (ScanNet, SUN RGB-D, the synthetic rooms); a scan in millimetres is refused here too.
+SCENE_EXTENT_M = 100.0
 # Chosen on 20 validation rooms (docs/scene.md, "Served detections"): with objectness alone and NMS at 0.25 the
 # answer held 21.7 boxes for 10.5 objects a room (precision 0.41, recall 0.84); objectness x class probability with
 # class-agnostic NMS at 0.1 holds 11.8 (precision 0.71, recall 0.80), half the objects to mesh.
@@ -126,6 +133,12 @@ def check_scene_points(points: Any, max_points: int) -> np.ndarray:
     pts = as_points(arr, "points", dims=arr.shape[1])
     check_within(pts[:, :3], "points", SCENE_LIMIT_M, "room-scale coordinates in metres (subtract a local "
                  "origin from georeferenced scans)")
+    extent = pts[:, :3].max(axis=0) - pts[:, :3].min(axis=0)  # (3,)
+    if extent.max() > SCENE_EXTENT_M:
+        axis = "xyz"[int(extent.argmax())]
+        raise ValueError(f"points: the scan spans {extent.max():.6g} m along {axis}; expected an indoor scene in "
+                         f"metres at most {SCENE_EXTENT_M:g} m across (crop it into rooms, remove far outliers, or "
+                         "convert millimetres to metres)")
     return pts
 
 

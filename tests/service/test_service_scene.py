@@ -349,3 +349,22 @@ def test_answered_heading_stays_in_minus_pi_to_pi_after_rounding(heading):
     for got in (scene_io.scene_json(result)["objects"][0]["box"]["heading"], extras[0]["box"]["heading"]):
         assert -np.pi <= got < np.pi
         assert abs(np.angle(np.exp(1j * (got - heading)))) <= 1e-6
+
+
+def test_a_scan_wider_than_an_indoor_scene_is_refused_before_the_detector(client):
+    """The detector's float32 ball queries lose their radii's precision far from the scan's mean: a room with 3
+    points near the far corner of the coordinate range made onnxruntime index past the scan (a 500), and two rooms
+    1.4 km apart gave 15 m "tables". A scan wider than SCENE_EXTENT_M along any axis is a 422 naming its extent
+    and axis, as is a room in millimetres; one just inside the limit is answered."""
+    from model_core.pipelines.scene import SCENE_EXTENT_M
+
+    rng = np.random.default_rng(0)
+    room = rng.uniform([0, 0, 0], [6, 5, 2.5], size=(3000, 3))
+    corner = np.concatenate([room, np.full((3, 3), 9999.0) - [0, 10, 10]])  # the probe's points, widest along x
+    message = _error(client.post("/reconstruct-scene", json={"points": corner.tolist()}), 422, "invalid_input")
+    assert "spans 9999 m along x" in message and f"at most {SCENE_EXTENT_M:g} m" in message, message
+    millimetres = room * 1000
+    message = _error(client.post("/reconstruct-scene", json={"points": millimetres.tolist()}), 422, "invalid_input")
+    assert "along x" in message and "millimetres" in message, message
+    wide = np.concatenate([room, room + [SCENE_EXTENT_M - 6.5, 0, 0]])  # 99.5 m along x
+    assert client.post("/reconstruct-scene", json={"points": wide.tolist()}).status_code == 200
