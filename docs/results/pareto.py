@@ -1,11 +1,11 @@
 """CD-L1 against uniformity for every completion model trained here: docs/img/completion_pareto.png.
 
 Run from the repository root: `.venv/bin/python docs/results/pareto.py`. The numbers are the 60-validation-car
-rows of the tables in docs/completion_experiments.md (stages 5-18) and docs/completion.md (stage 4), each
+rows of the tables in docs/completion_experiments.md (stages 5-19) and docs/completion.md (stage 4), each
 measured by the command given beside its table; this script only plots them. x: PU-GAN uniformity at p = 1.2%
 (lower is more uniform), y: CD-L1 x1000 (lower is better). A PCN point and the S2U-Net points trained on the
 same steps share a stage number; stage 17's S2U-Net was trained on the same steps as PCN's stage 4, stage 18's
-on PCN's stage 12's.
+and stage 19's on PCN's stage 12's.
 """
 
 import matplotlib
@@ -19,7 +19,7 @@ S2UNET = [
     ("6 thick", 10.11, 0.0879), ("7", 10.07, 0.0245), ("8", 9.88, 0.0510), ("9", 9.58, 0.0822),
     ("10", 9.66, 0.0771), ("11", 9.66, 0.0992), ("11b", 9.47, 0.1006), ("12", 10.25, 0.0232),
     ("13", 10.25, 0.0240), ("14", 10.24, 0.0230), ("15", 10.22, 0.0252), ("16", 10.37, 0.0293),
-    ("17", 10.04, 0.1102), ("18", 10.38, 0.0254),
+    ("17", 10.04, 0.1102), ("18", 10.38, 0.0254), ("19", 9.75, 0.1109),
 ]
 PCN = [
     ("4", 9.79, 0.0512), ("5", 9.76, 0.0560), ("7", 9.40, 0.0711), ("8", 9.29, 0.0852), ("9", 9.18, 0.0868),
