@@ -65,8 +65,9 @@ MAX_OBJECTS = 128
 SCENE_LIMIT_M = 1e4
 # The largest extent of one scan along x, y or z. The detector's ball queries compute squared distances in float32
 # as |a|^2 - 2 a.b + |b|^2 about the scan's mean (model_core/nets/pointnet2.py), whose rounding grows as the
-# square of the distance from it: at 100 m (at most 173 m from the mean) it stays under 1e-2 of the smallest
-# search radius squared (0.2 m), while two rooms 1.4 km apart got 5 x 15 m "tables" and a room with a few points
+# square of the distance from it (about 1e-7 |p|^2): within 100 m (at most 173 m from the mean) it stays under 8%
+# of the smallest search radius squared (0.2 m), under 1% within 50 m of the mean, while two rooms 1.4 km apart
+# got 5 x 15 m "tables" and a room with a few points
 # near a far corner of the 1e4 m range made onnxruntime index past the scan (a 500; a review on 2026-12-25).
 # Indoor scans span 5-30 m (ScanNet, SUN RGB-D, the synthetic rooms); a scan in millimetres is refused here too.
 SCENE_EXTENT_M = 100.0
