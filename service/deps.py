@@ -4,15 +4,17 @@ runs a plain ``def`` dependency in its thread pool, a hop per dependency per req
 from __future__ import annotations
 
 import hmac
+import re
+import types
 from collections import Counter
 from collections.abc import Awaitable, Callable
-from typing import Annotated
+from typing import Annotated, Any, Union, get_args, get_origin
 
 from fastapi import Depends, Header, Query, Request
 from fastapi.dependencies.utils import get_flat_dependant
 
 from service.codecs import ANSWER_TYPES, JSON, PLY, negotiate
-from service.errors import InvalidInput, NotReady, Unauthorized
+from service.errors import InvalidInput, NotReady, Unauthorized, brief
 from service.runtime import Runtime
 from service.settings import Settings
 
@@ -54,11 +56,25 @@ async def require_api_key(
 ApiKey = Depends(require_api_key)
 
 
+# a plain decimal number in a query string; pydantic's lax parsing of a string would also take "1_000" (1000),
+# "0_5" (5), "+64" and " 64"
+_PLAIN_NUMBER = re.compile(r"-?[0-9]+(\.[0-9]+)?([eE][+-]?[0-9]+)?")
+
+
+def _is_numeric(annotation: Any) -> bool:
+    """int or float, alone or in an optional (``int | None``); bool is not a number here."""
+    if get_origin(annotation) in (Union, types.UnionType):
+        return any(_is_numeric(a) for a in get_args(annotation) if a is not type(None))
+    return annotation in (int, float)
+
+
 async def known_query_only(request: Request) -> None:
-    """422 for a query parameter the route does not take: a typo (``?num_point=``) would otherwise be ignored; and
-    for one given twice (``?num_points=8&num_points=9`` would be read as 9), as for a form field."""
+    """422 for a query parameter the route does not take: a typo (``?num_point=``) would otherwise be ignored; for
+    one given twice (``?num_points=8&num_points=9`` would be read as 9), as for a form field; and for a number
+    not written as a plain decimal number (``?score_threshold=0_5`` was read as 5)."""
     route = request.scope.get("route")
-    known = {p.alias for p in get_flat_dependant(route.dependant).query_params} if route is not None else set()
+    params = get_flat_dependant(route.dependant).query_params if route is not None else []
+    known = {p.alias for p in params}
     unknown = sorted(set(request.query_params) - known)
     if unknown:
         raise InvalidInput(f"query string: unknown parameter(s) {unknown}; this route takes {sorted(known)}")
@@ -66,6 +82,11 @@ async def known_query_only(request: Request) -> None:
     twice = sorted(key for key, n in counts.items() if n > 1)
     if twice:
         raise InvalidInput(f"query string: parameter(s) {twice} given more than once; expected each at most once")
+    for p in params:
+        value = request.query_params.get(p.alias)
+        if value is not None and _is_numeric(p.field_info.annotation) and not _PLAIN_NUMBER.fullmatch(value):
+            raise InvalidInput(f"query.{p.alias}: expected a plain decimal number (digits, an optional fraction "
+                               f"and exponent; no spaces, '+' or '_'), got {brief(value)}")
 
 
 KnownQuery = Depends(known_query_only)

@@ -407,6 +407,24 @@ def test_bad_query_box_is_422(client, box, words):
     assert message.startswith("box") and words in message and "array" not in message, message
 
 
+@pytest.mark.parametrize("route,name,value", [
+    ("/complete", "num_points", "1_000"), ("/complete", "num_points", " 64"), ("/complete", "num_points", "+64"),
+    ("/reconstruct-scene", "score_threshold", "0_5"), ("/reconstruct-scene", "max_objects", "1_0"),
+    ("/complete/kitti", "min_points", "1_0")])
+def test_a_query_number_not_written_plainly_is_422(client, route, name, value):
+    """pydantic's lax parsing took ``0_5`` for 5 and ``1_000`` for 1000 (Python's digit separators), and spaces or a
+    '+' around a number; a query number is now digits with an optional fraction and exponent, as a JSON number."""
+    message = _error(client.post(route, content=b"\x00" * 12, params={name: value},
+                                 headers={"Content-Type": "application/octet-stream"}), 422, "invalid_input")
+    assert message.startswith(f"query.{name}: expected a plain decimal number") and repr(value) in message, message
+
+
+def test_a_plain_query_number_is_read(client):
+    r = client.post("/complete", content=b"\x00" * 12, params={"num_points": "64.0"},
+                    headers={"Content-Type": "application/octet-stream"})
+    assert r.status_code == 200 and len(r.json()["points"]) == 64
+
+
 @pytest.mark.parametrize("route", ["/complete", "/complete/batch", "/complete/kitti", "/reconstruct-scene"])
 def test_unknown_query_parameter_is_422(client, route):
     message = _error(client.post(route, json=SMALL, params={"num_point": "2048"}), 422, "invalid_input")
