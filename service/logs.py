@@ -52,8 +52,9 @@ def configure(level: str = "INFO") -> None:
 
 class CutOffFilter(logging.Filter):
     """uvicorn logs every request its graceful-shutdown timeout cancels as ``Exception in ASGI application`` with
-    the ``CancelledError``'s traceback, an ERROR. The app has already answered such a request (a JSON 503
-    ``not_ready``, ``middleware.RequestContext``) and lets the cancellation through, as a cancelled task must. This
+    the ``CancelledError``'s traceback, an ERROR. The app has already answered such a request, unless its response
+    had started (a JSON 503 ``not_ready``, ``middleware.RequestContextMiddleware``), and lets the cancellation
+    through, as a cancelled task must. This
     filter turns that one record into one WARNING line without a traceback; uvicorn's own ERROR line, ``Cancel N
     running task(s), timeout graceful shutdown exceeded``, is kept. Any other record passes unchanged."""
 
